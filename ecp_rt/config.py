@@ -1,0 +1,260 @@
+"""Rig configuration: one TOML file with every plant, design, controller and loop parameter.
+
+The packaged ``data/default_rig.toml`` holds the defaults; a user file is merged over it key by
+key, so it only needs the keys it changes. Every key is validated against ``SCHEMA``: an unknown
+key, a wrong type or a value out of range raises :class:`ConfigError` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+from ecp_rt.errors import ConfigError
+
+DEFAULT_CONFIG_NAME = "default_rig.toml"
+
+Check = Callable[[Any], str | None]
+
+
+def _positive(v: Any) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def _nonnegative(v: Any) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def _one_of(*choices: str) -> Check:
+    def check(v: Any) -> str | None:
+        return None if v in choices else f"must be one of {', '.join(repr(c) for c in choices)}"
+
+    return check
+
+
+def _coupling(v: Any) -> str | None:
+    if isinstance(v, str):
+        return _one_of("engaged", "contact", "tangent")(v)
+    return None if v > 0 else "must be 'engaged', 'contact', 'tangent' or a stiffness > 0 in N/m"
+
+
+def _length(n: int) -> Check:
+    def check(v: Any) -> str | None:
+        return None if len(v) == n else f"must have {n} elements"
+
+    return check
+
+
+def _positive_list(v: Any) -> str | None:
+    return None if all(x > 0 for x in v) else "all elements must be > 0"
+
+
+@dataclass(frozen=True)
+class Key:
+    """Schema entry of one configuration key: accepted kinds, checks, and whether it may be absent."""
+
+    kind: str  # "float", "int", "str", "bool", "floats", "float|str"
+    checks: tuple[Check, ...] = ()
+    optional: bool = False
+
+
+F, I, S = "float", "int", "str"
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "plant": {
+        "m1": Key(F, (_positive,)),
+        "m2": Key(F, (_positive,)),
+        "sigma01": Key(F, (_nonnegative,)),
+        "sigma02": Key(F, (_nonnegative,)),
+        "fc1": Key(F, (_nonnegative,)),
+        "fc2": Key(F, (_nonnegative,)),
+        "k": Key(F, (_positive,)),
+        "c": Key(F, (_positive,)),
+        "ab": Key(F, (_nonnegative,)),
+    },
+    "simulation": {
+        "backlash_model": Key(S, (_one_of("deadzone", "smooth"),)),
+        "friction_model": Key(S, (_one_of("coulomb", "dahl"),)),
+        "dahl_sigma1": Key("floats", (_length(2), _positive_list)),
+        "noise_std_m": Key(F, (_nonnegative,)),
+        "noise_seed": Key(I, (_nonnegative,)),
+        "substeps": Key(I, (_positive,)),
+    },
+    "encoder": {"counts_per_m": Key(F, (_positive,))},
+    "actuator": {"force_limit_n": Key(F, (_positive,))},
+    "setpoint": {"qdo": Key(F)},
+    "initial": {"x0": Key("floats", (_length(5),))},
+    "design": {
+        "coupling": Key("float|str", (_coupling,)),
+        "smooth_backlash": Key(S, (_one_of("paper", "matched"),)),
+        "rho": Key(F, (_positive,)),
+        "noise_level_m": Key(F, (_positive,)),
+        "disturbance_level_n": Key(F, (_positive,)),
+        "epsilon": Key(F, (_nonnegative,)),
+        "gamma_factor": Key(F, (lambda v: None if v > 1 else "must be > 1 (a factor of gamma_min)",)),
+        "gamma": Key(F, (_positive,), optional=True),
+        "bisection_rel_tol": Key(F, (lambda v: None if 0 < v < 0.1 else "must be in (0, 0.1)",)),
+    },
+    "controller": {
+        "lambda1": Key(F),
+        "lambda2": Key(F),
+        "lambda3": Key(F),
+        "friction_sign_width": Key(F, (_positive,)),
+    },
+    "pi": {"kp": Key(F), "ki": Key(F)},
+    "loop": {
+        "rate_hz": Key(F, (_positive,)),
+        "max_consecutive_overruns": Key(I, (_positive,)),
+    },
+}
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Physical parameters of the two-cart plant (eq 28), SI units."""
+
+    m1: float
+    m2: float
+    sigma01: float
+    sigma02: float
+    fc1: float
+    fc2: float
+    k: float
+    c: float
+    ab: float
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """A validated configuration: the raw merged tables plus typed views of the main sections."""
+
+    data: dict[str, dict[str, Any]]
+    source: str
+
+    @property
+    def plant(self) -> PlantParams:
+        return PlantParams(**self.data["plant"])
+
+    def section(self, name: str) -> dict[str, Any]:
+        """A copy of one validated table, e.g. ``cfg.section("design")``."""
+        return dict(self.data[name])
+
+    @property
+    def rate_hz(self) -> float:
+        return float(self.data["loop"]["rate_hz"])
+
+    @property
+    def qdo(self) -> float:
+        return float(self.data["setpoint"]["qdo"])
+
+    @property
+    def qdi(self) -> float:
+        """Cart-1 set point, eq 32: qdi = qdo - (a + b) - c/2."""
+        p = self.data["plant"]
+        return self.qdo - p["ab"] - p["c"] / 2.0
+
+    @property
+    def force_limit_n(self) -> float:
+        return float(self.data["actuator"]["force_limit_n"])
+
+    def with_overrides(self, overrides: dict[str, dict[str, Any]], source: str = "override") -> RigConfig:
+        """A new validated config with some keys replaced, e.g. ``{"loop": {"rate_hz": 500.0}}``."""
+        merged = copy.deepcopy(self.data)
+        _merge_checked(merged, overrides, source)
+        return _validated(merged, f"{self.source} + {source}")
+
+
+def _kind_ok(kind: str, v: Any) -> bool:
+    number = isinstance(v, (int, float)) and not isinstance(v, bool)
+    if kind == "float":
+        return number
+    if kind == "int":
+        return isinstance(v, int) and not isinstance(v, bool)
+    if kind == "str":
+        return isinstance(v, str)
+    if kind == "floats":
+        return isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+    if kind == "float|str":
+        return number or isinstance(v, str)
+    raise AssertionError(kind)
+
+
+def _merge_checked(base: dict[str, dict[str, Any]], update: dict[str, Any], source: str) -> None:
+    for table, values in update.items():
+        if table not in SCHEMA:
+            raise ConfigError(f"unknown section [{table}]; known: {', '.join(SCHEMA)}", key=table, source=source)
+        if not isinstance(values, dict):
+            raise ConfigError("must be a table", key=table, source=source)
+        for name, value in values.items():
+            if name not in SCHEMA[table]:
+                known = ", ".join(SCHEMA[table])
+                raise ConfigError(f"unknown key; [{table}] knows: {known}", key=f"{table}.{name}", source=source)
+            base.setdefault(table, {})[name] = value
+
+
+def _validated(data: dict[str, dict[str, Any]], source: str) -> RigConfig:
+    for table, keys in SCHEMA.items():
+        values = data.get(table, {})
+        for name, key in keys.items():
+            dotted = f"{table}.{name}"
+            if name not in values:
+                if key.optional:
+                    continue
+                raise ConfigError("missing", key=dotted, source=source)
+            v = values[name]
+            if not _kind_ok(key.kind, v):
+                raise ConfigError(f"has the wrong type ({type(v).__name__}); expected {key.kind}", key=dotted, source=source)
+            numbers = v if isinstance(v, list) else [v] if not isinstance(v, str) else []
+            if any(not math.isfinite(x) for x in numbers):
+                raise ConfigError("must be finite", key=dotted, source=source)
+            if key.kind == "float" or key.kind == "float|str" and not isinstance(v, str):
+                values[name] = float(v)
+            elif key.kind == "floats":
+                values[name] = [float(x) for x in v]
+            for check in key.checks:
+                problem = check(values[name])
+                if problem:
+                    raise ConfigError(f"= {v!r} {problem}", key=dotted, source=source)
+    return RigConfig(data=data, source=source)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError("file not found", source=str(path)) from None
+    except IsADirectoryError:
+        raise ConfigError("is a directory, not a TOML file", source=str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", source=str(path)) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot be read: {exc.strerror}", source=str(path)) from None
+
+
+def default_config_text() -> str:
+    """The packaged default configuration, as text (for `ecp-rt config --defaults`)."""
+    return resources.files("ecp_rt.data").joinpath(DEFAULT_CONFIG_NAME).read_text(encoding="utf-8")
+
+
+def load_config(path: str | Path | None = None) -> RigConfig:
+    """Load the defaults, merge ``path`` over them (if given), validate, and return the result."""
+    data = tomllib.loads(default_config_text())
+    source = "defaults"
+    if path is not None:
+        path = Path(path)
+        _merge_checked(data, _read_toml(path), str(path))
+        source = str(path)
+    return _validated(data, source)
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> RigConfig:
+    """Validate a complete configuration given as nested dicts (e.g. one read back from a log)."""
+    merged = tomllib.loads(default_config_text())
+    _merge_checked(merged, data, source)
+    return _validated(merged, source)
