@@ -25,3 +25,9 @@ class DesignError(EcpRtError):
     """The H-infinity design cannot be computed as requested (infeasible gamma, failed assumption, ...)."""
 
     exit_code = 3
+
+
+class LogError(EcpRtError):
+    """An MCAP run log cannot be written or read (unwritable path, not MCAP, empty, damaged)."""
+
+    exit_code = 4
