@@ -1,0 +1,229 @@
+"""Reading run logs written by :class:`ecp_rt.mcaplog.McapLogger`.
+
+:func:`open_log` checks the file and scans it once for the summary; :meth:`LogReader.samples`
+and :meth:`LogReader.events` then stream the file again, so a long run is never held in memory.
+A file whose writer was killed (SIGKILL, power loss of the process) has no summary: it is read
+record by record up to the last complete chunk and reported with ``truncated=True``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Iterator, NamedTuple
+
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from ecp_rt.errors import LogError
+from ecp_rt.mcaplog import EVENT_TOPIC, SAMPLE_SCHEMA_NAME, SAMPLE_TOPIC, Sample, unpack_sample
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_SIZE_LIMIT = 1 << 30  # a damaged length field must not make the reader allocate GiBs
+
+
+class Event(NamedTuple):
+    """One run event: host monotonic time [s], kind (``enable``, ``fault``, ``drop``, ...), detail."""
+
+    t_host_s: float
+    kind: str
+    detail: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    """Counts and time range of a log, and whether it was cut short."""
+
+    samples: int
+    events: int
+    t_start_s: float | None
+    """Host time of the first sample [s] (None without samples)."""
+    t_end_s: float | None
+    """Host time of the last sample [s]."""
+    dropped: int
+    """Samples the logger reported as dropped (from its ``drop`` events)."""
+    truncated: bool
+    """The file has no proper end (writer killed): everything up to the last complete chunk was read."""
+    problem: str | None
+    """Why reading stopped before a proper end of file, if it did."""
+    bytes: int
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the first to the last sample [s] (0 without samples)."""
+        return 0.0 if self.t_start_s is None or self.t_end_s is None else self.t_end_s - self.t_start_s
+
+
+class LogReader:
+    """A run log opened with :func:`open_log`."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        _check_mcap(self.path)
+        self._problem: str | None = None
+        self._complete = False
+        self._sample_channels: set[int] = set()
+        self._event_channels: set[int] = set()
+        self._metadata: dict[str, dict[str, str]] = {}
+        self.summary = self._scan()
+
+    @property
+    def truncated(self) -> bool:
+        """True if the file was cut short (see :attr:`LogSummary.truncated`)."""
+        return self.summary.truncated
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Metadata records by name (``config``, ``design``, ``versions``, ``recording``, ...)."""
+        return {name: dict(data) for name, data in self._metadata.items()}
+
+    def samples(self) -> Iterator[Sample]:
+        """The logged samples in file order (the order the loop produced them)."""
+        for rec in self._records():
+            if isinstance(rec, Message) and rec.channel_id in self._sample_channels:
+                yield unpack_sample(rec.data)
+
+    def events(self) -> Iterator[Event]:
+        """The logged events in file order."""
+        for rec in self._records():
+            if isinstance(rec, Message) and rec.channel_id in self._event_channels:
+                yield _decode_event(rec.data)
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        return None  # every pass opens and closes the file itself
+
+    def _records(self) -> Iterator[Any]:
+        """All records, chunk contents expanded; stops quietly at a damaged or missing tail."""
+        self._problem, self._complete = None, False
+        with open(self.path, "rb") as f:
+            records = StreamReader(f, validate_crcs=True, record_size_limit=_RECORD_SIZE_LIMIT).records
+            while True:
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    return
+                except Exception as e:  # noqa: BLE001 - any parse failure here means a damaged tail
+                    self._problem = f"unreadable after byte {f.tell()}: {type(e).__name__}: {e}".rstrip(": ")
+                    return
+                if isinstance(rec, Footer):
+                    self._complete = True
+                yield rec
+
+    def _scan(self) -> LogSummary:
+        schemas: dict[int, Schema] = {}
+        n_samples = n_events = dropped = 0
+        t_start = t_end = None
+        for rec in self._records():
+            if isinstance(rec, Message):
+                if rec.channel_id in self._sample_channels:
+                    t = unpack_sample(rec.data).t_host_s
+                    t_start = t if t_start is None else t_start
+                    t_end = t
+                    n_samples += 1
+                elif rec.channel_id in self._event_channels:
+                    ev = _decode_event(rec.data)
+                    n_events += 1
+                    if ev.kind == "drop":
+                        dropped = max(dropped, int(ev.detail.get("total_samples", 0)))
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                schema = schemas.get(rec.schema_id)
+                if rec.topic == SAMPLE_TOPIC and rec.message_encoding == "cdr" and schema is not None:
+                    if schema.name == SAMPLE_SCHEMA_NAME:
+                        self._sample_channels.add(rec.id)
+                elif rec.topic == EVENT_TOPIC and rec.message_encoding == "json":
+                    self._event_channels.add(rec.id)
+            elif isinstance(rec, Metadata):
+                self._metadata[rec.name] = dict(rec.metadata)
+        size = self.path.stat().st_size
+        problem = self._problem
+        if not self._complete and problem is None:
+            problem = "file ends without a footer"
+        return LogSummary(
+            n_samples, n_events, t_start, t_end, dropped, not self._complete, problem, size
+        )
+
+
+def open_log(path: str | os.PathLike[str]) -> LogReader:
+    """Open a run log. Raises :class:`LogError` if it is missing, empty or not MCAP."""
+    return LogReader(path)
+
+
+def decode_array(text: str) -> Any:
+    """A metadata value written with :func:`ecp_rt.mcaplog.encode_array`, as a numpy array."""
+    import numpy as np
+
+    return np.asarray(json.loads(text), dtype=float)
+
+
+def _check_mcap(path: Path) -> None:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except FileNotFoundError:
+        raise LogError(f"log file {path} does not exist") from None
+    except OSError as e:
+        raise LogError(f"cannot read log file {path}: {e.strerror or e}") from None
+    if not head:
+        raise LogError(f"log file {path} is empty (0 bytes): not an MCAP log")
+    if head != MCAP_MAGIC:
+        raise LogError(f"{path} is not an MCAP file (it starts with {head!r}, not the MCAP magic)")
+
+
+def _decode_event(data: bytes) -> Event:
+    msg = json.loads(data)
+    detail = msg.get("detail", "{}")
+    return Event(float(msg["t_host_s"]), str(msg["kind"]), json.loads(detail) if isinstance(detail, str) else detail)
+
+
+# ---- CSV export -------------------------------------------------------------------------------
+
+CSV_COLUMNS = (
+    "t_host [s]", "t_board [s]", "seq", "counts_1 [count]", "counts_2 [count]",
+    "q_m_1 [m]", "q_m_2 [m]", "xi_1 [m]", "xi_2 [m/s]", "xi_3 [m s]", "xi_4 [m]", "xi_5 [m/s]",
+    "tau_d [N]", "u [N]", "tau_cmd [N]", "tau [N]", "lateness [us]", "compute [us]", "status",
+)  # fmt: skip
+
+
+def _num(x: float) -> str:
+    return repr(float(x)) if math.isfinite(x) else str(x)
+
+
+def to_csv(reader: LogReader, out: str | os.PathLike[str] | IO[str]) -> int:
+    """Write one CSV row per sample (header with units; counts and xi expanded into columns).
+
+    Floats are written with full precision (they read back bit for bit). ``out`` is a path or a
+    text stream. Returns the number of rows written.
+    """
+    if isinstance(out, (str, os.PathLike)):
+        try:
+            with open(out, "w", newline="") as f:
+                return to_csv(reader, f)
+        except OSError as e:
+            raise LogError(f"cannot write CSV file {out}: {e.strerror or e}") from None
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    n = 0
+    for s in reader.samples():
+        w.writerow(
+            (
+                _num(s.t_host_s), _num(s.t_board_s), s.seq, s.counts[0], s.counts[1],
+                *(_num(v) for v in (*s.q_m, *s.xi, s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n)),
+                _num(s.lateness_us), _num(s.compute_us), s.status,
+            )
+        )  # fmt: skip
+        n += 1
+    return n
+
+
+__all__ = ["CSV_COLUMNS", "Event", "LogReader", "LogSummary", "decode_array", "open_log", "to_csv"]

@@ -1,0 +1,461 @@
+"""Run log: every control-loop sample, the events and the run's metadata, written to MCAP.
+
+The loop thread only appends to a bounded in-memory queue (:meth:`McapLogger.log_sample` costs
+about a microsecond and never blocks); a writer thread drains the queue into a chunked,
+zstd-compressed MCAP file. A full queue drops the sample, counts it and reports the count as a
+``drop`` event in the log, so a loss is never silent.
+
+Channels (both self-describing, Foxglove plots them):
+
+- ``/sample``: schema ``ecp_rt/msg/Sample`` (``ros2msg``), encoding ``cdr`` (little-endian,
+  hand-packed with :mod:`struct`); one message per loop tick, see :data:`SAMPLE_MSGDEF`.
+  Times, positions and forces are float64, so a replay sees the exact logged values.
+- ``/event``: JSON with a JSON Schema: ``{"t_host_s": float, "kind": str, "detail": "<json>"}``.
+
+Message ``log_time`` is the host monotonic time of the sample in ns (``publish_time`` equals it);
+the ``recording`` metadata record pairs that clock with the wall clock at open.
+
+Durability: chunks are sized for ``max_loss_s`` of samples at ``rate_hz`` and the file is flushed
+to the OS after every drain, so a process killed with SIGKILL leaves a file that
+:func:`ecp_rt.logread.open_log` reads up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import math
+import os
+import platform
+import struct
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from types import TracebackType
+from typing import IO, TYPE_CHECKING, Any, Callable, Mapping, NamedTuple, Sequence, Union
+
+from mcap.writer import CompressionType, Writer
+
+from ecp_rt import __version__
+from ecp_rt.errors import LogError
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
+FloatVector = Union[Sequence[float], "NDArray[Any]"]
+IntVector = Union[Sequence[int], "NDArray[Any]"]
+
+SAMPLE_TOPIC = "/sample"
+EVENT_TOPIC = "/event"
+SAMPLE_SCHEMA_NAME = "ecp_rt/msg/Sample"
+EVENT_SCHEMA_NAME = "ecp_rt.Event"
+
+SAMPLE_MSGDEF = """\
+# One control-loop tick of ecp-rt (ECP Model 210, two carts). SI units unless stated.
+float64 t_host_s      # host monotonic time [s]
+float64 t_board_s     # board sample clock [s]
+uint32 seq            # board sequence number
+int32[2] counts       # encoder counts of cart 1 and cart 2
+float64[2] q_m        # measured positions of cart 1 and cart 2 [m]
+float64[5] xi         # filter state x1..x5 [m, m/s, m s, m, m/s]
+float64 tau_d_n       # regulator force tau_d [N]
+float64 u_n           # attenuator force u [N]
+float64 tau_cmd_n     # commanded force tau_d + u [N]
+float64 tau_n         # saturated force sent to the board [N]
+float32 lateness_us   # lateness of the tick against its deadline [us]
+float32 compute_us    # compute time of the tick [us]
+uint32 status         # board status bits
+"""
+
+EVENT_JSON_SCHEMA = {
+    "title": EVENT_SCHEMA_NAME,
+    "description": "Run event of ecp-rt (enable, disable, fault, overrun, drop, shutdown, ...)",
+    "type": "object",
+    "properties": {
+        "t_host_s": {"type": "number", "description": "host monotonic time [s]"},
+        "kind": {"type": "string"},
+        "detail": {"type": "string", "description": "JSON object with the event's details"},
+    },
+    "required": ["t_host_s", "kind", "detail"],
+}
+
+# CDR little-endian: 4-byte encapsulation header, then the fields aligned to their own size
+# relative to the end of the header (4 pad bytes after counts align q_m to 8). 132-byte payload.
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+SAMPLE_STRUCT = struct.Struct("<4sddI2i4x2d5d4d2fI")
+
+# Bytes one sample adds to a chunk before compression: record opcode + length (9), message
+# header (22), CDR message (136). Used to size chunks in samples.
+SAMPLE_RECORD_BYTES = 9 + 22 + SAMPLE_STRUCT.size
+
+_U32 = 0xFFFFFFFF
+_BATCH = 32  # samples the writer packs between two GIL releases (~0.2 ms of work)
+
+
+class Sample(NamedTuple):
+    """One control-loop tick, filled by the loop and handed to :meth:`McapLogger.log_sample`.
+
+    The logger keeps a reference until its writer thread has packed the sample (a few ms later):
+    pass tuples, or arrays that the loop does not modify in place afterwards (``xi.copy()``).
+    Samples read back from a log hold tuples.
+    """
+
+    t_host_s: float
+    """Host monotonic time of the tick [s]."""
+    t_board_s: float
+    """Board sample clock [s]."""
+    seq: int
+    """Board sequence number (logged modulo 2**32)."""
+    counts: IntVector
+    """Encoder counts of cart 1 and cart 2 (2 values)."""
+    q_m: FloatVector
+    """Measured positions of cart 1 and cart 2 [m] (2 values)."""
+    xi: FloatVector
+    """Filter state x1..x5 (5 values)."""
+    tau_d_n: float
+    """Regulator force tau_d [N]."""
+    u_n: float
+    """Attenuator force u [N]."""
+    tau_cmd_n: float
+    """Commanded force tau_d + u [N]."""
+    tau_n: float
+    """Saturated force sent to the board [N]."""
+    lateness_us: float
+    """Lateness of the tick against its deadline [us]."""
+    compute_us: float
+    """Compute time of the tick [us]."""
+    status: int
+    """Board status bits."""
+
+
+def pack_sample(s: Sample) -> bytes:
+    """Encode a sample as one CDR (little-endian) message of the ``ecp_rt/msg/Sample`` schema."""
+    c, q, x = s.counts, s.q_m, s.xi
+    return SAMPLE_STRUCT.pack(
+        CDR_LE_HEADER, s.t_host_s, s.t_board_s, s.seq & _U32, c[0], c[1], q[0], q[1],
+        x[0], x[1], x[2], x[3], x[4], s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n,
+        s.lateness_us, s.compute_us, s.status & _U32,
+    )  # fmt: skip
+
+
+def unpack_sample(data: bytes) -> Sample:
+    """Decode one ``ecp_rt/msg/Sample`` CDR message (the inverse of :func:`pack_sample`)."""
+    if len(data) != SAMPLE_STRUCT.size or data[:2] != CDR_LE_HEADER[:2]:
+        raise ValueError(f"not an ecp_rt/msg/Sample CDR little-endian message ({len(data)} bytes)")
+    v = SAMPLE_STRUCT.unpack(data)
+    return Sample(v[1], v[2], v[3], v[4:6], v[6:8], v[8:13], *v[13:])
+
+
+def encode_array(a: Any) -> str:
+    """Text of a number or (nested) array for a metadata value: JSON, exact float round trip."""
+    if hasattr(a, "tolist"):
+        a = a.tolist()
+    return json.dumps(a)
+
+
+def versions_metadata() -> dict[str, str]:
+    """Versions of ecp-rt, Python, numpy and mcap, for the ``versions`` metadata record."""
+    import mcap
+    import numpy
+
+    return {
+        "ecp_rt": __version__,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "mcap": getattr(mcap, "__version__", "unknown"),
+        "platform": platform.platform(),
+    }
+
+
+@dataclass(frozen=True)
+class LogStats:
+    """What :meth:`McapLogger.close` reports."""
+
+    path: Path
+    samples_written: int
+    samples_dropped: int
+    events_written: int
+    events_dropped: int
+    samples_rejected: int
+    bytes: int
+
+
+class _Event(NamedTuple):
+    t_host_s: float
+    kind: str
+    detail: str
+
+
+class _Metadata(NamedTuple):
+    name: str
+    data: dict[str, str]
+
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION_MODULE = {"zstd": "zstandard", "lz4": "lz4.frame"}
+
+
+class McapLogger:
+    """Writes the run log to an MCAP file from its own thread.
+
+    Opening creates the file (a :class:`~ecp_rt.errors.LogError` if it cannot), writes the
+    ``recording`` and ``versions`` metadata and starts the writer thread. Call
+    :meth:`write_metadata` before the run, :meth:`log_sample` every tick, :meth:`log_event` on
+    events, and :meth:`close` (or use ``with``) at the end.
+
+    Args:
+        path: the MCAP file to create (overwritten if it exists).
+        rate_hz: nominal sample rate; with ``max_loss_s`` it sets the chunk size.
+        max_loss_s: samples a SIGKILL may lose at most, in seconds at ``rate_hz``.
+        queue_size: bound of the queue (samples, plus the few events and metadata records in it);
+            past it samples are dropped and counted.
+        poll_s: how often the writer thread drains the queue.
+        compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+        clock: the clock of ``t_host_s`` [s], for events logged without a time (the loop's
+            virtual clock in a faster-than-real-time sim run).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        rate_hz: float = 1000.0,
+        max_loss_s: float = 0.25,
+        queue_size: int = 10_000,
+        poll_s: float = 0.02,
+        compression: str = "zstd",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not (rate_hz > 0 and max_loss_s > 0 and queue_size > 0 and poll_s > 0):
+            raise ValueError("rate_hz, max_loss_s, queue_size and poll_s must be > 0")
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be one of {', '.join(_COMPRESSION)}")
+        self.path = Path(path)
+        self.chunk_size = max(4096, math.ceil(rate_hz * max_loss_s * SAMPLE_RECORD_BYTES))
+        self._queue_size = queue_size
+        self._event_queue_size = queue_size + 10_000
+        self._poll_s = poll_s
+        self._clock = clock
+        self._queue: deque[Sample | _Event | _Metadata] = deque()
+        self._accepting = True
+        self._dropped = 0
+        self._events_dropped = 0
+        self._written = 0
+        self._events_written = 0
+        self._rejected = 0
+        self._reported = (0, 0, 0)  # dropped, events dropped, rejected already logged as events
+        self._first_reject: str | None = None
+        self._error: BaseException | None = None
+        self._stats: LogStats | None = None
+        self._stop = threading.Event()
+
+        module = _COMPRESSION_MODULE.get(compression)
+        if module is not None:
+            try:
+                __import__(module)
+            except ImportError:
+                raise LogError(
+                    f"cannot write {compression}-compressed log {self.path}: "
+                    f"Python package {module.split('.')[0]!r} is not installed"
+                ) from None
+        try:
+            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
+        except OSError as e:
+            raise LogError(f"cannot open log file {self.path}: {e.strerror or e}") from None
+        try:
+            self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=_COMPRESSION[compression])
+            self._writer.start(profile="", library=f"ecp-rt/{__version__}")
+            sid = self._writer.register_schema(SAMPLE_SCHEMA_NAME, "ros2msg", SAMPLE_MSGDEF.encode())
+            self._sample_ch = self._writer.register_channel(SAMPLE_TOPIC, "cdr", sid)
+            eid = self._writer.register_schema(
+                EVENT_SCHEMA_NAME, "jsonschema", json.dumps(EVENT_JSON_SCHEMA).encode()
+            )
+            self._event_ch = self._writer.register_channel(EVENT_TOPIC, "json", eid)
+            self._file.flush()
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            raise LogError(f"cannot write log file {self.path}: {e.strerror or e}") from None
+        self.write_metadata(
+            "recording",
+            {
+                "log_time": "t_host_s of the message [ns]",
+                "opened_utc": datetime.now(timezone.utc).isoformat(),
+                "t_host_s_at_open": repr(clock()),
+                "rate_hz": repr(float(rate_hz)),
+                "chunk_size_bytes": str(self.chunk_size),
+                "sample_encoding": f"{SAMPLE_SCHEMA_NAME} ros2msg/cdr",
+            },
+        )
+        self.write_metadata("versions", versions_metadata())
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    # ---- loop side: cheap, never blocks -------------------------------------------------------
+
+    def log_sample(self, sample: Sample) -> None:
+        """Queue one sample for writing; if the queue is full (or closed), count a drop."""
+        if self._accepting and len(self._queue) < self._queue_size:
+            self._queue.append(sample)
+        else:
+            self._dropped += 1
+
+    def log_event(self, kind: str, detail: Mapping[str, Any] | None = None, t_host_s: float | None = None) -> None:
+        """Queue an event (``enable``, ``disable``, ``fault``, ``overrun``, ``shutdown``, ...).
+
+        ``detail`` is stored as JSON (values that JSON cannot hold are stored as their ``str``);
+        ``t_host_s`` defaults to now on the logger's clock. Safe from any thread.
+        """
+        t = self._clock() if t_host_s is None else float(t_host_s)
+        if not (math.isfinite(t) and t >= 0):
+            raise ValueError(f"event {kind!r}: t_host_s must be finite and >= 0, got {t_host_s!r}")
+        text = json.dumps(dict(detail or {}), default=str, sort_keys=True)
+        if self._accepting and len(self._queue) < self._event_queue_size:
+            self._queue.append(_Event(t, str(kind), text))
+        else:
+            self._events_dropped += 1
+
+    def write_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Queue a metadata record ``name`` of string keys and values (``config``, ``design``, ...)."""
+        bad = [k for k, v in data.items() if not (isinstance(k, str) and isinstance(v, str))]
+        if bad:
+            raise TypeError(f"metadata {name!r}: keys and values must be str (not for {bad[:3]})")
+        if not self._accepting:
+            raise LogError(f"log {self.path} is closed: cannot write metadata {name!r}")
+        self._queue.append(_Metadata(name, dict(data)))
+
+    @property
+    def written(self) -> int:
+        """Samples written to the file so far (in chunks, on disk once their chunk is complete)."""
+        return self._written
+
+    @property
+    def dropped(self) -> int:
+        """Samples dropped because the queue was full or the logger closed or failed."""
+        return self._dropped
+
+    @property
+    def error(self) -> BaseException | None:
+        """The error that stopped the writer thread, if any (logging stops; the loop need not)."""
+        return self._error
+
+    # ---- end of the run -----------------------------------------------------------------------
+
+    def close(self) -> LogStats:
+        """Write everything queued, a final ``drop`` event if anything was lost, the summary and
+        index, and close the file. Idempotent. Raises :class:`LogError` if writing had failed."""
+        if self._stats is None:
+            self._accepting = False
+            self._stop.set()
+            self._thread.join()
+            size = self.path.stat().st_size if self.path.exists() else 0
+            self._stats = LogStats(
+                self.path, self._written, self._dropped, self._events_written,
+                self._events_dropped, self._rejected, size,
+            )  # fmt: skip
+        if self._error is not None:
+            raise LogError(f"writing log {self.path} failed: {self._error}") from self._error
+        return self._stats
+
+    def __enter__(self) -> McapLogger:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        try:
+            self.close()
+        except LogError:
+            if exc_type is None:
+                raise  # otherwise the exception already in flight is the one to report
+
+    # ---- writer thread --------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            while True:
+                stopping = self._stop.wait(self._poll_s)
+                self._drain()
+                self._report_losses(final=stopping)
+                self._file.flush()  # completed chunks reach the OS: they survive a SIGKILL
+                if stopping:
+                    break
+            self._writer.finish()
+            self._file.flush()
+            try:
+                os.fsync(self._file.fileno())
+            except OSError as e:
+                if e.errno not in (errno.EINVAL, errno.ENOTSUP):  # not a file that syncs (a pipe, ...)
+                    raise
+        except BaseException as e:  # noqa: BLE001 - kept and raised by close()
+            self._error = e
+            self._accepting = False
+        finally:
+            try:
+                self._file.close()
+            except OSError as e:
+                self._error = self._error or e
+
+    def _drain(self) -> None:
+        """Write what is queued now (not what arrives meanwhile: flushes and reports stay timely)."""
+        queue, writer, sample_ch = self._queue, self._writer, self._sample_ch
+        for n in range(1, len(queue) + 1):
+            if n % _BATCH == 0:
+                time.sleep(0)  # hand the GIL to the loop thread: it never waits behind a long drain
+            item = queue.popleft()
+            if isinstance(item, Sample):
+                try:
+                    data = pack_sample(item)
+                    t_ns = int(item.t_host_s * 1e9)
+                    if not 0 <= t_ns < 1 << 64:
+                        raise ValueError(f"t_host_s={item.t_host_s!r} out of range")
+                except (struct.error, TypeError, ValueError, IndexError, OverflowError) as e:
+                    self._rejected += 1
+                    self._first_reject = self._first_reject or f"{type(e).__name__}: {e}"
+                    continue
+                writer.add_message(sample_ch, t_ns, data, t_ns, item.seq & _U32)
+                self._written += 1
+            elif isinstance(item, _Event):
+                self._write_event(item)
+            else:
+                writer.add_metadata(item.name, item.data)
+
+    def _write_event(self, ev: _Event) -> None:
+        t_ns = int(ev.t_host_s * 1e9)
+        data = json.dumps({"t_host_s": ev.t_host_s, "kind": ev.kind, "detail": ev.detail}).encode()
+        self._writer.add_message(self._event_ch, t_ns, data, t_ns, self._events_written & _U32)
+        self._events_written += 1
+
+    def _report_losses(self, final: bool) -> None:
+        """Log new drops and rejected samples as events; at the end, one event with the totals."""
+        now = (self._dropped, self._events_dropped, self._rejected)
+        if now == self._reported and not (final and any(now)):
+            return
+        new = [a - b for a, b in zip(now, self._reported)]
+        self._reported = now
+        detail: dict[str, Any] = {
+            "samples": new[0], "events": new[1], "rejected": new[2],
+            "total_samples": now[0], "total_events": now[1], "total_rejected": now[2],
+            "queue_size": self._queue_size, "final": final,
+        }  # fmt: skip
+        if now[2]:
+            detail["first_reject"] = self._first_reject
+        self._write_event(_Event(self._clock(), "drop", json.dumps(detail, sort_keys=True)))
+
+
+__all__ = [
+    "EVENT_TOPIC",
+    "SAMPLE_MSGDEF",
+    "SAMPLE_TOPIC",
+    "LogStats",
+    "McapLogger",
+    "Sample",
+    "encode_array",
+    "pack_sample",
+    "unpack_sample",
+    "versions_metadata",
+]
