@@ -104,7 +104,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lambda1": Key(F),
         "lambda2": Key(F),
         "lambda3": Key(F),
-        "friction_sign_width": Key(F, (_positive,)),
+        "filter_backlash": Key(S, (_one_of("deadzone", "smooth"),)),
     },
     "pi": {"kp": Key(F), "ki": Key(F)},
     "loop": {

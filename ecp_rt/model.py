@@ -58,19 +58,6 @@ def coulomb_viscous_force(v: float, sigma0: float, fc: float) -> float:
     return 0.0
 
 
-def smooth_sign(v: float, width: float) -> float:
-    """A continuous stand-in for sign(v) with a linear band of half-width ``width`` around zero.
-
-    Used by the discrete-time filter, where a hard sign of an estimated velocity chatters from one
-    sample to the next; outside the band it equals sign(v) exactly.
-    """
-    if v >= width:
-        return 1.0
-    if v <= -width:
-        return -1.0
-    return v / width
-
-
 def dahl_rate(fd: float, v: float, sigma1: float, fc: float) -> float:
     """Time derivative of the Dahl friction state, eq 10: ``sigma1 v - sigma1 |v| fd / fc`` (N/s)."""
     if fc <= 0.0:

@@ -1,0 +1,72 @@
+"""Rig configuration: defaults, merging, and validation errors that name the key and the file."""
+
+from pathlib import Path
+
+import pytest
+
+from ecp_rt.config import load_config, default_config_text
+from ecp_rt.errors import ConfigError
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_match_design_doc_table():
+    cfg = load_config()
+    p = cfg.plant
+    assert (p.m1, p.m2, p.sigma01, p.sigma02, p.fc1, p.fc2, p.k, p.c, p.ab) == (1.3, 1.0, 2.0, 1.5, 0.3, 0.2, 400.0, 0.01, 0.005)
+    assert cfg.section("encoder")["counts_per_m"] == pytest.approx(2266 * 100)
+    assert cfg.force_limit_n == 10.0 and cfg.rate_hz == 1000.0
+    assert cfg.qdi == pytest.approx(0.030 - 0.005 - 0.005)
+
+
+def test_user_file_overrides_only_its_keys(tmp_path):
+    cfg = load_config(write(tmp_path, "[plant]\nm1 = 2.5\n[loop]\nrate_hz = 500\n"))
+    assert cfg.plant.m1 == 2.5 and cfg.plant.m2 == 1.0
+    assert cfg.rate_hz == 500.0 and isinstance(cfg.rate_hz, float)
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[plant]\nm1 = -1.0\n", "plant.m1"),
+        ("[plant]\nc = 0.0\n", "plant.c"),
+        ("[plant]\nmass = 1.0\n", "plant.mass"),
+        ("[plantt]\nm1 = 1.0\n", "plantt"),
+        ("[design]\ncoupling = 'loose'\n", "design.coupling"),
+        ("[design]\ngamma_factor = 0.5\n", "design.gamma_factor"),
+        ("[initial]\nx0 = [0.0, 0.0]\n", "initial.x0"),
+        ("[loop]\nrate_hz = 'fast'\n", "loop.rate_hz"),
+        ("[plant]\nk = nan\n", "plant.k"),
+    ],
+)
+def test_bad_values_name_key_and_file(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.key == key
+    assert str(path) in str(info.value) and key in str(info.value)
+    assert info.value.exit_code == 2
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(write(tmp_path, "[plant\nm1 = 1"))
+
+
+def test_overrides_are_validated():
+    cfg = load_config()
+    assert cfg.with_overrides({"plant": {"m2": 3.0}}).plant.m2 == 3.0
+    with pytest.raises(ConfigError, match="plant.m2"):
+        cfg.with_overrides({"plant": {"m2": -3.0}})
+
+
+def test_default_text_documents_units():
+    text = default_config_text()
+    for unit in ("kg", "N s/m", "N/m", "counts/m", "Hz"):
+        assert unit in text

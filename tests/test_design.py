@@ -1,0 +1,131 @@
+"""H-infinity design: model, assumptions, Riccati solutions, gamma_min against a textbook synthesis."""
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from ecp_rt.config import load_config
+from ecp_rt.design import InfeasibleGamma, design_from_config, design_model, gamma_min, solve_riccatis
+from ecp_rt.errors import DesignError
+from ecp_rt.riccati import RiccatiError, solve_stabilizing_care
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+def paper_weights(cfg):
+    """The paper's literal weights: rho = 1, unit noise and disturbance levels (SI)."""
+    d = cfg.section("design")
+    d.update(rho=1.0, noise_level_m=1.0, disturbance_level_n=1.0)
+    return d
+
+
+def hinfsyn_gamma(m):
+    control = pytest.importorskip("control")
+    pytest.importorskip("slycot")
+    plant = control.ss(
+        m.A,
+        np.hstack([m.B1, m.B2]),
+        np.vstack([m.C1, m.C2]),
+        np.block([[np.zeros((m.C1.shape[0], m.B1.shape[1])), m.D12], [m.D21, np.zeros((m.C2.shape[0], 1))]]),
+    )
+    _, _, gam, _ = control.hinfsyn(plant, m.C2.shape[0], 1)
+    return float(gam)
+
+
+def test_riccati_solver_matches_scipy_on_a_definite_problem():
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((4, 4))
+    B = rng.standard_normal((4, 2))
+    Q = np.eye(4)
+    sol = solve_stabilizing_care(A, B @ B.T, Q)
+    ref = sla.solve_continuous_are(A, B, Q, np.eye(2))
+    assert np.allclose(sol.X, ref, rtol=1e-8, atol=1e-10)
+    assert sol.residual < 1e-12 and sol.closed_loop_max_real < 0
+
+
+def test_riccati_solver_refuses_imaginary_axis_modes():
+    A = np.array([[0.0, 1.0], [-1.0, 0.0]])  # undamped oscillator, not reachable, not weighted
+    with pytest.raises(RiccatiError) as info:
+        solve_stabilizing_care(A, np.zeros((2, 2)), np.zeros((2, 2)))
+    assert info.value.reason == "imaginary_axis"
+
+
+def test_design_model_is_linearization_of_f1_with_explicit_coupling(cfg):
+    d = cfg.section("design")
+    m = design_model(cfg.plant, d, cfg.section("controller"))
+    p = cfg.plant
+    assert m.coupling_stiffness == p.k
+    # x2' row: -T/m1 with T = k (x1 - x4), minus the regulator of eq 36
+    l = cfg.section("controller")
+    assert np.allclose(m.A[1], [-p.k / p.m1, -p.sigma01 / p.m1, -l["lambda1"] / p.m1, (p.k - l["lambda2"]) / p.m1, -l["lambda3"] / p.m1])
+    assert np.allclose(m.A[4], [p.k / p.m2, 0, 0, -p.k / p.m2, -p.sigma02 / p.m2])
+    # A3, A4 hold exactly in the normalized form
+    assert np.allclose(m.D12.T @ m.C1, 0) and np.allclose(m.D12.T @ m.D12, 1)
+    assert np.allclose(m.B1 @ m.D21.T, 0) and np.allclose(m.D21 @ m.D21.T, np.eye(2))
+    d["coupling"] = "contact"
+    assert design_model(cfg.plant, d, cfg.section("controller")).coupling_stiffness < p.k
+
+
+def test_literal_tangent_is_refused_with_reason(cfg):
+    bad = cfg.with_overrides({"design": {"coupling": "tangent"}})
+    with pytest.raises(DesignError, match="not stabilizable"):
+        design_from_config(bad)
+
+
+def test_default_design_solutions_are_verified(cfg):
+    des = design_from_config(cfg)
+    assert des.gamma == pytest.approx(cfg.section("design")["gamma_factor"] * des.gamma_min)
+    for X, res in ((des.P, des.residual_P), (des.Z, des.residual_Z)):
+        assert np.allclose(X, X.T)
+        assert np.min(np.linalg.eigvalsh(X)) > 0
+        assert res < 1e-8
+    m = des.model
+    g2 = des.gamma**2
+    # Independent residual of eq 23 and eq 24 as printed in the paper
+    eps = des.epsilon
+    r23 = des.P @ m.A + m.A.T @ des.P + m.C1.T @ m.C1 + des.P @ (m.B1 @ m.B1.T / g2 - m.B2 @ m.B2.T) @ des.P + eps * np.eye(5)
+    A_eps = m.A + m.B1 @ m.B1.T @ des.P / g2
+    r24 = A_eps @ des.Z + des.Z @ A_eps.T + m.B1 @ m.B1.T + des.Z @ (des.P @ m.B2 @ m.B2.T @ des.P / g2 - m.C2.T @ m.C2) @ des.Z + eps * np.eye(5)
+    assert np.linalg.norm(r23) < 1e-6 * np.linalg.norm(des.P) ** 2
+    assert np.linalg.norm(r24) < 1e-6 * max(1.0, np.linalg.norm(des.Z)) ** 2
+    # the state-feedback and filter closed loops are stable
+    assert np.max(np.linalg.eigvals(m.A - m.B2 @ des.K).real) < 0
+    assert np.max(np.linalg.eigvals(A_eps - des.Z @ (m.C2.T @ m.C2 - des.P @ m.B2 @ m.B2.T @ des.P / g2)).real) < 0
+
+
+def test_infeasible_gamma_names_gamma_min(cfg):
+    des = design_from_config(cfg)
+    with pytest.raises(InfeasibleGamma) as info:
+        design_from_config(cfg, gamma=0.9 * des.gamma_min)
+    assert f"{des.gamma_min:.6g}" in str(info.value)
+    assert info.value.exit_code != 0
+
+
+def test_feasibility_is_monotone_around_gamma_min(cfg):
+    des = design_from_config(cfg)
+    m, eps = des.model, des.epsilon
+    for factor in (1.001, 1.1, 2.0, 10.0):
+        solve_riccatis(m, factor * des.gamma_min, eps)
+    for factor in (0.999, 0.9, 0.5):
+        with pytest.raises(RiccatiError):
+            solve_riccatis(m, factor * des.gamma_min, eps)
+
+
+@pytest.mark.parametrize("weights", ["default", "paper"])
+def test_gamma_min_agrees_with_textbook_hinfsyn(cfg, weights):
+    d = cfg.section("design") if weights == "default" else paper_weights(cfg)
+    m = design_model(cfg.plant, d, cfg.section("controller"))
+    ours = gamma_min(m, epsilon=0.0, rel_tol=1e-6)
+    ref = hinfsyn_gamma(m)
+    assert ours == pytest.approx(ref, rel=0.01)
+
+
+def test_paper_weights_make_gamma_099_infeasible(cfg):
+    m = design_model(cfg.plant, paper_weights(cfg), cfg.section("controller"))
+    gmin = gamma_min(m, epsilon=1e-5)
+    assert 1.5 < gmin < 1.7  # DESIGN.md 2.2: about 1.60 with the default rig
+    with pytest.raises(RiccatiError):
+        solve_riccatis(m, 0.99, 1e-5)
