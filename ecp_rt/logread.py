@@ -17,6 +17,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Iterator, NamedTuple
 
+from mcap.exceptions import UnsupportedCompressionError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -111,6 +112,8 @@ class LogReader:
                     rec = next(records)
                 except StopIteration:
                     return
+                except UnsupportedCompressionError as e:
+                    raise LogError(f"cannot read {self.path}: {e} (install the Python package for it)") from None
                 except Exception as e:  # noqa: BLE001 - any parse failure here means a damaged tail
                     self._problem = f"unreadable after byte {f.tell()}: {type(e).__name__}: {e}".rstrip(": ")
                     return

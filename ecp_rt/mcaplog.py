@@ -93,7 +93,10 @@ SAMPLE_STRUCT = struct.Struct("<4sddI2i4x2d5d4d2fI")
 SAMPLE_RECORD_BYTES = 9 + 22 + SAMPLE_STRUCT.size
 
 _U32 = 0xFFFFFFFF
-_BATCH = 32  # samples the writer packs between two GIL releases (~0.2 ms of work)
+# Longest stretch the writer works without releasing the GIL when it catches up on a backlog
+# (a steady 1 kHz drain is ~0.2 ms and releases it by waiting). Without it the loop thread could
+# wait for the GIL up to the interpreter's switch interval, 5 ms.
+_GIL_HOLD_S = 0.0005
 
 
 class Sample(NamedTuple):
@@ -403,9 +406,12 @@ class McapLogger:
     def _drain(self) -> None:
         """Write what is queued now (not what arrives meanwhile: flushes and reports stay timely)."""
         queue, writer, sample_ch = self._queue, self._writer, self._sample_ch
+        clock = time.perf_counter
+        release_at = clock() + _GIL_HOLD_S
         for n in range(1, len(queue) + 1):
-            if n % _BATCH == 0:
-                time.sleep(0)  # hand the GIL to the loop thread: it never waits behind a long drain
+            if n % 16 == 0 and clock() > release_at:
+                time.sleep(0)  # let the loop thread have the GIL: it never waits behind a long drain
+                release_at = clock() + _GIL_HOLD_S
             item = queue.popleft()
             if isinstance(item, Sample):
                 try:

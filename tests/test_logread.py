@@ -73,6 +73,16 @@ def test_missing_file_and_directory_are_clear_errors(tmp_path: Path) -> None:
         open_log(tmp_path)
 
 
+def test_missing_decompressor_is_a_clear_error(
+    complete_log: tuple[Path, list[Sample]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mcap.stream_reader
+
+    monkeypatch.setattr(mcap.stream_reader, "zstandard", None)  # as if zstandard were not installed
+    with pytest.raises(LogError, match="unsupported compression type zstandard"):
+        open_log(complete_log[0])
+
+
 # ---- complete and truncated files ---------------------------------------------------------------
 
 
