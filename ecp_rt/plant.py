@@ -29,6 +29,15 @@ crossing (so the new mode is consistent with it), the mode is re-selected there,
 the sub-step is integrated in the new mode. Engagement and release of the contact, stops,
 reversals and breakaways are thus located in time instead of being smeared over a step.
 
+Accuracy: against closed forms (block sliding to rest, contact durations, engaged linear motion) the
+error is at round-off (1e-13 m, event times 1e-10 s or better). The only ``O(h^2)`` term is the
+midpoint-held disturbance (about 5e-9 m over 1 s for the paper's ``0.2 sin(10 t)`` N).
+
+Speed: dead zone + Coulomb (the default) runs an inlined copy of the sub-step loop with plain
+floats (:meth:`SimulatedPlant._advance_fast`); when both carts stick and there is no disturbance
+the rest of the period is skipped (exactly static). Smooth backlash and Dahl friction use the
+general loop, about twice as slow.
+
 Filippov handling of Coulomb friction
 -------------------------------------
 A cart whose velocity is exactly 0 is classified from the net non-friction force on it
@@ -140,6 +149,7 @@ class SimulatedPlant:
         self._smooth = sim["backlash_model"] == "smooth"
         self._hs = model.smooth_eta_scale(float(p.c), cfg.section("design")["smooth_backlash"])
         self._dahl = sim["friction_model"] == "dahl"
+        self._fast = not (self._smooth or self._dahl)  # dead zone + Coulomb: inlined hot path
         s1, s2 = sim["dahl_sigma1"]
         self._sig1, self._sig2 = float(s1), float(s2)
         self._flim = cfg.force_limit_n
@@ -267,6 +277,19 @@ class SimulatedPlant:
             f = -lim
         self.applied_force_n = f
 
+        if self._fast:
+            self._advance_fast(f)
+        else:
+            self._advance(f)
+        self._nsteps += 1
+        self.t = self._nsteps * self.dt
+        self.transmitted_force_n = self._transmitted(self._qi - self._qo + self._off)
+        self._latch()
+
+    # ------------------------------------------------------------------ internals
+
+    def _advance(self, f: float) -> None:
+        """One control period, any model: the sub-step loop with located events."""
         qi, vi, qo, vo = self._qi, self._vi, self._qo, self._vo
         h = self._h
         t0 = self.t
@@ -315,12 +338,113 @@ class SimulatedPlant:
 
         self._qi, self._vi, self._qo, self._vo = qi, vi, qo, vo
         self._w_last = (f1 - f, w12)
-        self._nsteps += 1
-        self.t = self._nsteps * self.dt
-        self.transmitted_force_n = self._transmitted(qi - qo + self._off)
-        self._latch()
 
-    # ------------------------------------------------------------------ internals
+    def _advance_fast(self, f: float) -> None:
+        """One control period, dead zone + Coulomb: :meth:`_advance` with the linear RK4 and the
+        event test inlined (the hot path of closed-loop runs). Located events use the shared code."""
+        qi, vi, qo, vo = self._qi, self._vi, self._qo, self._vo
+        h = self._h
+        t0 = self.t
+        dist = self._disturbance
+        off, half = self._off, self._half
+        g1, g2, fc1, fc2 = self._sg1, self._sg2, self._fc1, self._fc2
+        w12 = 0.0
+        f1 = f
+        select = True
+        c1 = c2 = im1 = im2 = kk = kr = 0.0
+        ev1 = ev2 = r = 0
+        s1 = s2 = 0.0
+        for i in range(self.substeps):
+            if dist is not None:
+                tm = t0 + (i + 0.5) * h
+                w11, w12 = dist(tm)
+                w11 = float(w11)
+                w12 = float(w12)
+                if not (math.isfinite(w11) and math.isfinite(w12)):
+                    raise ValueError(f"disturbance({tm!r}) returned non-finite {(w11, w12)!r}")
+                f1 = f + w11
+                select = True
+            rem = h
+            tseg = t0 + i * h
+            nev = 0
+            while True:
+                if select:
+                    self._select_mode(qi, vi, qo, vo, f1, w12, tseg)
+                    c1, c2, im1, im2, kk, kr = self._mode[:6]
+                    ev1, s1, ev2, s2, r = self._evmode[:5]
+                    select = False
+                    if ev1 == _EV_STUCK and ev2 == _EV_STUCK:
+                        # both carts stuck: nothing moves and the forces are constant until the
+                        # disturbance changes, so the rest of the sub-step (of the period, without
+                        # a disturbance) is exactly static
+                        select = True
+                        break
+                # ---- RK4 step of length rem (same arithmetic as _rk4's linear branch)
+                hh = 0.5 * rem
+                t = kk * (qi - qo + off) - kr
+                a1 = (c1 - t - g1 * vi) * im1
+                a2 = (c2 + t - g2 * vo) * im2
+                qi2 = qi + hh * vi
+                vi2 = vi + hh * a1
+                qo2 = qo + hh * vo
+                vo2 = vo + hh * a2
+                t = kk * (qi2 - qo2 + off) - kr
+                b1 = (c1 - t - g1 * vi2) * im1
+                b2 = (c2 + t - g2 * vo2) * im2
+                qi3 = qi + hh * vi2
+                vi3 = vi + hh * b1
+                qo3 = qo + hh * vo2
+                vo3 = vo + hh * b2
+                t = kk * (qi3 - qo3 + off) - kr
+                e1 = (c1 - t - g1 * vi3) * im1
+                e2 = (c2 + t - g2 * vo3) * im2
+                qi4 = qi + rem * vi3
+                vi4 = vi + rem * e1
+                qo4 = qo + rem * vo3
+                vo4 = vo + rem * e2
+                t = kk * (qi4 - qo4 + off) - kr
+                d1 = (c1 - t - g1 * vi4) * im1
+                d2 = (c2 + t - g2 * vo4) * im2
+                h6 = rem / 6.0
+                nqi = qi + h6 * (vi + 2.0 * (vi2 + vi3) + vi4)
+                nvi = vi + h6 * (a1 + 2.0 * (b1 + e1) + d1)
+                nqo = qo + h6 * (vo + 2.0 * (vo2 + vo3) + vo4)
+                nvo = vo + h6 * (a2 + 2.0 * (b2 + e2) + d2)
+                # ---- event test (same criteria as _gmin: an event function went negative)
+                d = nqi - nqo + off
+                hit = (d > half or d < -half) if r == 0 else (d < half if r > 0 else d > -half)
+                if not hit and ev1:
+                    if ev1 == _EV_VELOCITY:
+                        hit = s1 * nvi < 0.0
+                    else:
+                        hit = abs(f1 - (kk * d - kr)) > fc1
+                if not hit and ev2:
+                    if ev2 == _EV_VELOCITY:
+                        hit = s2 * nvo < 0.0
+                    else:
+                        hit = abs(w12 + (kk * d - kr)) > fc2
+                y = (nqi, nvi, nqo, nvo)
+                if not hit:
+                    qi, vi, qo, vo = y
+                    select = dist is not None
+                    break
+                if nev >= _MAX_EVENTS_PER_SUBSTEP:
+                    self.event_overflows += 1
+                    qi, vi, qo, vo = y
+                    select = True
+                    break
+                tau, y = self._locate(qi, vi, qo, vo, rem, y)
+                tseg += tau
+                qi, vi, qo, vo = self._handle_events(y, tseg, f1, w12)
+                select = True
+                nev += 1
+                rem -= tau
+                if rem <= 0.0:
+                    break
+            if dist is None and ev1 == _EV_STUCK and ev2 == _EV_STUCK:
+                break
+        self._qi, self._vi, self._qo, self._vo = qi, vi, qo, vo
+        self._w_last = (f1 - f, w12)
 
     def _transmitted(self, d: float) -> float:
         if self._smooth:
@@ -461,39 +585,55 @@ class SimulatedPlant:
             )
         return self._rk4_general(qi, vi, qo, vo, h)
 
-    def _accel(self, qi: float, vi: float, qo: float, vo: float) -> tuple[float, float]:
-        """Accelerations in the frozen mode (general path: smooth backlash and/or Dahl friction)."""
-        c1, c2, im1, im2, kk, kr, b1, l1, q01, b2, l2, q02 = self._mode
-        d = qi - qo + self._off
-        if self._smooth:
-            hs = self._hs
-            t = self._k * (d - hs * math.tanh(d / hs))
-        else:
-            t = kk * d - kr
-        fr1 = self._sg1 * vi
-        fr2 = self._sg2 * vo
-        if b1 != 0.0:
-            fr1 += b1 * math.exp(l1 * (qi - q01))
-        if b2 != 0.0:
-            fr2 += b2 * math.exp(l2 * (qo - q02))
-        return (c1 - t - fr1) * im1, (c2 + t - fr2) * im2
-
     def _rk4_general(self, qi: float, vi: float, qo: float, vo: float, h: float) -> tuple[float, float, float, float]:
-        acc = self._accel
+        """RK4 step of the general path (smooth backlash and/or Dahl friction), stages inlined."""
+        c1, c2, im1, im2, kk, kr, b1, l1, q01, b2, l2, q02 = self._mode
+        g1, g2, off, k, hs = self._sg1, self._sg2, self._off, self._k, self._hs
+        smooth = self._smooth
+        exp, tanh = math.exp, math.tanh
         hh = 0.5 * h
-        a1, a2 = acc(qi, vi, qo, vo)
-        qi2, vi2, qo2, vo2 = qi + hh * vi, vi + hh * a1, qo + hh * vo, vo + hh * a2
-        b1, b2 = acc(qi2, vi2, qo2, vo2)
-        qi3, vi3, qo3, vo3 = qi + hh * vi2, vi + hh * b1, qo + hh * vo2, vo + hh * b2
-        c1, c2 = acc(qi3, vi3, qo3, vo3)
-        qi4, vi4, qo4, vo4 = qi + h * vi3, vi + h * c1, qo + h * vo3, vo + h * c2
-        d1, d2 = acc(qi4, vi4, qo4, vo4)
+        d = qi - qo + off
+        t = k * (d - hs * tanh(d / hs)) if smooth else kk * d - kr
+        f1 = g1 * vi + (b1 * exp(l1 * (qi - q01)) if b1 else 0.0)
+        f2 = g2 * vo + (b2 * exp(l2 * (qo - q02)) if b2 else 0.0)
+        ka1 = (c1 - t - f1) * im1
+        ka2 = (c2 + t - f2) * im2
+        qi2 = qi + hh * vi
+        vi2 = vi + hh * ka1
+        qo2 = qo + hh * vo
+        vo2 = vo + hh * ka2
+        d = qi2 - qo2 + off
+        t = k * (d - hs * tanh(d / hs)) if smooth else kk * d - kr
+        f1 = g1 * vi2 + (b1 * exp(l1 * (qi2 - q01)) if b1 else 0.0)
+        f2 = g2 * vo2 + (b2 * exp(l2 * (qo2 - q02)) if b2 else 0.0)
+        kb1 = (c1 - t - f1) * im1
+        kb2 = (c2 + t - f2) * im2
+        qi3 = qi + hh * vi2
+        vi3 = vi + hh * kb1
+        qo3 = qo + hh * vo2
+        vo3 = vo + hh * kb2
+        d = qi3 - qo3 + off
+        t = k * (d - hs * tanh(d / hs)) if smooth else kk * d - kr
+        f1 = g1 * vi3 + (b1 * exp(l1 * (qi3 - q01)) if b1 else 0.0)
+        f2 = g2 * vo3 + (b2 * exp(l2 * (qo3 - q02)) if b2 else 0.0)
+        kc1 = (c1 - t - f1) * im1
+        kc2 = (c2 + t - f2) * im2
+        qi4 = qi + h * vi3
+        vi4 = vi + h * kc1
+        qo4 = qo + h * vo3
+        vo4 = vo + h * kc2
+        d = qi4 - qo4 + off
+        t = k * (d - hs * tanh(d / hs)) if smooth else kk * d - kr
+        f1 = g1 * vi4 + (b1 * exp(l1 * (qi4 - q01)) if b1 else 0.0)
+        f2 = g2 * vo4 + (b2 * exp(l2 * (qo4 - q02)) if b2 else 0.0)
+        kd1 = (c1 - t - f1) * im1
+        kd2 = (c2 + t - f2) * im2
         h6 = h / 6.0
         return (
             qi + h6 * (vi + 2.0 * (vi2 + vi3) + vi4),
-            vi + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+            vi + h6 * (ka1 + 2.0 * (kb1 + kc1) + kd1),
             qo + h6 * (vo + 2.0 * (vo2 + vo3) + vo4),
-            vo + h6 * (a2 + 2.0 * (b2 + c2) + d2),
+            vo + h6 * (ka2 + 2.0 * (kb2 + kc2) + kd2),
         )
 
     def _contact_force_frozen(self, d: float) -> float:

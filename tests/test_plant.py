@@ -395,7 +395,7 @@ def test_dahl_presliding_matches_a_stiff_ode_solution():
     n = 100
     ts = [(i + 1) * p.dt for i in range(n)]
     ref = solve_ivp(rhs, (0, ts[-1]), [0.0, 0.0, 0.0], method="Radau", t_eval=ts, rtol=1e-11,
-                    atol=[1e-15, 1e-13, 1e-12], max_step=1e-4)
+                    atol=[1e-15, 1e-13, 1e-12])
     for i in range(n):
         p.step(f)
         assert p.state[0] - q0 == pytest.approx(ref.y[0, i], abs=1e-12)
@@ -425,7 +425,8 @@ def test_general_integrator_agrees_with_the_fast_linear_path():
     x0 = [-0.03, 0.0, 0.0, -0.02, 0.0]
     fast = SimulatedPlant(BASE, x0=x0)
     slow = SimulatedPlant(BASE, x0=x0)
-    slow._rk4 = slow._rk4_general  # type: ignore[method-assign]
+    slow._fast = False  # the generic sub-step loop ...
+    slow._rk4 = slow._rk4_general  # type: ignore[method-assign]  # ... with the general RK4
     for i in range(1500):
         x1, x2, x4, x5 = fast.error_state()
         u = -20.0 * x4 - 5.0 * x5 - 10.0 * x1 - 2.0 * x2 + (1.0 if i < 300 else 0.0)
@@ -434,6 +435,23 @@ def test_general_integrator_agrees_with_the_fast_linear_path():
     assert fast.event_count > 5
     assert [(e.cart, e.kind) for e in fast.events] == [(e.cart, e.kind) for e in slow.events]
     assert max(abs(a - b) for a, b in zip(fast.state, slow.state)) < 1e-12
+
+
+@pytest.mark.parametrize("overrides", [{}, {"backlash_model": "smooth"}, {"friction_model": "dahl"}])
+def test_closed_loop_trajectory_is_converged_in_the_substep_count(overrides):
+    """Stick-slip, contact and feedback together: 5 and 20 sub-steps give the same trajectory."""
+    runs = []
+    for substeps in (5, 20):
+        p = SimulatedPlant(cfg_with(sim={"substeps": substeps, **overrides}))
+        traj = []
+        for i in range(1500):
+            x1, x2, x4, x5 = p.error_state()
+            p.step(-30.0 * x4 - 4.0 * x5 - 10.0 * x1 - 1.0 * x2)
+            traj.append(p.state)
+        runs.append((np.array(traj), [(e.cart, e.kind) for e in p.events]))
+    (a, ev_a), (b, ev_b) = runs
+    assert len(ev_a) > 3 and ev_a == ev_b
+    assert np.max(np.abs(a - b)) < 1e-11
 
 
 # ---------------------------------------------------------------------------- energy bound (property)
