@@ -8,7 +8,8 @@ saturated PD law, set-point steps every 10 s, encoders quantized at 2266 counts/
 an alpha-beta filter for the state, jittered host time and lateness/compute times.
 
 Throughput: the samples are queued while the writer thread sleeps, then ``close()`` is timed:
-it drains the queue, packs, chunks, compresses and writes the summary, on one core.
+it drains the queue, packs, chunks, compresses and writes the summary, on one core. Wall-clock
+rate and rate per CPU-second (the latter is not affected by other load on the core).
 Targets: >= 20,000 samples/s and <= 150 bytes/sample (zstd).
 """
 
@@ -92,19 +93,22 @@ def realistic_run(seconds: float = 60.0, seed: int = 1) -> list[Sample]:
     return out
 
 
-def write_log(path: Path, samples: list[Sample], compression: str = "zstd") -> tuple[float, int]:
-    """Queue all samples with the writer asleep, then time ``close()``; returns (s, bytes)."""
+def write_log(path: Path, samples: list[Sample], compression: str = "zstd") -> tuple[float, float, int]:
+    """Queue all samples with the writer asleep, then time ``close()``.
+
+    Returns (wall-clock s, CPU s of the process: the writer thread, the main thread only waits, bytes).
+    """
     log = McapLogger(path, queue_size=len(samples) + 100, poll_s=3600.0, compression=compression)
     log.write_metadata("config", {"toml": "# bench\n"})
     log.log_event("enable", {})
     for s in samples:
         log.log_sample(s)
     log.log_event("shutdown", {"reason": "end of bench"})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     stats = log.close()
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     assert stats.samples_written == len(samples) and stats.samples_dropped == 0, stats
-    return dt, stats.bytes
+    return dt, cpu, stats.bytes
 
 
 def loop_side_cost_ns(samples: list[Sample], n: int = 20_000) -> float:
@@ -158,13 +162,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         for comp in ("zstd", "lz4"):
             rates: list[float] = []
+            cpu_rates: list[float] = []
             size = 0
             for r in range(args.runs):
-                dt, size = write_log(Path(d) / f"run{r}.mcap", samples, comp)
+                dt, cpu, size = write_log(Path(d) / f"run{r}.mcap", samples, comp)
                 rates.append(n / dt)
+                cpu_rates.append(n / cpu)
             print(
-                f"  {comp:4s}: writer throughput {statistics.median(rates):9,.0f} samples/s (median; "
-                f"min {min(rates):,.0f}), {size / n:6.1f} bytes/sample, {size / 1e6:.2f} MB for the run"
+                f"  {comp:4s}: writer throughput {statistics.median(rates):9,.0f} samples/s wall-clock "
+                f"(median; min {min(rates):,.0f}), {statistics.median(cpu_rates):9,.0f} samples per CPU-second; "
+                f"{size / n:6.1f} bytes/sample, {size / 1e6:.2f} MB for the run"
             )
     print(f"  loop side: log_sample {loop_side_cost_ns(samples):.0f} ns (median)")
     if args.json:
