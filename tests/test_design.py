@@ -15,11 +15,14 @@ def cfg():
     return load_config()
 
 
-def paper_weights(cfg):
-    """The paper's literal weights: rho = 1, unit noise and disturbance levels (SI)."""
+PAPER_LAMBDA = {"lambda1": 0.01, "lambda2": 0.1, "lambda3": 0.01}
+
+
+def paper_model(cfg):
+    """The paper's literal design: rho = 1, unit noise and disturbance levels (SI), its regulator gains."""
     d = cfg.section("design")
     d.update(rho=1.0, noise_level_m=1.0, disturbance_level_n=1.0)
-    return d
+    return design_model(cfg.plant, d, {**cfg.section("controller"), **PAPER_LAMBDA})
 
 
 def hinfsyn_gamma(m):
@@ -116,15 +119,14 @@ def test_feasibility_is_monotone_around_gamma_min(cfg):
 
 @pytest.mark.parametrize("weights", ["default", "paper"])
 def test_gamma_min_agrees_with_textbook_hinfsyn(cfg, weights):
-    d = cfg.section("design") if weights == "default" else paper_weights(cfg)
-    m = design_model(cfg.plant, d, cfg.section("controller"))
+    m = design_model(cfg.plant, cfg.section("design"), cfg.section("controller")) if weights == "default" else paper_model(cfg)
     ours = gamma_min(m, epsilon=0.0, rel_tol=1e-6)
     ref = hinfsyn_gamma(m)
     assert ours == pytest.approx(ref, rel=0.01)
 
 
 def test_paper_weights_make_gamma_099_infeasible(cfg):
-    m = design_model(cfg.plant, paper_weights(cfg), cfg.section("controller"))
+    m = paper_model(cfg)
     gmin = gamma_min(m, epsilon=1e-5)
     assert 1.5 < gmin < 1.7  # DESIGN.md 2.2: about 1.60 with the default rig
     with pytest.raises(RiccatiError):

@@ -1,0 +1,153 @@
+"""Command line: ``ecp-rt design | sim | config`` (and the daemon's commands as they land).
+
+User mistakes end in one clear line on stderr and a non-zero exit code (2 for bad configuration or
+arguments, 3 for an infeasible design), never in a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any, Sequence
+
+import numpy as np
+
+from ecp_rt import __version__
+from ecp_rt.config import RigConfig, default_config_text, load_config
+from ecp_rt.errors import EcpRtError
+
+EPILOG = "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints every key with its unit."
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults (default: built-in ECP-210 values)")
+
+
+def _print_json(obj: Any) -> None:
+    json.dump(obj, sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")
+
+
+def _params(cfg: RigConfig) -> dict[str, Any]:
+    return {**cfg.section("plant"), "qdo": cfg.qdo, "qdi": cfg.qdi, "force_limit_n": cfg.force_limit_n, "rate_hz": cfg.rate_hz}
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    from ecp_rt.design import InfeasibleGamma, design_from_config
+
+    cfg = load_config(args.config)
+    try:
+        des = design_from_config(cfg, gamma=args.gamma, gamma_factor=args.gamma_factor)
+    except InfeasibleGamma as exc:
+        if args.json:
+            _print_json({"feasible": False, "gamma": exc.gamma, "gamma_min": exc.gamma_min, "error": str(exc), "params": _params(cfg)})
+        raise
+    if args.json:
+        _print_json({**des.to_dict(), "params": _params(cfg)})
+        return 0
+    print(f"coupling stiffness : {des.model.coupling_stiffness:g} N/m ({des.model.coupling_choice})")
+    print(f"gamma_min          : {des.gamma_min:.6g} (epsilon = {des.epsilon:g}); unperturbed {des.gamma_min_unperturbed:.6g}")
+    print(f"gamma              : {des.gamma:.6g}")
+    print(f"residuals          : eq 23 {des.residual_P:.2e}, eq 24 {des.residual_Z:.2e}")
+    print("K = B2'P           : " + " ".join(f"{v:.5g}" for v in des.K[0]))
+    print("assumptions        : " + ", ".join(f"{name}: {'ok' if ok else 'FAIL'}" for name, ok in des.checks.items()))
+    return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from ecp_rt.plots import RunSignals, plot_runs, plot_transmitted_force
+    from ecp_rt.scenarios import SCENARIOS, make_controller, metrics, run_closed_loop
+
+    cfg = load_config(args.config)
+    if args.rate:
+        cfg = cfg.with_overrides({"loop": {"rate_hz": args.rate}}, "--rate")
+    controller = make_controller(args.controller, cfg)
+    trace = run_closed_loop(cfg, controller, SCENARIOS[args.scenario], args.duration)
+    result = {"scenario": args.scenario, "controller": args.controller, "rate_hz": controller.rate_hz, **metrics(trace)}
+    if args.plot:
+        sig = RunSignals(args.controller, trace.t, trace.x[:, 0], trace.x[:, 2], trace.xi[:, 1], trace.xi[:, 4], trace.tau)
+        stem = f"{args.scenario}_{args.controller}"
+        files = plot_runs([sig], args.plot, stem)
+        files.append(plot_transmitted_force(trace.t, trace.transmitted, trace.transmitted_smooth, args.plot, stem))
+        result["plots"] = [str(f) for f in files]
+    if args.json:
+        _print_json(result)
+    else:
+        for key, value in result.items():
+            print(f"{key:18s} {value}")
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    if args.defaults:
+        sys.stdout.write(default_config_text())
+        return 0
+    cfg = load_config(args.config)
+    _print_json(cfg.data) if args.json else print(f"{cfg.source}: valid")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ecp-rt",
+        description="Discontinuous H-infinity regulator for the ECP Model 210 rectilinear plant with backlash and friction.",
+        epilog=EPILOG,
+    )
+    parser.add_argument("--version", action="version", version=f"ecp-rt {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("design", help="solve the H-infinity design (eq 16-24) and print gamma, P, Z, K", epilog=EPILOG)
+    _add_config(p)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--gamma", type=_positive_float, metavar="G", help="absolute attenuation level (must exceed gamma_min)")
+    g.add_argument("--gamma-factor", type=_positive_float, metavar="F", help="gamma = F x gamma_min (F > 1; default from the config)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (matrices as nested lists, normalized form)")
+    p.set_defaults(func=cmd_design)
+
+    from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
+
+    p = sub.add_parser("sim", help="closed-loop simulation of one of the paper's experiments", epilog=EPILOG)
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="unperturbed", help="experiment (default: unperturbed, Fig. 6)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="hinf", help="controller (default: hinf)")
+    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated time in s (default 10)")
+    p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control rate, overrides loop.rate_hz")
+    _add_config(p)
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--plot", metavar="DIR", help="write paper-style PNG figures into DIR")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("config", help="validate a configuration or print the defaults", epilog=EPILOG)
+    _add_config(p)
+    p.add_argument("--defaults", action="store_true", help="print the default configuration with units and provenance")
+    p.add_argument("--json", action="store_true", help="print the merged configuration as JSON")
+    p.set_defaults(func=cmd_config)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ecp-rt`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except EcpRtError as exc:
+        print(f"ecp-rt: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("ecp-rt: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

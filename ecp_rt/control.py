@@ -1,0 +1,199 @@
+"""Controllers stepping at the loop rate: the paper's H-infinity output feedback and the PI baseline.
+
+``HinfController`` is the filter (eq 26) + regulator (eq 36) + attenuator (eq 25) as one object,
+``tau = tau_d(xi) + u(xi)`` (eq 44). The filter is split into its linear part, the central
+H-infinity controller matrix
+
+    F = A + (B1 B1'/gamma^2 - B2 B2') P - L C,      L = Z C2' / n0  (gain on errors in metres),
+
+which is discretized exactly (matrix exponential, zero-order hold over one period: stable at any
+rate because F's own dynamics are integrated exactly, however stiff), and a nonlinear residual that
+enters where the forces act (rows x2, x5) and is held over the period:
+
+* backlash: the smooth model T(d) of eq 4/5 minus the design's linear coupling kc d;
+* Coulomb friction: -Fc sign(xi2), -Fc sign(xi5) of eq 39, with sign smoothed over a small
+  velocity band so that it does not chatter between samples;
+* anti-windup: the filter is driven by the force actually applied (saturated), not the computed one;
+  while unsaturated this is exactly the paper's filter.
+
+``nonlinear_terms=False`` drops backlash and friction from the filter (the paper's comparison,
+"hinf-nominal"): the same P, Z and gains, a linear filter.
+
+The hot path is plain Python on tuples (numpy's per-call overhead would dominate 5x5 products).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import numpy as np
+import scipy.linalg as sla
+
+from ecp_rt.config import RigConfig
+from ecp_rt.design import HinfDesign
+from ecp_rt.errors import DesignError
+from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
+
+
+class ControlOutput(NamedTuple):
+    """One controller step: commanded and saturated force, its parts, and the filter state used."""
+
+    tau_cmd: float  # N, tau_d + u before saturation
+    tau: float  # N, saturated to the force limit: what goes to the amplifier
+    tau_d: float  # N, regulator (eq 36)
+    u: float  # N, attenuator (eq 25)
+    xi: tuple[float, float, float, float, float]  # filter state at this sample (error coordinates)
+
+
+class Controller(Protocol):
+    """What the loop needs from a controller."""
+
+    name: str
+    rate_hz: float
+
+    def reset(self) -> None:
+        """Return to the initial state (xi = 0, integrators empty)."""
+
+    def step(self, y1: float, y2: float) -> ControlOutput:
+        """Consume one sample of measured positions (m) and return the force for the coming period."""
+
+
+def _clip(v: float, limit: float) -> float:
+    return limit if v > limit else -limit if v < -limit else v
+
+
+def zoh_discretize(F: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``Phi = e^(F dt)`` and ``Gamma = int_0^dt e^(F s) ds`` from one augmented matrix exponential."""
+    n = F.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = F
+    M[:n, n:] = np.eye(n)
+    E = sla.expm(M * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def _rows(M: np.ndarray) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in np.atleast_2d(M))
+
+
+class HinfController:
+    """Discrete-time H-infinity output feedback of eq 25, 26, 36, 44 at a fixed rate."""
+
+    def __init__(self, design: HinfDesign, cfg: RigConfig, *, nonlinear_terms: bool = True, rate_hz: float | None = None) -> None:
+        self.name = "hinf" if nonlinear_terms else "hinf-nominal"
+        self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
+        self.nonlinear_terms = nonlinear_terms
+        self.design = design
+        m = design.model
+        plant = cfg.plant
+        ctl = cfg.section("controller")
+        dt = 1.0 / self.rate_hz
+        self.qdi, self.qdo = cfg.qdi, cfg.qdo
+        self.force_limit = cfg.force_limit_n
+        gain_lambda = np.array([[0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"]]])
+        self.K_total = design.K + gain_lambda  # tau = -K_total xi
+        C = m.C2 * m.noise_level_m  # unnormalized: picks x1, x4
+        L = design.L
+        g2 = design.gamma**2
+        F = m.A + (m.B1 @ m.B1.T / g2 - m.B2 @ m.B2.T) @ design.P - L @ C
+        Phi, Gam = zoh_discretize(F, dt)
+        self.F, self.Phi, self.Gamma = F, Phi, Gam
+        self.spectral_radius = float(np.max(np.abs(np.linalg.eigvals(Phi))))
+        if not np.all(np.isfinite(Phi)) or self.spectral_radius >= 1.0:
+            raise DesignError(
+                f"the discretized filter at {self.rate_hz:g} Hz is not stable (spectral radius of e^(F dt) = "
+                f"{self.spectral_radius:.6g}; F's eigenvalues {np.round(np.linalg.eigvals(F), 3)}). "
+                "The central controller is unstable for this design; raise gamma (--gamma-factor) or change the weights."
+            )
+        # One row of coefficients per state: [Phi | Gamma L | Gamma e2 | Gamma e5] applied to
+        # (xi, e1, e4, a2, a5), where a2, a5 are accelerations held on x2 and x5 over the period.
+        self._update = _rows(np.hstack([Phi, Gam @ L, Gam[:, [1, 4]]]))
+        self._g2 = tuple(float(v) for v in Gam[:, 1])
+        self._g5 = tuple(float(v) for v in Gam[:, 4])
+        self._k = tuple(float(v) for v in self.K_total[0])
+        self._kl = tuple(float(v) for v in gain_lambda[0])
+        self._kc = m.coupling_stiffness
+        self._k_spring = plant.k
+        self._m1, self._m2 = plant.m1, plant.m2
+        if ctl["filter_backlash"] == "deadzone":
+            self._backlash, self._bl_param = deadzone_force, plant.c
+        else:
+            self._backlash, self._bl_param = smooth_force, smooth_eta_scale(plant.c, cfg.section("design")["smooth_backlash"])
+        self._fc1, self._fc2 = plant.fc1, plant.fc2
+        self.reset()
+
+    def reset(self) -> None:
+        """Filter state back to xi(0) = 0 (the paper's initial condition)."""
+        self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
+
+    @property
+    def xi(self) -> tuple[float, ...]:
+        """The current filter state (error coordinates, SI)."""
+        return tuple(self._xi)
+
+    def step(self, y1: float, y2: float) -> ControlOutput:
+        """Force for the coming period from the positions measured now; then advance the filter one period."""
+        x1, x2, x3, x4, x5 = xi = self._xi
+        k = self._k
+        tau_cmd = -(k[0] * x1 + k[1] * x2 + k[2] * x3 + k[3] * x4 + k[4] * x5)
+        kl = self._kl
+        tau_d = -(kl[2] * x3 + kl[3] * x4 + kl[4] * x5)
+        tau = _clip(tau_cmd, self.force_limit)
+        # Nonlinear residual accelerations on x2 and x5 over the coming period (zero-order hold).
+        a2 = (tau - tau_cmd) / self._m1
+        a5 = 0.0
+        if self.nonlinear_terms:
+            d = x1 - x4
+            backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * d  # T(d) - kc d
+            a2 -= backlash / self._m1
+            a5 = backlash / self._m2
+        e1 = y1 - self.qdi
+        e4 = y2 - self.qdo
+        nxt = [
+            p1 * x1 + p2 * x2 + p3 * x3 + p4 * x4 + p5 * x5 + l1 * e1 + l4 * e4 + b2 * a2 + b5 * a5
+            for p1, p2, p3, p4, p5, l1, l4, b2, b5 in self._update
+        ]
+        if self.nonlinear_terms:
+            # Coulomb friction, implicit and set-valued (Filippov): over the period each cart's friction
+            # acceleration f_j in [-Fc_j/m_j, Fc_j/m_j] is chosen so that its next velocity is zero when
+            # the friction can hold it, else friction is full and opposes the predicted velocity.
+            f2m, f5m = self._fc1 / self._m1, self._fc2 / self._m2
+            g2, g5 = self._g2, self._g5
+            f2 = f5 = 0.0
+            for _ in range(2):
+                v2 = nxt[1] + g2[1] * f2 + g5[1] * f5
+                f2 = _clip(f2 - v2 / g2[1], f2m)
+                v5 = nxt[4] + g2[4] * f2 + g5[4] * f5
+                f5 = _clip(f5 - v5 / g5[4], f5m)
+            if f2 or f5:
+                nxt = [v + b2 * f2 + b5 * f5 for v, b2, b5 in zip(nxt, g2, g5)]
+        self._xi = nxt
+        return ControlOutput(tau_cmd, tau, tau_d, tau_cmd - tau_d, (x1, x2, x3, x4, x5))
+
+
+class PIController:
+    """The paper's PI baseline (section 4.4): ``tau = -kp x4 - ki int x4``, positions only, no filter."""
+
+    def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
+        self.name = "pi"
+        self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
+        pi = cfg.section("pi")
+        self.kp, self.ki = pi["kp"], pi["ki"]
+        self.qdo = cfg.qdo
+        self.force_limit = cfg.force_limit_n
+        self._dt = 1.0 / self.rate_hz
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty the integrator."""
+        self._integral = 0.0
+
+    def step(self, y1: float, y2: float) -> ControlOutput:
+        """Force from the measured cart-2 error; the integrator is advanced after use (rectangle rule)."""
+        e4 = y2 - self.qdo
+        integral = self._integral
+        tau_cmd = -self.kp * e4 - self.ki * integral
+        tau = _clip(tau_cmd, self.force_limit)
+        if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):  # integrate unless saturated and winding further
+            self._integral = integral + e4 * self._dt
+        return ControlOutput(tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0))

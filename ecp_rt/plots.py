@@ -1,0 +1,91 @@
+"""Paper-style PNG figures (Fig. 5-8): position errors, estimated velocities, control force, transmitted force.
+
+Every function takes plain arrays so that a simulation trace and a logged run plot the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ecp_rt.errors import EcpRtError
+
+
+@dataclass
+class RunSignals:
+    """The signals a paper-style figure needs, one row per sample."""
+
+    label: str
+    t: np.ndarray  # s
+    x1: np.ndarray  # m, cart-1 position error
+    x4: np.ndarray  # m, cart-2 position error
+    xi2: np.ndarray  # m/s, estimated cart-1 velocity
+    xi5: np.ndarray  # m/s, estimated cart-2 velocity
+    tau: np.ndarray  # N, applied force
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _out_dir(out_dir: str | Path) -> Path:
+    path = Path(out_dir)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise EcpRtError(f"cannot create plot directory {path}: {exc.strerror}") from None
+    return path
+
+
+def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Path]:
+    """Three figures like the paper's Fig. 6-8, one curve per run: errors, velocity estimates, force."""
+    plt = _pyplot()
+    out = _out_dir(out_dir)
+    files = []
+    panels = [
+        ("position_errors", [("x1", "x1 (mm)"), ("x4", "x4 (mm)")], 1e3),
+        ("estimated_velocities", [("xi2", "xi2 (m/s)"), ("xi5", "xi5 (m/s)")], 1.0),
+        ("control_force", [("tau", "tau (N)")], 1.0),
+    ]
+    for name, signals, scale in panels:
+        fig, axes = plt.subplots(len(signals), 1, figsize=(7, 2.6 * len(signals)), sharex=True, squeeze=False)
+        for ax, (attr, ylabel) in zip(axes[:, 0], signals):
+            for run in runs:
+                ax.plot(run.t, getattr(run, attr) * scale, label=run.label, linewidth=1.0)
+            ax.set_ylabel(ylabel)
+            ax.grid(True, alpha=0.4)
+            ax.legend(loc="best", fontsize=8)
+        axes[-1, 0].set_xlabel("t (s)")
+        fig.suptitle(f"{stem}: {name.replace('_', ' ')}")
+        fig.tight_layout()
+        path = out / f"{stem}_{name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        files.append(path)
+    return files
+
+
+def plot_transmitted_force(t: np.ndarray, deadzone: np.ndarray, smooth: np.ndarray, out_dir: str | Path, stem: str) -> Path:
+    """Fig. 5: transmitted force of the dead-zone model (the plant) against the smooth approximation."""
+    plt = _pyplot()
+    out = _out_dir(out_dir)
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.plot(t, deadzone, label="dead zone (eq 2/3)", linewidth=1.0)
+    ax.plot(t, smooth, "--", label="smooth approximation (eq 4/5)", linewidth=1.0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("T (N)")
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{stem}: transmitted force")
+    fig.tight_layout()
+    path = out / f"{stem}_transmitted_force.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,123 @@
+"""The paper's experiments in simulation: scenarios, controllers by name, closed-loop runs and metrics."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ecp_rt.config import RigConfig
+from ecp_rt.control import Controller, HinfController, PIController
+from ecp_rt.design import HinfDesign, design_from_config
+from ecp_rt.errors import EcpRtError
+from ecp_rt.plant import SimulatedPlant
+
+CONTROLLERS = ("hinf", "hinf-nominal", "pi")
+SETTLING_BAND_M = 5e-4  # |x4| band of the settling time (0.5 mm)
+RMS_FROM_S = 5.0  # rms_error_m is taken over t >= 5 s
+
+
+def _no_disturbance(t: float) -> tuple[float, float]:
+    return (0.0, 0.0)
+
+
+def _paper_perturbation(t: float) -> tuple[float, float]:
+    """eq 45: w11 = 0.2 sin(10 t) N on cart 1, nothing on cart 2."""
+    return (0.2 * math.sin(10.0 * t), 0.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named experiment: the external force w1(t) acting on the carts."""
+
+    name: str
+    description: str
+    disturbance: Callable[[float], tuple[float, float]]
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "unperturbed": Scenario("unperturbed", "paper Fig. 6: no external force", _no_disturbance),
+    "perturbed": Scenario("perturbed", "paper Fig. 7/8: w11 = 0.2 sin(10 t) N (eq 45)", _paper_perturbation),
+}
+
+
+def make_controller(name: str, cfg: RigConfig, design: HinfDesign | None = None, rate_hz: float | None = None) -> Controller:
+    """A controller by its CLI name; the H-infinity ones reuse ``design`` when given."""
+    if name == "pi":
+        return PIController(cfg, rate_hz=rate_hz)
+    if name in ("hinf", "hinf-nominal"):
+        design = design or design_from_config(cfg)
+        return HinfController(design, cfg, nonlinear_terms=(name == "hinf"), rate_hz=rate_hz)
+    raise EcpRtError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
+@dataclass
+class Trace:
+    """Sampled closed-loop signals, one row per control period (arrays of equal length)."""
+
+    t: np.ndarray  # s
+    x: np.ndarray  # (n, 4) true x1, x2, x4, x5
+    y: np.ndarray  # (n, 2) measured positions qi, qo (m)
+    xi: np.ndarray  # (n, 5) filter state
+    tau_cmd: np.ndarray  # N
+    tau: np.ndarray  # N, saturated
+    tau_d: np.ndarray  # N
+    u: np.ndarray  # N
+    transmitted: np.ndarray  # N, dead-zone force T of the plant
+    transmitted_smooth: np.ndarray  # N, the smooth model's T at the same deflection (paper Fig. 5)
+
+
+def run_closed_loop(cfg: RigConfig, controller: Controller, scenario: Scenario, duration_s: float) -> Trace:
+    """Simulate the plant under ``controller`` for ``duration_s`` at the controller's rate."""
+    from ecp_rt.model import smooth_eta_scale, smooth_force
+
+    if not duration_s > 0:
+        raise EcpRtError(f"duration must be > 0 s, got {duration_s}")
+    plant = SimulatedPlant(cfg, disturbance=scenario.disturbance, rate_hz=controller.rate_hz)
+    controller.reset()
+    n = int(round(duration_s * controller.rate_hz))
+    p = cfg.plant
+    h = smooth_eta_scale(p.c, cfg.section("design")["smooth_backlash"])
+    offset = p.ab + 0.5 * p.c
+    qdi, qdo = cfg.qdi, cfg.qdo
+    rows = []
+    out = []
+    step, measure = controller.step, plant.measure
+    for _ in range(n):
+        t = plant.t
+        qi, vi, qo, vo = plant.state
+        y1, y2 = measure()
+        o = step(y1, y2)
+        rows.append((t, qi - qdi, vi, qo - qdo, vo, y1, y2, plant.transmitted_force_n, smooth_force(qi - qo + offset, p.k, h)))
+        out.append(o)
+        plant.step(o.tau)
+    r = np.array(rows).reshape(-1, 9)
+    xi = np.array([o.xi for o in out]).reshape(-1, 5)
+    f = np.array([(o.tau_cmd, o.tau, o.tau_d, o.u) for o in out]).reshape(-1, 4)
+    return Trace(r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], r[:, 8])
+
+
+def settling_time(t: np.ndarray, err: np.ndarray, band: float = SETTLING_BAND_M) -> float | None:
+    """First time after which ``|err|`` stays within ``band`` to the end; None if it never settles."""
+    outside = np.nonzero(np.abs(err) > band)[0]
+    if outside.size == 0:
+        return float(t[0])
+    last = int(outside[-1])
+    return None if last + 1 >= t.size else float(t[last + 1])
+
+
+def metrics(trace: Trace) -> dict:
+    """The issue's metrics of a run (x4 is the cart-2 error)."""
+    t, x4 = trace.t, trace.x[:, 2]
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+    late = t >= RMS_FROM_S
+    return {
+        "settling_time_s": settling_time(t, x4),
+        "final_error_m": float(abs(x4[-1])),
+        "peak_force_n": float(np.max(np.abs(trace.tau))),
+        "iae_m_s": float(np.sum(np.abs(x4)) * dt),
+        "rms_error_m": float(np.sqrt(np.mean(x4[late] ** 2))) if late.any() else None,
+        "duration_s": float(t[-1] + dt),
+    }

@@ -1,0 +1,107 @@
+"""Controllers: exact discretization, agreement with an independent linear simulation, saturation, PI."""
+
+import numpy as np
+import pytest
+import scipy.signal as sig
+
+from ecp_rt.config import load_config
+from ecp_rt.control import HinfController, PIController, zoh_discretize
+from ecp_rt.design import design_from_config
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def design(cfg):
+    return design_from_config(cfg)
+
+
+def test_zoh_discretization_matches_scipy():
+    F = np.array([[0.0, 1.0], [-4000.0, -90.0]])
+    Phi, Gam = zoh_discretize(F, 1e-3)
+    ref = sig.cont2discrete((F, np.eye(2), np.eye(2), np.zeros((2, 2))), 1e-3, method="zoh")
+    assert np.allclose(Phi, ref[0]) and np.allclose(Gam, ref[1])
+
+
+def closed_loop_matrix(ctrl: HinfController, design, rate):
+    """Discrete closed loop of the linear plant (x1, x2, x4, x5; x3 is the controller's integral) and the controller."""
+    m = design.model
+    lam = ctrl.K_total - design.K  # regulator gains, applied by the controller (eq 38 puts them inside f1)
+    A_plant = m.A + m.B2 @ lam
+    keep = [0, 1, 3, 4]
+    A4 = A_plant[np.ix_(keep, keep)]
+    assert np.allclose(A_plant[keep, 2], 0)  # the physical plant does not depend on x3
+    Ad, Bd = zoh_discretize(A4, 1.0 / rate)
+    Bd = Bd @ m.B2[keep]
+    C = (m.C2 * m.noise_level_m)[:, keep]
+    Ge = ctrl.Gamma @ design.L
+    top = np.hstack([Ad, -Bd @ ctrl.K_total])
+    bottom = np.hstack([Ge @ C, ctrl.Phi])
+    return np.vstack([top, bottom])
+
+
+@pytest.mark.parametrize("rate", [1000.0, 500.0, 200.0])
+def test_discretized_loop_is_stable_at_rate(cfg, design, rate):
+    ctrl = HinfController(design, cfg, nonlinear_terms=False, rate_hz=rate)
+    assert ctrl.spectral_radius < 1.0
+    radius = np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(ctrl, design, rate))))
+    assert radius < 1.0
+
+
+def test_nominal_controller_equals_independent_linear_simulation(cfg, design):
+    ctrl = HinfController(design, cfg, nonlinear_terms=False)
+    rng = np.random.default_rng(7)
+    n = 400
+    y = np.column_stack([cfg.qdi + 1e-3 * rng.standard_normal(n), cfg.qdo + 1e-3 * rng.standard_normal(n)])
+    out = [ctrl.step(*row) for row in y]
+    tau = np.array([o.tau for o in out])
+    assert np.max(np.abs(tau)) < cfg.force_limit_n  # stays linear
+    e = y - [cfg.qdi, cfg.qdo]
+    Ge = ctrl.Gamma @ design.L
+    xi = np.zeros(5)
+    ref = []
+    for k in range(n):
+        ref.append(-(ctrl.K_total @ xi)[0])
+        xi = ctrl.Phi @ xi + Ge @ e[k]
+    assert np.allclose(tau, ref, rtol=1e-9, atol=1e-12)
+
+
+def test_force_is_saturated_and_filter_sees_applied_force(cfg, design):
+    ctrl = HinfController(design, cfg)
+    outs = [ctrl.step(cfg.qdi - 0.5, cfg.qdo - 0.5) for _ in range(50)]
+    assert max(abs(o.tau) for o in outs) == pytest.approx(cfg.force_limit_n)
+    assert max(abs(o.tau_cmd) for o in outs) > cfg.force_limit_n
+    assert all(o.tau_cmd == pytest.approx(o.tau_d + o.u) for o in outs)
+
+
+def test_filter_holds_a_stuck_cart_at_rest(cfg, design):
+    """At rest at the set point, the friction-aware filter settles with zero velocity estimates."""
+    ctrl = HinfController(design, cfg)
+    for _ in range(3000):
+        o = ctrl.step(cfg.qdi, cfg.qdo)
+    assert abs(o.xi[1]) < 1e-9 and abs(o.xi[4]) < 1e-9
+    assert abs(o.tau) < 1e-6
+
+
+def test_reset_restores_initial_state(cfg, design):
+    ctrl = HinfController(design, cfg)
+    first = [ctrl.step(cfg.qdi - 0.01, cfg.qdo - 0.01) for _ in range(20)]
+    ctrl.reset()
+    again = [ctrl.step(cfg.qdi - 0.01, cfg.qdo - 0.01) for _ in range(20)]
+    assert first == again
+
+
+def test_pi_law_and_anti_windup(cfg):
+    pi = PIController(cfg)
+    o = pi.step(0.0, cfg.qdo - 0.02)
+    assert o.tau == pytest.approx(0.5 * 0.02)  # P acts on x4 = -0.02 m; integral still empty
+    o = pi.step(0.0, cfg.qdo - 0.02)
+    assert o.tau == pytest.approx(0.5 * 0.02 + 0.01 * 0.02 * 1e-3)
+    big = PIController(cfg.with_overrides({"pi": {"kp": 1e4, "ki": 1e4}}))
+    for _ in range(1000):
+        o = big.step(0.0, cfg.qdo - 0.02)
+    assert o.tau == cfg.force_limit_n
+    assert big._integral == pytest.approx(0.0)  # saturated from the first sample: no wind-up
