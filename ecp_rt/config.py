@@ -110,6 +110,23 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "loop": {
         "rate_hz": Key(F, (_positive,)),
         "max_consecutive_overruns": Key(I, (_positive,)),
+        "sched_fifo_priority": Key(I, (lambda v: None if 0 <= v <= 99 else "must be in 0..99",)),
+        "cpu_affinity": Key(I, (lambda v: None if v >= -1 else "must be a CPU index or -1",)),
+        "lock_memory": Key("bool"),
+    },
+    "safety": {
+        "travel_min_m": Key(F),
+        "travel_max_m": Key(F),
+        "max_step_m": Key(F, (_positive,)),
+    },
+    "board": {
+        "serial_port": Key(S),
+        "serial_baudrate": Key(I, (_positive,)),
+        "can_interface": Key(S),
+        "can_channel": Key(S),
+        "can_bitrate": Key(I, (_positive,)),
+        "watchdog_timeout_s": Key(F, (_positive,)),
+        "link_timeout_s": Key(F, (_positive,)),
     },
 }
 
@@ -177,6 +194,8 @@ def _kind_ok(kind: str, v: Any) -> bool:
         return isinstance(v, int) and not isinstance(v, bool)
     if kind == "str":
         return isinstance(v, str)
+    if kind == "bool":
+        return isinstance(v, bool)
     if kind == "floats":
         return isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
     if kind == "float|str":
