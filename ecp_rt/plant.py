@@ -261,12 +261,10 @@ class SimulatedPlant:
         """Advance one control period ``dt`` with ``force_n`` held constant, then latch the encoders.
 
         The force is saturated to ``+-force_limit_n``; a non-finite force is replaced by 0 and
-        counted in :attr:`nonfinite_forces`. The disturbance, if any, must return finite values.
+        counted in :attr:`nonfinite_forces`. The disturbance, if any, must return finite values
+        (``ValueError`` otherwise).
         """
-        try:
-            f = float(force_n)
-        except (TypeError, ValueError):
-            f = math.nan
+        f = float(force_n)  # a non-number is a programming error and raises
         if not math.isfinite(f):
             self.nonfinite_forces += 1
             f = 0.0
@@ -352,6 +350,8 @@ class SimulatedPlant:
         f1 = f
         select = True
         c1 = c2 = im1 = im2 = kk = kr = 0.0
+        isfinite = math.isfinite
+        stale = False
         ev1 = ev2 = r = 0
         s1 = s2 = 0.0
         for i in range(self.substeps):
@@ -360,10 +360,17 @@ class SimulatedPlant:
                 w11, w12 = dist(tm)
                 w11 = float(w11)
                 w12 = float(w12)
-                if not (math.isfinite(w11) and math.isfinite(w12)):
+                if not (isfinite(w11) and isfinite(w12)):
                     raise ValueError(f"disturbance({tm!r}) returned non-finite {(w11, w12)!r}")
                 f1 = f + w11
-                select = True
+                if select or ev1 == _EV_STUCK or ev2 == _EV_STUCK or vi == 0.0 or vo == 0.0:
+                    select = True
+                else:
+                    # same sliding directions and contact region: only the constant forces change
+                    # (self._mode is brought up to date only if an event needs it)
+                    c1 = f1 - fc1 * s1
+                    c2 = w12 - fc2 * s2
+                    stale = True
             rem = h
             tseg = t0 + i * h
             nev = 0
@@ -372,7 +379,7 @@ class SimulatedPlant:
                     self._select_mode(qi, vi, qo, vo, f1, w12, tseg)
                     c1, c2, im1, im2, kk, kr = self._mode[:6]
                     ev1, s1, ev2, s2, r = self._evmode[:5]
-                    select = False
+                    select = stale = False
                     if ev1 == _EV_STUCK and ev2 == _EV_STUCK:
                         # both carts stuck: nothing moves and the forces are constant until the
                         # disturbance changes, so the rest of the sub-step (of the period, without
@@ -426,13 +433,16 @@ class SimulatedPlant:
                 y = (nqi, nvi, nqo, nvo)
                 if not hit:
                     qi, vi, qo, vo = y
-                    select = dist is not None
                     break
                 if nev >= _MAX_EVENTS_PER_SUBSTEP:
                     self.event_overflows += 1
                     qi, vi, qo, vo = y
                     select = True
                     break
+                if stale:
+                    self._mode = (c1, c2) + self._mode[2:]
+                    self._evmode = (ev1, s1, ev2, s2, r, f1, w12)
+                    stale = False
                 tau, y = self._locate(qi, vi, qo, vo, rem, y)
                 tseg += tau
                 qi, vi, qo, vo = self._handle_events(y, tseg, f1, w12)
@@ -534,8 +544,8 @@ class SimulatedPlant:
         else:
             e = fn - fd
             s = 1.0 if e > 0.0 else -1.0 if e < 0.0 else 0.0
-        if fc <= 0.0 or s == 0.0:
-            return fd, 0.0, 0.0, (_EV_VELOCITY if s else _EV_NONE), s
+        if fc <= 0.0 or s == 0.0:  # no Coulomb level (smooth law) or exact equilibrium: Fd frozen
+            return fd, 0.0, 0.0, (_EV_VELOCITY if s and fc > 0.0 else _EV_NONE), s
         a = fc * s
         return a, fd - a, -sig * s / fc, _EV_VELOCITY, s
 

@@ -254,6 +254,26 @@ def test_stuck_cart_is_pushed_off_through_the_contact():
     assert ev[(2, "breakaway")] - t_engage == pytest.approx(lo, abs=1e-9)
 
 
+def test_preloaded_contact_sticks_each_cart_independently():
+    """Carts at rest with a compressed spring: each sticks while the spring force is within its Fc."""
+    pp = BASE.plant
+    # T = 0.16 N: below both Coulomb levels (0.3, 0.2): nothing moves, ever
+    p = SimulatedPlant(BASE, x0=[pp.c / 2 + 0.16 / pp.k, 0.0, 0.0, 0.0, 0.0])
+    start = p.state
+    run(p, 300)
+    assert p.state == start and p.sticking == (True, True)
+    assert p.transmitted_force_n == pytest.approx(0.16, rel=1e-9)
+    # T = 0.25 N: cart 2 (Fc2 = 0.2) is pushed off, cart 1 (Fc1 = 0.3) holds; cart 2 then sticks again
+    p = SimulatedPlant(BASE, x0=[pp.c / 2 + 0.25 / pp.k, 0.0, 0.0, 0.0, 0.0])
+    qi0, _, qo0, _ = p.state
+    for _ in range(500):
+        p.step(0.0)
+        assert p.state[0] == qi0 and p.state[1] == 0.0
+    assert [(e.cart, e.kind) for e in p.events][:2] == [(2, "breakaway"), (2, "stick")]
+    assert p.state[2] > qo0 and p.sticking == (True, True)
+    assert abs(p.transmitted_force_n) <= pp.fc2
+
+
 # ---------------------------------------------------------------------------- backlash contact
 
 
@@ -420,11 +440,13 @@ def test_dahl_constant_force_steady_velocity_matches_coulomb():
 # ---------------------------------------------------------------------------- general path = fast path
 
 
-def test_general_integrator_agrees_with_the_fast_linear_path():
+@pytest.mark.parametrize("with_disturbance", [False, True])
+def test_general_integrator_agrees_with_the_fast_linear_path(with_disturbance):
     """The RK4 used for smooth/Dahl models reproduces the inlined dead-zone + Coulomb path."""
     x0 = [-0.03, 0.0, 0.0, -0.02, 0.0]
-    fast = SimulatedPlant(BASE, x0=x0)
-    slow = SimulatedPlant(BASE, x0=x0)
+    w = (lambda t: (0.2 * math.sin(10 * t), 0.1 * math.cos(7 * t))) if with_disturbance else None
+    fast = SimulatedPlant(BASE, x0=x0, disturbance=w)
+    slow = SimulatedPlant(BASE, x0=x0, disturbance=w)
     slow._fast = False  # the generic sub-step loop ...
     slow._rk4 = slow._rk4_general  # type: ignore[method-assign]  # ... with the general RK4
     for i in range(1500):
