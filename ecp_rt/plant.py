@@ -36,7 +36,7 @@ midpoint-held disturbance (about 5e-9 m over 1 s for the paper's ``0.2 sin(10 t)
 Speed: dead zone + Coulomb (the default) runs an inlined copy of the sub-step loop with plain
 floats (:meth:`SimulatedPlant._advance_fast`); when both carts stick and there is no disturbance
 the rest of the period is skipped (exactly static). Smooth backlash and Dahl friction use the
-general loop, about twice as slow.
+general loop, about 1.5 times slower.
 
 Filippov handling of Coulomb friction
 -------------------------------------
@@ -57,7 +57,10 @@ over the travelled distance, ``Fd(q) = Fc s + (Fd0 - Fc s) exp(-sigma1 s (q - q0
 simulator uses this exact expression as a position-dependent force inside the RK4 stages, with a
 velocity reversal as an event that re-anchors ``(q0, Fd0)``. The fast relaxation rate
 ``sigma1 |v| / Fc`` therefore never limits the step; only the pre-sliding spring ``sqrt(2 sigma1/m)``
-does (keep ``sqrt(2 sigma1/m) h`` well below 1).
+does (keep ``sqrt(2 sigma1/m) h`` well below 1). Note that eq 10 as written lets a cart under a
+constant force below ``Fc`` creep by micrometres through its own pre-sliding oscillation (each
+velocity reversal restarts the hysteresis): a property of the Dahl model, not of the integrator
+(the tests check it against a stiff ODE solver).
 
 Encoder
 -------
