@@ -1,0 +1,79 @@
+# firmware_bridge: the ECP-210 interface board firmware core, built and tested on the host.
+#
+#   make test      build and run the host unit tests (gcc -std=c99 -Wall -Wextra -Werror -pedantic)
+#   make lib       build/libecpfw.so: the core as a shared library, for hil/fwcore.py (ctypes)
+#   make bench     median time of one board tick (decode a command, watchdog, limits, telemetry)
+#   make sanitize  the unit tests again under AddressSanitizer + UndefinedBehaviorSanitizer
+#   make fuzz      libFuzzer harness (needs clang); FUZZ_SECONDS=20 by default
+#   make check-board  syntax check of the portable board main loop against board/board.h
+#   make all       test + lib + check-board
+#
+# Nothing here needs the target toolchain; board/stm32f4/ is built by the firmware project
+# with arm-none-eabi-gcc and the ST CMSIS headers (see board/README.md).
+
+ifeq ($(origin CC),default)
+CC = gcc
+endif
+CLANG ?= clang
+BUILD ?= build
+FUZZ_SECONDS ?= 20
+
+STD_FLAGS := -std=c99 -Wall -Wextra -Werror -pedantic
+EXTRA_WARN := -Wshadow -Wstrict-prototypes -Wmissing-prototypes -Wcast-qual -Wundef -Wconversion -Wsign-conversion
+OPT ?= -O2 -g
+CFLAGS_ALL := $(STD_FLAGS) $(EXTRA_WARN) $(OPT) -Icore
+# The test sources use a few plain int/size_t conversions in CHECK macros; keep them strict
+# but without -Wconversion noise.
+TEST_CFLAGS := $(STD_FLAGS) $(OPT) -Icore -Itests
+
+CORE_SRC := core/cobs.c core/crc.c core/proto.c core/proto_can.c core/encoder.c core/ecpfw.c
+CORE_HDR := $(wildcard core/*.h)
+CORE_OBJ := $(patsubst core/%.c,$(BUILD)/obj/%.o,$(CORE_SRC))
+
+.PHONY: all test lib bench sanitize fuzz check-board clean
+
+all: test lib check-board
+
+$(BUILD):
+	mkdir -p $(BUILD)
+
+$(BUILD)/obj/%.o: core/%.c $(CORE_HDR)
+	@mkdir -p $(BUILD)/obj
+	$(CC) $(CFLAGS_ALL) -c $< -o $@
+
+$(BUILD)/test_core: tests/test_core.c tests/harness.h $(CORE_OBJ) | $(BUILD)
+	$(CC) $(TEST_CFLAGS) -o $@ tests/test_core.c $(CORE_OBJ)
+
+test: $(BUILD)/test_core
+	./$(BUILD)/test_core
+
+$(BUILD)/libecpfw.so: $(CORE_SRC) $(CORE_HDR) | $(BUILD)
+	$(CC) $(CFLAGS_ALL) -fPIC -shared -fvisibility=default -o $@ $(CORE_SRC)
+
+lib: $(BUILD)/libecpfw.so
+
+$(BUILD)/bench: tests/bench.c $(CORE_SRC) $(CORE_HDR) | $(BUILD)
+	$(CC) $(STD_FLAGS) -O2 -Icore -o $@ tests/bench.c $(CORE_SRC)
+
+bench: $(BUILD)/bench
+	./$(BUILD)/bench
+
+$(BUILD)/test_core_san: tests/test_core.c tests/harness.h $(CORE_SRC) $(CORE_HDR) | $(BUILD)
+	$(CC) $(TEST_CFLAGS) -O1 -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -o $@ tests/test_core.c $(CORE_SRC)
+
+sanitize: $(BUILD)/test_core_san
+	./$(BUILD)/test_core_san
+
+$(BUILD)/fuzz_rx: tests/fuzz_rx.c $(CORE_SRC) $(CORE_HDR) | $(BUILD)
+	@command -v $(CLANG) >/dev/null 2>&1 || { echo "make fuzz: '$(CLANG)' not found (apt-get install clang); the deterministic stress tests in 'make test' still run" >&2; exit 1; }
+	$(CLANG) -std=c99 -Wall -Wextra -Werror -g -O1 -Icore -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o $@ tests/fuzz_rx.c $(CORE_SRC)
+
+fuzz: $(BUILD)/fuzz_rx
+	mkdir -p $(BUILD)/corpus
+	./$(BUILD)/fuzz_rx -max_total_time=$(FUZZ_SECONDS) -max_len=512 $(BUILD)/corpus
+
+check-board:
+	$(CC) $(STD_FLAGS) $(EXTRA_WARN) -fsyntax-only -Icore -Iboard board/main.c
+
+clean:
+	rm -rf $(BUILD)
