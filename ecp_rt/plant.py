@@ -106,9 +106,19 @@ class PlantEvent(NamedTuple):
     kind: str
 
 
-def _logcosh(x: float) -> float:
+def _smooth_potential_shape(x: float) -> float:
+    """``x^2/2 - log cosh x``: the smooth backlash energy over ``k h^2``, without cancellation near 0."""
     ax = abs(x)
-    return ax + math.log1p(math.exp(-2.0 * ax)) - math.log(2.0)
+    x2 = x * x
+    if ax < 0.05:  # Taylor series to x^12; the next term, 2.6e-4 x^14, is below 1e-16 relative here
+        return x2 * x2 * (
+            1.0 / 12.0
+            - x2 * (1.0 / 45.0 - x2 * (17.0 / 2520.0 - x2 * (31.0 / 14175.0 - x2 * (691.0 / 935550.0))))
+        )
+    if ax < 20.0:
+        sh = math.sinh(0.5 * ax)
+        return 0.5 * x2 - math.log1p(2.0 * sh * sh)  # cosh x = 1 + 2 sinh^2(x/2)
+    return 0.5 * x2 - (ax + math.log1p(math.exp(-2.0 * ax)) - math.log(2.0))
 
 
 class SimulatedPlant:
@@ -240,7 +250,7 @@ class SimulatedPlant:
         d = self._qi - self._qo + self._off
         if self._smooth:
             hs = self._hs
-            u = self._k * (0.5 * d * d - hs * hs * _logcosh(d / hs))
+            u = self._k * hs * hs * _smooth_potential_shape(d / hs)
         else:
             e = abs(d) - self._half
             u = 0.5 * self._k * e * e if e > 0.0 else 0.0
