@@ -105,6 +105,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lambda2": Key(F),
         "lambda3": Key(F),
         "filter_backlash": Key(S, (_one_of("deadzone", "smooth"),)),
+        "integral": Key(S, (_one_of("filter", "measured"),)),
     },
     "pi": {"kp": Key(F), "ki": Key(F)},
     "loop": {

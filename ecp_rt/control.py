@@ -42,7 +42,8 @@ class ControlOutput(NamedTuple):
     tau: float  # N, saturated to the force limit: what goes to the amplifier
     tau_d: float  # N, regulator (eq 36)
     u: float  # N, attenuator (eq 25)
-    xi: tuple[float, float, float, float, float]  # filter state at this sample (error coordinates)
+    xi: tuple[float, float, float, float, float]  # state estimate the control law used (error coordinates);
+    # x3 is the measured integral of x4 when controller.integral = "measured", else the filter's xi3
 
 
 class Controller(Protocol):
@@ -120,11 +121,14 @@ class HinfController:
         else:
             self._backlash, self._bl_param = smooth_force, smooth_eta_scale(plant.c, cfg.section("design")["smooth_backlash"])
         self._fc1, self._fc2 = plant.fc1, plant.fc2
+        self._measured_integral = ctl["integral"] == "measured"
+        self._dt = dt
         self.reset()
 
     def reset(self) -> None:
-        """Filter state back to xi(0) = 0 (the paper's initial condition)."""
+        """Filter state back to xi(0) = 0 (the paper's initial condition), measured integral emptied."""
         self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
+        self._integral = 0.0
 
     @property
     def xi(self) -> tuple[float, ...]:
@@ -133,22 +137,26 @@ class HinfController:
 
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Force for the coming period from the positions measured now; then advance the filter one period."""
-        x1, x2, x3, x4, x5 = xi = self._xi
+        x1, x2, x3, x4, x5 = self._xi
+        e1 = y1 - self.qdi
+        e4 = y2 - self.qdo
         k = self._k
-        tau_cmd = -(k[0] * x1 + k[1] * x2 + k[2] * x3 + k[3] * x4 + k[4] * x5)
+        tau_model = -(k[0] * x1 + k[1] * x2 + k[2] * x3 + k[3] * x4 + k[4] * x5)  # what F assumes
+        x3u = self._integral if self._measured_integral else x3  # the x3 the control law uses
+        tau_cmd = tau_model - k[2] * (x3u - x3)
         kl = self._kl
-        tau_d = -(kl[2] * x3 + kl[3] * x4 + kl[4] * x5)
+        tau_d = -(kl[2] * x3u + kl[3] * x4 + kl[4] * x5)
         tau = _clip(tau_cmd, self.force_limit)
+        if self._measured_integral and (tau == tau_cmd or (tau_cmd > 0) != (e4 < 0)):
+            self._integral = x3u + e4 * self._dt  # rectangle rule; frozen while saturated and winding up
         # Nonlinear residual accelerations on x2 and x5 over the coming period (zero-order hold).
-        a2 = (tau - tau_cmd) / self._m1
+        a2 = (tau - tau_model) / self._m1
         a5 = 0.0
         if self.nonlinear_terms:
             d = x1 - x4
             backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * d  # T(d) - kc d
             a2 -= backlash / self._m1
             a5 = backlash / self._m2
-        e1 = y1 - self.qdi
-        e4 = y2 - self.qdo
         nxt = [
             p1 * x1 + p2 * x2 + p3 * x3 + p4 * x4 + p5 * x5 + l1 * e1 + l4 * e4 + b2 * a2 + b5 * a5
             for p1, p2, p3, p4, p5, l1, l4, b2, b5 in self._update
@@ -168,7 +176,7 @@ class HinfController:
             if f2 or f5:
                 nxt = [v + b2 * f2 + b5 * f5 for v, b2, b5 in zip(nxt, g2, g5)]
         self._xi = nxt
-        return ControlOutput(tau_cmd, tau, tau_d, tau_cmd - tau_d, (x1, x2, x3, x4, x5))
+        return ControlOutput(tau_cmd, tau, tau_d, tau_cmd - tau_d, (x1, x2, x3u, x4, x5))
 
 
 class PIController:
