@@ -558,9 +558,14 @@ static void report_faults(ecpfw_ctx_t *ctx)
         tx_event(ctx, ECP_MSG_FAULT, p, sizeof p);
     }
     if (ctx->session & LINK_BIT(ECPFW_LINK_CAN)) {
-        ecp_can_frame_t f;
-        ecp_can_pack_fault(ctx->faults, fresh, (uint8_t)(ctx->sample & 0xFFu), &f);
-        can_queue(ctx, &f);
+        /* one slot ahead of the ACK queue: a newer report replaces an unsent one, merging the
+         * new bits, so fault reports are never stuck behind acknowledgements */
+        uint16_t merged = fresh;
+        if (ctx->can_fault_pending) {
+            merged |= ecp_get_u16(ctx->can_fault.data + 2);
+        }
+        ecp_can_pack_fault(ctx->faults, merged, (uint8_t)(ctx->sample & 0xFFu), &ctx->can_fault);
+        ctx->can_fault_pending = 1;
     }
 }
 
@@ -756,6 +761,10 @@ int ecpfw_tx_can(ecpfw_ctx_t *ctx, uint16_t *id, uint8_t data[8], uint8_t *dlc)
         ctx->can_tel_pending--;
     } else if (ctx->can_credit == 0u) {
         return 0;
+    } else if (ctx->can_fault_pending) {
+        f = ctx->can_fault;
+        ctx->can_fault_pending = 0;
+        ctx->can_credit--;
     } else if (ctx->can_q_len != 0u) {
         f = ctx->can_q[ctx->can_q_head];
         ctx->can_q_head = (uint8_t)((ctx->can_q_head + 1u) % ECPFW_CAN_TXQ);

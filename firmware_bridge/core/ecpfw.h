@@ -155,6 +155,8 @@ typedef struct {
     uint8_t can_q_len;
     uint8_t can_credit;      /* sporadic CAN frames allowed until the next tick */
     uint8_t can_info_next;   /* next INFO page to send, ECP_CAN_INFO_PAGES when none */
+    uint8_t can_fault_pending; /* can_fault holds a FAULT report not yet handed out */
+    ecp_can_frame_t can_fault;
     ecp_can_frame_t can_tel[2];
     ecp_can_frame_t can_q[ECPFW_CAN_TXQ];
     uint8_t tx[ECPFW_TX_RING];
@@ -190,8 +192,9 @@ size_t ecpfw_tx(ecpfw_ctx_t *ctx, uint8_t *out, size_t cap);
 size_t ecpfw_tx_pending(const ecpfw_ctx_t *ctx);
 
 /* Fetch one CAN frame to send: returns 1 and fills id/data/dlc, or 0 when nothing is due.
- * Order: the two telemetry frames of the last tick, then at most one sporadic frame per tick
- * (ACK, FAULT, INFO), which bounds the board's share of the bus (docs/protocol.md). */
+ * Order: the two telemetry frames of the last tick, then at most one sporadic frame per tick,
+ * which bounds the board's share of the bus (docs/protocol.md): a pending FAULT report first
+ * (the latest one, with all latched bits), then ACKs in order, then INFO pages. */
 int ecpfw_tx_can(ecpfw_ctx_t *ctx, uint16_t *id, uint8_t data[8], uint8_t *dlc);
 
 /* Outputs of the last tick (or of an ESTOP/fault since). */
