@@ -89,6 +89,27 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ecp_rt.report import build_report, to_json, to_markdown
+
+    report = build_report(load_config(args.config), args.duration)
+    if args.json:
+        _print_json(to_json(report))
+        return 0
+    text = to_markdown(report)
+    if args.output:
+        try:
+            Path(args.output).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise EcpRtError(f"cannot write {args.output}: {exc.strerror}") from None
+        print(f"wrote {args.output}")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.defaults:
         sys.stdout.write(default_config_text())
@@ -126,6 +147,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--plot", metavar="DIR", help="write paper-style PNG figures into DIR")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("report", help="run the paper's experiments and tabulate paper vs. simulation (docs/results.md)", epilog=EPILOG)
+    _add_config(p)
+    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated time per run (default 10)")
+    p.add_argument("-o", "--output", metavar="FILE", help="write the Markdown table to FILE instead of stdout")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON instead")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("config", help="validate a configuration or print the defaults", epilog=EPILOG)
     _add_config(p)

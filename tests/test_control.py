@@ -51,21 +51,29 @@ def test_discretized_loop_is_stable_at_rate(cfg, design, rate):
     assert radius < 1.0
 
 
-def test_nominal_controller_equals_independent_linear_simulation(cfg, design):
+@pytest.mark.parametrize("integral", ["filter", "measured"])
+def test_nominal_controller_equals_independent_linear_simulation(cfg, integral):
+    cfg = cfg.with_overrides({"controller": {"integral": integral}})
+    design = design_from_config(cfg)
     ctrl = HinfController(design, cfg, nonlinear_terms=False)
     rng = np.random.default_rng(7)
     n = 400
     y = np.column_stack([cfg.qdi + 1e-3 * rng.standard_normal(n), cfg.qdo + 1e-3 * rng.standard_normal(n)])
-    out = [ctrl.step(*row) for row in y]
-    tau = np.array([o.tau for o in out])
+    tau = np.array([ctrl.step(*row).tau for row in y])
     assert np.max(np.abs(tau)) < cfg.force_limit_n  # stays linear
     e = y - [cfg.qdi, cfg.qdo]
     Ge = ctrl.Gamma @ design.L
-    xi = np.zeros(5)
-    ref = []
+    m1 = cfg.plant.m1
+    xi, integ, ref = np.zeros(5), 0.0, []
     for k in range(n):
-        ref.append(-(ctrl.K_total @ xi)[0])
-        xi = ctrl.Phi @ xi + Ge @ e[k]
+        used = xi.copy()
+        if integral == "measured":
+            used[2] = integ
+            integ += e[k, 1] / cfg.rate_hz
+        tau_k = -(ctrl.K_total @ used)[0]
+        ref.append(tau_k)
+        # the filter's own model assumed -K xi; the difference enters as a force on cart 1
+        xi = ctrl.Phi @ xi + Ge @ e[k] + ctrl.Gamma[:, 1] * (tau_k + (ctrl.K_total @ xi)[0]) / m1
     assert np.allclose(tau, ref, rtol=1e-9, atol=1e-12)
 
 

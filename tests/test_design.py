@@ -15,14 +15,7 @@ def cfg():
     return load_config()
 
 
-PAPER_LAMBDA = {"lambda1": 0.01, "lambda2": 0.1, "lambda3": 0.01}
-
-
-def paper_model(cfg):
-    """The paper's literal design: rho = 1, unit noise and disturbance levels (SI), its regulator gains."""
-    d = cfg.section("design")
-    d.update(rho=1.0, noise_level_m=1.0, disturbance_level_n=1.0)
-    return design_model(cfg.plant, d, {**cfg.section("controller"), **PAPER_LAMBDA})
+from ecp_rt.report import paper_design_model as paper_model
 
 
 def hinfsyn_gamma(m):
