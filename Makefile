@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: sim test bench firmware-test clean
+.PHONY: sim test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,7 +17,12 @@ sim: $(STAMP)
 	$(BIN)/ecp-rt sim --scenario unperturbed --controller hinf
 
 test: $(STAMP)
+	$(MAKE) -C firmware_bridge test
 	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python bench/bench_control.py
+	$(MAKE) -C firmware_bridge bench
 
 clean:
 	rm -rf $(VENV) build *.egg-info
