@@ -7,7 +7,9 @@ when commands stop and needs an explicit re-enable; force and travel limits appl
 from __future__ import annotations
 
 import ctypes
+import shutil
 import struct
+import subprocess
 
 import pytest
 from hypothesis import given, settings
@@ -60,6 +62,15 @@ class Rig:
 
 def of_type(frames: list[p.Frame], cls: type) -> list:
     return [f.message for f in frames if type(f.message) is cls]
+
+
+def test_c_host_suite_passes() -> None:
+    """`make -C firmware_bridge test` (the C unit and stress tests) runs as part of pytest too."""
+    make = shutil.which("make")
+    assert make is not None, "make is required to build the firmware core"
+    proc = subprocess.run([make, "-s", "-C", str(fwcore._FW_DIR), "test"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "0 failed" in proc.stdout
 
 
 def test_library_layout_and_defaults() -> None:
