@@ -31,7 +31,7 @@ import math
 import struct
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
-from typing import ClassVar, Iterable, Union
+from typing import Any, ClassVar, Iterable, Union
 
 from ecp_rt.errors import EcpRtError
 
@@ -46,7 +46,7 @@ __all__ = [
     "CanEstop", "CanFault", "CanForceCommand", "CanTelemetryA", "CanTelemetryB", "CanControl",
     "CanAck", "CanConfig", "CanInfo", "CanMessage", "CanSample",
     "can_encode", "can_decode", "config_pages", "info_pages", "CanTelemetryPairer", "InfoAssembler",
-    "HEADER_LEN", "CRC_LEN", "MAX_PAYLOAD", "MAX_RAW", "MAX_ENCODED", "MAX_WIRE",
+    "HEADER_LEN", "CRC_LEN", "MAX_PAYLOAD", "MAX_RAW", "MAX_ENCODED", "MAX_WIRE", "iter_frames",
 ]
 
 PROTO_MAJOR = 1
@@ -544,7 +544,7 @@ class Nack(Ack):
 
 Message = Union[Hello, ForceCommand, Config, ClearFault, Estop, Zero, HelloReply, Telemetry, FaultReport, Ack, Nack]
 
-_BY_TYPE: dict[int, type] = {
+_BY_TYPE: dict[int, Any] = {
     cls.TYPE: cls
     for cls in (Hello, ForceCommand, Config, ClearFault, Estop, Zero, HelloReply, Telemetry, FaultReport, Ack, Nack)
 }
@@ -935,7 +935,7 @@ class CanInfo:
 
 
 CanMessage = Union[CanEstop, CanFault, CanForceCommand, CanTelemetryA, CanTelemetryB, CanControl, CanAck, CanConfig, CanInfo]
-_CAN_BY_ID: dict[int, type] = {
+_CAN_BY_ID: dict[int, Any] = {
     cls.ID: cls
     for cls in (CanEstop, CanFault, CanForceCommand, CanTelemetryA, CanTelemetryB, CanControl, CanAck, CanConfig, CanInfo)
 }
