@@ -1,0 +1,103 @@
+"""The ecp-rt design / sim / config / report commands: outputs, exit codes, messages without tracebacks."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ecp_rt.cli import main
+
+
+def run_cli(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_design_json_has_the_documented_fields(capsys):
+    code, out, _ = run_cli(capsys, "design", "--json")
+    assert code == 0
+    d = json.loads(out)
+    for key in ("gamma", "gamma_min", "feasible", "params", "matrices", "P", "Z", "K", "residual_P", "residual_Z"):
+        assert key in d
+    assert set(d["matrices"]) == {"A", "B1", "B2", "C1", "C2", "D12", "D21"}
+    assert len(d["P"]) == 5 and len(d["Z"][0]) == 5 and len(d["K"][0]) == 5
+    assert d["feasible"] is True and d["gamma"] > d["gamma_min"]
+    assert d["params"]["m1"] == 1.3 and d["residual_P"] < 1e-8
+
+
+def test_design_gamma_options(capsys):
+    _, out, _ = run_cli(capsys, "design", "--json", "--gamma-factor", "1.5")
+    d = json.loads(out)
+    assert d["gamma"] == pytest.approx(1.5 * d["gamma_min"])
+    _, out, _ = run_cli(capsys, "design", "--json", "--gamma", "7")
+    assert json.loads(out)["gamma"] == 7.0
+
+
+def test_infeasible_gamma_exits_nonzero_and_names_gamma_min(capsys):
+    code, out, err = run_cli(capsys, "design", "--json", "--gamma", "0.1")
+    assert code == 3
+    d = json.loads(out)
+    assert d["feasible"] is False
+    assert f"gamma_min = {d['gamma_min']:.6g}" in err
+
+
+def test_tangent_coupling_is_explained(capsys, tmp_path):
+    cfg = tmp_path / "t.toml"
+    cfg.write_text("[design]\ncoupling = 'tangent'\n")
+    code, _, err = run_cli(capsys, "design", "--config", str(cfg))
+    assert code == 3 and "not stabilizable" in err
+
+
+def test_sim_json_metrics_and_plots(capsys, tmp_path):
+    code, out, _ = run_cli(capsys, "sim", "--scenario", "perturbed", "--controller", "pi", "--duration", "2", "--json", "--plot", str(tmp_path))
+    assert code == 0
+    m = json.loads(out)
+    for key in ("settling_time_s", "final_error_m", "peak_force_n", "iae_m_s", "rms_error_m", "duration_s"):
+        assert key in m
+    assert m["duration_s"] == pytest.approx(2.0)
+    assert m["rms_error_m"] is None  # only after 5 s
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert len(pngs) == 4 and all(p.startswith("perturbed_pi_") for p in pngs)
+    assert all((tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+@pytest.mark.parametrize(
+    "argv, code, needle",
+    [
+        (["sim", "--duration", "-1"], 2, "positive"),
+        (["sim", "--controller", "lqr"], 2, "invalid choice"),
+        (["design", "--config", "/nonexistent/rig.toml"], 2, "file not found"),
+    ],
+)
+def test_user_mistakes_give_one_line_and_no_traceback(argv, code, needle):
+    proc = subprocess.run([sys.executable, "-m", "ecp_rt.cli", *argv], capture_output=True, text=True)
+    assert proc.returncode == code
+    assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_config_value_names_key_and_file(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[plant]\nm1 = -1.0\n")
+    proc = subprocess.run([sys.executable, "-m", "ecp_rt.cli", "sim", "--config", str(cfg)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "plant.m1" in proc.stderr and str(cfg) in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_config_defaults_round_trip(capsys, tmp_path):
+    code, out, _ = run_cli(capsys, "config", "--defaults")
+    assert code == 0
+    path = tmp_path / "rig.toml"
+    path.write_text(out)
+    code, out, _ = run_cli(capsys, "config", "--config", str(path))
+    assert code == 0 and "valid" in out
+
+
+def test_report_markdown_lists_paper_and_simulation(capsys, tmp_path):
+    target = tmp_path / "results.md"
+    code, _, _ = run_cli(capsys, "report", "--duration", "6", "-o", str(target))
+    assert code == 0
+    text = target.read_text()
+    assert "| unperturbed | hinf | ~3.1 s |" in text and "gamma_min" in text
