@@ -106,6 +106,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lambda3": Key(F),
         "filter_backlash": Key(S, (_one_of("deadzone", "smooth"),)),
         "integral": Key(S, (_one_of("filter", "measured"),)),
+        "filter_init": Key(S, (_one_of("zero", "measurement"),)),
     },
     "pi": {"kp": Key(F), "ki": Key(F)},
     "loop": {

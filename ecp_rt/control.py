@@ -122,13 +122,15 @@ class HinfController:
             self._backlash, self._bl_param = smooth_force, smooth_eta_scale(plant.c, cfg.section("design")["smooth_backlash"])
         self._fc1, self._fc2 = plant.fc1, plant.fc2
         self._measured_integral = ctl["integral"] == "measured"
+        self._init_from_measurement = ctl["filter_init"] == "measurement"
         self._dt = dt
         self.reset()
 
     def reset(self) -> None:
-        """Filter state back to xi(0) = 0 (the paper's initial condition), measured integral emptied."""
+        """Filter state back to xi(0) = 0 (or to the first measurement, see controller.filter_init), integral emptied."""
         self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._integral = 0.0
+        self._init_pending = True
 
     @property
     def xi(self) -> tuple[float, ...]:
@@ -137,9 +139,13 @@ class HinfController:
 
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Force for the coming period from the positions measured now; then advance the filter one period."""
-        x1, x2, x3, x4, x5 = self._xi
         e1 = y1 - self.qdi
         e4 = y2 - self.qdo
+        if self._init_pending:
+            self._init_pending = False
+            if self._init_from_measurement:
+                self._xi[0], self._xi[3] = e1, e4
+        x1, x2, x3, x4, x5 = self._xi
         k = self._k
         tau_model = -(k[0] * x1 + k[1] * x2 + k[2] * x3 + k[3] * x4 + k[4] * x5)  # what F assumes
         x3u = self._integral if self._measured_integral else x3  # the x3 the control law uses

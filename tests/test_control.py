@@ -113,3 +113,14 @@ def test_pi_law_and_anti_windup(cfg):
         o = big.step(0.0, cfg.qdo - 0.02)
     assert o.tau == cfg.force_limit_n
     assert big._integral == pytest.approx(0.0)  # saturated from the first sample: no wind-up
+
+
+def test_filter_init_from_measurement_is_bumpless(cfg):
+    cfg_m = cfg.with_overrides({"controller": {"filter_init": "measurement", "integral": "filter"}})
+    design = design_from_config(cfg_m)
+    ctrl = HinfController(design, cfg_m)
+    o = ctrl.step(cfg.qdi - 0.03, cfg.qdo - 0.02)
+    assert o.xi == (-0.03, 0.0, 0.0, -0.02, 0.0)
+    assert o.tau_cmd == pytest.approx(-(ctrl.K_total[0, 0] * -0.03 + ctrl.K_total[0, 3] * -0.02))
+    zero = HinfController(design, cfg)  # default: xi(0) = 0 as in the paper
+    assert zero.step(cfg.qdi - 0.03, cfg.qdo - 0.02).tau == 0.0
