@@ -10,11 +10,17 @@ which is discretized exactly (matrix exponential, zero-order hold over one perio
 rate because F's own dynamics are integrated exactly, however stiff), and a nonlinear residual that
 enters where the forces act (rows x2, x5) and is held over the period:
 
-* backlash: the smooth model T(d) of eq 4/5 minus the design's linear coupling kc d;
-* Coulomb friction: -Fc sign(xi2), -Fc sign(xi5) of eq 39, with sign smoothed over a small
-  velocity band so that it does not chatter between samples;
+* backlash: the filter's law T(d) (dead zone by default, or the smooth eq 4/5) minus the design's
+  linear coupling kc d;
+* Coulomb friction: -Fc sign(xi2)/m1, -Fc sign(xi5)/m2 of eq 39, implicit and set-valued: the
+  friction over the period is chosen in [-Fc, Fc] to stop an estimated velocity when it can
+  (Filippov), so it neither chatters between samples nor lets a stuck cart look like a creeping one;
 * anti-windup: the filter is driven by the force actually applied (saturated), not the computed one;
   while unsaturated this is exactly the paper's filter.
+
+``controller.integral = "measured"`` puts the integral of the measured cart-2 error in place of the
+filter's xi3 in the control law (docs/design.md, section 6); ``controller.filter_init`` chooses
+xi(0) = 0 (the paper) or a start from the first measured positions.
 
 ``nonlinear_terms=False`` drops backlash and friction from the filter (the paper's comparison,
 "hinf-nominal"): the same P, Z and gains, a linear filter.
