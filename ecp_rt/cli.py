@@ -66,19 +66,27 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from ecp_rt.design import design_from_config
     from ecp_rt.plots import RunSignals, plot_runs, plot_transmitted_force
     from ecp_rt.scenarios import SCENARIOS, make_controller, metrics, run_closed_loop
 
     cfg = load_config(args.config)
     if args.rate:
         cfg = cfg.with_overrides({"loop": {"rate_hz": args.rate}}, "--rate")
-    controller = make_controller(args.controller, cfg)
-    trace = run_closed_loop(cfg, controller, SCENARIOS[args.scenario], args.duration)
-    result = {"scenario": args.scenario, "controller": args.controller, "rate_hz": controller.rate_hz, **metrics(trace)}
+    names = [args.controller] + [c for c in args.compare if c != args.controller]
+    design = design_from_config(cfg) if any(n.startswith("hinf") for n in names) else None
+    traces = {}
+    for name in names:
+        controller = make_controller(name, cfg, design)
+        traces[name] = run_closed_loop(cfg, controller, SCENARIOS[args.scenario], args.duration)
+    trace = traces[args.controller]
+    result = {"scenario": args.scenario, "controller": args.controller, "rate_hz": cfg.rate_hz, **metrics(trace)}
+    if args.compare:
+        result["compare"] = {name: metrics(t) for name, t in traces.items() if name != args.controller}
     if args.plot:
-        sig = RunSignals(args.controller, trace.t, trace.x[:, 0], trace.x[:, 2], trace.xi[:, 1], trace.xi[:, 4], trace.tau)
-        stem = f"{args.scenario}_{args.controller}"
-        files = plot_runs([sig], args.plot, stem)
+        runs = [RunSignals(n, t.t, t.x[:, 0], t.x[:, 2], t.xi[:, 1], t.xi[:, 4], t.tau) for n, t in traces.items()]
+        stem = "_".join([args.scenario, *names])
+        files = plot_runs(runs, args.plot, stem)
         files.append(plot_transmitted_force(trace.t, trace.transmitted, trace.transmitted_smooth, args.plot, stem))
         result["plots"] = [str(f) for f in files]
     if args.json:
@@ -141,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="closed-loop simulation of one of the paper's experiments", epilog=EPILOG)
     p.add_argument("--scenario", choices=sorted(SCENARIOS), default="unperturbed", help="experiment (default: unperturbed, Fig. 6)")
     p.add_argument("--controller", choices=CONTROLLERS, default="hinf", help="controller (default: hinf)")
+    p.add_argument(
+        "--compare", choices=CONTROLLERS, action="append", default=[], metavar="CONTROLLER",
+        help="also run this controller (repeatable): its metrics under 'compare', its curves in the same figures",
+    )
     p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated time in s (default 10)")
     p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control rate, overrides loop.rate_hz")
     _add_config(p)
@@ -160,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--defaults", action="store_true", help="print the default configuration with units and provenance")
     p.add_argument("--json", action="store_true", help="print the merged configuration as JSON")
     p.set_defaults(func=cmd_config)
+    from ecp_rt.cli_daemon import add_commands
+    add_commands(sub)
     return parser
 
 

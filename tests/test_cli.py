@@ -63,6 +63,13 @@ def test_sim_json_metrics_and_plots(capsys, tmp_path):
     assert all((tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 
+def test_sim_compare_overlays_controllers(capsys, tmp_path):
+    code, out, _ = run_cli(capsys, "sim", "--duration", "1", "--compare", "hinf-nominal", "--compare", "pi", "--json", "--plot", str(tmp_path))
+    m = json.loads(out)
+    assert code == 0 and set(m["compare"]) == {"hinf-nominal", "pi"}
+    assert all("unperturbed_hinf_hinf-nominal_pi" in p for p in m["plots"])
+
+
 @pytest.mark.parametrize(
     "argv, code, needle",
     [
