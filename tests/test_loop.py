@@ -1,0 +1,347 @@
+"""The control loop: absolute deadlines without drift, overrun policy, safety stops, shutdown, real-time setup."""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import time
+from typing import Any, Callable
+
+import pytest
+
+from ecp_rt import loop as loop_mod
+from ecp_rt.backends.sim import SimBoard
+from ecp_rt.config import load_config
+from ecp_rt.control import ControlOutput, PIController
+from ecp_rt.hal import BoardError, BoardSample, Status
+from ecp_rt.loop import (
+    ControlLoop,
+    Histogram,
+    LoopSettings,
+    MonotonicClock,
+    StopFlag,
+    StopKind,
+    StopReason,
+    VirtualClock,
+    apply_realtime,
+    guard_force,
+)
+from ecp_rt.mcaplog import Sample
+
+CFG = load_config()
+PERIOD = 1.0 / CFG.rate_hz
+
+
+class ListLogger:
+    """In-memory stand-in for McapLogger (the loop's view of it)."""
+
+    def __init__(self) -> None:
+        self.samples: list[Sample] = []
+        self.events: list[tuple[str, dict[str, Any]]] = []
+        self.error = None
+
+    def log_sample(self, s: Sample) -> None:
+        self.samples.append(s)
+
+    def log_event(self, kind: str, detail: dict[str, Any] | None = None, t_host_s: float | None = None) -> None:
+        self.events.append((kind, dict(detail or {})))
+
+    @property
+    def written(self) -> int:
+        return len(self.samples)
+
+
+class SpyBoard:
+    """Wraps a SimBoard: records every force written, can alter samples or swallow writes."""
+
+    def __init__(self, inner: SimBoard, alter: Callable[[BoardSample], BoardSample | None] | None = None) -> None:
+        self.inner = inner
+        self.units = inner.units
+        self.alter = alter
+        self.forces: list[float] = []
+        self.drop_writes_after: int | None = None
+        self.calls: list[str] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def read_sample(self, timeout_s: float) -> BoardSample | None:
+        s = self.inner.read_sample(timeout_s)
+        return self.alter(s) if (s is not None and self.alter is not None) else s
+
+    def write_force(self, f: float) -> None:
+        self.forces.append(f)
+        if self.drop_writes_after is None or len(self.forces) <= self.drop_writes_after:
+            self.inner.write_force(f)
+
+    def enable(self) -> None:
+        self.calls.append("enable")
+        self.inner.enable()
+
+    def disable(self) -> None:
+        self.calls.append("disable")
+        self.inner.disable()
+
+
+class Counting:
+    """A controller wrapper: counts steps, optionally simulates compute time or misbehaves."""
+
+    def __init__(self, inner: Any, before: Callable[[int], None] | None = None,
+                 result: Callable[[int, ControlOutput], ControlOutput] | None = None) -> None:  # fmt: skip
+        self.inner, self.before, self.result = inner, before, result
+        self.name, self.rate_hz = inner.name, inner.rate_hz
+        self.n = 0
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, y1: float, y2: float) -> ControlOutput:
+        if self.before is not None:
+            self.before(self.n)
+        out = self.inner.step(y1, y2)
+        if self.result is not None:
+            out = self.result(self.n, out)
+        self.n += 1
+        return out
+
+
+def make(duration: float | None = 1.0, cfg=CFG, alter=None, controller=None, clock=None, **kw):
+    clock = clock or VirtualClock()
+    inner = SimBoard(cfg, clock=clock)
+    inner.open()
+    board = SpyBoard(inner, alter)
+    ctl = controller or Counting(PIController(cfg))
+    log = ListLogger()
+    lp = ControlLoop(board, ctl, LoopSettings.from_config(cfg, duration), clock=clock, logger=log, **kw)
+    return lp, board, ctl, log, clock
+
+
+def assert_safe_end(board: SpyBoard, log: ListLogger, kind: StopKind) -> None:
+    assert board.forces[-1] == 0.0 and all(math.isfinite(f) for f in board.forces)
+    assert board.calls[-1] == "disable"
+    last = log.samples[-1]
+    assert last.tau_n == 0.0 and not last.status & Status.ENABLED
+    assert log.events[-1][0] == "shutdown" and log.events[-1][1]["kind"] == kind.value
+    assert log.events[-1][1]["board_disabled"] is True
+    seqs = [s.seq for s in log.samples]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+# ---- timing ---------------------------------------------------------------------------------------
+
+
+def test_virtual_clock_deadlines_exact_no_drift_with_jittery_compute() -> None:
+    rng = random.Random(3)
+    clock = VirtualClock()
+    ctl = Counting(PIController(CFG), before=lambda n: clock.advance(rng.uniform(0.0, 0.9) * PERIOD))
+    lp, board, _, log, _ = make(duration=20.0, controller=ctl, clock=clock)
+    r = lp.run()
+    assert r.stop.kind is StopKind.DURATION and r.control_ticks == 20_000 and r.overruns == 0
+    ctl_samples = log.samples[: r.control_ticks]
+    assert all(s.lateness_us == 0.0 for s in ctl_samples)
+    # tick k is processed exactly at its absolute deadline t0 + k * period, after 20 000 jittery ticks
+    assert all(s.t_host_s == s.seq * PERIOD for s in ctl_samples)
+    assert r.lateness_us == {"p50": 0.0, "p99": 0.0, "max": 0.0} and r.board_time_s == pytest.approx(20.0)
+    assert_safe_end(board, log, StopKind.DURATION)
+
+
+def test_one_sample_logged_per_tick_and_the_shutdown_record() -> None:
+    lp, board, ctl, log, _ = make(duration=0.5)
+    r = lp.run()
+    assert ctl.n == r.control_ticks == 500 and r.samples == len(log.samples) == 501
+    assert [e[0] for e in log.events] == ["enable", "disable", "shutdown"]
+    assert log.events[-1][1]["control_ticks"] == 500
+    assert all(math.isnan(v) for v in log.samples[-1].xi)  # the final sample: controller not run
+    assert_safe_end(board, log, StopKind.DURATION)
+
+
+def test_overrun_policy_stops_after_n_consecutive_misses() -> None:
+    cfg = CFG.with_overrides({"loop": {"max_consecutive_overruns": 5}})
+    clock = VirtualClock()
+    ctl = Counting(PIController(cfg), before=lambda n: clock.advance(1.5 * PERIOD) if n >= 100 else None)
+    lp, board, _, log, _ = make(duration=2.0, cfg=cfg, controller=ctl, clock=clock)
+    r = lp.run()
+    assert r.stop.kind is StopKind.OVERRUN and "5 consecutive deadline misses" in r.stop.message
+    assert r.control_ticks == 105 and r.overruns == 5
+    assert [e[1]["consecutive"] for e in log.events if e[0] == "overrun"] == [1, 2, 3, 4, 5]
+    assert_safe_end(board, log, StopKind.OVERRUN)
+
+
+def test_isolated_overruns_are_counted_not_fatal() -> None:
+    clock = VirtualClock()
+    ctl = Counting(PIController(CFG), before=lambda n: clock.advance(1.2 * PERIOD) if n % 50 == 7 else None)
+    lp, _, _, log, _ = make(duration=1.0, controller=ctl, clock=clock)
+    r = lp.run()
+    assert r.stop.kind is StopKind.DURATION and r.overruns == 20
+    assert max(s.lateness_us for s in log.samples) < PERIOD * 1e6  # caught up at the next tick
+
+
+@pytest.mark.hardware_like
+def test_real_time_slow_controller_stops_with_a_clear_reason() -> None:
+    # 40 in a row: more than a stall of the host itself makes (VMs: up to ~20 ms), so the slow
+    # controller (2.5 periods per step from tick 50 on) is what stops the run
+    cfg = CFG.with_overrides({"loop": {"max_consecutive_overruns": 40}})
+    ctl = Counting(PIController(cfg), before=lambda n: time.sleep(2.5 * PERIOD) if n >= 50 else None)
+    lp, board, _, log, _ = make(duration=2.0, cfg=cfg, controller=ctl, clock=MonotonicClock())
+    r = lp.run()
+    assert r.stop.kind is StopKind.OVERRUN and "40 consecutive deadline misses" in r.stop.message
+    assert 50 < r.control_ticks <= 90
+    overruns = [e[1] for e in log.events if e[0] == "overrun"]
+    assert overruns[-1]["compute_us"] > 2.5 * PERIOD * 1e6 and overruns[-1]["consecutive"] == 40
+    assert_safe_end(board, log, StopKind.OVERRUN)
+
+
+# ---- safety stops -------------------------------------------------------------------------------
+
+
+def test_nan_from_the_controller_never_reaches_the_board() -> None:
+    def nan_at_50(n: int, out: ControlOutput) -> ControlOutput:
+        return out._replace(tau=math.nan, tau_cmd=math.nan) if n == 50 else out
+
+    lp, board, _, log, _ = make(controller=Counting(PIController(CFG), result=nan_at_50))
+    r = lp.run()
+    assert r.stop.kind is StopKind.NAN and "non-finite force" in r.stop.message
+    assert r.control_ticks == 51 and len(board.forces) == 52  # 51 ticks + the shutdown's zero
+    assert board.forces[50] == 0.0 and log.samples[50].tau_n == 0.0
+    assert_safe_end(board, log, StopKind.NAN)
+
+
+@pytest.mark.parametrize("bit", [Status.ENCODER_FAULT, Status.BOARD_FAULT, Status.LINK_FAULT, Status.ESTOP])
+def test_fault_bit_stops_before_the_controller_runs(bit: Status) -> None:
+    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status | bit) if s.seq == 30 else s)
+    r = lp.run()
+    assert r.stop.kind is StopKind.FAULT and bit.name in r.stop.message
+    assert ctl.n == r.control_ticks == 29  # samples 1..29; sample 30 never reached the controller
+    assert log.samples[29].seq == 30 and log.samples[29].tau_n == 0.0 and math.isnan(log.samples[29].tau_cmd_n)
+    assert_safe_end(board, log, StopKind.FAULT)
+
+
+def test_watchdog_trip_of_the_board_stops_the_loop() -> None:
+    lp, board, _, log, _ = make()
+    board.drop_writes_after = 20  # the commands stop reaching the board
+    r = lp.run()
+    assert r.stop.kind is StopKind.FAULT and "WATCHDOG_TRIPPED" in r.stop.message
+    assert r.control_ticks == 20 + int(round(CFG.section("board")["watchdog_timeout_s"] / PERIOD))
+    assert log.events[-1][0] == "shutdown"
+
+
+def test_board_dropping_the_amplifier_stops() -> None:
+    lp, board, _, log, _ = make(alter=lambda s: s._replace(status=s.status & ~Status.ENABLED) if s.seq == 40 else s)
+    r = lp.run()
+    assert r.stop.kind is StopKind.FAULT and "disabled the amplifier" in r.stop.message and r.control_ticks == 39
+
+
+def test_implausible_encoder_jump_stops() -> None:
+    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(counts=(s.counts[0] + 5000, s.counts[1])) if s.seq == 40 else s)
+    r = lp.run()
+    assert r.stop.kind is StopKind.JUMP and "implausible encoder jump" in r.stop.message
+    assert ctl.n == 39
+    assert_safe_end(board, log, StopKind.JUMP)
+
+
+def test_travel_limit_stops_before_any_force() -> None:
+    cfg = CFG.with_overrides({"safety": {"travel_max_m": 0.005}})  # cart 2 starts at +0.01 m
+    lp, board, ctl, log, _ = make(cfg=cfg)
+    r = lp.run()
+    assert r.stop.kind is StopKind.TRAVEL and "outside the travel" in r.stop.message
+    assert ctl.n == 0 and r.control_ticks == 0 and board.forces == [0.0, 0.0]
+
+
+def test_lost_link_stops() -> None:
+    lp, board, _, log, _ = make(alter=lambda s: None if s.seq >= 30 else s)
+    r = lp.run()
+    assert r.stop.kind is StopKind.LINK and "link lost" in r.stop.message and r.control_ticks == 29
+    assert board.forces[-1] == 0.0 and board.calls[-1] == "disable"
+    assert log.events[-1][1]["board_disabled"] is False  # no sample came back to confirm it
+
+
+def test_exception_in_the_controller_still_zeroes_and_disables() -> None:
+    def boom(n: int) -> None:
+        if n == 10:
+            raise RuntimeError("bug in the controller")
+
+    lp, board, _, log, _ = make(controller=Counting(PIController(CFG), before=boom))
+    with pytest.raises(RuntimeError, match="bug in the controller"):
+        lp.run()
+    assert lp.result.stop.kind is StopKind.ERROR
+    assert_safe_end(board, log, StopKind.ERROR)
+
+
+def test_board_error_is_a_link_stop() -> None:
+    def fail(s: BoardSample) -> BoardSample:
+        if s.seq == 5:
+            raise BoardError("cable pulled")
+        return s
+
+    lp, board, _, log, _ = make(alter=fail)
+    with pytest.raises(BoardError):
+        lp.run()
+    assert lp.result.stop.kind is StopKind.LINK and board.forces[-1] == 0.0 and board.calls[-1] == "disable"
+
+
+# ---- stopping -----------------------------------------------------------------------------------
+
+
+def test_signal_flag_stops_at_the_next_tick() -> None:
+    flag = StopFlag()
+    ctl = Counting(PIController(CFG), before=lambda n: flag.on_signal(signal.SIGTERM) if n == 99 else None)
+    lp, board, _, log, _ = make(duration=None, controller=ctl, stop_flag=flag)
+    r = lp.run()
+    assert r.stop.kind is StopKind.SIGNAL and r.stop.signum == signal.SIGTERM and "SIGTERM" in r.stop.message
+    assert r.control_ticks == 100
+    assert_safe_end(board, log, StopKind.SIGNAL)
+
+
+def test_stop_before_start_never_enables() -> None:
+    flag = StopFlag()
+    flag.request(StopReason(StopKind.REQUEST, "operator"))
+    lp, board, ctl, log, _ = make(stop_flag=flag)
+    r = lp.run()
+    assert r.stop.kind is StopKind.REQUEST and "enable" not in board.calls and ctl.n == 0
+    assert log.events[-1][1]["board_disabled"] is True
+
+
+def test_log_writer_failure_stops() -> None:
+    lp, board, _, log, _ = make()
+    log.error = OSError(28, "No space left on device")
+    r = lp.run()
+    assert r.stop.kind is StopKind.LOG and "No space left" in r.stop.message and board.forces[-1] == 0.0
+
+
+# ---- helpers --------------------------------------------------------------------------------------
+
+
+def test_guard_force_and_histogram() -> None:
+    assert guard_force(1.5) == 1.5 and guard_force(math.nan) == 0.0 and guard_force(math.inf) == 0.0
+    h = Histogram()
+    for v in range(1, 101):
+        h.bins[v] += 1
+    h.n, h.max = 100, 100.7
+    assert h.percentile(0.5) == 50.0 and h.percentile(0.99) == 99.0 and h.summary()["max"] == 100.7
+    assert math.isnan(Histogram().percentile(0.5))
+
+
+def test_realtime_setup_falls_back_with_warnings(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*a: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    monkeypatch.setattr(loop_mod, "_libc", lambda: None)
+    cfg = CFG.with_overrides({"loop": {"sched_fifo_priority": 80, "cpu_affinity": 0, "lock_memory": True}})
+    rt = apply_realtime(cfg)
+    text = " ".join(rt.warnings)
+    assert "mlockall failed" in text and "SCHED_FIFO priority 80 not permitted" in text and "cannot pin" in text
+    assert rt.applied == []
+    rt.restore()
+
+
+def test_realtime_setup_applies_and_restores() -> None:
+    cpus = os.sched_getaffinity(0)
+    cfg = CFG.with_overrides({"loop": {"cpu_affinity": min(cpus), "lock_memory": False}})
+    rt = apply_realtime(cfg)
+    assert os.sched_getaffinity(0) == {min(cpus)} and any("pinned" in a for a in rt.applied)
+    rt.restore()
+    assert os.sched_getaffinity(0) == cpus
