@@ -1,0 +1,252 @@
+"""The daemon's commands: ``ecp-rt run | replay | plot | export`` (added to ``ecp-rt`` by :func:`add_commands`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from ecp_rt.hal import BACKENDS
+from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
+
+_EPILOG_UNITS = "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints every key with its unit."
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _jsonable(obj: Any) -> Any:
+    """NaN and infinities become null (strict JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def _print_json(obj: Any) -> None:
+    json.dump(_jsonable(obj), sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")
+    sys.stdout.flush()
+
+
+def _us(v: float | None) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:.0f} us"
+
+
+# ---- run --------------------------------------------------------------------------------------
+
+
+def _run_epilog() -> str:
+    from ecp_rt.daemon import EXIT_CODES
+
+    codes = "\n".join(f"  {code:3d}  {text}" for code, text in EXIT_CODES.items())
+    return f"""\
+modes:
+  (default)   real time on the host's monotonic clock, normal scheduling
+  --realtime  real time plus mlockall (loop.lock_memory), SCHED_FIFO (loop.sched_fifo_priority),
+              CPU pinning (loop.cpu_affinity) and 1 ns timer slack; each falls back with a warning
+              when not permitted
+  --fast      sim only: a virtual clock, as fast as the CPU allows; the same loop and controller code
+
+The board's sample clock paces the loop; tick k is due at t0 + k/rate. A tick that writes its force
+after the next sample is due is an overrun; loop.max_consecutive_overruns in a row stop the run.
+SIGINT (Ctrl-C) and SIGTERM stop cleanly: zero force, amplifier disabled, log finished. So does
+every other way out. A live status line goes to stderr when stdout is a terminal (not with --json).
+
+exit codes:
+{codes}
+
+{_EPILOG_UNITS}"""
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from ecp_rt.daemon import RunOptions, run_daemon
+
+    mode = "fast" if args.fast else "realtime" if args.realtime else "normal"
+    opts = RunOptions(
+        backend=args.backend, config=args.config, duration_s=args.duration, rate_hz=args.rate, log_path=args.log,
+        mode=mode, controller=args.controller, scenario=args.scenario, port=args.port, command_line=list(sys.argv),
+    )  # fmt: skip
+    status = sys.stderr if (sys.stdout.isatty() and not args.json) else None
+    summary = run_daemon(opts, status_stream=status)
+    d = summary.data
+    if args.json:
+        _print_json(d)
+    else:
+        print(f"stop       {d['stop_reason']}")
+        print(f"samples    {d['samples']} ({d['control_ticks']} control ticks, {d['board_time_s']:.3f} s of board time, "
+              f"{d['loop_wall_s']:.3f} s wall)")  # fmt: skip
+        lat, cmp_ = d["lateness_us"], d["compute_us"]
+        print(f"lateness   p50 {_us(lat['p50'])}, p99 {_us(lat['p99'])}, max {_us(lat['max'])}; overruns {d['overruns']}")
+        print(f"compute    p50 {_us(cmp_['p50'])}, p99 {_us(cmp_['p99'])}, max {_us(cmp_['max'])}")
+        fe = d["final_error_m"]
+        print(f"final |x4| {'-' if fe is None else f'{fe * 1e3:.3f} mm'}")
+        if d["log_path"] is not None:
+            print(f"log        {d['log_path']}: {d['log_written']} samples, {d['log_dropped']} dropped")
+        print(f"board      {'disabled, zero force (confirmed by its last sample)' if d['board_disabled'] else 'NOT confirmed disabled'}")
+    if summary.exit_code not in (0, 130, 143):
+        print(f"ecp-rt: run stopped: {d['log_error'] or d['stop_reason']}", file=sys.stderr)
+    return summary.exit_code
+
+
+# ---- replay -----------------------------------------------------------------------------------
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from ecp_rt.replay import replay
+
+    res = replay(args.log, args.config, args.controller, keep_signals=args.plot is not None)
+    out = res.as_dict()
+    if args.plot is not None:
+        out["plots"] = [str(p) for p in _plot_replay(res, args.plot)]
+    if args.json:
+        _print_json(out)
+        return 0
+    print(f"replayed   {res.samples} samples of {res.log_path} with {res.controller} ({res.config_source}; design: {res.design_source})")
+    print(f"force diff max {res.max_abs_force_diff_n:.6g} N, mean {res.mean_abs_force_diff_n:.6g} N, rms {res.rms_force_diff_n:.6g} N"
+          + (f" (largest at t = {res.max_diff_t_board_s:.3f} s)" if res.max_abs_force_diff_n > 0 else ""))  # fmt: skip
+    print(f"peak force logged {res.logged_peak_force_n:.4g} N, replayed {res.replayed_peak_force_n:.4g} N")
+    print("result     " + ("bit-exact: the replayed forces equal the logged ones" if res.exact else "the replayed forces differ"))
+    for note in res.notes:
+        print(f"note       {note}")
+    for p in out.get("plots", []):
+        print(f"wrote      {p}")
+    return 0
+
+
+def _plot_replay(res: Any, out_dir: str) -> list[Path]:
+    from ecp_rt.plots import RunSignals, plot_runs
+    from ecp_rt.replay import logged_config
+    from ecp_rt.logread import open_log
+
+    cfg = logged_config(open_log(res.log_path))
+    t = res.t - res.t[0]
+    x1, x4 = res.q[:, 0] - cfg.qdi, res.q[:, 1] - cfg.qdo
+    runs = [
+        RunSignals("logged", t, x1, x4, res.xi_logged[:, 1], res.xi_logged[:, 4], res.tau_logged),
+        RunSignals(f"replayed ({res.controller})", t, x1, x4, res.xi_replayed[:, 1], res.xi_replayed[:, 4], res.tau_replayed),
+    ]
+    return plot_runs(runs, out_dir, f"{Path(res.log_path).stem}_replay")
+
+
+# ---- plot and export --------------------------------------------------------------------------
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ecp_rt.config import load_config
+    from ecp_rt.errors import EcpRtError, LogError
+    from ecp_rt.logread import open_log
+    from ecp_rt.plots import RunSignals, plot_runs
+    from ecp_rt.replay import logged_config
+
+    reader = open_log(args.log)
+    try:
+        cfg = logged_config(reader)
+    except LogError as e:
+        print(f"ecp-rt: warning: {e}; using the default set points", file=sys.stderr)
+        cfg = load_config()
+    rows = [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n) for s in reader.samples()]
+    if not rows:
+        raise EcpRtError(f"{reader.path} holds no samples to plot")
+    a = np.array(rows, dtype=float)
+    label = reader.metadata().get("run", {}).get("controller") or Path(args.log).stem
+    sig = RunSignals(label, a[:, 0] - a[0, 0], a[:, 1] - cfg.qdi, a[:, 2] - cfg.qdo, a[:, 3], a[:, 4], a[:, 5])
+    files = plot_runs([sig], args.out, Path(args.log).stem)
+    if reader.truncated:
+        print(f"ecp-rt: note: {reader.path} was cut short ({reader.summary.problem}); plotted what it holds", file=sys.stderr)
+    for f in files:
+        print(f)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from ecp_rt.logread import open_log, to_csv
+
+    reader = open_log(args.log)
+    if args.out == "-":
+        to_csv(reader, sys.stdout)
+        return 0
+    out = Path(args.out) if args.out else Path(args.log).with_suffix(".csv")
+    n = to_csv(reader, out)
+    print(f"wrote {n} rows to {out}" + (" (the log was cut short)" if reader.truncated else ""))
+    return 0
+
+
+# ---- parser -----------------------------------------------------------------------------------
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``run``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
+    fmt = argparse.RawDescriptionHelpFormatter
+
+    p = subparsers.add_parser(
+        "run", help="run the controller daemon against a board (sim, serial or CAN)", epilog=_run_epilog(),
+        formatter_class=fmt,
+        description="Regulate the ECP-210 two-cart plant: read each board sample, check it, step the "
+        "controller, write the force, log the sample to MCAP. Runs until --duration or SIGINT/SIGTERM.",
+    )  # fmt: skip
+    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="interface board backend (default: sim)")
+    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
+    p.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds of board time (default: run until stopped)")
+    p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control and sample rate, overrides loop.rate_hz")
+    p.add_argument("--log", metavar="F.mcap", help="write every sample, the events and the metadata to this MCAP file")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--realtime", action="store_true", help="real time with SCHED_FIFO/mlockall/CPU pinning from [loop]")
+    g.add_argument("--fast", action="store_true", help="sim only: virtual clock, faster than real time (needs --duration)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="hinf",
+                   help="hinf (paper, friction/backlash in the filter), hinf-nominal (linear filter) or pi (default: hinf)")  # fmt: skip
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), help="sim only: external forces (default: unperturbed)")
+    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config; not for sim)")
+    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
+    p.set_defaults(func=cmd_run)
+
+    p = subparsers.add_parser(
+        "replay", help="re-run the controller on a log's measurements and compare the forces", formatter_class=fmt,
+        description="Re-run the filter and controller on the encoder counts of a run log. With the logged "
+        "configuration the controller is rebuilt from the logged design and reproduces the logged force "
+        "exactly (max_abs_force_diff_n = 0.0); with --config/--controller it shows what another controller "
+        "would have commanded on the same measurements.",
+        epilog="exit codes: 0 replayed (whatever the difference), 2 bad config, 3 design failed, 4 log unreadable.\n"
+        + _EPILOG_UNITS,
+    )  # fmt: skip
+    p.add_argument("log", metavar="F.mcap", help="run log written by ecp-rt run --log")
+    p.add_argument("--config", metavar="G", help="replay with this configuration instead of the logged one")
+    p.add_argument("--controller", choices=CONTROLLERS, help="replay with this controller (default: the logged one)")
+    p.add_argument("--plot", metavar="DIR", help="also write figures of the logged against the replayed run into DIR")
+    p.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
+    p.set_defaults(func=cmd_replay)
+
+    p = subparsers.add_parser(
+        "plot", help="paper-style figures (errors, velocity estimates, force) of a run log", formatter_class=fmt,
+        description="Write the paper-style PNG figures (position errors x1, x4; estimated velocities; "
+        "control force) of any run log, also one cut short.",
+        epilog="exit codes: 0 written, 1 nothing to plot or directory not writable, 4 log unreadable.",
+    )  # fmt: skip
+    p.add_argument("log", metavar="F.mcap", help="run log")
+    p.add_argument("-o", "--out", metavar="DIR", required=True, help="directory for the PNG files (created if needed)")
+    p.set_defaults(func=cmd_plot)
+
+    p = subparsers.add_parser(
+        "export", help="export a run log's samples (CSV for spreadsheets)", formatter_class=fmt,
+        description="One CSV row per logged sample, a header with units, floats at full precision.",
+        epilog="exit codes: 0 written, 4 log unreadable or output not writable.",
+    )  # fmt: skip
+    p.add_argument("log", metavar="F.mcap", help="run log")
+    p.add_argument("--csv", action="store_true", required=True, help="CSV output (the one format for now)")
+    p.add_argument("-o", "--out", metavar="OUT", help="output file, '-' for stdout (default: the log's name with .csv)")
+    p.set_defaults(func=cmd_export)

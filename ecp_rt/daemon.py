@@ -1,0 +1,329 @@
+"""The controller daemon: configuration -> design -> controller -> board -> loop -> log, and back safely.
+
+:func:`run_daemon` is what ``ecp-rt run`` does. Order matters for safety: the configuration,
+design and controller are built and the log file is created *before* the board is opened, so a
+bad configuration or an unwritable log path never gets as far as the amplifier. SIGINT and
+SIGTERM handlers are installed first thing; they only set a flag the loop polls. Every exit path
+closes the board (zero force, disabled) and finishes the log in ``finally`` blocks.
+
+Exit codes of a run (documented in ``ecp-rt run --help``): see :data:`EXIT_CODES`.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import IO, Any
+
+from ecp_rt import __version__
+from ecp_rt.config import RigConfig, load_config
+from ecp_rt.control import Controller
+from ecp_rt.design import HinfDesign, design_from_config
+from ecp_rt.errors import EcpRtError, LogError
+from ecp_rt.hal import Board, BoardError, make_board
+from ecp_rt.loop import (
+    SAFETY_STOPS,
+    Clock,
+    ControlLoop,
+    LoopResult,
+    LoopSettings,
+    MonotonicClock,
+    RealtimeSetup,
+    StopFlag,
+    StopKind,
+    VirtualClock,
+    apply_realtime,
+)
+from ecp_rt.mcaplog import McapLogger, encode_array
+from ecp_rt.scenarios import CONTROLLERS, SCENARIOS, make_controller
+
+MODES = ("normal", "realtime", "fast")
+EXIT_SAFETY_STOP = 6
+EXIT_CODES: dict[int, str] = {
+    0: "the run ended as requested (--duration reached)",
+    1: "internal error",
+    2: "bad configuration or arguments",
+    3: "infeasible or failed H-infinity design",
+    4: "the log cannot be written (or writing it failed during the run)",
+    5: "the board cannot be opened, or the link to it was lost",
+    EXIT_SAFETY_STOP: "safety stop: board fault, travel limit, implausible encoder jump, non-finite force, overruns",
+    130: "stopped by SIGINT (Ctrl-C), cleanly",
+    143: "stopped by SIGTERM, cleanly",
+}
+
+
+class UsageError(EcpRtError):
+    """Options that do not go together (e.g. ``--fast`` with a real board)."""
+
+    exit_code = 2
+
+
+def build_controller(name: str, cfg: RigConfig, design: HinfDesign | None = None) -> tuple[Controller, HinfDesign | None]:
+    """The controller ``name`` at ``cfg.rate_hz`` and the H-infinity design behind it (None for PI).
+
+    The one place controllers are built, for the daemon and for replay: with the same ``cfg`` and
+    ``design`` the result steps bit-identically. The design is computed from ``cfg`` if not given.
+    """
+    if name not in CONTROLLERS:
+        raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    if name != "pi" and design is None:
+        design = design_from_config(cfg)
+    controller = make_controller(name, cfg, design, rate_hz=cfg.rate_hz)
+    return controller, (design if name != "pi" else None)
+
+
+def design_metadata(name: str, cfg: RigConfig, design: HinfDesign | None) -> dict[str, str]:
+    """The ``design`` metadata record: everything replay needs to rebuild the controller exactly."""
+    meta = {"controller": name}
+    if design is None:
+        pi = cfg.section("pi")
+        meta.update({"kp": encode_array(pi["kp"]), "ki": encode_array(pi["ki"])})
+        return meta
+    m = design.model
+    meta.update(
+        {
+            "gamma": encode_array(design.gamma),
+            "gamma_min": encode_array(design.gamma_min),
+            "gamma_min_unperturbed": encode_array(design.gamma_min_unperturbed),
+            "epsilon": encode_array(design.epsilon),
+            "P": encode_array(design.P),
+            "Z": encode_array(design.Z),
+            "K": encode_array(design.K),
+            "L": encode_array(design.L),
+            "residual_P": encode_array(design.residual_P),
+            "residual_Z": encode_array(design.residual_Z),
+            "checks": json.dumps(design.checks),
+            "coupling_choice": m.coupling_choice,
+            "coupling_stiffness_n_per_m": encode_array(m.coupling_stiffness),
+            "noise_level_m": encode_array(m.noise_level_m),
+            "disturbance_level_n": encode_array(m.disturbance_level_n),
+            "rho": encode_array(m.rho),
+        }
+    )
+    for mat in ("A", "B1", "B2", "C1", "C2", "D12", "D21"):
+        meta[mat] = encode_array(getattr(m, mat))
+    return meta
+
+
+@dataclass
+class RunOptions:
+    """What ``ecp-rt run`` was asked to do."""
+
+    backend: str = "sim"
+    config: str | None = None
+    duration_s: float | None = None
+    rate_hz: float | None = None
+    log_path: str | None = None
+    mode: str = "normal"  # "normal" (real time), "realtime" (real time + scheduler/memory settings), "fast"
+    controller: str = "hinf"
+    scenario: str | None = None  # sim only; default "unperturbed"
+    port: str | None = None
+    command_line: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunSummary:
+    """Result of :func:`run_daemon`: the exit code and the JSON summary."""
+
+    exit_code: int
+    data: dict[str, Any]
+
+
+def exit_code_for(result: LoopResult) -> int:
+    """Exit code of a finished loop (see :data:`EXIT_CODES`)."""
+    kind = result.stop.kind
+    if kind is StopKind.SIGNAL:
+        return 128 + (result.stop.signum or int(signal.SIGINT))
+    if kind in (StopKind.DURATION, StopKind.REQUEST):
+        return 0
+    if kind in SAFETY_STOPS:
+        return EXIT_SAFETY_STOP
+    if kind is StopKind.LINK:
+        return BoardError.exit_code
+    if kind is StopKind.LOG:
+        return LogError.exit_code
+    return 1
+
+
+def _check_options(opts: RunOptions) -> None:
+    if opts.mode not in MODES:
+        raise UsageError(f"unknown mode {opts.mode!r}; one of {', '.join(MODES)}")
+    sim = opts.backend == "sim"
+    if opts.mode == "fast" and not sim:
+        raise UsageError("--fast needs --backend sim: a real board runs on its own clock, in real time")
+    if opts.mode == "fast" and opts.duration_s is None:
+        raise UsageError("--fast needs --duration: a virtual-clock run would otherwise never end")
+    if opts.scenario is not None and not sim:
+        raise UsageError("--scenario is for --backend sim (external forces on the simulated carts)")
+    if opts.scenario is not None and opts.scenario not in SCENARIOS:
+        raise UsageError(f"unknown scenario {opts.scenario!r}; one of {', '.join(sorted(SCENARIOS))}")
+    if sim and opts.port is not None:
+        raise UsageError("--port is for the serial and can backends; the sim backend has no port")
+    if opts.duration_s is not None and not opts.duration_s > 0:
+        raise UsageError(f"--duration must be > 0 s, got {opts.duration_s}")
+
+
+def _open_board(opts: RunOptions, cfg: RigConfig, clock: Clock) -> Board:
+    if opts.backend == "sim":
+        from ecp_rt.backends import sim
+
+        scenario = SCENARIOS[opts.scenario or "unperturbed"]
+        return sim.create_board(cfg, None, clock=clock, disturbance=scenario.disturbance)
+    return make_board(opts.backend, cfg, opts.port)
+
+
+def _run_metadata(opts: RunOptions, cfg: RigConfig, info: Any, rt: RealtimeSetup | None) -> dict[str, str]:
+    return {
+        "backend": opts.backend,
+        "controller": opts.controller,
+        "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else "",
+        "rate_hz": repr(cfg.rate_hz),
+        "mode": opts.mode,
+        "duration_s": "" if opts.duration_s is None else repr(opts.duration_s),
+        "command_line": json.dumps(opts.command_line),
+        "config_source": cfg.source,
+        "board": json.dumps({"name": info.name, "protocol_version": info.protocol_version,
+                             "firmware_version": info.firmware_version, "sample_rate_hz": info.sample_rate_hz}),
+        "realtime": json.dumps(rt.as_dict() if rt is not None else None),
+        "ecp_rt_version": __version__,
+        "started_utc": datetime.now(timezone.utc).isoformat(),
+    }  # fmt: skip
+
+
+class StatusLine:
+    """The live status line on a terminal: elapsed, x4 error, force, lateness, overruns; ~10 Hz."""
+
+    def __init__(self, stream: IO[str], interval_s: float = 0.1) -> None:
+        self.stream = stream
+        self.interval_s = interval_s
+        self._next = 0.0
+        self.printed = False
+
+    def __call__(self, ticks: int, t_board: float, x4: float, tau: float, late_us: float, overruns: int) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.interval_s
+        self.stream.write(
+            f"\r t {t_board:8.2f} s  x4 {x4 * 1e3:+8.3f} mm  force {tau:+7.3f} N  "
+            f"lateness {late_us:7.0f} us  overruns {overruns}  "
+        )
+        self.stream.flush()
+        self.printed = True
+
+    def end(self) -> None:
+        """Finish the line (so what follows starts on a fresh one)."""
+        if self.printed:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def run_daemon(opts: RunOptions, *, status_stream: IO[str] | None = None, warn_stream: IO[str] | None = None) -> RunSummary:
+    """Run the controller against a board (see the module docstring); returns the exit code and summary.
+
+    ``status_stream``: where the live status line goes (None: no status line). ``warn_stream``:
+    where warnings go (real-time settings that could not be applied), default stderr.
+    """
+    warn = warn_stream if warn_stream is not None else sys.stderr
+    flag = StopFlag()
+    old_handlers: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, flag.on_signal)
+    try:
+        return _run(opts, flag, status_stream, warn)
+    finally:
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
+
+
+def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: IO[str]) -> RunSummary:
+    _check_options(opts)
+    cfg = load_config(opts.config)
+    if opts.rate_hz is not None:
+        cfg = cfg.with_overrides({"loop": {"rate_hz": opts.rate_hz}}, "--rate")
+    controller, design = build_controller(opts.controller, cfg)
+    clock: Clock = VirtualClock() if opts.mode == "fast" else MonotonicClock()
+    logger: McapLogger | None = None
+    if opts.log_path is not None:
+        queue = 10_000 if opts.mode != "fast" else 50_000
+        logger = McapLogger(opts.log_path, rate_hz=cfg.rate_hz, clock=clock.now, queue_size=queue)
+    rt: RealtimeSetup | None = None
+    status = StatusLine(status_stream) if status_stream is not None else None
+    board: Board | None = None
+    result: LoopResult | None = None
+    log_error: str | None = None
+    log_stats = None
+    wall0 = time.perf_counter()
+    try:
+        board = _open_board(opts, cfg, clock)
+        info = board.open()
+        if abs(info.sample_rate_hz - cfg.rate_hz) > 1e-9 * cfg.rate_hz:
+            raise BoardError(
+                f"the board samples at {info.sample_rate_hz:g} Hz but loop.rate_hz is {cfg.rate_hz:g} Hz: "
+                "the controller is discretized at the loop rate; make them equal (--rate)"
+            )
+        if logger is not None:
+            logger.write_metadata("config", {"json": json.dumps(cfg.data, sort_keys=True), "source": cfg.source})
+            logger.write_metadata("design", design_metadata(opts.controller, cfg, design))
+        if opts.mode == "realtime":
+            rt = apply_realtime(cfg)
+            for w in rt.warnings:
+                print(f"ecp-rt: warning: {w}", file=warn)
+        if logger is not None:
+            logger.write_metadata("run", _run_metadata(opts, cfg, info, rt))
+        loop = ControlLoop(
+            board, controller, LoopSettings.from_config(cfg, opts.duration_s), clock=clock, logger=logger,
+            stop_flag=flag, on_status=status, wait_for_log=opts.mode == "fast",
+        )  # fmt: skip
+        result = loop.run()
+    finally:
+        if status is not None:
+            status.end()
+        if board is not None:
+            board.close()  # zero force and disabled, whatever happened above
+        if rt is not None:
+            rt.restore()
+        if logger is not None:
+            try:
+                log_stats = logger.close()
+            except LogError as e:
+                log_error = str(e)
+    wall = time.perf_counter() - wall0
+    code = exit_code_for(result)
+    if log_error is not None and code == 0:
+        code = LogError.exit_code
+    r = result
+    data: dict[str, Any] = {
+        "samples": r.samples,
+        "control_ticks": r.control_ticks,
+        "overruns": r.overruns,
+        "seq_gaps": r.seq_gaps,
+        "lateness_us": r.lateness_us,
+        "compute_us": r.compute_us,
+        "log_dropped": log_stats.samples_dropped if log_stats is not None else 0,
+        "log_written": log_stats.samples_written if log_stats is not None else 0,
+        "log_path": str(opts.log_path) if opts.log_path is not None else None,
+        "log_error": log_error,
+        "stop_reason": str(r.stop),
+        "stop_kind": r.stop.kind.value,
+        "exit_code": code,
+        "final_error_m": r.final_error_m,
+        "board_disabled": r.board_disabled,
+        "board_time_s": r.board_time_s,
+        "loop_wall_s": r.wall_s,
+        "wall_s": wall,
+        "speed_vs_real_time": r.board_time_s / r.wall_s if r.wall_s > 0 else None,
+        "backend": opts.backend,
+        "controller": opts.controller,
+        "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else None,
+        "mode": opts.mode,
+        "rate_hz": cfg.rate_hz,
+        "realtime": rt.as_dict() if rt is not None else None,
+    }
+    return RunSummary(code, data)

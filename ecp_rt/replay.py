@@ -1,0 +1,218 @@
+"""Replay a run log: re-run the filter and controller on the logged measurements, offline.
+
+With the log's own configuration, the controller is rebuilt from the logged ``config`` and
+``design`` metadata (the design model is recomputed from the config and checked against the
+logged matrices; P, Z and gamma are taken from the log, so no Riccati solver runs) through the
+same :func:`ecp_rt.daemon.build_controller` the daemon used. Positions come from the logged
+encoder counts through :class:`ecp_rt.hal.Units` exactly as in the loop, so the replayed forces
+equal the logged ones bit for bit (on the same numpy/scipy build; the filter's matrix exponential
+is recomputed). With another configuration it shows what that controller would have commanded on
+the same measurements (its design is computed from that configuration, at the logged rate).
+
+Which samples ran the controller: the first ``control_ticks`` of the log (from its ``shutdown``
+event); in a log cut short (no ``shutdown``), every sample but those with an all-NaN filter state
+(the loop's marker of a tick on which the controller did not run).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ecp_rt.config import RigConfig, config_from_dict, load_config
+from ecp_rt.design import HinfDesign, design_model
+from ecp_rt.errors import LogError
+from ecp_rt.hal import Units
+from ecp_rt.logread import LogReader, decode_array, open_log
+from ecp_rt.loop import guard_force
+
+_MATRICES = ("A", "B1", "B2", "C1", "C2", "D12", "D21")
+
+
+@dataclass
+class ReplayResult:
+    """How the replayed forces compare with the logged ones (N)."""
+
+    log_path: str
+    controller: str
+    config_source: str
+    design_source: str  # "log" (rebuilt from the logged design), "recomputed" (from the config) or "none" (PI)
+    samples: int  # samples replayed (control ticks)
+    max_abs_force_diff_n: float
+    mean_abs_force_diff_n: float
+    rms_force_diff_n: float
+    max_diff_t_board_s: float | None  # board time of the largest difference
+    logged_peak_force_n: float
+    replayed_peak_force_n: float
+    position_mismatches: int  # logged positions that differ from counts via Units (0 for an intact log)
+    truncated: bool
+    notes: list[str] = field(default_factory=list)
+    # per-sample signals, kept when asked for (plots)
+    t: np.ndarray | None = None
+    q: np.ndarray | None = None  # (n, 2) measured positions
+    tau_logged: np.ndarray | None = None
+    tau_replayed: np.ndarray | None = None
+    xi_logged: np.ndarray | None = None  # (n, 5)
+    xi_replayed: np.ndarray | None = None
+
+    @property
+    def exact(self) -> bool:
+        """Every replayed force equals the logged one."""
+        return self.samples > 0 and self.max_abs_force_diff_n == 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (no per-sample arrays)."""
+        keys = (
+            "log_path", "controller", "config_source", "design_source", "samples", "max_abs_force_diff_n",
+            "mean_abs_force_diff_n", "rms_force_diff_n", "max_diff_t_board_s", "logged_peak_force_n",
+            "replayed_peak_force_n", "position_mismatches", "truncated", "notes",
+        )  # fmt: skip
+        return {"exact": self.exact, **{k: getattr(self, k) for k in keys}}
+
+
+def logged_config(reader: LogReader) -> RigConfig:
+    """The merged configuration the run used (its ``config`` metadata record)."""
+    meta = reader.metadata().get("config")
+    if meta is None or "json" not in meta:
+        raise LogError(f"{reader.path} has no 'config' metadata record: it was not written by `ecp-rt run`")
+    try:
+        data = json.loads(meta["json"])
+    except json.JSONDecodeError as e:
+        raise LogError(f"{reader.path}: the logged config is not valid JSON ({e})") from None
+    return config_from_dict(data, source=f"{reader.path} (logged config)")
+
+
+def design_from_log(meta: dict[str, str], cfg: RigConfig, where: str = "log") -> HinfDesign:
+    """The H-infinity design of a run, rebuilt from its ``design`` metadata and its config.
+
+    The design model (A, B1, ...) is recomputed from ``cfg`` and must equal the logged matrices
+    exactly; P, Z, gamma come from the log. Raises :class:`LogError` if anything is missing or differs.
+    """
+    try:
+        model = design_model(cfg.plant, cfg.section("design"), cfg.section("controller"))
+        for name in _MATRICES:
+            logged = decode_array(meta[name])
+            mine = getattr(model, name)
+            if logged.shape != mine.shape or not np.array_equal(logged, mine):
+                raise LogError(
+                    f"{where}: the design model recomputed from the logged config differs from the logged one "
+                    f"(matrix {name}): the log was written by an incompatible version of ecp-rt"
+                )
+        design = HinfDesign(
+            model=model,
+            gamma=float(json.loads(meta["gamma"])),
+            gamma_min=float(json.loads(meta["gamma_min"])),
+            epsilon=float(json.loads(meta["epsilon"])),
+            P=decode_array(meta["P"]),
+            Z=decode_array(meta["Z"]),
+            residual_P=float(json.loads(meta["residual_P"])),
+            residual_Z=float(json.loads(meta["residual_Z"])),
+            gamma_min_unperturbed=float(json.loads(meta["gamma_min_unperturbed"])),
+            checks=json.loads(meta["checks"]),
+        )
+    except KeyError as e:
+        raise LogError(f"{where}: the logged design lacks {e.args[0]!r}") from None
+    except (ValueError, TypeError) as e:
+        raise LogError(f"{where}: the logged design is damaged ({e})") from None
+    if not np.array_equal(design.K, decode_array(meta["K"])):
+        raise LogError(f"{where}: K = B2'P recomputed from the logged P differs from the logged K")
+    return design
+
+
+def _control_ticks(reader: LogReader) -> int | None:
+    n = None
+    for ev in reader.events():
+        if ev.kind == "shutdown" and "control_ticks" in ev.detail:
+            n = int(ev.detail["control_ticks"])
+    return n
+
+
+def replay(
+    path: str | Path,
+    config: str | Path | None = None,
+    controller: str | None = None,
+    *,
+    keep_signals: bool = False,
+) -> ReplayResult:
+    """Re-run a controller on the measurements of the log at ``path`` and compare its forces.
+
+    ``config``: another configuration to replay with (default: the logged one, bit-exact).
+    ``controller``: another controller name (default: the logged one). ``keep_signals``: keep
+    per-sample arrays in the result (for plots).
+    """
+    from ecp_rt.daemon import build_controller
+
+    reader = open_log(path)
+    meta = reader.metadata()
+    cfg_log = logged_config(reader)
+    run = meta.get("run", {})
+    name = controller or run.get("controller")
+    if not name:
+        raise LogError(f"{reader.path} has no 'run' metadata naming its controller; pass --controller")
+    notes: list[str] = []
+    if reader.truncated:
+        notes.append(f"the log was cut short ({reader.summary.problem}); replaying what it holds")
+    design: HinfDesign | None = None
+    design_source = "none"
+    if config is None:
+        cfg = cfg_log
+        if name != "pi":
+            logged_design = meta.get("design", {})
+            if "P" in logged_design:
+                design, design_source = design_from_log(logged_design, cfg, str(reader.path)), "log"
+            else:
+                design_source = "recomputed"
+    else:
+        cfg = load_config(config)
+        if cfg.rate_hz != cfg_log.rate_hz:
+            notes.append(f"loop.rate_hz {cfg.rate_hz:g} Hz of {cfg.source} replaced by the logged rate {cfg_log.rate_hz:g} Hz")
+            cfg = cfg.with_overrides({"loop": {"rate_hz": cfg_log.rate_hz}}, "logged rate")
+        design_source = "recomputed" if name != "pi" else "none"
+    ctl, _ = build_controller(name, cfg, design)
+    units = Units(cfg_log)  # the counts are the logged rig's: its encoder scale converts them
+    n_ctl = _control_ticks(reader)
+    step, to_m = ctl.step, units.counts_to_m
+    n = mismatches = 0
+    max_diff = sum_abs = sum_sq = 0.0
+    max_t: float | None = None
+    peak_log = peak_rep = 0.0
+    rows: list[tuple[float, ...]] = []
+    for s in reader.samples():
+        if n_ctl is not None:
+            if n >= n_ctl:
+                break
+        elif all(math.isnan(v) for v in s.xi):
+            continue
+        q1, q2 = to_m(s.counts)
+        if (q1, q2) != tuple(s.q_m):
+            mismatches += 1
+        out = step(q1, q2)
+        tau = guard_force(out.tau)
+        d = abs(tau - s.tau_n)
+        if d > max_diff or (max_t is None and d == max_diff):
+            max_diff, max_t = d, s.t_board_s
+        sum_abs += d
+        sum_sq += d * d
+        peak_log = max(peak_log, abs(s.tau_n))
+        peak_rep = max(peak_rep, abs(tau))
+        n += 1
+        if keep_signals:
+            rows.append((s.t_board_s, q1, q2, s.tau_n, tau, *s.xi, *out.xi))
+    if n == 0:
+        raise LogError(f"{reader.path} holds no control samples to replay")
+    res = ReplayResult(
+        log_path=str(reader.path), controller=name, config_source=cfg.source, design_source=design_source,
+        samples=n, max_abs_force_diff_n=max_diff, mean_abs_force_diff_n=sum_abs / n,
+        rms_force_diff_n=math.sqrt(sum_sq / n), max_diff_t_board_s=max_t, logged_peak_force_n=peak_log,
+        replayed_peak_force_n=peak_rep, position_mismatches=mismatches, truncated=reader.truncated, notes=notes,
+    )  # fmt: skip
+    if keep_signals:
+        a = np.array(rows, dtype=float).reshape(-1, 15)
+        res.t, res.q, res.tau_logged, res.tau_replayed = a[:, 0], a[:, 1:3], a[:, 3], a[:, 4]
+        res.xi_logged, res.xi_replayed = a[:, 5:10], a[:, 10:15]
+    return res
