@@ -1,0 +1,277 @@
+"""`ecp-rt run` end to end on the sim backend: fast and real time, the log's content, signals, SIGKILL, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ecp_rt.cli import main
+from ecp_rt.config import load_config
+from ecp_rt.hal import Status
+from ecp_rt.logread import open_log
+from ecp_rt.replay import logged_config, replay
+from ecp_rt.plant import SimulatedPlant
+from ecp_rt.scenarios import SCENARIOS, make_controller
+
+# Real-time runs on a shared VM see host stalls of up to ~20 ms (20 missed deadlines at 1 kHz):
+# these tests are about signals and logs, so they do not let the overrun policy end the run.
+TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n"
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict | str, str]:
+    code = main(["run", *args])
+    out, err = capsys.readouterr()
+    return code, (json.loads(out) if "--json" in args else out), err
+
+
+def ecp_rt(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def fast_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    path = tmp_path_factory.mktemp("daemon") / "fast.mcap"
+    code = main(["run", "--fast", "--duration", "3", "--scenario", "perturbed", "--log", str(path), "--json"])
+    assert code == 0
+    return path, {}
+
+
+def check_log(path: Path, summary: dict) -> None:
+    """Exactly one sample per tick, contiguous seq, the metadata, the events, the safe end."""
+    r = open_log(path)
+    assert not r.truncated and r.summary.dropped == 0
+    samples = list(r.samples())
+    assert len(samples) == summary["samples"] == summary["log_written"]
+    seqs = [s.seq for s in samples]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    ctl = samples[: summary["control_ticks"]]
+    assert all(s.status & Status.ENABLED for s in ctl[1:])
+    assert all(math.isfinite(s.tau_cmd_n) for s in ctl)
+    last = samples[-1]
+    assert last.tau_n == 0.0 and not last.status & Status.ENABLED
+    meta = r.metadata()
+    assert {"config", "design", "run", "recording", "versions"} <= set(meta)
+    assert json.loads(meta["config"]["json"]) == logged_config(r).data
+    assert meta["run"]["backend"] == "sim" and json.loads(meta["run"]["command_line"])
+    events = list(r.events())
+    assert events[0].kind == "enable" and events[-1].kind == "shutdown"
+    assert events[-1].detail["control_ticks"] == summary["control_ticks"]
+    assert events[-1].detail["reason"] == summary["stop_reason"] and events[-1].detail["board_disabled"] is True
+
+
+# ---- runs -------------------------------------------------------------------------------------------
+
+
+def test_fast_run_json_summary_and_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "run.mcap"
+    code, d, err = run_cli(capsys, "--fast", "--duration", "2", "--log", str(log), "--json", "--controller", "hinf")
+    assert code == 0 and err == ""
+    for key in ("samples", "overruns", "lateness_us", "compute_us", "log_dropped", "log_path", "stop_reason", "final_error_m"):
+        assert key in d
+    assert set(d["lateness_us"]) >= {"p50", "p99", "max"} and set(d["compute_us"]) >= {"p50", "p99"}
+    assert d["samples"] == 2001 and d["control_ticks"] == 2000 and d["overruns"] == 0 and d["log_dropped"] == 0
+    assert d["lateness_us"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}  # virtual clock: exactly on time
+    assert d["stop_kind"] == "duration" and d["board_disabled"] and d["log_path"] == str(log)
+    assert d["speed_vs_real_time"] > 3
+    check_log(log, d)
+
+
+def test_fast_run_equals_the_closed_loop_simulation(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The daemon on the sim board is the plain closed loop, plant and controller stepped in turn.
+
+    The loop's first tick is sample 1 (sample 0 is due at open, before the loop starts): the plant
+    has one zero-force period before the controller's first step.
+    """
+    log = tmp_path / "hinf.mcap"
+    code, _, _ = run_cli(capsys, "--fast", "--duration", "2", "--scenario", "perturbed", "--log", str(log), "--json")
+    assert code == 0
+    cfg = load_config()
+    plant = SimulatedPlant(cfg, disturbance=SCENARIOS["perturbed"].disturbance)
+    ctl = make_controller("hinf", cfg)
+    plant.step(0.0)
+    forces = []
+    for _ in range(2000):
+        out = ctl.step(*plant.measure())
+        forces.append(out.tau)
+        plant.step(out.tau)
+    logged = [s.tau_n for s in open_log(log).samples()][:2000]
+    assert logged == forces
+
+
+@pytest.mark.hardware_like
+def test_real_time_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text(TOLERANT)
+    log = tmp_path / "rt.mcap"
+    t0 = time.monotonic()
+    code, d, _ = run_cli(capsys, "--duration", "1.5", "--config", str(cfg), "--log", str(log), "--json", "--scenario", "perturbed")
+    wall = time.monotonic() - t0
+    assert code == 0 and d["control_ticks"] == 1500 and d["log_dropped"] == 0
+    assert 1.5 <= wall < 5.0 and d["loop_wall_s"] == pytest.approx(1.5, abs=0.1)  # paced by the board clock
+    assert d["lateness_us"]["p50"] < 5000 and d["compute_us"]["p50"] > 0
+    check_log(log, d)
+    assert replay(log).max_abs_force_diff_n == 0.0
+
+
+def test_human_summary(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run_cli(capsys, "--fast", "--duration", "0.2", "--controller", "pi")
+    assert code == 0 and "stop       duration" in out and "lateness" in out and "disabled, zero force" in out
+    assert err == ""  # no status line: stdout is not a terminal
+
+
+def test_safety_stop_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "travel.toml"
+    cfg.write_text("[safety]\ntravel_max_m = 0.005\n")  # cart 2 starts at +0.01 m
+    code, d, err = run_cli(capsys, "--fast", "--duration", "1", "--config", str(cfg), "--json")
+    assert code == 6 and d["stop_kind"] == "travel" and d["control_ticks"] == 0 and d["board_disabled"]
+    assert "run stopped: travel" in err
+
+
+# ---- signals and SIGKILL ------------------------------------------------------------------------------
+
+
+def wait_for_samples(path: Path, proc: subprocess.Popen, n: int = 300, timeout_s: float = 20.0) -> None:
+    """Wait until the log holds at least ``n`` samples on disk (in finished chunks)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        assert proc.poll() is None, proc.communicate()
+        if path.exists() and path.stat().st_size > 4096:
+            try:
+                if open_log(path).summary.samples >= n:
+                    return
+            except Exception:  # noqa: BLE001 - still being written
+                pass
+        time.sleep(0.1)
+    raise AssertionError(f"{path} did not reach {n} samples")
+
+
+@pytest.mark.hardware_like
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_stops_cleanly(tmp_path: Path, sig: signal.Signals, code: int) -> None:
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text(TOLERANT)
+    log = tmp_path / "sig.mcap"
+    proc = ecp_rt("run", "--backend", "sim", "--realtime", "--config", str(cfg), "--log", str(log), "--json")
+    try:
+        wait_for_samples(log, proc)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, err
+    assert "Traceback" not in err
+    d = json.loads(out)
+    assert d["stop_kind"] == "signal" and sig.name in d["stop_reason"] and d["board_disabled"] is True
+    check_log(log, d)
+    events = list(open_log(log).events())
+    assert events[-1].kind == "shutdown" and events[-1].detail["signal"] == int(sig)
+    assert replay(log).max_abs_force_diff_n == 0.0
+
+
+@pytest.mark.hardware_like
+def test_sigkill_leaves_a_log_readable_up_to_its_last_chunk(tmp_path: Path) -> None:
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text(TOLERANT)
+    log = tmp_path / "killed.mcap"
+    proc = ecp_rt("run", "--config", str(cfg), "--log", str(log))
+    try:
+        wait_for_samples(log, proc, n=600)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    r = open_log(log)
+    assert r.truncated and r.summary.problem
+    seqs = [s.seq for s in r.samples()]
+    assert len(seqs) >= 600 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert "config" in r.metadata() and "design" in r.metadata()
+    res = replay(log)  # what the file holds replays exactly
+    assert res.truncated and res.samples == len(seqs) and res.max_abs_force_diff_n == 0.0
+
+
+# ---- bad input ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "code", "message"),
+    [
+        (["run", "--fast", "--duration", "1", "--config", "/nonexistent/rig.toml"], 2, "file not found"),
+        (["run", "--fast"], 2, "--fast needs --duration"),
+        (["run", "--fast", "--duration", "1", "--port", "/dev/ttyUSB0"], 2, "the sim backend has no port"),
+        (["run", "--backend", "serial", "--fast", "--duration", "1"], 2, "--fast needs --backend sim"),
+        (["run", "--backend", "can", "--scenario", "perturbed"], 2, "--scenario is for --backend sim"),
+        (["run", "--fast", "--duration", "1", "--log", "/nonexistent/dir/run.mcap"], 4, "cannot open log file"),
+        (["replay", "/nonexistent.mcap"], 4, "does not exist"),
+        (["plot", "/nonexistent.mcap", "-o", "/tmp"], 4, "does not exist"),
+        (["export", "/nonexistent.mcap", "--csv"], 4, "does not exist"),
+    ],
+)
+def test_bad_input_is_a_clear_message(args: list[str], code: int, message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(args) == code
+    out, err = capsys.readouterr()
+    assert message in err and err.startswith("ecp-rt: ") and "Traceback" not in err
+
+
+def test_corrupt_config_and_not_mcap_logs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[loop\nrate_hz = 1000\n")
+    assert main(["run", "--fast", "--duration", "1", "--config", str(bad)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    bad.write_text("[loop]\nrate_hz = -5.0\n")
+    assert main(["run", "--fast", "--duration", "1", "--config", str(bad)]) == 2
+    assert "loop.rate_hz" in capsys.readouterr().err
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a log\n")
+    for cmd in (["replay", str(text)], ["plot", str(text), "-o", str(tmp_path)], ["export", str(text), "--csv"]):
+        assert main(cmd) == 4
+        assert "is not an MCAP file" in capsys.readouterr().err
+
+
+@pytest.mark.hardware_like
+def test_unwritable_log_never_opens_the_board(tmp_path: Path) -> None:
+    """A subprocess, to see the real stderr: one line, exit 4, no traceback."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    proc = ecp_rt("run", "--fast", "--duration", "1", "--log", str(ro / "x" / "run.mcap"))
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 4 and "Traceback" not in err and err.count("\n") == 1 and out == ""
+
+
+def test_log_cut_short_is_read_up_to_the_cut(fast_log: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = fast_log
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["replay", str(cut), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["truncated"] and d["samples"] > 0 and d["max_abs_force_diff_n"] == 0.0
+    assert main(["export", str(cut), "--csv", "-o", str(tmp_path / "cut.csv")]) == 0
+    assert "(the log was cut short)" in capsys.readouterr().out
+    cut.write_bytes(data[:20])  # nothing but the magic and part of the header
+    assert main(["replay", str(cut)]) == 4
+    assert "no 'config' metadata" in capsys.readouterr().err
+
+
+# ---- plot and export ----------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_plot_and_export(fast_log: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = fast_log
+    assert main(["plot", str(path), "-o", str(tmp_path / "fig")]) == 0
+    files = capsys.readouterr().out.split()
+    assert len(files) == 3 and all(Path(f).stat().st_size > 1000 for f in files)
+    assert main(["export", str(path), "--csv", "-o", str(tmp_path / "run.csv")]) == 0
+    lines = (tmp_path / "run.csv").read_text().splitlines()
+    assert len(lines) == open_log(path).summary.samples + 1 and lines[0].startswith("t_host [s]")
+    assert main(["export", str(path), "--csv"]) == 0 and path.with_suffix(".csv").exists()

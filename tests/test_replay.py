@@ -1,0 +1,87 @@
+"""Replay: bit-exact with the logged config and design, what-if with another config or controller."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecp_rt.cli import main
+from ecp_rt.errors import LogError
+from ecp_rt.logread import decode_array, open_log
+from ecp_rt.mcaplog import McapLogger, encode_array
+from ecp_rt.replay import design_from_log, logged_config, replay
+
+
+def fast_run(path: Path, *extra: str) -> None:
+    assert main(["run", "--fast", "--duration", "3", "--log", str(path), "--json", *extra]) == 0
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("replay")
+    out = {}
+    for name in ("hinf", "hinf-nominal", "pi"):
+        out[name] = d / f"{name}.mcap"
+        fast_run(out[name], "--controller", name, "--scenario", "perturbed")
+    out["500hz"] = d / "500hz.mcap"
+    fast_run(out["500hz"], "--rate", "500")
+    return out
+
+
+@pytest.mark.parametrize("name", ["hinf", "hinf-nominal", "pi", "500hz"])
+def test_replay_with_the_logged_config_is_bit_exact(logs: dict[str, Path], name: str) -> None:
+    res = replay(logs[name])
+    n_ctl = [e for e in open_log(logs[name]).events() if e.kind == "shutdown"][-1].detail["control_ticks"]
+    assert res.samples == n_ctl > 0
+    assert res.max_abs_force_diff_n == 0.0 and res.exact and res.position_mismatches == 0
+    assert res.design_source == ("none" if name == "pi" else "log")
+    assert res.logged_peak_force_n == res.replayed_peak_force_n > 0
+
+
+@pytest.mark.slow
+def test_replay_with_another_config_shows_the_difference(logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    other = tmp_path / "other.toml"
+    other.write_text("[design]\nrho = 300.0\n[loop]\nrate_hz = 2000.0\n")
+    assert main(["replay", str(logs["hinf"]), "--config", str(other), "--json", "--plot", str(tmp_path / "fig")]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["design_source"] == "recomputed" and not d["exact"]
+    assert d["max_abs_force_diff_n"] > 0.01 and d["rms_force_diff_n"] > 0 and d["max_diff_t_board_s"] is not None
+    assert any("logged rate 1000 Hz" in n for n in d["notes"])  # the replay runs at the logged rate
+    assert len(d["plots"]) == 3 and all(Path(p).exists() for p in d["plots"])
+
+
+def test_replay_with_another_controller(logs: dict[str, Path]) -> None:
+    res = replay(logs["hinf"], controller="hinf-nominal")
+    assert res.controller == "hinf-nominal" and res.design_source == "log" and res.max_abs_force_diff_n > 0
+    res = replay(logs["pi"], controller="hinf")  # a PI log has no H-infinity design: computed from its config
+    assert res.design_source == "recomputed" and res.samples > 0
+
+
+def test_design_is_rebuilt_exactly_and_tampering_is_detected(logs: dict[str, Path]) -> None:
+    r = open_log(logs["hinf"])
+    meta = r.metadata()["design"]
+    cfg = logged_config(r)
+    design = design_from_log(meta, cfg)
+    assert np.array_equal(design.P, decode_array(meta["P"])) and design.gamma == json.loads(meta["gamma"])
+    tampered = dict(meta, A=encode_array(decode_array(meta["A"]) * 1.0000001))
+    with pytest.raises(LogError, match="matrix A"):
+        design_from_log(tampered, cfg)
+    with pytest.raises(LogError, match="lacks 'Z'"):
+        design_from_log({k: v for k, v in meta.items() if k != "Z"}, cfg)
+
+
+def test_cli_replay_text(logs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["replay", str(logs["hinf"])]) == 0
+    out = capsys.readouterr().out
+    assert "bit-exact" in out and "force diff max 0 N" in out
+
+
+def test_a_log_not_written_by_the_daemon(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "plain.mcap"
+    with McapLogger(path):
+        pass
+    assert main(["replay", str(path)]) == 4
+    assert "no 'config' metadata" in capsys.readouterr().err
