@@ -56,6 +56,7 @@ _NAN5 = (_NAN, _NAN, _NAN, _NAN, _NAN)
 _HIST_BINS = 100_000  # 1 us bins up to 100 ms; longer values land in the last bin (the maximum is exact)
 _LOG_BACKLOG_HIGH = 2000  # --fast: wait for the log writer above this many queued samples ...
 _LOG_BACKLOG_LOW = 200  # ... until it is down to this many
+_ENABLE_GRACE_S = 0.1  # the board must report ENABLED within this time after enable()
 _FINAL_READS_MAX = 10_000  # samples read back at shutdown, at most, until the board reports disabled
 
 
@@ -415,7 +416,8 @@ class ControlLoop:
         log = logger.log_sample if logger is not None else None
         flag = self.stop_flag
         period, timeout = self.period, st.link_timeout_s
-        fault_mask, enabled_bit = int(Status.faults()), int(Status.ENABLED)
+        fault_mask, enabled_bit, switch_bit = int(Status.faults()), int(Status.ENABLED), int(Status.LIMIT_SWITCH)
+        enable_grace = max(1, round(_ENABLE_GRACE_S * st.rate_hz))
         tmin, tmax, max_step, qdo = st.travel_min_m, st.travel_max_m, st.max_step_m, st.qdo
         max_consec = st.max_consecutive_overruns
         n_max = -1 if st.duration_s is None else max(1, round(st.duration_s * st.rate_hz))
@@ -448,10 +450,16 @@ class ControlLoop:
                 problem = None
                 if status & fault_mask:
                     problem = StopReason(StopKind.FAULT, f"board fault {_bit_names(status & fault_mask)} (status 0x{status:x})")
+                elif status & switch_bit:
+                    problem = StopReason(StopKind.TRAVEL, f"a limit switch is active (status 0x{status:x}): a cart is at an end of travel")
                 elif status & enabled_bit:
                     seen_enabled = True
                 elif seen_enabled:
                     problem = StopReason(StopKind.FAULT, f"the board disabled the amplifier (status 0x{status:x})")
+                elif ticks >= enable_grace:
+                    problem = StopReason(
+                        StopKind.FAULT, f"the board did not report the amplifier enabled within {_ENABLE_GRACE_S:g} s (status 0x{status:x})"
+                    )
                 if problem is None:
                     if not (q1 - q1 == 0.0 and q2 - q2 == 0.0):
                         problem = StopReason(StopKind.JUMP, f"non-finite position {q1!r}, {q2!r} m (counts {s.counts})")

@@ -128,6 +128,31 @@ def test_human_summary(capsys: pytest.CaptureFixture[str]) -> None:
     assert err == ""  # no status line: stdout is not a terminal
 
 
+@pytest.mark.hardware_like
+def test_status_line_on_a_terminal(tmp_path: Path) -> None:
+    """stdout a terminal: the status line (~10 Hz, on stderr); --json: none."""
+    import pty
+
+    for extra, want in (([], True), (["--json"], False)):
+        master, slave = pty.openpty()
+        proc = subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", "run", "--fast", "--duration", "6", *extra],
+                                stdout=slave, stderr=subprocess.PIPE)  # fmt: skip
+        os.close(slave)
+        err = proc.communicate(timeout=60)[1].decode()  # bytes: keep the carriage returns
+        try:
+            while os.read(master, 65536):
+                pass
+        except OSError:
+            pass
+        os.close(master)
+        assert proc.returncode == 0
+        lines = [part for part in err.split("\r") if part.strip()]
+        if want:
+            assert len(lines) >= 3 and all(("x4" in p and "force" in p and "lateness" in p and "overruns" in p) for p in lines)
+        else:
+            assert err == ""
+
+
 def test_safety_stop_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "travel.toml"
     cfg.write_text("[safety]\ntravel_max_m = 0.005\n")  # cart 2 starts at +0.01 m

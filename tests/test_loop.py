@@ -233,6 +233,20 @@ def test_board_dropping_the_amplifier_stops() -> None:
     assert r.stop.kind is StopKind.FAULT and "disabled the amplifier" in r.stop.message and r.control_ticks == 39
 
 
+def test_board_that_never_enables_stops() -> None:
+    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status & ~Status.ENABLED))
+    r = lp.run()
+    assert r.stop.kind is StopKind.FAULT and "did not report the amplifier enabled" in r.stop.message
+    assert r.control_ticks == round(0.1 * CFG.rate_hz)
+
+
+def test_limit_switch_stops() -> None:
+    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status | Status.LIMIT_SWITCH) if s.seq == 25 else s)
+    r = lp.run()
+    assert r.stop.kind is StopKind.TRAVEL and "limit switch" in r.stop.message and ctl.n == 24
+    assert_safe_end(board, log, StopKind.TRAVEL)
+
+
 def test_implausible_encoder_jump_stops() -> None:
     lp, board, ctl, log, _ = make(alter=lambda s: s._replace(counts=(s.counts[0] + 5000, s.counts[1])) if s.seq == 40 else s)
     r = lp.run()
