@@ -1,0 +1,742 @@
+"""The virtual rig: the simulated ECP-210 plant behind the real firmware core, on a host link.
+
+:class:`VirtualRig` is what ``ecp-hil serve`` runs. Each board tick, on absolute deadlines of the
+wall clock at the board's sample rate:
+
+1. the plant's encoder counts (latched at the end of the last period) go to the firmware core as the
+   raw 16-bit hardware counters, the limit switches from the carts' true positions as inputs;
+2. ``FirmwareCore.tick`` runs the board's logic (protocol, watchdog, limits, telemetry);
+3. the core's output goes to the host through the fault injector (:mod:`hil.faults`);
+4. the core's force output (after its clamp, limits and watchdog) drives the plant over the next
+   period (zero-order hold): the command computed from sample n, consumed at tick n + 1, acts from
+   n + 1 to n + 2, as on the real board.
+
+Between ticks the rig waits on the link (``select``), handing whatever the host sends to the core at
+once (ACKs leave immediately, commands wait for the next tick). The board clock in the telemetry is
+the ideal tick time (a hardware timer), so it matches the plant's time exactly; when the host OS
+delays the rig, the late ticks are caught up (and reported as ``rig_late`` events).
+
+Power-up: the firmware's extended counts start at 0 at its first tick. The rig powers the board up
+with the carts at the encoder zero and walks the counters to the plant's initial positions before
+real time starts (as if the carts were placed by hand after power-up), so board counts equal the
+plant's absolute counts and the daemon sees the same positions as with the ``sim`` backend.
+
+Links (:class:`Link`): :class:`SerialPtyLink` (the serial framing straight on a pseudo-terminal),
+:class:`SlcanPtyLink` (an SLCAN adapter on a pseudo-terminal, :mod:`hil.slcan`, to the core's CAN
+side), :class:`CanBusLink` (a python-can bus, e.g. ``virtual`` for in-process tests).
+
+Events (``emit``, one dict each; ``ecp-hil serve`` prints them as JSON lines): ``hello``, ``config``,
+``enable``, ``disable``, ``watchdog_trip``, ``fault``, ``limit_hit``, ``clear``, ``estop``,
+``zero``, and from the rig ``stall``, ``stall_end``, ``disconnect``, ``rig_late``, ``control``,
+``stats``. Every event carries ``t_board_s`` and ``sample``.
+"""
+
+from __future__ import annotations
+
+import abc
+import ctypes
+import ctypes.util
+import math
+import os
+import queue
+import random
+import select
+import threading
+import time
+import tty
+from typing import Any, Callable, Generic, TypeVar
+
+import can
+
+from ecp_rt import protocol as p
+from ecp_rt.config import RigConfig
+from ecp_rt.plant import SimulatedPlant
+from hil import fwcore
+from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
+from hil.fwcore import FirmwareCore
+from hil.slcan import SlcanAdapter
+
+__all__ = ["Link", "SerialPtyLink", "SlcanPtyLink", "CanBusLink", "VirtualRig", "Histogram", "set_timer_slack"]
+
+Emit = Callable[[dict[str, Any]], None]
+CanFrame = tuple[int, bytes]
+ToHost = TypeVar("ToHost")
+ToBoard = TypeVar("ToBoard")
+
+_POWER_UP_STEP = 500  # counts per tick while walking the counters to the initial positions
+_MAX_CATCH_UP_S = 0.05  # a rig delayed longer than this skips the missed ticks instead of bursting them
+_OUT_CAP = 16384  # bytes queued for a host that does not read, beyond which new frames are dropped
+_LATE_EVENT_INTERVAL_S = 1.0
+
+
+class Histogram:
+    """Counts in 1 us bins up to 20 ms (bounded memory), exact maximum; percentiles to 1 us."""
+
+    _N = 20_000
+
+    def __init__(self) -> None:
+        self.bins = [0] * (self._N + 1)
+        self.n = 0
+        self.max = 0.0
+
+    def add(self, us: float) -> None:
+        i = int(us)
+        self.bins[i if 0 <= i < self._N else self._N] += 1
+        self.n += 1
+        if us > self.max:
+            self.max = us
+
+    def percentile(self, q: float) -> float:
+        if not self.n:
+            return math.nan
+        rank = max(1, math.ceil(q * self.n))
+        acc = 0
+        for i, c in enumerate(self.bins):
+            acc += c
+            if acc >= rank:
+                return self.max if i == self._N else float(i)
+        return self.max
+
+    def summary(self) -> dict[str, float]:
+        """``n``, ``p50``, ``p99``, ``max`` in us (NaN without values)."""
+        return {"n": self.n, "p50": self.percentile(0.5), "p99": self.percentile(0.99), "max": self.max if self.n else math.nan}
+
+
+def set_timer_slack(ns: int = 1) -> bool:
+    """``prctl(PR_SET_TIMERSLACK, ns)`` for the calling thread, so waits end on time; False if not possible."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name, use_errno=True) if name else ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ns, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+# ---- links ------------------------------------------------------------------------------------
+
+
+class Link(abc.ABC, Generic[ToHost, ToBoard]):
+    """The rig's side of one host link, in frames: what the host sent, what the board sends."""
+
+    name = "link"
+
+    def __init__(self) -> None:
+        self.closed = False
+        self.counters: dict[str, int] = {}
+
+    @abc.abstractmethod
+    def wait(self, timeout_s: float) -> None:
+        """Block until host input may be there or ``timeout_s`` passed."""
+
+    @abc.abstractmethod
+    def host_input(self) -> list[ToBoard]:
+        """The frames the host sent since the last call (non-blocking)."""
+
+    @abc.abstractmethod
+    def to_board(self, core: FirmwareCore, frame: ToBoard) -> None:
+        """Hand one host frame to the firmware core."""
+
+    @abc.abstractmethod
+    def board_output(self, core: FirmwareCore) -> list[ToHost]:
+        """Take the firmware core's pending output, as frames for the host."""
+
+    @abc.abstractmethod
+    def host_output(self, frames: list[ToHost]) -> None:
+        """Send frames to the host."""
+
+    @abc.abstractmethod
+    def corrupt_to_host(self, frame: ToHost, rng: random.Random) -> ToHost:
+        """A corrupted version of a board frame, as this link corrupts."""
+
+    @abc.abstractmethod
+    def corrupt_to_board(self, frame: ToBoard, rng: random.Random) -> ToBoard:
+        """A corrupted version of a host frame."""
+
+    @abc.abstractmethod
+    def force_command(self, frame: ToBoard) -> tuple[int, int] | None:
+        """``(seq, answers)`` if ``frame`` is a valid force command, else None (for the round trip)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Disconnect (idempotent)."""
+
+
+class _PtyLink(Link[ToHost, ToBoard]):
+    """A pseudo-terminal: the host opens :attr:`path`; the rig keeps both ends until :meth:`close`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no line editing or CR/LF translation before the host opens it
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self._slave)
+        self._out = bytearray()
+        self.counters = {"bytes_in": 0, "bytes_out": 0, "frames_dropped_host_not_reading": 0}
+
+    def wait(self, timeout_s: float) -> None:
+        if self.closed:
+            time.sleep(max(0.0, timeout_s))
+            return
+        if timeout_s > 0.0:
+            select.select([self.master], [], [], timeout_s)
+
+    def _read(self) -> bytes:
+        if self.closed:
+            return b""
+        chunks = []
+        while True:
+            try:
+                data = os.read(self.master, 4096)
+            except BlockingIOError:
+                break
+            except OSError:  # EIO: no slave side left
+                break
+            if not data:
+                break
+            chunks.append(data)
+        data = b"".join(chunks)
+        self.counters["bytes_in"] += len(data)
+        return data
+
+    def _write(self, data: bytes, frames: int) -> None:
+        if self.closed:
+            return
+        if len(self._out) > _OUT_CAP:
+            self.counters["frames_dropped_host_not_reading"] += frames
+        else:
+            self._out += data
+        while self._out:
+            try:
+                n = os.write(self.master, self._out)
+            except BlockingIOError:
+                return
+            except OSError:
+                return
+            self.counters["bytes_out"] += n
+            del self._out[:n]
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class SerialPtyLink(_PtyLink[bytes, bytes]):
+    """The board's serial framing (COBS frames, 0x00 delimited) straight on a pseudo-terminal."""
+
+    name = "serial"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._rx = bytearray()
+
+    def host_input(self) -> list[bytes]:
+        data = self._read()
+        if not data:
+            return []
+        self._rx += data
+        blocks = []
+        start = 0
+        buf = self._rx
+        while True:
+            i = buf.find(0, start)
+            if i < 0:
+                break
+            blocks.append(bytes(buf[start : i + 1]))
+            start = i + 1
+        del buf[:start]
+        if len(buf) > 4 * p.MAX_WIRE:  # no delimiter for far too long: garbage, let the core count it
+            blocks.append(bytes(buf))
+            buf.clear()
+        return blocks
+
+    def to_board(self, core: FirmwareCore, frame: bytes) -> None:
+        core.rx_bytes(frame)
+
+    def board_output(self, core: FirmwareCore) -> list[bytes]:
+        data = core.tx()
+        if not data:
+            return []
+        parts = data.split(b"\x00")
+        return [part + b"\x00" for part in parts[:-1]]
+
+    def host_output(self, frames: list[bytes]) -> None:
+        if frames:
+            self._write(b"".join(frames), len(frames))
+
+    def corrupt_to_host(self, frame: bytes, rng: random.Random) -> bytes:
+        return flip_bit(frame, rng)
+
+    def corrupt_to_board(self, frame: bytes, rng: random.Random) -> bytes:
+        return flip_bit(frame, rng)
+
+    def force_command(self, frame: bytes) -> tuple[int, int] | None:
+        if len(frame) < 10:
+            return None
+        try:
+            f = p.decode_frame(frame[:-1])
+        except p.ProtocolError:
+            return None
+        return (f.seq, f.message.answers) if isinstance(f.message, p.ForceCommand) else None
+
+
+def _can_force_command(frame: CanFrame) -> tuple[int, int] | None:
+    arb, data = frame
+    if arb != p.CanId.FORCE_CMD or len(data) != 5 or data[4] & ~1:
+        return None
+    return data[2], data[3]
+
+
+class SlcanPtyLink(_PtyLink[bytes, CanFrame]):
+    """An SLCAN adapter (:class:`hil.slcan.SlcanAdapter`) on a pseudo-terminal, to the core's CAN side."""
+
+    name = "slcan"
+
+    def __init__(self, bus_bitrate: int = 1_000_000) -> None:
+        super().__init__()
+        self.adapter = SlcanAdapter(bus_bitrate)
+
+    def host_input(self) -> list[CanFrame]:
+        data = self._read()
+        if not data:
+            return []
+        replies, frames = self.adapter.feed(data)
+        if replies:
+            self._write(replies, 0)
+        return frames
+
+    def to_board(self, core: FirmwareCore, frame: CanFrame) -> None:
+        core.rx_can(frame[0], frame[1])
+
+    def board_output(self, core: FirmwareCore) -> list[bytes]:
+        lines = []
+        for arb, data in core.tx_can():
+            line = self.adapter.encode(arb, data)
+            if line is not None:
+                lines.append(line)
+        return lines
+
+    def host_output(self, frames: list[bytes]) -> None:
+        if frames:
+            self._write(b"".join(frames), len(frames))
+
+    def corrupt_to_host(self, frame: bytes, rng: random.Random) -> bytes:
+        return garble_slcan_line(frame, rng)
+
+    def corrupt_to_board(self, frame: CanFrame, rng: random.Random) -> CanFrame:
+        return truncate_can(frame, rng)
+
+    def force_command(self, frame: CanFrame) -> tuple[int, int] | None:
+        return _can_force_command(frame)
+
+
+class CanBusLink(Link[CanFrame, CanFrame]):
+    """The core's CAN side on a python-can bus (e.g. ``can.Bus(interface="virtual", channel=...)``)."""
+
+    name = "can"
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__()
+        self.bus = bus
+        self._stash: list[CanFrame] = []
+        self.counters = {"frames_in": 0, "frames_out": 0, "send_errors": 0}
+
+    def _take(self, msg: can.Message | None) -> None:
+        if msg is not None and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+            self._stash.append((msg.arbitration_id, bytes(msg.data)))
+            self.counters["frames_in"] += 1
+
+    def wait(self, timeout_s: float) -> None:
+        if self.closed:
+            time.sleep(max(0.0, timeout_s))
+            return
+        self._take(self.bus.recv(max(0.0, timeout_s)))
+
+    def host_input(self) -> list[CanFrame]:
+        if not self.closed:
+            while True:
+                msg = self.bus.recv(0.0)
+                if msg is None:
+                    break
+                self._take(msg)
+        out, self._stash = self._stash, []
+        return out
+
+    def to_board(self, core: FirmwareCore, frame: CanFrame) -> None:
+        core.rx_can(frame[0], frame[1])
+
+    def board_output(self, core: FirmwareCore) -> list[CanFrame]:
+        return core.tx_can()
+
+    def host_output(self, frames: list[CanFrame]) -> None:
+        if self.closed:
+            return
+        for arb, data in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+                self.counters["frames_out"] += 1
+            except can.CanError:
+                self.counters["send_errors"] += 1
+
+    def corrupt_to_host(self, frame: CanFrame, rng: random.Random) -> CanFrame:
+        return truncate_can(frame, rng)
+
+    def corrupt_to_board(self, frame: CanFrame, rng: random.Random) -> CanFrame:
+        return truncate_can(frame, rng)
+
+    def force_command(self, frame: CanFrame) -> tuple[int, int] | None:
+        return _can_force_command(frame)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+# ---- the rig ----------------------------------------------------------------------------------
+
+
+def _names(bits: int) -> list[str]:
+    return [f.name for f in p.Fault if bits & f and f.name]
+
+
+class VirtualRig:
+    """The simulated plant behind the firmware core on ``link`` (see the module docstring).
+
+    Args:
+        cfg: rig configuration (plant, simulation, encoder, initial state, loop.rate_hz).
+        link: the host link.
+        emit: called with each event dict (from the rig's thread).
+        faults: fault-injection settings (changed at run time by :meth:`command`).
+        seed: seed of the fault injector's random numbers.
+        board_counts_per_m: the board's encoder resolution (default: the configuration's), to test a mismatch.
+        switches_m: positions (m) at or beyond which the negative / positive limit switches of each cart
+            are active; default 1 cm beyond ``safety.travel_min_m`` / ``travel_max_m``.
+        stall_at_s, stall_ms: stall the board's output for ``stall_ms`` ms, ``stall_at_s`` s after it is first enabled.
+        disconnect_at_s: close the link this long after the board is first enabled.
+        spin_s: busy-wait this long before each deadline (precision at the cost of CPU).
+    """
+
+    def __init__(
+        self,
+        cfg: RigConfig,
+        link: Link[Any, Any],
+        emit: Emit,
+        *,
+        faults: FaultSettings | None = None,
+        seed: int = 0,
+        board_counts_per_m: float | None = None,
+        switches_m: tuple[float, float] | None = None,
+        stall_at_s: float | None = None,
+        stall_ms: float = 0.0,
+        disconnect_at_s: float | None = None,
+        spin_s: float = 0.0,
+    ) -> None:
+        self.cfg = cfg
+        self.link = link
+        self.emit = emit
+        self.faults = faults if faults is not None else FaultSettings()
+        rng = random.Random(seed)
+        self.to_host: FrameFaults[Any] = FrameFaults(self.faults, "to-host", link.corrupt_to_host, rng)
+        self.to_board: FrameFaults[Any] = FrameFaults(self.faults, "to-board", link.corrupt_to_board, rng)
+        period_us = round(1e6 / cfg.rate_hz)
+        if abs(period_us - 1e6 / cfg.rate_hz) > 1e-6:
+            raise ValueError(f"loop.rate_hz = {cfg.rate_hz:g} Hz is not a whole number of microseconds per sample")
+        cpm = float(cfg.section("encoder")["counts_per_m"]) if board_counts_per_m is None else float(board_counts_per_m)
+        self.board = fwcore.board_defaults().with_(sample_period_us=period_us, counts_per_m=(cpm, cpm))
+        self.core = FirmwareCore(self.board)
+        self.plant = SimulatedPlant(cfg)
+        self.period_s = period_us / 1e6
+        self._period_us = period_us
+        if switches_m is None:
+            safety = cfg.section("safety")
+            switches_m = (float(safety["travel_min_m"]) - 0.01, float(safety["travel_max_m"]) + 0.01)
+        self.switches_m = switches_m
+        self.stall_at_s, self.stall_ms, self.disconnect_at_s = stall_at_s, stall_ms, disconnect_at_s
+        self.spin_s = spin_s
+        self.sample = 0  # ticks done = the telemetry seq of the next tick
+        self.counts = self.plant.encoder_counts()  # the plant's absolute counts at the last tick
+        self.lateness = Histogram()
+        self.round_trip = Histogram()
+        self.late_ticks = 0
+        self.skipped_ticks = 0
+        self.stall_dropped = 0
+        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._t_tel = [0.0] * 65536  # wall time each sample's telemetry left, by seq mod 2^16
+        self._answered = [False] * 65536
+        self._seq_mask = 0xFF if isinstance(link, (SlcanPtyLink, CanBusLink)) else 0xFFFF
+        self._last_cmd_seq: int | None = None
+        self._last_cmd_sample = -1
+        self._faults_prev = 0
+        self._enabled_at: float | None = None  # wall time of the first enable
+        self._stall_until: float | None = None
+        self._stall_done = False
+        self._last_late_event = -math.inf
+        self._late_max_since = 0.0
+        self._power_up()
+
+    # ---- control --------------------------------------------------------------------------------
+
+    def command(self, text: str) -> None:
+        """Queue a control command (thread-safe); carried out between ticks. See :meth:`_control`."""
+        self._commands.put(text.strip())
+
+    def _control(self, text: str) -> None:
+        """``drop P``, ``corrupt P``, ``duplicate P``, ``delay MS [P]``, ``direction D``, ``faults off``,
+        ``stall MS``, ``disconnect``, ``estop``, ``stats``."""
+        words = text.split()
+        if not words:
+            return
+        ok, error = True, None
+        try:
+            cmd, args = words[0], words[1:]
+            if cmd in ("drop", "corrupt", "duplicate") and len(args) == 1:
+                self.faults.update(**{cmd: float(args[0])})
+            elif cmd == "delay" and len(args) in (1, 2):
+                self.faults.update(delay_ms=float(args[0]), delay_prob=float(args[1]) if len(args) == 2 else 1.0)
+            elif cmd == "direction" and len(args) == 1:
+                self.faults.update(direction=args[0])
+            elif cmd == "faults" and args == ["off"]:
+                self.faults.update(drop=0.0, corrupt=0.0, duplicate=0.0, delay_prob=0.0, delay_ms=0.0)
+            elif cmd == "stall" and len(args) == 1:
+                self._start_stall(float(args[0]))
+            elif cmd == "disconnect" and not args:
+                self._disconnect()
+            elif cmd == "estop" and not args:
+                self.core.estop()
+            elif cmd == "stats" and not args:
+                self._event("stats", **self.stats())
+            else:
+                raise ValueError(f"unknown command {text!r}")
+        except ValueError as e:
+            ok, error = False, str(e)
+        self._event("control", command=text, ok=ok, error=error, faults=self.faults.as_dict())
+
+    def _start_stall(self, ms: float) -> None:
+        if not ms > 0:
+            raise ValueError(f"stall needs a duration > 0 ms, got {ms}")
+        self._stall_until = time.monotonic() + ms / 1e3
+        self._event("stall", ms=ms)
+
+    def _disconnect(self) -> None:
+        if not self.link.closed:
+            self.link.close()
+            self.to_host.clear()
+            self.to_board.clear()
+            self._event("disconnect", link=self.link.name)
+
+    # ---- events -----------------------------------------------------------------------------------
+
+    @property
+    def t_board_s(self) -> float:
+        """Board time of the last tick (s)."""
+        return max(0, self.sample - 1) * self.period_s
+
+    def _event(self, name: str, **fields: Any) -> None:
+        self.emit({"event": name, "t_board_s": round(self.t_board_s, 6), "sample": self.sample - 1, **fields})
+
+    def _board_events(self) -> None:
+        core = self.core
+        ev = core.take_events()
+        faults = core.faults
+        if ev:
+            new = faults & ~self._faults_prev
+            if ev & fwcore.EV_HELLO:
+                self._event("hello")
+            if ev & fwcore.EV_CONFIG:
+                self._event("config", **core.config())
+            if ev & fwcore.EV_CLEARED:
+                self._event("clear", faults=_names(faults))
+            if ev & fwcore.EV_ESTOP:
+                self._event("estop", force_n=core.force_output, amp_enabled=core.amp_enabled)
+            if ev & fwcore.EV_ZERO:
+                self._event("zero", counts=list(core.counts))
+            if ev & fwcore.EV_FAULT:
+                limits = int(p.Fault.LIMIT_HIT | p.Fault.TRAVEL_HIT)
+                if new & p.Fault.WATCHDOG:
+                    since = (self.sample - 1 - self._last_cmd_sample) * self.period_s * 1e3 if self._last_cmd_sample >= 0 else None
+                    self._event("watchdog_trip", force_n=core.force_output, amp_enabled=core.amp_enabled,
+                                watchdog_ms=core.config()["watchdog_us"] / 1e3, since_last_command_ms=since)  # fmt: skip
+                if new & limits:
+                    self._event("limit_hit", kinds=_names(new & limits), counts=list(core.counts),
+                                force_n=core.force_output)  # fmt: skip
+                other = new & ~(limits | int(p.Fault.WATCHDOG))
+                if other or not new:
+                    self._event("fault", new=_names(other), faults=_names(faults), force_n=core.force_output,
+                                amp_enabled=core.amp_enabled)  # fmt: skip
+            if ev & fwcore.EV_ENABLED:
+                if self._enabled_at is None:
+                    self._enabled_at = time.monotonic()
+                self._event("enable")
+            if ev & fwcore.EV_DISABLED:
+                self._event("disable", force_n=core.force_output, amp_enabled=core.amp_enabled, faults=_names(faults))
+        self._faults_prev = faults
+
+    # ---- board ------------------------------------------------------------------------------------
+
+    def _inputs(self) -> int:
+        qi, _, qo, _ = self.plant.state
+        lo, hi = self.switches_m
+        bits = 0
+        if qi <= lo:
+            bits |= p.Input.LSW1_NEG
+        if qi >= hi:
+            bits |= p.Input.LSW1_POS
+        if qo <= lo:
+            bits |= p.Input.LSW2_NEG
+        if qo >= hi:
+            bits |= p.Input.LSW2_POS
+        return int(bits)
+
+    def _power_up(self) -> None:
+        """First ticks with the carts at the encoder zero, then the counters walked to the initial counts."""
+        target = self.plant.encoder_counts()
+        n = max(1, math.ceil(max(abs(target[0]), abs(target[1])) / _POWER_UP_STEP))
+        for i in range(n + 1):
+            raw = (round(target[0] * i / n), round(target[1] * i / n))
+            self.core.tick(self.sample * self._period_us, raw, self._inputs())
+            self.sample += 1
+        self.core.take_events()
+        self.core.tx()
+        self.core.tx_can()
+        self._faults_prev = self.core.faults
+
+    def _tick(self) -> None:
+        core, plant = self.core, self.plant
+        c1, c2 = self.counts = plant.encoder_counts()
+        core.tick((self.sample * self._period_us) & 0xFFFFFFFF, (c1 & 0xFFFF, c2 & 0xFFFF), self._inputs())
+        seq = self.sample & self._seq_mask
+        self.sample += 1
+        self._flush_board(time.monotonic())
+        self._t_tel[seq] = time.monotonic()
+        self._answered[seq] = False
+        self._board_events()
+        plant.step(core.force_output)
+
+    def _flush_board(self, now: float) -> None:
+        frames = self.link.board_output(self.core)
+        if not frames:
+            return
+        if self._stall_until is not None:
+            self.stall_dropped += len(frames)
+            return
+        out: list[Any] = []
+        for f in frames:
+            out += self.to_host.push(f, now)
+        self.link.host_output(out)
+
+    def _receive(self, now: float) -> None:
+        """Host input and due delayed host frames to the core (what arrived before a tick is consumed by it)."""
+        link, core = self.link, self.core
+        for frame in link.host_input():
+            cmd = link.force_command(frame)
+            if cmd is not None and cmd[0] != self._last_cmd_seq:
+                self._last_cmd_seq = cmd[0]
+                self._last_cmd_sample = self.sample - 1
+                a = cmd[1] & self._seq_mask
+                if not self._answered[a] and self._t_tel[a]:
+                    self._answered[a] = True
+                    self.round_trip.add((now - self._t_tel[a]) * 1e6)
+            for f in self.to_board.push(frame, now):
+                link.to_board(core, f)
+        for f in self.to_board.due(now):
+            link.to_board(core, f)
+
+    def _service(self, now: float) -> None:
+        """Control commands, scheduled faults, host input, delayed frames; then what the board answered."""
+        while True:
+            try:
+                self._control(self._commands.get_nowait())
+            except queue.Empty:
+                break
+        if self._enabled_at is not None:
+            since = now - self._enabled_at
+            if self.stall_at_s is not None and not self._stall_done and since >= self.stall_at_s:
+                self._stall_done = True
+                self._start_stall(self.stall_ms)
+            if self.disconnect_at_s is not None and since >= self.disconnect_at_s:
+                self.disconnect_at_s = None
+                self._disconnect()
+        if self._stall_until is not None and now >= self._stall_until:
+            self._stall_until = None
+            self._event("stall_end", dropped=self.stall_dropped)
+        self._receive(now)
+        held = self.to_host.due(now)
+        if held:
+            self.link.host_output(held)
+        self._flush_board(now)
+        self._board_events()
+
+    def _wait(self, deadline: float) -> None:
+        """Serve the link until ``deadline`` (absolute, monotonic), ending with a short spin if configured."""
+        until = deadline - self.spin_s
+        while True:
+            now = time.monotonic()
+            if now >= until:
+                break
+            self._service(now)
+            now = time.monotonic()
+            left = until - now
+            if left <= 0.0:
+                break
+            for q in (self.to_host, self.to_board):
+                due = q.next_due()
+                if due is not None:
+                    left = min(left, max(0.0, due - now))
+            self.link.wait(left)
+        while time.monotonic() < deadline:
+            pass
+
+    def run(self, stop: threading.Event) -> None:
+        """Tick on absolute deadlines until ``stop`` is set; then emit ``stats``."""
+        set_timer_slack(1)
+        period = self.period_s
+        t0 = time.monotonic()
+        k = 0
+        try:
+            while not stop.is_set():
+                deadline = t0 + k * period
+                self._wait(deadline)
+                late = time.monotonic() - deadline
+                if late > _MAX_CATCH_UP_S:
+                    skip = int(late / period)
+                    self.skipped_ticks += skip
+                    t0 += skip * period
+                    deadline += skip * period
+                    late -= skip * period
+                self.lateness.add(late * 1e6)
+                if late > period:
+                    self.late_ticks += 1
+                    self._late_max_since = max(self._late_max_since, late)
+                    now = time.monotonic()
+                    if now - self._last_late_event >= _LATE_EVENT_INTERVAL_S:
+                        self._last_late_event = now
+                        self._event("rig_late", late_ms=round(self._late_max_since * 1e3, 3),
+                                    late_ticks=self.late_ticks, skipped_ticks=self.skipped_ticks)  # fmt: skip
+                        self._late_max_since = 0.0
+                self._receive(time.monotonic())
+                self._tick()
+                k += 1
+        finally:
+            self._event("stats", **self.stats())
+
+    def stats(self) -> dict[str, Any]:
+        """Tick timing, round trips (telemetry out -> the command answering it in), core and fault counters."""
+        return {
+            "ticks": self.sample,
+            "lateness_us": self.lateness.summary(),
+            "late_ticks": self.late_ticks,
+            "skipped_ticks": self.skipped_ticks,
+            "round_trip_us": self.round_trip.summary(),
+            "stall_dropped": self.stall_dropped,
+            "core": self.core.stats(),
+            "faults_to_host": dict(self.to_host.counters),
+            "faults_to_board": dict(self.to_board.counters),
+            "link": dict(self.link.counters),
+            "force_n": self.core.force_output,
+            "amp_enabled": self.core.amp_enabled,
+            "board_faults": _names(self.core.faults),
+        }
