@@ -1,0 +1,258 @@
+"""The ``can`` backend: the ECP-210 interface board on a CAN bus (wire protocol 1.0, CAN mapping).
+
+The board sends TELEM_A + TELEM_B (same 8-bit ``seq``) every sample and takes one FORCE_CMD per
+sample (IDs and signals: ``firmware_bridge/ecp210.dbc``, ``docs/protocol.md`` section 7). The bus is
+anything python-can opens by interface name: ``slcan`` (a USB-CAN adapter, or ``ecp-hil serve
+--transport slcan``), ``socketcan``, ``pcan``, ``virtual`` (in-process), ... from
+``board.can_interface``, ``board.can_channel`` (``port`` overrides it) and ``board.can_bitrate``.
+
+The protocol flows, supervision and status mapping are those of the serial driver
+(:class:`ecp_rt.backends.serial.LinkBoard`); what differs on CAN:
+
+- handshake: CONTROL(HELLO) answered by the 11 INFO pages of the HELLO reply (one per board tick);
+- configuration: the CONFIG pages one at a time, each acknowledged, then COMMIT (stop-and-wait);
+- narrower fields: counts int24, board time 24 bits, seq 8 bits (unwrapped with the board time),
+  status and faults as their low bytes; the full fault word comes with the board's FAULT frames
+  (ENC_RANGE, bit 8, is only visible there and through status.FAULT);
+- CAN's CRC drops corrupted frames in the controller; what reaches the driver and fails decoding
+  (wrong DLC, unknown page) or cannot be parsed by the adapter's driver is counted as a bad frame;
+  frames from another node on the board's host-side IDs (another controller commanding the board)
+  are link errors.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import can
+
+from ecp_rt import protocol as p
+from ecp_rt.backends.serial import LinkBoard
+from ecp_rt.config import RigConfig
+from ecp_rt.hal import BoardError
+
+__all__ = ["CanBoard", "create_board"]
+
+_BOARD_IDS = (p.CanId.FAULT, p.CanId.TELEM_A, p.CanId.TELEM_B, p.CanId.ACK, p.CanId.INFO)
+_HOST_IDS = (p.CanId.ESTOP, p.CanId.FORCE_CMD, p.CanId.CONTROL, p.CanId.CONFIG)
+_REQUEST_ATTEMPTS = 3
+
+
+class CanBoard(LinkBoard):
+    """The interface board on a python-can bus.
+
+    Args:
+        cfg: rig configuration.
+        interface: python-can interface name (``slcan``, ``socketcan``, ``virtual``, ...).
+        channel: the interface's channel (for ``slcan`` the adapter's serial device).
+        bitrate: CAN bit rate (1 Mbit/s for the board).
+        bus_kwargs: further keyword arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+    """
+
+    SEQ_BITS = 8
+    TIME_BITS = 24
+    LINK = "CAN"
+
+    def __init__(self, cfg: RigConfig, interface: str, channel: str, bitrate: int,
+                 bus_kwargs: dict[str, Any] | None = None) -> None:  # fmt: skip
+        super().__init__(cfg, f"{interface}:{channel}")
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self._bus: can.BusABC | None = None
+        self._cmd_seq = 0
+        self._ctl_seq = 0
+        self._pairer = p.CanTelemetryPairer()
+        self._acks: list[p.CanAck] = []
+        self._info = p.InfoAssembler()
+        self._hello_reply: p.HelloReply | None = None
+        self._faults_hi = 0  # fault bits above the low byte, from FAULT frames
+        self._answered = [0] * 256  # the sample seq each command seq answered (for the command lag)
+        self._can_counters: dict[str, int] = {"bad_decode": 0, "bad_adapter": 0, "other_host_frames": 0, "ignored": 0}
+
+    # ---- bus I/O -------------------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        filters = [{"can_id": int(i), "can_mask": 0x7FF, "extended": False} for i in (*_BOARD_IDS, *_HOST_IDS)]
+        try:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
+                                can_filters=filters, **self.bus_kwargs)  # fmt: skip
+        except (can.CanError, OSError, ValueError, ImportError, TypeError) as e:
+            raise BoardError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {e}") from None
+        self._pairer = p.CanTelemetryPairer()
+        self._info = p.InfoAssembler()
+
+    def _disconnect(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001 - a dead adapter may fail in any way on shutdown
+                pass
+
+    def _send_frame(self, msg: p.CanMessage) -> None:
+        if self._dead is not None:
+            raise BoardError(self._dead)
+        assert self._bus is not None
+        arb, data = p.can_encode(msg)
+        try:
+            self._bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False),
+                           timeout=max(0.01, self.link_timeout_s))  # fmt: skip
+        except (can.CanError, OSError, ValueError) as e:
+            raise self._lost(f"send failed: {e}") from None
+
+    def _pump(self, timeout_s: float) -> bool:
+        if self._dead is not None:
+            raise BoardError(self._dead)
+        assert self._bus is not None
+        got = False
+        wait = timeout_s
+        while True:
+            try:
+                msg = self._bus.recv(wait)
+            except (can.CanOperationError, OSError) as e:
+                raise self._lost(f"receive failed: {e}") from None
+            except (ValueError, IndexError, UnicodeDecodeError, can.CanError):
+                # a line the adapter's driver cannot parse (slcan over a noisy serial link)
+                self._can_counters["bad_adapter"] += 1
+                if self.monitor is not None:
+                    self.monitor.bad_frame()
+                got = True
+                wait = 0.0
+                continue
+            if msg is None:
+                return got
+            got = True
+            wait = 0.0
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: can.Message) -> None:
+        cc = self._can_counters
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            cc["ignored"] += 1
+            return
+        arb = msg.arbitration_id
+        if arb in _HOST_IDS:  # another node commanding our board
+            cc["other_host_frames"] += 1
+            if self.monitor is not None:
+                self.monitor.error()
+            return
+        try:
+            m = p.can_decode(arb, bytes(msg.data))
+        except p.ProtocolError as e:
+            if e.reason == "type":
+                cc["ignored"] += 1
+                return
+            cc["bad_decode"] += 1
+            if self.monitor is not None:
+                self.monitor.bad_frame()
+            return
+        self._counters["frames_received"] += 1
+        if isinstance(m, (p.CanTelemetryA, p.CanTelemetryB)):
+            s = self._pairer.feed(m)
+            if s is not None:
+                faults = s.faults | self._faults_hi
+                if s.status & p.Status.FAULT and not faults:
+                    faults = int(p.Fault.ENC_RANGE)  # latched, above the low byte, its FAULT frame missed
+                lag = (s.seq - self._answered[s.cmd_seq]) & 0xFF
+                self._on_telemetry(s.seq, s.time_us24, s.enc, s.force_mn, s.status, faults, s.cmd_seq, lag, None)
+        elif isinstance(m, p.CanAck):
+            if m.code != p.AckCode.OK:
+                self._counters["nacks"] += 1
+            if len(self._acks) > 64:
+                del self._acks[:32]
+            self._acks.append(m)
+        elif isinstance(m, p.CanFault):
+            self._counters["fault_reports"] += 1
+            self._faults_hi = m.faults & 0xFF00
+        elif isinstance(m, p.CanInfo):
+            reply = self._info.feed(m)
+            if reply is not None:
+                self._hello_reply = reply
+
+    def _request(self, msg: p.CanMessage, kind: int, ref: int, timeout_s: float) -> p.CanAck:
+        """Send ``msg`` and wait for the ACK with ``kind``/``ref``, resending up to three times."""
+        for attempt in range(_REQUEST_ATTEMPTS):
+            if attempt:
+                self._counters["request_retries"] += 1
+            self._acks.clear()
+            self._send_frame(msg)
+            deadline = time.monotonic() + timeout_s
+            while True:
+                for ack in self._acks:
+                    if ack.kind == kind and ack.ref == ref:
+                        return ack
+                if time.monotonic() >= deadline:
+                    break
+                self._wait_until(deadline)
+        raise BoardError(f"no answer from the board ({self.where}) to {type(msg).__name__} after "
+                         f"{_REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+
+    def _next_ctl(self) -> int:
+        self._ctl_seq = (self._ctl_seq + 1) & 0xFF
+        return self._ctl_seq
+
+    # ---- protocol flows ------------------------------------------------------------------------
+
+    def _hello(self) -> p.HelloReply:
+        timeout = 0.3  # 11 INFO pages, one per board tick
+        for attempt in range(_REQUEST_ATTEMPTS):
+            if attempt:
+                self._counters["request_retries"] += 1
+            self._hello_reply = None
+            self._info = p.InfoAssembler()
+            self._acks.clear()
+            seq = self._next_ctl()
+            self._send_frame(p.CanControl.hello(seq))
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                self._wait_until(deadline)
+                for ack in self._acks:
+                    if ack.kind == p.MsgType.HELLO and ack.ref == seq and ack.code == p.AckCode.VERSION:
+                        raise BoardError(f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
+                                         "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
+                if self._hello_reply is not None:
+                    return self._hello_reply
+        raise BoardError(
+            f"no INFO reply to HELLO on {self.where} within {_REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms: is the board "
+            f"powered and on this bus, is the bit rate ({self.bitrate} bit/s) right, is the bus terminated?"
+        )
+
+    def _configure(self, cfg: p.Config) -> None:
+        for page in p.config_pages(cfg):
+            ack = self._request(page, p.MsgType.CONFIG, page.page, 0.05)
+            if ack.code != p.AckCode.OK:
+                what = "COMMIT" if page.page == p.CanConfigPage.COMMIT else p.CanConfigPage(page.page).name
+                raise BoardError(f"the board refused CONFIG page {what} ({p.AckCode(ack.code).name}): {cfg}")
+
+    def _clear_faults(self) -> tuple[int, int]:
+        seq = self._next_ctl()
+        ack = self._request(p.CanControl.clear_fault(seq), p.MsgType.CLEAR_FAULT, seq, 0.05)
+        if ack.code == p.AckCode.OK:
+            self._faults_hi = 0
+        return ack.code, self._last_faults
+
+    def _send_force(self, force_mn: int, answers: int, enable: bool) -> int:
+        self._cmd_seq = (self._cmd_seq + 1) & 0xFF
+        self._answered[self._cmd_seq] = answers & 0xFF
+        self._send_frame(p.CanForceCommand(force_mn, self._cmd_seq, answers & 0xFF, enable))
+        self._note_command(self._cmd_seq)
+        return self._cmd_seq
+
+    def _send_estop(self) -> None:
+        self._send_frame(p.CanEstop())
+
+    def link_stats(self) -> dict[str, Any]:
+        """Link counters (see :meth:`LinkBoard.link_stats`) plus the CAN ones (unpaired telemetry, ...)."""
+        out = super().link_stats()
+        out.update(self._can_counters)
+        out["telemetry_unpaired"] = self._pairer.unpaired
+        return out
+
+
+def create_board(cfg: RigConfig, port: str | None = None) -> CanBoard:
+    """The CAN board of ``cfg`` (HAL entry point): ``port`` overrides ``board.can_channel``."""
+    b = cfg.section("board")
+    return CanBoard(cfg, str(b["can_interface"]), port if port is not None else str(b["can_channel"]), int(b["can_bitrate"]))
