@@ -309,7 +309,7 @@ class LinkBoard(Board):
         self._rtt: deque[float] = deque(maxlen=4096)
         self._counters: dict[str, int] = {
             "commands_sent": 0, "frames_received": 0, "unexpected_frames": 0, "nacks": 0, "fault_reports": 0,
-            "request_retries": 0, "late_commands": 0,
+            "request_retries": 0, "late_commands": 0, "commands_coalesced": 0,
         }  # fmt: skip
 
     # ---- link-specific hooks -------------------------------------------------------------------
@@ -534,9 +534,19 @@ class LinkBoard(Board):
                 return None
 
     def write_force(self, force_n: float) -> None:
-        """FORCE_COMMAND for the coming period: ``Units.safe_force`` clamps it, 0 N unless enabled."""
+        """FORCE_COMMAND for the coming period: ``Units.safe_force`` clamps it, 0 N unless enabled.
+
+        A host working off a backlog computes forces from samples older than the newest one already
+        received; the board would apply only the last command before its next tick anyway, so while
+        a newer sample is queued an enabling command is not sent (counted as ``commands_coalesced``):
+        the one answering the newest sample follows at once. This keeps the link at one command
+        per sample (the CAN frame budget). Disabling commands are always sent.
+        """
         self._check()
         enable = self._want_enabled
+        if enable and self._pending:
+            self._counters["commands_coalesced"] += 1
+            return
         force_mn = Units.newton_to_millinewton(self.units.safe_force(force_n)) if enable else 0
         self._send_force(force_mn, self._answers, enable)
 
