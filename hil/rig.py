@@ -557,7 +557,7 @@ class VirtualRig:
             if ev & fwcore.EV_FAULT:
                 limits = int(p.Fault.LIMIT_HIT | p.Fault.TRAVEL_HIT)
                 if new & p.Fault.WATCHDOG:
-                    since = (self.sample - 1 - self._last_cmd_sample) * self.period_s * 1e3 if self._last_cmd_sample >= 0 else None
+                    since = (self.sample - 1 - self._last_cmd_sample) * self._period_us / 1e3 if self._last_cmd_sample >= 0 else None
                     self._event("watchdog_trip", force_n=core.force_output, amp_enabled=core.amp_enabled,
                                 watchdog_ms=core.config()["watchdog_us"] / 1e3, since_last_command_ms=since)  # fmt: skip
                 if new & limits:
