@@ -1,0 +1,257 @@
+"""The CAN driver (ecp_rt.backends.can) on python-can's ``virtual`` bus in-process and over the virtual rig's
+SLCAN adapter (``slcan`` across processes), the SLCAN emulation itself, frame budget and bus load, fuzzing."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ecp_rt import protocol as p
+from ecp_rt.backends import can as cb
+from ecp_rt.backends.serial import LinkMonitor
+from ecp_rt.config import load_config
+from ecp_rt.hal import BoardError, Status, make_board
+from hil.rig import CanBusLink, VirtualRig
+from hil.slcan import SlcanAdapter
+from hil_support import Rig
+
+CFG = load_config()
+_channels = itertools.count()
+
+
+def _channel() -> str:
+    return f"ecp-test-{next(_channels)}"
+
+
+def frame_bits(dlc: int) -> int:
+    """Worst-case bits of a classic 11-bit frame with ``dlc`` data bytes, interframe space included (protocol.md 7)."""
+    return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
+
+
+# ---- the SLCAN adapter ------------------------------------------------------------------------
+
+
+def test_slcan_adapter_commands() -> None:
+    a = SlcanAdapter(1_000_000)
+    assert a.feed(b"t1005C409070001\r") == (b"\a", [])  # not open yet
+    assert a.feed(b"O\r") == (b"\a", [])  # no bit rate yet
+    assert a.feed(b"C\r\r") == (b"\a\r", [])  # C while closed: error; empty line: OK (python-can sends both)
+    assert a.feed(b"S8\rO\r") == (b"\r\r", [])
+    assert a.exchanging
+    assert a.feed(b"S6\r") == (b"\a", [])  # no bit-rate change while open
+    assert a.feed(b"t1005C409070001\r") == (b"z\r", [(0x100, bytes.fromhex("C409070001"))])
+    assert a.feed(b"t10") == (b"", [])  # partial line: waits for the CR
+    assert a.feed(b"00\r") == (b"z\r", [(0x100, b"")])
+    for bad in (b"t1009\r", b"t1002AB\r", b"t10G1AA\r", b"t8001AA\r", b"tXYZ0\r", b"Q\r", b"S9\r"):
+        assert a.feed(bad) == (b"\a", []), bad
+    assert a.feed(b"T000001001AA\r") == (b"Z\r", [])  # extended: sent, not ours
+    assert a.feed(b"r1000\r") == (b"z\r", [])
+    assert a.feed(b"V\rN\rF\r") == (b"V1013\rNECP0\rF00\r", [])
+    assert a.encode(0x180, bytes(range(8))) == b"t18080001020304050607\r"
+    assert a.feed(b"x" * 70 + b"\r")[0].startswith(b"\a")  # overlong line
+    assert a.feed(b"C\r") == (b"\r", [])
+    assert a.encode(0x180, b"\x01") is None and a.counters["not_delivered"] == 1
+
+
+def test_slcan_adapter_at_another_bit_rate_exchanges_nothing() -> None:
+    a = SlcanAdapter(1_000_000)
+    assert a.feed(b"S6\rO\r") == (b"\r\r", [])
+    assert a.feed(b"t1000\r") == (b"z\r", [])  # accepted by the adapter, never seen on the bus
+    assert a.encode(0x180, b"") is None
+
+
+# ---- in-process on python-can's virtual bus -------------------------------------------------
+
+
+class _BusRig:
+    """A VirtualRig on a virtual CAN channel, in a thread; plus a listening node that sees every frame."""
+
+    def __init__(self, **kw: object) -> None:
+        self.channel = _channel()
+        self.bus = can.Bus(interface="virtual", channel=self.channel)
+        self.monitor = can.Bus(interface="virtual", channel=self.channel)
+        self.events: list[dict] = []
+        self.rig = VirtualRig(CFG, CanBusLink(self.bus), self.events.append, **kw)  # type: ignore[arg-type]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self.rig.run, args=(self._stop,), daemon=True)
+        self._thread.start()
+
+    def board(self) -> cb.CanBoard:
+        return cb.CanBoard(CFG, "virtual", self.channel, 1_000_000)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.bus.shutdown()
+        self.monitor.shutdown()
+
+
+@pytest.fixture
+def bus_rig():
+    r = _BusRig()
+    yield r
+    r.stop()
+
+
+def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
+    board = bus_rig.board()
+    info = board.open()
+    assert info.name.startswith(f"ECP-210 interface board on virtual:{bus_rig.channel} (CAN")
+    assert (info.protocol_version, info.sample_rate_hz) == ("1.0", 1000.0)
+    assert bus_rig.rig.core.config() == {"watchdog_us": 50_000, "force_limit_mn": 10_000, "travel_min": (-22660, -22660),
+                                         "travel_max": (22660, 22660), "travel_limits": True, "enc_jump_max": 1133}  # fmt: skip
+    board.enable()
+    last = None
+    for _ in range(300):
+        s = board.read_sample(0.5)
+        assert s is not None and not s.status & Status.faults()
+        if last is not None:
+            assert s.seq == last.seq + 1 and s.t_board_s == pytest.approx(last.t_board_s + 0.001)
+        last = s
+        board.write_force(0.8)
+    assert last is not None and last.status & Status.ENABLED and last.applied_force_n == 0.8
+    assert last.seq > 256  # the 8-bit seq was unwrapped
+    board.close()
+    time.sleep(0.02)
+    assert not bus_rig.rig.core.amp_enabled and bus_rig.rig.core.force_output == 0.0
+    stats = board.link_stats()
+    assert stats["bad_frames"] == 0 and stats["telemetry_unpaired"] == 0 and stats["other_host_frames"] == 0
+
+
+def test_frame_budget_and_bus_load(bus_rig: _BusRig) -> None:
+    """At most 4 frames per 1 ms sample and < 50 % of 1 Mbit/s, counted on the bus during a run with force."""
+    board = bus_rig.board()
+    board.open()
+    board.enable()
+    while bus_rig.monitor.recv(0.0) is not None:
+        pass
+    per_sample: list[list[int]] = [[]]  # DLCs of the frames from one TELEM_A to the next
+    for _ in range(500):
+        s = board.read_sample(0.5)
+        assert s is not None
+        board.write_force(0.5)
+        while (m := bus_rig.monitor.recv(0.0)) is not None:
+            if m.arbitration_id == p.CanId.TELEM_A:
+                per_sample.append([])
+            per_sample[-1].append(len(m.data))
+    board.close()
+    samples = per_sample[2:-1]
+    counts = sorted(len(v) for v in samples)
+    bits = sorted(sum(frame_bits(d) for d in v) for v in samples)
+    # a telemetry window holds more frames only when the rig or the host ran late (a burst caught up)
+    assert sum(counts) / len(counts) <= 4 and counts[int(0.95 * len(counts))] <= 4
+    assert sum(bits) / len(bits) / 1000 < 0.5 and bits[int(0.95 * len(bits))] <= 480
+
+
+def test_fault_bits_above_the_low_byte() -> None:
+    """ENC_RANGE (bit 8) is only in FAULT frames and status.FAULT; the driver still reports ENCODER_FAULT."""
+    board = cb.CanBoard(CFG, "virtual", _channel(), 1_000_000)
+    board.monitor = LinkMonitor(8, 24, 1000, 0.02)
+
+    def sample(seq: int, status: int, faults: int) -> int:
+        for m in (p.CanTelemetryA(1, 2, 0, seq), p.CanTelemetryB(seq * 1000, status, faults, 0, seq)):
+            board._dispatch(can.Message(arbitration_id=m.ID, data=m.pack(), is_extended_id=False))
+        return board._pending.pop()[0].status
+
+    assert sample(1, p.Status.SESSION, 0) == 0
+    assert sample(2, p.Status.SESSION | p.Status.FAULT, 0) == Status.ENCODER_FAULT  # its FAULT frame missed
+    assert sample(3, p.Status.SESSION | p.Status.FAULT, p.Fault.LIMIT_HIT) == 0  # a warning only
+    f = p.CanFault(int(p.Fault.ENC_RANGE | p.Fault.LIMIT_HIT), int(p.Fault.ENC_RANGE), 4)
+    board._dispatch(can.Message(arbitration_id=f.ID, data=f.pack(), is_extended_id=False))
+    assert sample(4, p.Status.SESSION | p.Status.FAULT, p.Fault.LIMIT_HIT) == Status.ENCODER_FAULT
+    cmd = p.CanForceCommand(1000, 1)
+    board._dispatch(can.Message(arbitration_id=cmd.ID, data=cmd.pack(), is_extended_id=False))
+    assert board.link_stats()["other_host_frames"] == 1  # another node commanding our board
+
+
+_IDS = st.sampled_from([*map(int, p.CanId), 0x7FF, 0x181 + 1, 0x000])
+
+
+@settings(max_examples=300, deadline=None)
+@given(frames=st.lists(st.tuples(_IDS, st.binary(max_size=8), st.booleans()), max_size=30))
+def test_fuzzed_frames_never_crash_the_driver(frames: list[tuple[int, bytes, bool]]) -> None:
+    board = cb.CanBoard(CFG, "virtual", "unused", 1_000_000)
+    board.monitor = LinkMonitor(8, 24, 1000, 0.02)
+    for arb, data, extended in frames:
+        board._dispatch(can.Message(arbitration_id=arb, data=data, is_extended_id=extended))
+    stats = board.link_stats()
+    assert stats["samples"] == len(board._pending)
+    for sample, _, _ in board._pending:
+        assert isinstance(sample.counts[0], int) and -(2**23) <= sample.counts[0] < 2**23
+
+
+def test_protocol_major_mismatch_refused() -> None:
+    """A board that answers HELLO with protocol 2.1 INFO pages (played by a test node)."""
+    channel = _channel()
+    node = can.Bus(interface="virtual", channel=channel)
+    reply = p.HelloReply(2, 1, (2, 0, 0), 12, 3, 1000, (226600.0, 226600.0), 15000, 10000, 20000, 3000, 10**6, 20000)
+    stop = threading.Event()
+
+    def fake_board() -> None:
+        while not stop.is_set():
+            m = node.recv(0.05)
+            if m is not None and m.arbitration_id == p.CanId.CONTROL and m.data[0] == p.CanOp.HELLO:
+                for info in p.info_pages(reply):
+                    node.send(can.Message(arbitration_id=info.ID, data=info.pack(), is_extended_id=False))
+
+    thread = threading.Thread(target=fake_board, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(BoardError, match="speaks wire protocol 2.1, this driver 1.0"):
+            cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
+    finally:
+        stop.set()
+        thread.join(2)
+        node.shutdown()
+
+
+def test_no_board_on_the_bus_and_bad_interface() -> None:
+    node = can.Bus(interface="virtual", channel=(channel := _channel()))
+    try:
+        with pytest.raises(BoardError, match=r"no INFO reply to HELLO on virtual:ecp-test-\d+ .* is the bit rate"):
+            cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
+    finally:
+        node.shutdown()
+    with pytest.raises(BoardError, match="cannot open CAN interface 'no-such-interface'"):
+        cb.CanBoard(CFG, "no-such-interface", "x", 1_000_000).open()
+    board = make_board("can", CFG, "/dev/ttyUSB7")
+    assert isinstance(board, cb.CanBoard) and (board.interface, board.channel, board.bitrate) == ("slcan", "/dev/ttyUSB7", 1_000_000)
+
+
+def test_encoder_resolution_mismatch_refused() -> None:
+    r = _BusRig(board_counts_per_m=2266.0)
+    try:
+        with pytest.raises(BoardError, match="encoder resolution mismatch on cart 1: the board reports 2266 counts/m"):
+            r.board().open()
+    finally:
+        r.stop()
+
+
+# ---- across processes: python-can's slcan on the rig's pseudo-terminal -------------------------
+
+
+@pytest.mark.hardware_like
+def test_slcan_across_processes_with_garbled_lines() -> None:
+    with Rig("--transport", "slcan", "--corrupt", "0.01", "--seed", "3") as rig:
+        board = cb.CanBoard(CFG, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0})
+        info = board.open()
+        assert info.protocol_version == "1.0"
+        board.enable()
+        n = 0
+        for _ in range(400):
+            s = board.read_sample(0.5)
+            assert s is not None
+            n += 1
+            board.write_force(0.3)
+        stats = board.link_stats()
+        board.close()
+        rig.wait_for("disable", 5)
+    # a garbled line from the adapter makes python-can's slcan parser raise: counted, never a crash or a sample
+    assert stats["bad_adapter"] + stats["telemetry_unpaired"] > 0 and n == 400
+    assert [e["event"] for e in rig.events if e["event"] in ("hello", "config", "enable")] == ["hello", "config", "enable"]
