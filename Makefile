@@ -1,11 +1,11 @@
-# Two entry points on a fresh machine (see README): `make sim` and `make test`.
+# Two entry points on a fresh machine (see README): `make run` and `make test`.
 # Both create .venv and install the package with its test extras from pyproject.toml first.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: sim test bench clean
+.PHONY: run sim test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,8 +13,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+run: $(STAMP)
+	mkdir -p runs
+	$(BIN)/ecp-rt run --backend sim --duration 10 --log runs/sim.mcap
+
 sim: $(STAMP)
-	$(BIN)/ecp-rt sim --scenario unperturbed --controller hinf
+	$(BIN)/ecp-rt sim --scenario unperturbed --controller hinf --compare hinf-nominal
 
 test: $(STAMP)
 	$(MAKE) -C firmware_bridge test
@@ -26,3 +30,4 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+	$(MAKE) -C firmware_bridge clean
