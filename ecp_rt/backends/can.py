@@ -244,6 +244,9 @@ class CanBoard(LinkBoard):
     def _send_estop(self) -> None:
         self._send_frame(p.CanEstop())
 
+    def _continue_after(self, cmd_seq: int) -> None:
+        self._cmd_seq = cmd_seq & 0xFF
+
     def link_stats(self) -> dict[str, Any]:
         """Link counters (see :meth:`LinkBoard.link_stats`) plus the CAN ones (unpaired telemetry, ...)."""
         out = super().link_stats()

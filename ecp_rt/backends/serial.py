@@ -41,7 +41,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-import serial
+import serial  # type: ignore[import-untyped]
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
@@ -96,6 +96,11 @@ def fault_names(faults: int) -> str:
     """``"WATCHDOG|ESTOP"`` for a board fault word, ``"none"`` when 0."""
     names = [f.name for f in p.Fault if faults & f and f.name]
     return "|".join(names) if names else "none"
+
+
+def _after(seq: int, ref: int) -> bool:
+    """Whether sample number ``seq`` comes after ``ref`` (32-bit numbers, modulo 2^32)."""
+    return 0 < (seq - ref) & 0xFFFFFFFF < 0x80000000
 
 
 def _us(seconds: float) -> int:
@@ -281,7 +286,7 @@ class LinkBoard(Board):
 
     Subclasses move the frames: :meth:`_connect`, :meth:`_disconnect`, :meth:`_pump` (receive and
     dispatch, calling :meth:`_on_telemetry`), :meth:`_hello`, :meth:`_configure`,
-    :meth:`_clear_faults`, :meth:`_send_force`, :meth:`_send_estop`.
+    :meth:`_clear_faults`, :meth:`_send_force`, :meth:`_send_estop`, :meth:`_continue_after`.
     """
 
     #: widths on the wire of the sample number and the board clock
@@ -302,6 +307,7 @@ class LinkBoard(Board):
         self._dead: str | None = None
         self._pending: deque[tuple[BoardSample, int, int]] = deque()  # (sample, raw seq, cmd_seq echoed)
         self._answers = 0
+        self._newest = 0  # seq of the newest sample received
         self._want_enabled = False
         self._last_status = 0
         self._last_faults = 0
@@ -349,6 +355,11 @@ class LinkBoard(Board):
     def _send_estop(self) -> None:
         """Send the emergency stop."""
 
+    @abc.abstractmethod
+    def _continue_after(self, cmd_seq: int) -> None:
+        """Number the next command after ``cmd_seq``, the board's last one (from a previous session, maybe),
+        so that an echo of it is never taken for one of ours."""
+
     # ---- shared machinery ----------------------------------------------------------------------
 
     def _lost(self, what: str) -> BoardError:
@@ -382,6 +393,7 @@ class LinkBoard(Board):
         if got is None:
             return
         seq32, t_s = got
+        self._newest = seq32
         if rx_bad is not None:
             mon.board_rx_bad(rx_bad)
         sent = self._cmd_sent.pop(cmd_seq, None)
@@ -434,8 +446,10 @@ class LinkBoard(Board):
             self.reply = reply
             self.monitor = LinkMonitor(self.SEQ_BITS, self.TIME_BITS, reply.sample_period_us, self.link_timeout_s)
             self._configure(self.limits.message())
-            if self._next(time.monotonic() + max(0.2, 20 * reply.sample_period_us / 1e6)) is None:
+            first = self._next(time.monotonic() + max(0.2, 20 * reply.sample_period_us / 1e6))
+            if first is None:
                 raise BoardError(f"the board ({self.where}) answered the handshake but sends no telemetry")
+            self._continue_after(first[2])
             self._pending.clear()
         except BaseException:
             self._open = False
@@ -459,8 +473,9 @@ class LinkBoard(Board):
                 period = self.reply.sample_period_us / 1e6
                 self._want_enabled = False
                 for _ in range(3):
+                    sent_at = self._newest
                     seq = self._send_force(0, self._answers, False)
-                    if self._confirm({seq}, time.monotonic() + 5 * period + 0.005):
+                    if self._confirm({seq}, sent_at, time.monotonic() + 5 * period + 0.005):
                         break
         except BoardError:
             pass
@@ -469,22 +484,22 @@ class LinkBoard(Board):
             self._pending.clear()
             self._disconnect()
 
-    def _confirm(self, mine: set[int], deadline: float) -> bool:
+    def _confirm(self, mine: set[int], sent_at: int, deadline: float) -> bool:
         """Wait for a sample that consumed one of the commands ``mine`` and shows zero force, disabled."""
         while True:
             item = self._next(deadline)
             if item is None:
                 return False
             sample, _, echo = item
-            if echo in mine and not sample.status & _HAL_ENABLED and sample.applied_force_n == 0.0:
+            if _after(sample.seq, sent_at) and echo in mine and not sample.status & _HAL_ENABLED and sample.applied_force_n == 0.0:
                 return True
 
     def enable(self) -> None:
         """Clear the board's latched faults and the driver's link fault, then enable (confirmed by a sample).
 
-        The enabling command is repeated once per sample until a sample that consumed it arrives (each
-        repetition is a fresh command, so the board's watchdog is fed); that sample is returned by the
-        next :meth:`read_sample`.
+        Samples taken before the enabling command went out are skipped; if two samples after it still
+        do not show it consumed (lost on the way), it is sent again (a fresh command, so the board's
+        watchdog is fed). The confirming sample is returned by the next :meth:`read_sample`.
         """
         self._check()
         assert self.reply is not None and self.monitor is not None
@@ -498,6 +513,7 @@ class LinkBoard(Board):
         timeout = max(0.1, 20 * self.reply.sample_period_us / 1e6)
         deadline = time.monotonic() + timeout
         self._want_enabled = True
+        sent_at = self._newest
         mine = {self._send_force(0, self._answers, True)}
         while True:
             item = self._next(deadline)
@@ -505,6 +521,8 @@ class LinkBoard(Board):
                 self.disable()
                 raise BoardError(f"the board ({self.where}) did not enable within {timeout * 1e3:.0f} ms")
             sample, seq_raw, echo = item
+            if not _after(sample.seq, sent_at):
+                continue  # taken before the command went out
             if echo in mine:
                 if sample.status & _HAL_ENABLED:
                     self._pending.appendleft(item)
@@ -512,7 +530,9 @@ class LinkBoard(Board):
                 self.disable()
                 raise BoardError(f"the board refused to enable (faults {fault_names(self._last_faults)}, "
                                  f"status 0x{self._last_status:x})")  # fmt: skip
-            mine.add(self._send_force(0, seq_raw, True))
+            if _after(sample.seq, sent_at + 2):
+                sent_at = self._newest
+                mine.add(self._send_force(0, seq_raw, True))
 
     def disable(self) -> None:
         """Command zero force and disable the amplifier (applied at the board's next tick)."""
@@ -580,10 +600,6 @@ class LinkBoard(Board):
         out["board_faults"] = fault_names(self._last_faults)
         out["dead"] = self._dead
         return out
-
-    def round_trips_s(self) -> list[float]:
-        """Host-side round trips of the last commands (s): FORCE_COMMAND written -> first telemetry echoing it."""
-        return list(self._rtt)
 
     def _note_command(self, seq: int) -> None:
         """Remember when command ``seq`` went out (for the round trip and the echo check)."""
@@ -769,6 +785,9 @@ class SerialBoard(LinkBoard):
 
     def _send_estop(self) -> None:
         self._send(p.Estop())
+
+    def _continue_after(self, cmd_seq: int) -> None:
+        self._seq = cmd_seq & 0xFFFF
 
     def link_stats(self) -> dict[str, Any]:
         """Link counters (see :meth:`LinkBoard.link_stats`) plus the decoder's bad frames by reason."""
