@@ -14,7 +14,8 @@ wall clock at the board's sample rate:
 Between ticks the rig waits on the link (``select``), handing whatever the host sends to the core at
 once (ACKs leave immediately, commands wait for the next tick). The board clock in the telemetry is
 the ideal tick time (a hardware timer), so it matches the plant's time exactly; when the host OS
-delays the rig, the late ticks are caught up (and reported as ``rig_late`` events).
+delays the rig, the missed ticks are caught up at once, so the tick grid and the sample numbers stay
+those of a hardware timer (reported as ``rig_late`` events, at most one a second).
 
 Power-up: the firmware's extended counts start at 0 at its first tick. The rig powers the board up
 with the carts at the encoder zero and walks the counters to the plant's initial positions before
@@ -64,7 +65,6 @@ ToHost = TypeVar("ToHost")
 ToBoard = TypeVar("ToBoard")
 
 _POWER_UP_STEP = 500  # counts per tick while walking the counters to the initial positions
-_MAX_CATCH_UP_S = 0.05  # a rig delayed longer than this skips the missed ticks instead of bursting them
 _OUT_CAP = 16384  # bytes queued for a host that does not read, beyond which new frames are dropped
 _LATE_EVENT_INTERVAL_S = 1.0
 
@@ -107,7 +107,7 @@ def set_timer_slack(ns: int = 1) -> bool:
     name = ctypes.util.find_library("c")
     try:
         libc = ctypes.CDLL(name, use_errno=True) if name else ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(29, ns, 0, 0, 0) == 0
+        return bool(libc.prctl(29, ns, 0, 0, 0) == 0)
     except (OSError, AttributeError):
         return False
 
@@ -119,10 +119,16 @@ class Link(abc.ABC, Generic[ToHost, ToBoard]):
     """The rig's side of one host link, in frames: what the host sent, what the board sends."""
 
     name = "link"
+    #: the sample numbers the host's commands can refer to: 16 bits on serial, 8 on CAN
+    SEQ_MASK = 0xFFFF
 
     def __init__(self) -> None:
         self.closed = False
         self.counters: dict[str, int] = {}
+
+    def stats(self) -> dict[str, int]:
+        """The link's counters."""
+        return dict(self.counters)
 
     @abc.abstractmethod
     def wait(self, timeout_s: float) -> None:
@@ -296,10 +302,15 @@ class SlcanPtyLink(_PtyLink[bytes, CanFrame]):
     """An SLCAN adapter (:class:`hil.slcan.SlcanAdapter`) on a pseudo-terminal, to the core's CAN side."""
 
     name = "slcan"
+    SEQ_MASK = 0xFF
 
     def __init__(self, bus_bitrate: int = 1_000_000) -> None:
         super().__init__()
         self.adapter = SlcanAdapter(bus_bitrate)
+
+    def stats(self) -> dict[str, int]:
+        """The pty's counters and the adapter's (``slcan_*``: commands, errors answered with BEL, ...)."""
+        return {**self.counters, **{f"slcan_{k}": v for k, v in self.adapter.counters.items()}}
 
     def host_input(self) -> list[CanFrame]:
         data = self._read()
@@ -339,6 +350,7 @@ class CanBusLink(Link[CanFrame, CanFrame]):
     """The core's CAN side on a python-can bus (e.g. ``can.Bus(interface="virtual", channel=...)``)."""
 
     name = "can"
+    SEQ_MASK = 0xFF
 
     def __init__(self, bus: can.BusABC) -> None:
         super().__init__()
@@ -462,12 +474,11 @@ class VirtualRig:
         self.lateness = Histogram()
         self.round_trip = Histogram()
         self.late_ticks = 0
-        self.skipped_ticks = 0
         self.stall_dropped = 0
         self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._t_tel = [0.0] * 65536  # wall time each sample's telemetry left, by seq mod 2^16
         self._answered = [False] * 65536
-        self._seq_mask = 0xFF if isinstance(link, (SlcanPtyLink, CanBusLink)) else 0xFFFF
+        self._seq_mask = link.SEQ_MASK
         self._last_cmd_seq: int | None = None
         self._last_cmd_sample = -1
         self._faults_prev = 0
@@ -701,12 +712,6 @@ class VirtualRig:
                 deadline = t0 + k * period
                 self._wait(deadline)
                 late = time.monotonic() - deadline
-                if late > _MAX_CATCH_UP_S:
-                    skip = int(late / period)
-                    self.skipped_ticks += skip
-                    t0 += skip * period
-                    deadline += skip * period
-                    late -= skip * period
                 self.lateness.add(late * 1e6)
                 if late > period:
                     self.late_ticks += 1
@@ -714,8 +719,7 @@ class VirtualRig:
                     now = time.monotonic()
                     if now - self._last_late_event >= _LATE_EVENT_INTERVAL_S:
                         self._last_late_event = now
-                        self._event("rig_late", late_ms=round(self._late_max_since * 1e3, 3),
-                                    late_ticks=self.late_ticks, skipped_ticks=self.skipped_ticks)  # fmt: skip
+                        self._event("rig_late", late_ms=round(self._late_max_since * 1e3, 3), late_ticks=self.late_ticks)
                         self._late_max_since = 0.0
                 self._receive(time.monotonic())
                 self._tick()
@@ -729,13 +733,12 @@ class VirtualRig:
             "ticks": self.sample,
             "lateness_us": self.lateness.summary(),
             "late_ticks": self.late_ticks,
-            "skipped_ticks": self.skipped_ticks,
             "round_trip_us": self.round_trip.summary(),
             "stall_dropped": self.stall_dropped,
             "core": self.core.stats(),
             "faults_to_host": dict(self.to_host.counters),
             "faults_to_board": dict(self.to_board.counters),
-            "link": dict(self.link.counters),
+            "link": self.link.stats(),
             "force_n": self.core.force_output,
             "amp_enabled": self.core.amp_enabled,
             "board_faults": _names(self.core.faults),
