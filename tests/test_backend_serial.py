@@ -146,8 +146,9 @@ def core_board(monkeypatch: pytest.MonkeyPatch):
     board.close()
 
 
-def _commands(port: CorePort) -> list[p.Frame]:
-    return [f for f in p.iter_frames([bytes(port.written)]) if isinstance(f.message, p.ForceCommand)]
+def _commands(port: CorePort) -> list[p.ForceCommand]:
+    """The FORCE_COMMANDs the driver wrote so far."""
+    return [f.message for f in p.iter_frames([bytes(port.written)]) if isinstance(f.message, p.ForceCommand)]
 
 
 def test_open_configures_the_board(core_board) -> None:
@@ -172,10 +173,10 @@ def test_enable_force_clamp_and_close(core_board) -> None:
         board.write_force(force)
         s = board.read_sample(0.1)
         assert s is not None and s.applied_force_n == applied, force
-    assert _commands(port)[-1].message.answers == prev.seq & 0xFFFF  # computed from the sample read before
+    assert _commands(port)[-1].answers == prev.seq & 0xFFFF  # computed from the sample read before
     board.close()
     assert not port.core.amp_enabled and port.core.force_output == 0.0
-    assert _commands(port)[-1].message.enable is False
+    assert _commands(port)[-1].enable is False
     board.close()  # idempotent
 
 
@@ -228,9 +229,9 @@ def test_bad_frames_counted_then_link_fault_and_safe_reaction(core_board) -> Non
     s = board.read_sample(0.1)
     assert s is not None and s.status & Status.LINK_FAULT and s.counts == (1000, 2000)
     assert board.link_stats()["link_fault"].startswith("link errors")
-    assert _commands(port)[-1].message.enable is False  # the driver disabled on its own
+    assert _commands(port)[-1].enable is False  # the driver disabled on its own
     board.write_force(2.0)
-    assert _commands(port)[-1].message == p.ForceCommand(0, s.seq & 0xFFFF, False)
+    assert _commands(port)[-1] == p.ForceCommand(0, s.seq & 0xFFFF, False)
     board.enable()  # explicit re-enable rearms
     s = board.read_sample(0.1)
     assert s is not None and s.status & Status.ENABLED and not s.status & Status.LINK_FAULT
