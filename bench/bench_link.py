@@ -1,0 +1,259 @@
+"""Link benchmarks against the virtual rig: prints figures (medians over --repeat runs).
+
+    python bench/bench_link.py [--duration 60] [--can-duration 10] [--repeat 1] [--spin-us 0] [--json]
+
+Serial over a pseudo-terminal (``ecp-hil serve --transport serial`` + ``ecp-rt run --backend serial``):
+
+- round trip, measured by the rig on one clock: a TELEMETRY frame leaves the board -> the FORCE_COMMAND
+  answering it arrives (pty both ways, the driver's decode, the H-infinity step, the encode); target
+  p99 <= 500 us (the command must land before the next tick);
+- the daemon's loop at 1 kHz for --duration s: overruns (target 0), lateness, compute;
+- for context, the raw pseudo-terminal ping-pong between two processes on this machine.
+
+CAN at 1 kHz: frames per sample (target <= 4) and bus load at 1 Mbit/s (target < 50 %), from the DLC of
+every frame on python-can's ``virtual`` bus (driver + rig in-process, worst-case bit stuffing as in
+docs/protocol.md section 7), and the daemon over SLCAN (``ecp-rt run --backend can``) for --can-duration s.
+
+Both rig and daemon ask for SCHED_FIFO (rig 20, daemon 10 through loop.sched_fifo_priority); a machine
+that refuses it runs them normally (the daemon's JSON says so). The run configuration keeps the loop going
+through overruns (to count them) and uses a 0.1 s link timeout / 0.2 s watchdog, so a scheduling gap of the
+machine shows in the figures instead of ending the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tty
+from pathlib import Path
+from typing import Any
+
+import can
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from ecp_rt import protocol as p  # noqa: E402
+from ecp_rt.backends.can import CanBoard  # noqa: E402
+from ecp_rt.config import load_config  # noqa: E402
+from ecp_rt.scenarios import make_controller  # noqa: E402
+from hil.rig import CanBusLink, VirtualRig  # noqa: E402
+
+BENCH_CONFIG = """\
+[loop]
+max_consecutive_overruns = 1000000000
+sched_fifo_priority = 10
+[board]
+link_timeout_s = 0.1
+watchdog_timeout_s = 0.2
+"""
+
+
+def frame_bits(dlc: int) -> int:
+    """Worst-case bits on the bus of a classic 11-bit frame (interframe space included), protocol.md 7."""
+    return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
+
+
+def pty_ping_pong(n: int = 2000) -> dict[str, float]:
+    """Round trip of one byte through a pseudo-terminal to a child process and back (us)."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    pid = os.fork()
+    if pid == 0:
+        os.close(master)
+        while True:
+            data = os.read(slave, 64)
+            if data == b"q":
+                os._exit(0)
+            os.write(slave, data)
+    os.close(slave)
+    rtt = []
+    for _ in range(n):
+        t = time.perf_counter()
+        os.write(master, b"x")
+        select.select([master], [], [], 1.0)
+        os.read(master, 64)
+        rtt.append((time.perf_counter() - t) * 1e6)
+        time.sleep(0.0005)
+    os.write(master, b"q")
+    os.waitpid(pid, 0)
+    os.close(master)
+    rtt.sort()
+    return {"p50": rtt[n // 2], "p99": rtt[int(0.99 * n)]}
+
+
+class RigProcess:
+    """``ecp-hil serve`` as a subprocess, its events collected."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", *args], cwd=REPO, text=True,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE)  # fmt: skip
+        assert self.proc.stdout is not None
+        self.path = self.proc.stdout.readline().strip()
+        self.events: list[dict[str, Any]] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.events.append(json.loads(line))
+
+    def stop(self) -> dict[str, Any]:
+        """SIGTERM; the final stats event."""
+        self.proc.terminate()
+        self.proc.wait(10)
+        self._reader.join(5)
+        return next(e for e in reversed(self.events) if e["event"] == "stats")
+
+
+def daemon_run(backend: str, port: str, duration: float, cfg_path: str) -> dict[str, Any]:
+    r = subprocess.run(
+        [sys.executable, "-m", "ecp_rt.cli", "run", "--backend", backend, "--port", port, "--duration", str(duration),
+         "--json", "--realtime", "--config", cfg_path], cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+    if not r.stdout.strip():
+        raise RuntimeError(f"ecp-rt run failed (exit {r.returncode}): {r.stderr.strip()}")
+    summary: dict[str, Any] = json.loads(r.stdout)
+    return summary
+
+
+def serial_run(duration: float, cfg_path: str, spin_us: float) -> dict[str, Any]:
+    rig = RigProcess("--transport", "serial", "--realtime", "20", "--spin-us", str(spin_us))
+    try:
+        d = daemon_run("serial", rig.path, duration, cfg_path)
+    finally:
+        stats = rig.stop()
+    return {
+        "round_trip_p50_us": stats["round_trip_us"]["p50"], "round_trip_p99_us": stats["round_trip_us"]["p99"],
+        "round_trips": stats["round_trip_us"]["n"], "overruns": d["overruns"], "control_ticks": d["control_ticks"],
+        "seq_gaps": d["seq_gaps"], "stop": d["stop_reason"], "loop_lateness_p50_us": d["lateness_us"]["p50"],
+        "loop_lateness_p99_us": d["lateness_us"]["p99"], "loop_lateness_max_us": d["lateness_us"]["max"],
+        "compute_p50_us": d["compute_us"]["p50"], "compute_p99_us": d["compute_us"]["p99"],
+        "rig_tick_late_p50_us": stats["lateness_us"]["p50"], "rig_tick_late_p99_us": stats["lateness_us"]["p99"],
+        "rig_late_ticks": stats["late_ticks"], "watchdog_trips": stats["core"]["watchdog_trips"],
+        "daemon_realtime": d["realtime"],
+    }  # fmt: skip
+
+
+def can_virtual(duration: float) -> dict[str, Any]:
+    """Driver + rig in-process on a virtual bus, a listening node counts every frame's DLC."""
+    cfg = load_config()
+    channel = f"bench-{os.getpid()}"
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    listener = can.Bus(interface="virtual", channel=channel)
+    rig = VirtualRig(cfg, CanBusLink(rig_bus), lambda e: None)
+    stop = threading.Event()
+    thread = threading.Thread(target=rig.run, args=(stop,), daemon=True)
+    thread.start()
+    board = CanBoard(cfg, "virtual", channel, 1_000_000)
+    controller = make_controller("hinf", cfg)
+    windows: list[list[int]] = [[]]
+    try:
+        board.open()
+        board.enable()
+        while listener.recv(0.0) is not None:
+            pass
+        n = int(duration * cfg.rate_hz)
+        for _ in range(n):
+            s = board.read_sample(0.5)
+            if s is None:
+                break
+            q1, q2 = board.units.counts_to_m(s.counts)
+            board.write_force(controller.step(q1, q2).tau)
+            while (m := listener.recv(0.0)) is not None:
+                if m.arbitration_id == p.CanId.TELEM_A:
+                    windows.append([])
+                windows[-1].append(len(m.data))
+    finally:
+        board.close()
+        stop.set()
+        thread.join(5)
+        rig_bus.shutdown()
+        listener.shutdown()
+    samples = windows[2:-1]
+    frames = sorted(len(w) for w in samples)
+    bits = sorted(sum(frame_bits(d) for d in w) for w in samples)
+    return {
+        "samples": len(samples), "frames_per_sample_mean": sum(frames) / len(frames),
+        "frames_per_sample_p99": frames[int(0.99 * len(frames))], "frames_per_sample_max": frames[-1],
+        "bus_load_mean_pct": sum(bits) / len(bits) / 1000 * 100, "bus_load_p99_window_pct": bits[int(0.99 * len(bits))] / 10,
+        "design_worst_case_pct": (2 * frame_bits(8) + 2 * frame_bits(5)) / 10,
+        "commands_coalesced": board.link_stats()["commands_coalesced"],
+    }  # fmt: skip
+
+
+def can_slcan(duration: float, cfg_path: str) -> dict[str, Any]:
+    rig = RigProcess("--transport", "slcan", "--realtime", "20")
+    try:
+        d = daemon_run("can", rig.path, duration, cfg_path)
+    finally:
+        stats = rig.stop()
+    core = stats["core"]
+    ticks = d["samples"]
+    return {
+        "control_ticks": d["control_ticks"], "overruns": d["overruns"], "stop": d["stop_reason"],
+        "frames_per_sample_mean": (core["can_tx_frames"] + core["can_rx_frames"] + core["can_rx_bad"]) / max(1, ticks),
+        "loop_lateness_p50_us": d["lateness_us"]["p50"], "loop_lateness_p99_us": d["lateness_us"]["p99"],
+        "round_trip_p50_us": stats["round_trip_us"]["p50"], "round_trip_p99_us": stats["round_trip_us"]["p99"],
+    }  # fmt: skip
+
+
+def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, v in runs[0].items():
+        vals = [r[key] for r in runs]
+        ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and x == x for x in vals)
+        out[key] = statistics.median(vals) if ok else v
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=60.0, help="serial closed-loop run, s (default 60)")
+    ap.add_argument("--can-duration", type=float, default=10.0, help="CAN runs, s (default 10)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per figure, medians printed (default 1)")
+    ap.add_argument("--spin-us", type=float, default=0.0, help="the rig's busy-wait before each tick (default 0)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_path = str(Path(tmp) / "bench.toml")
+        Path(cfg_path).write_text(BENCH_CONFIG)
+        out = {
+            "pty_ping_pong_us": _median([pty_ping_pong() for _ in range(a.repeat)]),
+            "serial": _median([serial_run(a.duration, cfg_path, a.spin_us) for _ in range(a.repeat)]),
+            "can_virtual": _median([can_virtual(a.can_duration) for _ in range(a.repeat)]),
+            "can_slcan": _median([can_slcan(a.can_duration, cfg_path) for _ in range(a.repeat)]),
+        }
+    if a.json:
+        print(json.dumps(out, indent=2))
+        return
+    s, cv, cs, pp = out["serial"], out["can_virtual"], out["can_slcan"], out["pty_ping_pong_us"]
+    print(f"pty ping-pong (context)     p50 {pp['p50']:.0f} us, p99 {pp['p99']:.0f} us")
+    print(f"serial round trip           p50 {s['round_trip_p50_us']:.0f} us, p99 {s['round_trip_p99_us']:.0f} us "
+          f"(target p99 <= 500 us; {s['round_trips']} commands)")  # fmt: skip
+    print(f"serial closed loop {a.duration:g} s    {s['control_ticks']} ticks, {s['overruns']} overruns (target 0), "
+          f"{s['seq_gaps']} seq gaps, stop: {s['stop']}")  # fmt: skip
+    print(f"  loop lateness             p50 {s['loop_lateness_p50_us']:.0f} us, p99 {s['loop_lateness_p99_us']:.0f} us, "
+          f"max {s['loop_lateness_max_us']:.0f} us; compute p50 {s['compute_p50_us']:.0f} us, p99 {s['compute_p99_us']:.0f} us")  # fmt: skip
+    print(f"  rig tick lateness         p50 {s['rig_tick_late_p50_us']:.0f} us, p99 {s['rig_tick_late_p99_us']:.0f} us, "
+          f"{s['rig_late_ticks']} ticks > 1 ms late; board watchdog trips {s['watchdog_trips']}")  # fmt: skip
+    print(f"CAN frames per sample       mean {cv['frames_per_sample_mean']:.2f}, p99 {cv['frames_per_sample_p99']}, "
+          f"max {cv['frames_per_sample_max']} (target <= 4; virtual bus, {cv['samples']} samples)")  # fmt: skip
+    print(f"CAN bus load at 1 Mbit/s    mean {cv['bus_load_mean_pct']:.1f} %, p99 window {cv['bus_load_p99_window_pct']:.1f} %, "
+          f"design worst case {cv['design_worst_case_pct']:.1f} % (target < 50 %)")  # fmt: skip
+    print(f"CAN over SLCAN {a.can_duration:g} s       {cs['control_ticks']} ticks, {cs['overruns']} overruns, "
+          f"{cs['frames_per_sample_mean']:.2f} frames/sample, round trip p50 {cs['round_trip_p50_us']:.0f} us, "
+          f"p99 {cs['round_trip_p99_us']:.0f} us; stop: {cs['stop']}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
