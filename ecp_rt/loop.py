@@ -289,11 +289,11 @@ class ControlLoop:
         self.on_status = on_status
         self.wait_for_log = wait_for_log and logger is not None
         self.period = 1.0 / settings.rate_hz
-        self.lateness = Histogram()
-        self.compute = Histogram()
         self._reset_counters()
 
     def _reset_counters(self) -> None:
+        self.lateness = Histogram()
+        self.compute = Histogram()
         self.samples = 0
         self.control_ticks = 0
         self.overruns = 0

@@ -35,6 +35,8 @@ def test_registry_and_lifecycle() -> None:
         assert s0 is not None and s0.seq == 0 and s0.t_board_s == 0.0
     with pytest.raises(BoardError, match="not open"):
         board.write_force(0.0)
+    with pytest.raises(BoardError, match="not open"):
+        board.enable()
     board.close()  # idempotent
     board.estop()  # from any state
     with pytest.raises(BoardError, match="no port"):

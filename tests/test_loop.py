@@ -324,6 +324,15 @@ def test_log_writer_failure_stops() -> None:
     assert r.stop.kind is StopKind.LOG and "No space left" in r.stop.message and board.forces[-1] == 0.0
 
 
+def test_run_twice_starts_afresh() -> None:
+    lp, board, _, _, _ = make(duration=0.2)
+    lp.run()
+    board.inner.close()
+    board.inner.open()
+    r = lp.run()
+    assert r.control_ticks == 200 and r.samples == 201 and lp.lateness.n == lp.compute.n == 200
+
+
 # ---- helpers --------------------------------------------------------------------------------------
 
 

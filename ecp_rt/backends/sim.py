@@ -124,6 +124,7 @@ class SimBoard(Board):
 
     def enable(self) -> None:
         """Clear latched faults (watchdog, e-stop) and enable; the force stays 0 until written."""
+        self._check_open()
         self._catch_up()
         self._latched = 0
         self._enabled, self._force, self._clamped = True, 0.0, False
