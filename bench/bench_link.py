@@ -23,9 +23,12 @@ machine shows in the figures instead of ending the run.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import json
 import os
 import select
+import signal
 import statistics
 import subprocess
 import sys
@@ -90,12 +93,18 @@ def pty_ping_pong(n: int = 2000) -> dict[str, float]:
     return {"p50": rtt[n // 2], "p99": rtt[int(0.99 * n)]}
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies (no orphaned rigs after a crashed run)."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
+    libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+
+
 class RigProcess:
     """``ecp-hil serve`` as a subprocess, its events collected."""
 
     def __init__(self, *args: str) -> None:
         self.proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", *args], cwd=REPO, text=True,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE)  # fmt: skip
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=_die_with_parent)  # fmt: skip
         assert self.proc.stdout is not None
         self.path = self.proc.stdout.readline().strip()
         self.events: list[dict[str, Any]] = []

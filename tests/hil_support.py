@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import io
 import json
 import queue
@@ -87,13 +89,19 @@ class CorePort:
         self.closed = True
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies (no orphaned rigs after a crashed run)."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
+    libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+
+
 class Rig:
     """``ecp-hil serve`` in a subprocess: the device path, the JSON events as they come, control commands."""
 
     def __init__(self, *args: str) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "hil.cli", "serve", *args], cwd=REPO, stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_die_with_parent,
         )  # fmt: skip
         assert self.proc.stdout is not None
         self.path = self.proc.stdout.readline().strip()

@@ -286,6 +286,8 @@ def test_protocol_major_mismatch_refused(monkeypatch: pytest.MonkeyPatch) -> Non
 def test_unopenable_port_and_backend_registry() -> None:
     with pytest.raises(BoardError, match="cannot open the serial port '/nonexistent/ttyX'"):
         make_board("serial", CFG, "/nonexistent/ttyX").open()
+    with pytest.raises(BoardError, match=r"no HELLO_REPLY from 'loop://' .* \(our own frames came back: a loopback"):
+        make_board("serial", CFG, "loop://").open()
     board = make_board("serial", CFG)
     assert isinstance(board, sb.SerialBoard) and board.url == "/dev/ttyACM0" and board.baudrate == 2_000_000
     with pytest.raises(BoardError, match="not open"):

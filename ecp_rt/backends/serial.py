@@ -764,9 +764,10 @@ class SerialBoard(LinkBoard):
                                          "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
                 if self._hello_reply is not None:
                     return self._hello_reply
+        echo = " (our own frames came back: a loopback, or TX wired to RX)" if self._counters["unexpected_frames"] else ""
         raise BoardError(
-            f"no HELLO_REPLY from {self.url!r} within {_REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms: is the interface "
-            f"board connected and powered, is this its port, is the baud rate ({self.baudrate}) right?"
+            f"no HELLO_REPLY from {self.url!r} within {_REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms{echo}: is the "
+            f"interface board connected and powered, is this its port, is the baud rate ({self.baudrate}) right?"
         )
 
     def _configure(self, cfg: p.Config) -> None:
