@@ -1,0 +1,179 @@
+"""Benchmark of the control loop on the sim backend, as the daemon runs it (`ecp-rt run` subprocesses).
+
+    python bench/bench_loop.py [--duration 60] [--runs 3] [--fast-duration 10] [--json]
+
+Each run is a fresh `ecp-rt run --backend sim --log ... --json` process (H-infinity controller,
+perturbed scenario, logging on), so the figures include the log writer thread and the GIL. The
+overrun policy is relaxed for the benchmark (loop.max_consecutive_overruns = 10^6) so that a run
+lasts its duration and every overrun is counted instead of ending it.
+
+Figures (medians over the runs):
+
+1. 1 kHz for ``--duration`` s, logging on: lateness p50/p99/max, overruns, log drops, compute;
+   default mode and ``--realtime`` (SCHED_FIFO 80, mlockall, 1 ns timer slack where permitted).
+2. The same at 5 kHz.
+3. ``--fast``: a ``--fast-duration`` s experiment at 1 kHz, how many times faster than real time
+   (loop only, and the whole command including start-up and the design), perturbed (the plant's
+   slow path: a disturbance at every sub-step) and unperturbed.
+4. The host's own floor: wake-up lateness of a bare ``time.sleep`` loop to absolute 1 ms deadlines
+   (no plant, no controller, no logging). On a VM this is dominated by the hypervisor.
+
+Targets (idle 2-core machine): 1 kHz lateness p99 <= 200 us, 0 overruns in 60 s, 0 log drops;
+fast mode >= 10x real time for a 10 s run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+RELAXED = "[loop]\nmax_consecutive_overruns = 1000000\n"
+REALTIME = RELAXED + "sched_fifo_priority = 80\nlock_memory = true\n"
+
+
+def ecp_rt_run(args: list[str], cfg_text: str, tmp: Path, scenario: str = "perturbed") -> dict:
+    """One `ecp-rt run ... --json` subprocess; its JSON summary plus the command's wall time."""
+    cfg = tmp / "bench.toml"
+    cfg.write_text(cfg_text)
+    log = tmp / "bench.mcap"
+    cmd = [sys.executable, "-m", "ecp_rt.cli", "run", "--backend", "sim", "--scenario", scenario,
+           "--config", str(cfg), "--log", str(log), "--json", *args]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    try:
+        d = json.loads(proc.stdout)  # also after a safety stop (exit 6): the summary says why
+    except json.JSONDecodeError:
+        raise SystemExit(f"run failed ({proc.returncode}): {proc.stderr.strip()}") from None
+    d["command_wall_s"] = wall
+    d["warnings"] = [line for line in proc.stderr.splitlines() if "warning" in line]
+    return d
+
+
+def sleep_floor(seconds: float, period: float = 1e-3) -> dict:
+    """Lateness of a bare sleep loop to absolute deadlines (us): what the host gives any process."""
+    n = int(seconds / period)
+    now, sleep = time.monotonic, time.sleep
+    t0 = now()
+    lat = []
+    for k in range(1, n + 1):
+        due = t0 + k * period
+        d = due - now()
+        if d > 0:
+            sleep(d)
+        lat.append((now() - due) * 1e6)
+    lat.sort()
+    return {"p50": lat[n // 2], "p99": lat[int(n * 0.99)], "max": lat[-1]}
+
+
+def median(runs: list[dict], *path: str) -> float:
+    vals = []
+    for r in runs:
+        v = r
+        for p in path:
+            v = v[p]
+        vals.append(float(v) if v is not None else float("nan"))
+    return statistics.median(vals)
+
+
+def summarize(label: str, runs: list[dict]) -> dict:
+    s = {
+        "label": label,
+        "runs": len(runs),
+        "lateness_us": {k: median(runs, "lateness_us", k) for k in ("p50", "p99", "max")},
+        "compute_us": {k: median(runs, "compute_us", k) for k in ("p50", "p99", "max")},
+        "overruns": median(runs, "overruns"),
+        "log_dropped": median(runs, "log_dropped"),
+        "samples": median(runs, "samples"),
+        "stops": [r["stop_reason"] for r in runs if r["stop_kind"] != "duration"],
+        "per_run": [
+            {"lateness_us": r["lateness_us"], "overruns": r["overruns"], "log_dropped": r["log_dropped"],
+             "compute_us": r["compute_us"]} for r in runs
+        ],  # fmt: skip
+        "warnings": sorted({w for r in runs for w in r["warnings"]}),
+    }
+    return s
+
+
+def print_rt(s: dict) -> None:
+    la, co = s["lateness_us"], s["compute_us"]
+    print(f"  {s['label']:<28} lateness p50 {la['p50']:7.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us | "
+          f"compute p50 {co['p50']:4.0f}  p99 {co['p99']:5.0f} us | overruns {s['overruns']:6.0f} | "
+          f"log drops {s['log_dropped']:.0f}")  # fmt: skip
+    for r in s["per_run"]:
+        la = r["lateness_us"]
+        print(f"  {'':<30}run: p50 {la['p50']:5.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us, "
+              f"overruns {r['overruns']}, drops {r['log_dropped']}")  # fmt: skip
+    for w in s["warnings"]:
+        print(f"  {'':<30}{w}")
+    for stop in s["stops"]:
+        print(f"  {'':<30}a run ended early: {stop}")
+    sys.stdout.flush()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per real-time run (default 60)")
+    ap.add_argument("--runs", type=int, default=3, help="runs per figure; medians are quoted (default 3)")
+    ap.add_argument("--fast-duration", type=float, default=10.0, help="simulated seconds of the fast run (default 10)")
+    ap.add_argument("--only", choices=("realtime", "fast"), help="run only the real-time or only the fast-mode figures")
+    ap.add_argument("--json", action="store_true", help="print all figures as JSON")
+    args = ap.parse_args()
+
+    text = not args.json
+    out: dict = {"cpus": os.cpu_count(), "load_before": os.getloadavg()}
+    if text:
+        print(f"ecp-rt loop benchmark: sim backend, hinf controller, logging on; {args.runs} runs each, medians; "
+              f"{out['cpus']} CPUs; load {out['load_before'][0]:.2f}", flush=True)  # fmt: skip
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        realtime, fast_mode = args.only != "fast", args.only != "realtime"
+        floor = [] if not realtime else [sleep_floor(min(args.duration, 10.0)) for _ in range(args.runs)]
+        f = out["sleep_floor_us"] = {k: statistics.median(x[k] for x in floor) for k in ("p50", "p99", "max")} if floor else {}
+        if text and realtime:
+            print(f"host floor (bare sleep loop, 1 ms deadlines): lateness p50 {f['p50']:.0f}  p99 {f['p99']:.0f}  "
+                  f"max {f['max']:.0f} us", flush=True)  # fmt: skip
+            print(f"real time, perturbed scenario, {args.duration:g} s per run:", flush=True)
+        dur = ["--duration", str(args.duration)]
+        for key, label, extra, cfg_text in (
+            ("1khz", "1 kHz", [], RELAXED),
+            ("1khz_realtime", "1 kHz --realtime", ["--realtime"], REALTIME),
+            ("5khz", "5 kHz", ["--rate", "5000"], RELAXED),
+            ("5khz_realtime", "5 kHz --realtime", ["--rate", "5000", "--realtime"], REALTIME),
+        ) if realtime else ():
+            out[key] = summarize(label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)])
+            if text:
+                print_rt(out[key])
+        for scenario in ("perturbed", "unperturbed") if fast_mode else ():
+            fast = [ecp_rt_run(["--fast", "--duration", str(args.fast_duration)], RELAXED, tmp, scenario) for _ in range(args.runs)]
+            fa = out[f"fast_{scenario}"] = {
+                "scenario": scenario,
+                "simulated_s": args.fast_duration,
+                "speed_loop_x": median(fast, "speed_vs_real_time"),
+                "speed_command_x": statistics.median(args.fast_duration / r["command_wall_s"] for r in fast),
+                "loop_wall_s": median(fast, "loop_wall_s"),
+                "command_wall_s": statistics.median(r["command_wall_s"] for r in fast),
+                "log_dropped": median(fast, "log_dropped"),
+                "per_run_speed_loop_x": [r["speed_vs_real_time"] for r in fast],
+            }
+            if text:
+                print(f"fast mode, {fa['simulated_s']:g} s at 1 kHz, {scenario}: {fa['speed_loop_x']:.1f}x real time (loop, "
+                      f"{fa['loop_wall_s']:.2f} s), {fa['speed_command_x']:.1f}x for the whole command ({fa['command_wall_s']:.2f} s "
+                      f"incl. start-up and design); log drops {fa['log_dropped']:.0f}; runs "
+                      f"{', '.join(f'{x:.1f}x' for x in fa['per_run_speed_loop_x'])}", flush=True)  # fmt: skip
+    out["load_after"] = os.getloadavg()
+    if text:
+        print(f"load after: {out['load_after'][0]:.2f}")
+    else:
+        json.dump(out, sys.stdout, indent=2)
+        print()
+
+if __name__ == "__main__":
+    main()
