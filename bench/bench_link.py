@@ -8,7 +8,8 @@ Serial over a pseudo-terminal (``ecp-hil serve --transport serial`` + ``ecp-rt r
   answering it arrives (pty both ways, the driver's decode, the H-infinity step, the encode); target
   p99 <= 500 us (the command must land before the next tick);
 - the daemon's loop at 1 kHz for --duration s: overruns (target 0), lateness, compute;
-- for context, the raw pseudo-terminal ping-pong between two processes on this machine.
+- for context, the raw pseudo-terminal ping-pong between two processes on this machine, and the driver's
+  per-sample protocol work (decode one telemetry frame, encode one command).
 
 CAN at 1 kHz: frames per sample (target <= 4) and bus load at 1 Mbit/s (target < 50 %), from the DLC of
 every frame on python-can's ``virtual`` bus (driver + rig in-process, worst-case bit stuffing as in
@@ -63,6 +64,21 @@ watchdog_timeout_s = 0.2
 def frame_bits(dlc: int) -> int:
     """Worst-case bits on the bus of a classic 11-bit frame (interframe space included), protocol.md 7."""
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
+
+
+def codec_us(n: int = 5000) -> dict[str, float]:
+    """The serial driver's per-sample protocol work: decode one TELEMETRY frame, encode one FORCE_COMMAND (us)."""
+    wire = p.encode_frame(p.Telemetry(123456, (-2266, 2266), 1500, 0x103, 0, 77, 1, 0, 0), 42)
+    dec = p.FrameDecoder()
+    t = time.perf_counter()
+    for _ in range(n):
+        dec.feed(wire)
+    decode = (time.perf_counter() - t) / n * 1e6
+    t = time.perf_counter()
+    for i in range(n):
+        p.encode_frame(p.ForceCommand(1500, i & 0xFFFF, True), i & 0xFFFF, leading_delimiter=True)
+    encode = (time.perf_counter() - t) / n * 1e6
+    return {"decode_telemetry": decode, "encode_command": encode}
 
 
 def pty_ping_pong(n: int = 2000) -> dict[str, float]:
@@ -237,6 +253,7 @@ def main() -> None:
         cfg_path = str(Path(tmp) / "bench.toml")
         Path(cfg_path).write_text(BENCH_CONFIG)
         out = {
+            "codec_us": _median([codec_us() for _ in range(a.repeat)]),
             "pty_ping_pong_us": _median([pty_ping_pong() for _ in range(a.repeat)]),
             "serial": _median([serial_run(a.duration, cfg_path, a.spin_us) for _ in range(a.repeat)]),
             "can_virtual": _median([can_virtual(a.can_duration) for _ in range(a.repeat)]),
@@ -245,7 +262,8 @@ def main() -> None:
     if a.json:
         print(json.dumps(out, indent=2))
         return
-    s, cv, cs, pp = out["serial"], out["can_virtual"], out["can_slcan"], out["pty_ping_pong_us"]
+    s, cv, cs, pp, cc = out["serial"], out["can_virtual"], out["can_slcan"], out["pty_ping_pong_us"], out["codec_us"]
+    print(f"serial codec per sample     decode telemetry {cc['decode_telemetry']:.1f} us, encode command {cc['encode_command']:.1f} us")
     print(f"pty ping-pong (context)     p50 {pp['p50']:.0f} us, p99 {pp['p99']:.0f} us")
     print(f"serial round trip           p50 {s['round_trip_p50_us']:.0f} us, p99 {s['round_trip_p99_us']:.0f} us "
           f"(target p99 <= 500 us; {s['round_trips']} commands)")  # fmt: skip
