@@ -231,15 +231,15 @@ def run_daemon(opts: RunOptions, *, status_stream: IO[str] | None = None, warn_s
     """
     warn = warn_stream if warn_stream is not None else sys.stderr
     flag = StopFlag()
-    old_handlers: dict[int, Any] = {}
+    old_handlers: dict[signal.Signals, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old_handlers[sig] = signal.signal(sig, flag.on_signal)
     try:
         return _run(opts, flag, status_stream, warn)
     finally:
-        for sig, handler in old_handlers.items():
-            signal.signal(sig, handler)
+        for old, handler in old_handlers.items():
+            signal.signal(old, handler)
 
 
 def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: IO[str]) -> RunSummary:

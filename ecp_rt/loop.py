@@ -357,7 +357,11 @@ class ControlLoop:
         """Zero force and disable (each step guarded: this must not fail), log the outcome."""
         board = self.board
         problems: list[str] = []
-        for name, action in (("write_force(0)", lambda: board.write_force(0.0)), ("disable", board.disable)):
+        steps: tuple[tuple[str, Callable[[], None]], ...] = (
+            ("write_force(0)", lambda: board.write_force(0.0)),
+            ("disable", board.disable),
+        )
+        for name, action in steps:
             try:
                 action()
             except Exception as e:  # noqa: BLE001 - keep going: the next step may still work

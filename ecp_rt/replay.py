@@ -188,7 +188,8 @@ def replay(
                 break
         elif all(math.isnan(v) for v in s.xi):
             continue
-        q1, q2 = to_m(s.counts)
+        c = s.counts
+        q1, q2 = to_m((c[0], c[1]))
         if (q1, q2) != tuple(s.q_m):
             mismatches += 1
         out = step(q1, q2)
