@@ -165,7 +165,8 @@ def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: 
     with Rig("--transport", "serial", "--disconnect-at", "0.5", *RT) as rig:
         r = ecp_rt("run", "--backend", "serial", "--port", rig.path, "--duration", "10", "--json", "--config", cfg)
         trip = rig.wait_for("watchdog_trip", 5)
-    assert r.returncode == 5 and f"serial link to the board lost ({rig.path}): read failed" in r.stderr
+    assert r.returncode == 5 and f"serial link to the board lost ({rig.path}): " in r.stderr, r.stderr
+    assert "read failed" in r.stderr or "write failed: [Errno 5]" in r.stderr  # whichever call met the closed pty first
     assert "Traceback" not in r.stderr
     assert [e["event"] for e in rig.events if e["event"] in ("disconnect", "watchdog_trip")] == ["disconnect", "watchdog_trip"]
     assert trip["force_n"] == 0.0 and trip["amp_enabled"] is False and trip["since_last_command_ms"] <= 200.0 + 2.0

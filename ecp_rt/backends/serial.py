@@ -103,6 +103,12 @@ def _after(seq: int, ref: int) -> bool:
     return 0 < (seq - ref) & 0xFFFFFFFF < 0x80000000
 
 
+def _failed(what: str, e: Exception) -> str:
+    """``"read failed: <reason>"`` without doubling pyserial's own ``"read failed: "`` prefix."""
+    text = str(e)
+    return text if text.startswith(f"{what} failed") else f"{what} failed: {text}"
+
+
 def _us(seconds: float) -> int:
     """Seconds to the wire's integer microseconds."""
     return int(round(seconds * 1e6))
@@ -667,7 +673,7 @@ class SerialBoard(LinkBoard):
         except serial.SerialTimeoutException:
             raise self._lost(f"write timed out after {self._port.write_timeout * 1e3:g} ms (board not reading)") from None
         except (serial.SerialException, OSError) as e:
-            raise self._lost(f"write failed: {e}") from None
+            raise self._lost(_failed("write", e)) from None
 
     def _send(self, msg: p.Message) -> int:
         self._seq = (self._seq + 1) & 0xFFFF
@@ -693,7 +699,7 @@ class SerialBoard(LinkBoard):
                     port.timeout = 0
                     data += port.read(4096)
         except (serial.SerialException, OSError, ValueError, TypeError) as e:
-            raise self._lost(f"read failed: {e}") from None
+            raise self._lost(_failed("read", e)) from None
         if not data:
             return False
         frames = self._decoder.feed(data)
