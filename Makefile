@@ -26,6 +26,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_control.py
+	$(BIN)/python bench/bench_loop.py
+	$(BIN)/python bench/bench_link.py
 	$(MAKE) -C firmware_bridge bench
 
 clean:
