@@ -13,7 +13,11 @@ Timing. Tick ``k`` (the ``k``-th board sample since the first, by sequence numbe
 absolute deadline ``t0 + k * period``; nothing ever sleeps "one period", so waits and compute
 times never accumulate into drift. ``t0`` is the host time of the first sample, lowered whenever a
 sample is seen earlier than its deadline (``t0 = min_k(t_k - k period)``), so it converges to the
-earliest delivery the board and host achieve. *Lateness* is the host time the sample was taken into
+earliest delivery the board and host achieve; and raised when every sample of a quarter second
+was late, by at most 200 ppm of the elapsed time, so that a board whose crystal runs slower than the
+host's clock does not look ever later (a loop that cannot keep up falls behind far faster than
+that, and is still seen). With a simulated board on the host's clock neither correction moves
+the grid after the first samples. *Lateness* is the host time the sample was taken into
 processing minus its deadline; *compute* is the time from there to the completed ``write_force``.
 A tick *misses its deadline* (an overrun) when its force is written after the next sample's
 deadline; ``max_consecutive_overruns`` misses in a row stop the run.
@@ -56,6 +60,8 @@ _NAN5 = (_NAN, _NAN, _NAN, _NAN, _NAN)
 _HIST_BINS = 100_000  # 1 us bins up to 100 ms; longer values land in the last bin (the maximum is exact)
 _LOG_BACKLOG_HIGH = 2000  # --fast: wait for the log writer above this many queued samples ...
 _LOG_BACKLOG_LOW = 200  # ... until it is down to this many
+_DRIFT_WINDOW_S = 0.25  # the deadline grid follows a slower board clock, window by window ...
+_DRIFT_MAX = 200e-6  # ... by at most this fraction of the elapsed time (crystals: tens of ppm)
 _ENABLE_GRACE_S = 0.1  # the board must report ENABLED within this time after enable()
 _FINAL_READS_MAX = 10_000  # samples read back at shutdown, at most, until the board reports disabled
 
@@ -305,6 +311,9 @@ class ControlLoop:
         self._seq0 = 0
         self._last_k = -1
         self._logged = 0
+        self._win_len = max(1, round(_DRIFT_WINDOW_S * self.settings.rate_hz))
+        self._win_n = 0
+        self._win_min = math.inf
 
     # ---- public ------------------------------------------------------------------------------
 
@@ -574,6 +583,13 @@ class ControlLoop:
         if late < 0.0:
             self._t0 = t - k * period
             late = 0.0
+        if late < self._win_min:
+            self._win_min = late
+        self._win_n += 1
+        if self._win_n == self._win_len:  # a whole window late: the board's clock is slower
+            if self._win_min > 0.0:
+                self._t0 += min(self._win_min, _DRIFT_MAX * self._win_len * period)
+            self._win_n, self._win_min = 0, math.inf
         return late
 
     def _log_idle(self, s: BoardSample, t: float, late: float, q: tuple[float, float]) -> None:

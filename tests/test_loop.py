@@ -157,6 +157,20 @@ def test_one_sample_logged_per_tick_and_the_shutdown_record() -> None:
     assert_safe_end(board, log, StopKind.DURATION)
 
 
+@pytest.mark.parametrize("ppm", [-100.0, 100.0])
+def test_deadlines_follow_a_board_clock_a_little_off_the_hosts(ppm: float) -> None:
+    """A board crystal 100 ppm slow (or fast): without correction the slow one would look 3 ms late after 30 s."""
+    clock = VirtualClock()
+    board_cfg = CFG.with_overrides({"loop": {"rate_hz": CFG.rate_hz * (1.0 - ppm * 1e-6)}})
+    inner = SimBoard(board_cfg, clock=clock)
+    inner.open()
+    board, log = SpyBoard(inner), ListLogger()
+    lp = ControlLoop(board, PIController(CFG), LoopSettings.from_config(CFG, 30.0), clock=clock, logger=log)
+    r = lp.run()
+    assert r.stop.kind is StopKind.DURATION and r.overruns == 0
+    assert r.lateness_us["max"] <= 2 * abs(ppm) * 0.25 + 1.0  # at most two 0.25 s windows of drift (us)
+
+
 def test_overrun_policy_stops_after_n_consecutive_misses() -> None:
     cfg = CFG.with_overrides({"loop": {"max_consecutive_overruns": 5}})
     clock = VirtualClock()
