@@ -11,7 +11,7 @@ Figures (medians over the runs):
 
 1. 1 kHz for ``--duration`` s, logging on: lateness p50/p99/max, overruns, log drops, compute;
    default mode and ``--realtime`` (SCHED_FIFO 80, mlockall, 1 ns timer slack where permitted).
-2. The same at 5 kHz.
+2. The same at 5 kHz (``--rates`` picks the rates).
 3. ``--fast``: a ``--fast-duration`` s experiment at 1 kHz, how many times faster than real time
    (loop only, and the whole command including start-up and the design), perturbed (the plant's
    slow path: a disturbance at every sub-step) and unperturbed.
@@ -123,6 +123,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per real-time run (default 60)")
     ap.add_argument("--runs", type=int, default=3, help="runs per figure; medians are quoted (default 3)")
     ap.add_argument("--fast-duration", type=float, default=10.0, help="simulated seconds of the fast run (default 10)")
+    ap.add_argument("--rates", default="1000,5000", help="real-time rates in Hz, comma-separated (default 1000,5000)")
     ap.add_argument("--only", choices=("realtime", "fast"), help="run only the real-time or only the fast-mode figures")
     ap.add_argument("--json", action="store_true", help="print all figures as JSON")
     args = ap.parse_args()
@@ -142,12 +143,12 @@ def main() -> None:
                   f"max {f['max']:.0f} us", flush=True)  # fmt: skip
             print(f"real time, perturbed scenario, {args.duration:g} s per run:", flush=True)
         dur = ["--duration", str(args.duration)]
-        for key, label, extra, cfg_text in (
-            ("1khz", "1 kHz", [], RELAXED),
-            ("1khz_realtime", "1 kHz --realtime", ["--realtime"], REALTIME),
-            ("5khz", "5 kHz", ["--rate", "5000"], RELAXED),
-            ("5khz_realtime", "5 kHz --realtime", ["--rate", "5000", "--realtime"], REALTIME),
-        ) if realtime else ():
+        figures = []
+        for rate in (float(r) for r in args.rates.split(",")) if realtime else ():
+            name = f"{rate / 1000:g}khz"
+            figures += [(name, f"{rate / 1000:g} kHz", ["--rate", repr(rate)], RELAXED),
+                        (f"{name}_realtime", f"{rate / 1000:g} kHz --realtime", ["--rate", repr(rate), "--realtime"], REALTIME)]  # fmt: skip
+        for key, label, extra, cfg_text in figures:
             out[key] = summarize(label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)])
             if text:
                 print_rt(out[key])
