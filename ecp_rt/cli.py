@@ -7,36 +7,19 @@ arguments, 3 for an infeasible design), never in a traceback.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any, Sequence
 
-import numpy as np
 
 from ecp_rt import __version__
+from ecp_rt.cliargs import EPILOG_UNITS as EPILOG
+from ecp_rt.cliargs import positive_float as _positive_float
+from ecp_rt.cliargs import print_json as _print_json
 from ecp_rt.config import RigConfig, default_config_text, load_config
 from ecp_rt.errors import EcpRtError
 
-EPILOG = "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints every key with its unit."
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0 and np.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
 def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults (default: built-in ECP-210 values)")
-
-
-def _print_json(obj: Any) -> None:
-    json.dump(obj, sys.stdout, indent=2, allow_nan=False)
-    sys.stdout.write("\n")
 
 
 def _params(cfg: RigConfig) -> dict[str, Any]:

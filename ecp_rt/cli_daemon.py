@@ -3,44 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from ecp_rt.cliargs import EPILOG_UNITS as _EPILOG_UNITS
+from ecp_rt.cliargs import positive_float as _positive_float
+from ecp_rt.cliargs import print_json as _print_json
 from ecp_rt.hal import BACKENDS
 from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
-
-_EPILOG_UNITS = "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints every key with its unit."
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-def _jsonable(obj: Any) -> Any:
-    """NaN and infinities become null (strict JSON)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj
-
-
-def _print_json(obj: Any) -> None:
-    json.dump(_jsonable(obj), sys.stdout, indent=2, allow_nan=False)
-    sys.stdout.write("\n")
-    sys.stdout.flush()
-
 
 def _us(v: float | None) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:.0f} us"

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import sys
 import threading
 from typing import Any, Sequence
 
+from ecp_rt.cliargs import jsonable as _jsonable
+from ecp_rt.cliargs import nonnegative_float as _nonnegative
 from ecp_rt.config import load_config
 from ecp_rt.errors import EcpRtError
 from hil.faults import DIRECTIONS, FaultSettings
@@ -45,26 +46,6 @@ def _probability(text: str) -> float:
     if not 0.0 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"must be a probability in 0..1, got {text}")
     return v
-
-
-def _nonnegative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v >= 0.0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
-    return v
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj
 
 
 def _emit(event: dict[str, Any]) -> None:
