@@ -19,7 +19,7 @@ import enum
 import importlib
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from ecp_rt.config import RigConfig
 from ecp_rt.errors import EcpRtError
@@ -136,6 +136,14 @@ class Board(abc.ABC):
     @abc.abstractmethod
     def estop(self) -> None:
         """Emergency stop: zero force and disable at once, from any state."""
+
+    def link_stats(self) -> dict[str, Any]:
+        """Counters of the link (bad frames, sequence gaps, duplicates, silences, ...) for the run log.
+
+        Empty for a board without a link (the simulation); the daemon logs them as a
+        ``link_stats`` event at shutdown.
+        """
+        return {}
 
     def __enter__(self) -> Board:
         self.open()

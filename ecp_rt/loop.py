@@ -405,6 +405,13 @@ class ControlLoop:
                 break
         if final is None:
             problems.append("no sample from the board after disabling: disabled state not confirmed")
+        try:
+            stats = board.link_stats()
+        except Exception as e:  # noqa: BLE001 - counters are diagnostics; the shutdown goes on
+            problems.append(f"link_stats: {type(e).__name__}: {e}")
+            stats = {}
+        if stats:
+            self._event("link_stats", stats)
         self._event(
             "shutdown",
             {

@@ -17,6 +17,7 @@ import pytest
 from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
 from ecp_rt.hal import Status
+from ecp_rt.logread import open_log
 from ecp_rt.scenarios import make_controller
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
 from hil_support import REPO, Rig, ecp_rt, write_config
@@ -100,10 +101,15 @@ def _sim_error(cfg: str, duration: str) -> float:
 def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", *RT) as rig:
-        r = ecp_rt("run", "--backend", "serial", "--port", rig.path, "--duration", "4", "--json", "--realtime", "--config", cfg)
+        log = tmp_path / "serial.mcap"
+        r = ecp_rt("run", "--backend", "serial", "--port", rig.path, "--duration", "4", "--json", "--realtime", "--config", cfg, "--log", str(log))
         assert r.returncode == 0, r.stderr
         rig.wait_for("disable", 5)
     d = json.loads(r.stdout)
+    events = [e.kind for e in open_log(log).events()]
+    assert "link_stats" in events and events.index("link_stats") < events.index("shutdown")
+    stats = next(e.detail for e in open_log(log).events() if e.kind == "link_stats")
+    assert stats["bad_frames"] == 0 and "board_rx_bad" in stats
     sim = _sim_error(cfg, "4")
     assert d["board_disabled"] and d["control_ticks"] == 4000
     # same controller, same plant; the board adds one sample of command delay
