@@ -115,6 +115,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "sched_fifo_priority": Key(I, (lambda v: None if 0 <= v <= 99 else "must be in 0..99",)),
         "cpu_affinity": Key(I, (lambda v: None if v >= -1 else "must be a CPU index or -1",)),
         "lock_memory": Key("bool"),
+        "enable_grace_s": Key(F, (_positive,)),
     },
     "safety": {
         "travel_min_m": Key(F),
@@ -127,6 +128,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "can_interface": Key(S),
         "can_channel": Key(S),
         "can_bitrate": Key(I, (_positive,)),
+        "slcan_sleep_after_open_s": Key(F, (_nonnegative,)),
         "watchdog_timeout_s": Key(F, (_positive,)),
         "link_timeout_s": Key(F, (_positive,)),
     },

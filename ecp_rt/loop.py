@@ -62,7 +62,6 @@ _LOG_BACKLOG_HIGH = 2000  # --fast: wait for the log writer above this many queu
 _LOG_BACKLOG_LOW = 200  # ... until it is down to this many
 _DRIFT_WINDOW_S = 0.25  # the deadline grid follows a slower board clock, window by window ...
 _DRIFT_MAX = 200e-6  # ... by at most this fraction of the elapsed time (crystals: tens of ppm)
-_ENABLE_GRACE_S = 0.1  # the board must report ENABLED within this time after enable()
 _FINAL_READS_MAX = 10_000  # samples read back at shutdown, at most, until the board reports disabled
 
 
@@ -187,6 +186,7 @@ class LoopSettings:
     link_timeout_s: float
     qdo: float
     duration_s: float | None = None
+    enable_grace_s: float = 0.1  # the board must report ENABLED within this time after enable()
 
     @classmethod
     def from_config(cls, cfg: RigConfig, duration_s: float | None = None) -> LoopSettings:
@@ -201,6 +201,7 @@ class LoopSettings:
             link_timeout_s=float(bd["link_timeout_s"]),
             qdo=cfg.qdo,
             duration_s=duration_s,
+            enable_grace_s=float(lp["enable_grace_s"]),
         )
 
 
@@ -437,7 +438,7 @@ class ControlLoop:
         flag = self.stop_flag
         period, timeout = self.period, st.link_timeout_s
         fault_mask, enabled_bit, switch_bit = int(Status.faults()), int(Status.ENABLED), int(Status.LIMIT_SWITCH)
-        enable_grace = max(1, round(_ENABLE_GRACE_S * st.rate_hz))
+        enable_grace = max(1, round(st.enable_grace_s * st.rate_hz))
         tmin, tmax, max_step, qdo = st.travel_min_m, st.travel_max_m, st.max_step_m, st.qdo
         max_consec = st.max_consecutive_overruns
         n_max = -1 if st.duration_s is None else max(1, round(st.duration_s * st.rate_hz))
@@ -478,7 +479,7 @@ class ControlLoop:
                     problem = StopReason(StopKind.FAULT, f"the board disabled the amplifier (status 0x{status:x})")
                 elif ticks >= enable_grace:
                     problem = StopReason(
-                        StopKind.FAULT, f"the board did not report the amplifier enabled within {_ENABLE_GRACE_S:g} s (status 0x{status:x})"
+                        StopKind.FAULT, f"the board did not report the amplifier enabled within {st.enable_grace_s:g} s (loop.enable_grace_s; status 0x{status:x})"
                     )
                 if problem is None:
                     if not (q1 - q1 == 0.0 and q2 - q2 == 0.0):

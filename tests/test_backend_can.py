@@ -255,3 +255,10 @@ def test_slcan_across_processes_with_garbled_lines() -> None:
     # a garbled line from the adapter makes python-can's slcan parser raise: counted, never a crash or a sample
     assert stats["bad_adapter"] + stats["telemetry_unpaired"] > 0 and n == 400
     assert [e["event"] for e in rig.events if e["event"] in ("hello", "config", "enable")] == ["hello", "config", "enable"]
+
+
+def test_slcan_open_delay_comes_from_the_config() -> None:
+    board = cb.create_board(CFG.with_overrides({"board": {"slcan_sleep_after_open_s": 0.0}}), "/dev/null")
+    assert board.bus_kwargs == {"sleep_after_open": 0.0}
+    other = cb.create_board(CFG.with_overrides({"board": {"can_interface": "virtual"}}), "bus0")
+    assert other.bus_kwargs == {}

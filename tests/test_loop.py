@@ -382,3 +382,11 @@ def test_realtime_setup_applies_and_restores() -> None:
     assert os.sched_getaffinity(0) == {min(cpus)} and any("pinned" in a for a in rt.applied)
     rt.restore()
     assert os.sched_getaffinity(0) == cpus
+
+
+def test_enable_grace_comes_from_the_config() -> None:
+    from ecp_rt.config import load_config
+    from ecp_rt.loop import LoopSettings
+
+    cfg = load_config().with_overrides({"loop": {"enable_grace_s": 0.25}})
+    assert LoopSettings.from_config(cfg).enable_grace_s == 0.25
