@@ -12,6 +12,7 @@ from ecp_rt.config import RigConfig
 from ecp_rt.control import Controller, HinfController, PIController
 from ecp_rt.design import HinfDesign, design_from_config
 from ecp_rt.errors import EcpRtError
+from ecp_rt.model import smooth_eta_scale, smooth_force
 from ecp_rt.plant import SimulatedPlant
 
 CONTROLLERS = ("hinf", "hinf-nominal", "pi")
@@ -71,16 +72,11 @@ class Trace:
 
 def run_closed_loop(cfg: RigConfig, controller: Controller, scenario: Scenario, duration_s: float) -> Trace:
     """Simulate the plant under ``controller`` for ``duration_s`` at the controller's rate."""
-    from ecp_rt.model import smooth_eta_scale, smooth_force
-
     if not duration_s > 0:
         raise EcpRtError(f"duration must be > 0 s, got {duration_s}")
     plant = SimulatedPlant(cfg, disturbance=scenario.disturbance, rate_hz=controller.rate_hz)
     controller.reset()
     n = int(round(duration_s * controller.rate_hz))
-    p = cfg.plant
-    h = smooth_eta_scale(p.c, cfg.section("design")["smooth_backlash"])
-    offset = p.ab + 0.5 * p.c
     qdi, qdo = cfg.qdi, cfg.qdo
     rows = []
     out = []
@@ -90,13 +86,17 @@ def run_closed_loop(cfg: RigConfig, controller: Controller, scenario: Scenario, 
         qi, vi, qo, vo = plant.state
         y1, y2 = measure()
         o = step(y1, y2)
-        rows.append((t, qi - qdi, vi, qo - qdo, vo, y1, y2, plant.transmitted_force_n, smooth_force(qi - qo + offset, p.k, h)))
+        rows.append((t, qi - qdi, vi, qo - qdo, vo, y1, y2, plant.transmitted_force_n))
         out.append(o)
         plant.step(o.tau)
-    r = np.array(rows).reshape(-1, 9)
+    r = np.array(rows).reshape(-1, 8)
     xi = np.array([o.xi for o in out]).reshape(-1, 5)
     f = np.array([(o.tau_cmd, o.tau, o.tau_d, o.u) for o in out]).reshape(-1, 4)
-    return Trace(r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], r[:, 8])
+    # the smooth law's force at the same deflection d = x1 - x4, for Fig. 5 (off the simulation loop)
+    p = cfg.plant
+    h = smooth_eta_scale(p.c, cfg.section("design")["smooth_backlash"])
+    smooth = np.array([smooth_force(d, p.k, h) for d in r[:, 1] - r[:, 3]])
+    return Trace(r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], smooth)
 
 
 def settling_time(t: np.ndarray, err: np.ndarray, band: float = SETTLING_BAND_M) -> float | None:
