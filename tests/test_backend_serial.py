@@ -4,8 +4,10 @@ lifecycle against the real firmware core (in-process, and on the virtual rig's p
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -151,10 +153,16 @@ def _commands(port: CorePort) -> list[p.ForceCommand]:
     return [f.message for f in p.iter_frames([bytes(port.written)]) if isinstance(f.message, p.ForceCommand)]
 
 
+def firmware_header_version() -> str:
+    """ECPFW_VERSION_MAJOR.MINOR.PATCH as firmware_bridge/core/ecpfw.h defines it."""
+    text = (Path(__file__).resolve().parents[1] / "firmware_bridge" / "core" / "ecpfw.h").read_text()
+    return ".".join(re.search(rf"#define ECPFW_VERSION_{part} (\d+)u", text).group(1) for part in ("MAJOR", "MINOR", "PATCH"))
+
+
 def test_open_configures_the_board(core_board) -> None:
     board, port = core_board
     info = board.open()
-    assert (info.protocol_version, info.firmware_version, info.sample_rate_hz) == ("1.0", "1.0.0", 1000.0)
+    assert (info.protocol_version, info.firmware_version, info.sample_rate_hz) == ("1.0", firmware_header_version(), 1000.0)
     assert port.core.config() == {"watchdog_us": 50_000, "force_limit_mn": 10_000, "travel_min": (-22660, -22660),
                                   "travel_max": (22660, 22660), "travel_limits": True, "enc_jump_max": 1133}  # fmt: skip
     assert not port.core.amp_enabled

@@ -112,14 +112,18 @@ static uint16_t persistent_faults(const ecpfw_ctx_t *ctx)
 
 static void tx_queue(ecpfw_ctx_t *ctx, uint8_t type, uint16_t seq, const uint8_t *payload, size_t plen)
 {
-    uint8_t wire[ECP_MAX_WIRE];
-    size_t n = ecp_frame_encode(type, seq, payload, plen, wire, sizeof wire);
+    /* A leading 0x00 ends whatever line noise preceded the frame, so a noise byte costs at most
+     * that noise, never the next frame (docs/protocol.md, framing). */
+    uint8_t wire[1u + ECP_MAX_WIRE];
+    size_t n = ecp_frame_encode(type, seq, payload, plen, wire + 1, sizeof wire - 1u);
     size_t i;
     size_t pos;
-    if (n == 0u || n > ECPFW_TX_RING - ctx->tx_len) {
+    if (n == 0u || n + 1u > ECPFW_TX_RING - ctx->tx_len) {
         ctx->stats.tx_dropped++;
         return;
     }
+    wire[0] = 0u;
+    n += 1u;
     pos = ((size_t)ctx->tx_head + ctx->tx_len) % ECPFW_TX_RING;
     for (i = 0; i < n; ++i) {
         ctx->tx[pos] = wire[i];

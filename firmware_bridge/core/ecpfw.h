@@ -47,7 +47,7 @@
 #include "proto_can.h"
 
 #define ECPFW_VERSION_MAJOR 1u
-#define ECPFW_VERSION_MINOR 0u
+#define ECPFW_VERSION_MINOR 1u
 #define ECPFW_VERSION_PATCH 0u
 
 #define ECPFW_TX_RING 1024u /* serial TX buffer, bytes (about 26 telemetry frames) */

@@ -1125,6 +1125,38 @@ TEST(core_tx_overflow_drops_whole_frames)
     }
 }
 
+TEST(core_tx_frames_start_with_delimiter)
+{
+    ecpfw_ctx_t c;
+    uint8_t buf[ECPFW_TX_RING];
+    size_t n, i, len, blocks = 0, bad = 0;
+    uint8_t *block;
+    ecp_deframer_t d;
+    setup(&c);
+    drain_discard(&c);
+    tick(&c);
+    tick(&c);
+    n = ecpfw_tx(&c, buf, sizeof buf);
+    CHECK(n > 2u);
+    CHECK_EQ(buf[0], 0);     /* leading delimiter */
+    CHECK_EQ(buf[n - 1], 0); /* trailing delimiter */
+    /* a receiver that saw a noise byte just before the first frame still gets both frames */
+    ecp_deframer_reset(&d);
+    (void)ecp_deframer_push(&d, 0x55u, &block, &len);
+    for (i = 0; i < n; ++i) {
+        if (ecp_deframer_push(&d, buf[i], &block, &len) == ECP_DEFRAME_BLOCK) {
+            ecp_frame_t f;
+            if (ecp_frame_decode(block, len, &f) == ECP_FRAME_OK) {
+                blocks++;
+            } else {
+                bad++;
+            }
+        }
+    }
+    CHECK_EQ(blocks, 2);
+    CHECK_EQ(bad, 1); /* the noise byte alone, cut off by the leading delimiter */
+}
+
 TEST(core_zero_command)
 {
     ecpfw_ctx_t c;
@@ -1483,6 +1515,7 @@ int main(void)
     RUN(core_encoder_jump_and_late_tick);
     RUN(core_bad_frames_counted_never_acted_upon);
     RUN(core_tx_overflow_drops_whole_frames);
+    RUN(core_tx_frames_start_with_delimiter);
     RUN(core_zero_command);
     RUN(can_pack_unpack);
     RUN(can_session_commands_and_budget);
