@@ -30,6 +30,7 @@ The hot path is plain Python on tuples (numpy's per-call overhead would dominate
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -83,43 +84,99 @@ def _rows(M: np.ndarray) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in row) for row in np.atleast_2d(M))
 
 
-class HinfController:
-    """Discrete-time H-infinity output feedback of eq 25, 26, 36, 44 at a fixed rate."""
+_SHAPES = {"Phi": (5, 5), "Gamma": (5, 5), "GammaL": (5, 2), "K_total": (1, 5)}
 
-    def __init__(self, design: HinfDesign, cfg: RigConfig, *, nonlinear_terms: bool = True, rate_hz: float | None = None) -> None:
+
+@dataclass(frozen=True)
+class FilterCoefficients:
+    """Everything numeric the discrete filter and control law step on, at one rate.
+
+    ``Phi = e^(F dt)``, ``Gamma = int_0^dt e^(F s) ds``, ``GammaL = Gamma L`` (the filter gain
+    over one period, on errors in metres) and ``K_total`` (``tau = -K_total xi``: K = B2'P plus
+    the regulator's lambdas). The step itself is plain float arithmetic on these numbers, and the
+    daemon logs them, so replay steps on the very numbers the run used whatever numpy/scipy build
+    would recompute them with.
+    """
+
+    rate_hz: float
+    Phi: np.ndarray
+    Gamma: np.ndarray
+    GammaL: np.ndarray
+    K_total: np.ndarray
+
+    @property
+    def spectral_radius(self) -> float:
+        """Largest |eigenvalue| of Phi: below 1 for a stable discrete filter."""
+        return float(np.max(np.abs(np.linalg.eigvals(self.Phi))))
+
+    def check(self, where: str) -> None:
+        """Raise :class:`DesignError` unless the shapes are right, all entries finite and Phi stable."""
+        for name, shape in _SHAPES.items():
+            a = getattr(self, name)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise DesignError(f"{where}: filter coefficient {name} must be a finite {shape[0]}x{shape[1]} matrix, got {a.shape}")
+        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise DesignError(f"{where}: filter rate {self.rate_hz!r} Hz is not a positive number")
+        if self.spectral_radius >= 1.0:
+            raise DesignError(
+                f"{where}: the discretized filter at {self.rate_hz:g} Hz is not stable (spectral radius of "
+                f"e^(F dt) = {self.spectral_radius:.6g}). The central controller is unstable for this design; "
+                "raise gamma (--gamma-factor) or change the weights."
+            )
+
+
+def filter_coefficients(design: HinfDesign, cfg: RigConfig, rate_hz: float) -> FilterCoefficients:
+    """The filter and gains of ``design`` discretized at ``rate_hz``; :class:`DesignError` if unstable."""
+    m = design.model
+    ctl = cfg.section("controller")
+    gain_lambda = np.array([[0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"]]])
+    C = m.C2 * m.noise_level_m  # unnormalized: picks x1, x4
+    L = design.L
+    F = m.A + (m.B1 @ m.B1.T / design.gamma**2 - m.B2 @ m.B2.T) @ design.P - L @ C
+    Phi, Gam = zoh_discretize(F, 1.0 / rate_hz)
+    coeffs = FilterCoefficients(float(rate_hz), Phi, Gam, Gam @ L, design.K + gain_lambda)
+    coeffs.check(f"F's eigenvalues {np.round(np.linalg.eigvals(F), 3)}")
+    return coeffs
+
+
+class HinfController:
+    """Discrete-time H-infinity output feedback of eq 25, 26, 36, 44 at a fixed rate.
+
+    ``coefficients`` (from a run log) replaces the discretization of ``design``; it must be for
+    the controller's rate.
+    """
+
+    def __init__(
+        self,
+        design: HinfDesign,
+        cfg: RigConfig,
+        *,
+        nonlinear_terms: bool = True,
+        rate_hz: float | None = None,
+        coefficients: FilterCoefficients | None = None,
+    ) -> None:
         self.name = "hinf" if nonlinear_terms else "hinf-nominal"
         self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
         self.nonlinear_terms = nonlinear_terms
         self.design = design
-        m = design.model
         plant = cfg.plant
         ctl = cfg.section("controller")
-        dt = 1.0 / self.rate_hz
+        if coefficients is None:
+            coefficients = filter_coefficients(design, cfg, self.rate_hz)
+        elif coefficients.rate_hz != self.rate_hz:
+            raise DesignError(f"filter coefficients for {coefficients.rate_hz:g} Hz given to a controller at {self.rate_hz:g} Hz")
+        self.coefficients = coefficients
+        Phi, Gam = coefficients.Phi, coefficients.Gamma
         self.qdi, self.qdo = cfg.qdi, cfg.qdo
         self.force_limit = cfg.force_limit_n
-        gain_lambda = np.array([[0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"]]])
-        self.K_total = design.K + gain_lambda  # tau = -K_total xi
-        C = m.C2 * m.noise_level_m  # unnormalized: picks x1, x4
-        L = design.L
-        g2 = design.gamma**2
-        F = m.A + (m.B1 @ m.B1.T / g2 - m.B2 @ m.B2.T) @ design.P - L @ C
-        Phi, Gam = zoh_discretize(F, dt)
-        self.F, self.Phi, self.Gamma = F, Phi, Gam
-        self.spectral_radius = float(np.max(np.abs(np.linalg.eigvals(Phi))))
-        if not np.all(np.isfinite(Phi)) or self.spectral_radius >= 1.0:
-            raise DesignError(
-                f"the discretized filter at {self.rate_hz:g} Hz is not stable (spectral radius of e^(F dt) = "
-                f"{self.spectral_radius:.6g}; F's eigenvalues {np.round(np.linalg.eigvals(F), 3)}). "
-                "The central controller is unstable for this design; raise gamma (--gamma-factor) or change the weights."
-            )
         # One row of coefficients per state: [Phi | Gamma L | Gamma e2 | Gamma e5] applied to
         # (xi, e1, e4, a2, a5), where a2, a5 are accelerations held on x2 and x5 over the period.
-        self._update = _rows(np.hstack([Phi, Gam @ L, Gam[:, [1, 4]]]))
+        self._update = _rows(np.hstack([Phi, coefficients.GammaL, Gam[:, [1, 4]]]))
         self._g2 = tuple(float(v) for v in Gam[:, 1])
         self._g5 = tuple(float(v) for v in Gam[:, 4])
-        self._k = tuple(float(v) for v in self.K_total[0])
-        self._kl = tuple(float(v) for v in gain_lambda[0])
-        self._kc = m.coupling_stiffness
+        self._k = tuple(float(v) for v in coefficients.K_total[0])
+        self._kl = (0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"])
+        self._kc = design.model.coupling_stiffness
         self._k_spring = plant.k
         self._m1, self._m2 = plant.m1, plant.m2
         if ctl["filter_backlash"] == "deadzone":
@@ -129,7 +186,7 @@ class HinfController:
         self._fc1, self._fc2 = plant.fc1, plant.fc2
         self._measured_integral = ctl["integral"] == "measured"
         self._init_from_measurement = ctl["filter_init"] == "measurement"
-        self._dt = dt
+        self._dt = 1.0 / self.rate_hz
         self.reset()
 
     def reset(self) -> None:

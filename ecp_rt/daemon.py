@@ -22,7 +22,7 @@ from typing import IO, Any
 
 from ecp_rt import __version__
 from ecp_rt.config import RigConfig, load_config
-from ecp_rt.control import Controller
+from ecp_rt.control import Controller, FilterCoefficients, HinfController
 from ecp_rt.design import HinfDesign, design_from_config
 from ecp_rt.errors import EcpRtError, LogError
 from ecp_rt.hal import Board, BoardError, make_board
@@ -63,24 +63,32 @@ class UsageError(EcpRtError):
     exit_code = 2
 
 
-def build_controller(name: str, cfg: RigConfig, design: HinfDesign | None = None) -> tuple[Controller, HinfDesign | None]:
+def build_controller(
+    name: str, cfg: RigConfig, design: HinfDesign | None = None, coefficients: FilterCoefficients | None = None
+) -> tuple[Controller, HinfDesign | None]:
     """The controller ``name`` at ``cfg.rate_hz`` and the H-infinity design behind it (None for PI).
 
-    The one place controllers are built, for the daemon and for replay: with the same ``cfg`` and
-    ``design`` the result steps bit-identically. The design is computed from ``cfg`` if not given.
+    The one place controllers are built, for the daemon and for replay: with the same ``cfg``,
+    ``design`` and ``coefficients`` the result steps bit-identically. The design is computed from
+    ``cfg`` if not given, and the filter discretized from it unless ``coefficients`` (from a log) are.
     """
     if name not in CONTROLLERS:
         raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     if name != "pi" and design is None:
         design = design_from_config(cfg)
-    controller = make_controller(name, cfg, design, rate_hz=cfg.rate_hz)
+    controller = make_controller(name, cfg, design, rate_hz=cfg.rate_hz, coefficients=coefficients)
     return controller, (design if name != "pi" else None)
 
 
-def design_metadata(name: str, cfg: RigConfig, design: HinfDesign | None) -> dict[str, str]:
-    """The ``design`` metadata record: everything replay needs to rebuild the controller exactly."""
-    meta = {"controller": name}
-    if design is None:
+def design_metadata(controller: Controller, cfg: RigConfig, design: HinfDesign | None) -> dict[str, str]:
+    """The ``design`` metadata record: everything replay needs to rebuild the controller exactly.
+
+    For the H-infinity controllers this includes the discretized filter the run stepped on
+    (``Phi``, ``Gamma``, ``GammaL``, ``K_total`` at ``filter_rate_hz``), so that replay does not
+    depend on recomputing a matrix exponential bit for bit.
+    """
+    meta = {"controller": controller.name}
+    if design is None or not isinstance(controller, HinfController):
         pi = cfg.section("pi")
         meta.update({"kp": encode_array(pi["kp"]), "ki": encode_array(pi["ki"])})
         return meta
@@ -107,6 +115,10 @@ def design_metadata(name: str, cfg: RigConfig, design: HinfDesign | None) -> dic
     )
     for mat in ("A", "B1", "B2", "C1", "C2", "D12", "D21"):
         meta[mat] = encode_array(getattr(m, mat))
+    c = controller.coefficients
+    meta["filter_rate_hz"] = encode_array(c.rate_hz)
+    for mat in ("Phi", "Gamma", "GammaL", "K_total"):
+        meta[mat] = encode_array(getattr(c, mat))
     return meta
 
 
@@ -270,7 +282,7 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
             )
         if logger is not None:
             logger.write_metadata("config", {"json": json.dumps(cfg.data, sort_keys=True), "source": cfg.source})
-            logger.write_metadata("design", design_metadata(opts.controller, cfg, design))
+            logger.write_metadata("design", design_metadata(controller, cfg, design))
         if opts.mode == "realtime":
             rt = apply_realtime(cfg)
             for w in rt.warnings:

@@ -2,12 +2,14 @@
 
 With the log's own configuration, the controller is rebuilt from the logged ``config`` and
 ``design`` metadata (the design model is recomputed from the config and checked against the
-logged matrices; P, Z and gamma are taken from the log, so no Riccati solver runs) through the
+logged matrices; P, Z and gamma are taken from the log, so no Riccati solver runs, and the
+filter steps on the logged discretization, so no matrix exponential is recomputed) through the
 same :func:`ecp_rt.daemon.build_controller` the daemon used. Positions come from the logged
-encoder counts through :class:`ecp_rt.hal.Units` exactly as in the loop, so the replayed forces
-equal the logged ones bit for bit (on the same numpy/scipy build; the filter's matrix exponential
-is recomputed). With another configuration it shows what that controller would have commanded on
-the same measurements (its design is computed from that configuration, at the logged rate).
+encoder counts through :class:`ecp_rt.hal.Units` exactly as in the loop, and the step is plain
+IEEE float arithmetic, so the replayed forces equal the logged ones bit for bit on any machine
+(with the smooth backlash law in the filter, only where the C library computes tanh alike).
+With another configuration it shows what that controller would have commanded on the same
+measurements (its design is computed from that configuration, at the logged rate).
 
 Which samples ran the controller: the first ``control_ticks`` of the log (from its ``shutdown``
 event); in a log cut short (no ``shutdown``), every sample but those with an all-NaN filter state
@@ -26,7 +28,8 @@ import numpy as np
 
 from ecp_rt.config import RigConfig, config_from_dict, load_config
 from ecp_rt.design import HinfDesign, design_model
-from ecp_rt.errors import LogError
+from ecp_rt.control import FilterCoefficients
+from ecp_rt.errors import DesignError, LogError
 from ecp_rt.hal import Units
 from ecp_rt.logread import LogReader, decode_array, open_log
 from ecp_rt.loop import guard_force
@@ -124,6 +127,24 @@ def design_from_log(meta: dict[str, str], cfg: RigConfig, where: str = "log") ->
     return design
 
 
+def coefficients_from_log(meta: dict[str, str], where: str = "log") -> FilterCoefficients | None:
+    """The discretized filter a run stepped on, from its ``design`` metadata; None for a log
+    written before ecp-rt logged it. Raises :class:`LogError` if it is there but damaged."""
+    if "Phi" not in meta:
+        return None
+    try:
+        coeffs = FilterCoefficients(
+            rate_hz=float(decode_array(meta["filter_rate_hz"])),
+            **{name: decode_array(meta[name]) for name in ("Phi", "Gamma", "GammaL", "K_total")},
+        )
+        coeffs.check(f"{where}: logged filter")
+    except KeyError as e:
+        raise LogError(f"{where}: the logged filter lacks {e.args[0]!r}") from None
+    except (ValueError, TypeError, DesignError) as e:
+        raise LogError(f"{where}: the logged filter is damaged ({e})") from None
+    return coeffs
+
+
 def _control_ticks(reader: LogReader) -> int | None:
     n = None
     for ev in reader.events():
@@ -158,6 +179,7 @@ def replay(
     if reader.truncated:
         notes.append(f"the log was cut short ({reader.summary.problem}); replaying what it holds")
     design: HinfDesign | None = None
+    coefficients: FilterCoefficients | None = None
     design_source = "none"
     if config is None:
         cfg = cfg_log
@@ -165,6 +187,9 @@ def replay(
             logged_design = meta.get("design", {})
             if "P" in logged_design:
                 design, design_source = design_from_log(logged_design, cfg, str(reader.path)), "log"
+                coefficients = coefficients_from_log(logged_design, str(reader.path))
+                if coefficients is None:
+                    notes.append("the log holds no discretized filter: recomputed, exact only on the numpy/scipy build that ran")
             else:
                 design_source = "recomputed"
     else:
@@ -173,7 +198,7 @@ def replay(
             notes.append(f"loop.rate_hz {cfg.rate_hz:g} Hz of {cfg.source} replaced by the logged rate {cfg_log.rate_hz:g} Hz")
             cfg = cfg.with_overrides({"loop": {"rate_hz": cfg_log.rate_hz}}, "logged rate")
         design_source = "recomputed" if name != "pi" else "none"
-    ctl, _ = build_controller(name, cfg, design)
+    ctl, _ = build_controller(name, cfg, design, coefficients)
     units = Units(cfg_log)  # the counts are the logged rig's: its encoder scale converts them
     n_ctl = _control_ticks(reader)
     step, to_m = ctl.step, units.counts_to_m

@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ecp_rt.config import RigConfig
-from ecp_rt.control import Controller, HinfController, PIController
+from ecp_rt.control import Controller, FilterCoefficients, HinfController, PIController
 from ecp_rt.design import HinfDesign, design_from_config
 from ecp_rt.errors import EcpRtError
 from ecp_rt.model import smooth_eta_scale, smooth_force
@@ -44,13 +44,20 @@ SCENARIOS: dict[str, Scenario] = {
 }
 
 
-def make_controller(name: str, cfg: RigConfig, design: HinfDesign | None = None, rate_hz: float | None = None) -> Controller:
-    """A controller by its CLI name; the H-infinity ones reuse ``design`` when given."""
+def make_controller(
+    name: str,
+    cfg: RigConfig,
+    design: HinfDesign | None = None,
+    rate_hz: float | None = None,
+    coefficients: FilterCoefficients | None = None,
+) -> Controller:
+    """A controller by its CLI name; the H-infinity ones reuse ``design`` (and a logged
+    discretization, ``coefficients``) when given."""
     if name == "pi":
         return PIController(cfg, rate_hz=rate_hz)
     if name in ("hinf", "hinf-nominal"):
         design = design or design_from_config(cfg)
-        return HinfController(design, cfg, nonlinear_terms=(name == "hinf"), rate_hz=rate_hz)
+        return HinfController(design, cfg, nonlinear_terms=(name == "hinf"), rate_hz=rate_hz, coefficients=coefficients)
     raise EcpRtError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 

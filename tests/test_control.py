@@ -29,7 +29,7 @@ def test_zoh_discretization_matches_scipy():
 def closed_loop_matrix(ctrl: HinfController, design, rate):
     """Discrete closed loop of the linear plant (x1, x2, x4, x5; x3 is the controller's integral) and the controller."""
     m = design.model
-    lam = ctrl.K_total - design.K  # regulator gains, applied by the controller (eq 38 puts them inside f1)
+    lam = ctrl.coefficients.K_total - design.K  # regulator gains, applied by the controller (eq 38 puts them inside f1)
     A_plant = m.A + m.B2 @ lam
     keep = [0, 1, 3, 4]
     A4 = A_plant[np.ix_(keep, keep)]
@@ -37,16 +37,16 @@ def closed_loop_matrix(ctrl: HinfController, design, rate):
     Ad, Bd = zoh_discretize(A4, 1.0 / rate)
     Bd = Bd @ m.B2[keep]
     C = (m.C2 * m.noise_level_m)[:, keep]
-    Ge = ctrl.Gamma @ design.L
-    top = np.hstack([Ad, -Bd @ ctrl.K_total])
-    bottom = np.hstack([Ge @ C, ctrl.Phi])
+    Ge = ctrl.coefficients.Gamma @ design.L
+    top = np.hstack([Ad, -Bd @ ctrl.coefficients.K_total])
+    bottom = np.hstack([Ge @ C, ctrl.coefficients.Phi])
     return np.vstack([top, bottom])
 
 
 @pytest.mark.parametrize("rate", [1000.0, 500.0, 200.0])
 def test_discretized_loop_is_stable_at_rate(cfg, design, rate):
     ctrl = HinfController(design, cfg, nonlinear_terms=False, rate_hz=rate)
-    assert ctrl.spectral_radius < 1.0
+    assert ctrl.coefficients.spectral_radius < 1.0
     radius = np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(ctrl, design, rate))))
     assert radius < 1.0
 
@@ -62,7 +62,7 @@ def test_nominal_controller_equals_independent_linear_simulation(cfg, integral):
     tau = np.array([ctrl.step(*row).tau for row in y])
     assert np.max(np.abs(tau)) < cfg.force_limit_n  # stays linear
     e = y - [cfg.qdi, cfg.qdo]
-    Ge = ctrl.Gamma @ design.L
+    Ge = ctrl.coefficients.Gamma @ design.L
     m1 = cfg.plant.m1
     xi, integ, ref = np.zeros(5), 0.0, []
     for k in range(n):
@@ -70,10 +70,10 @@ def test_nominal_controller_equals_independent_linear_simulation(cfg, integral):
         if integral == "measured":
             used[2] = integ
             integ += e[k, 1] / cfg.rate_hz
-        tau_k = -(ctrl.K_total @ used)[0]
+        tau_k = -(ctrl.coefficients.K_total @ used)[0]
         ref.append(tau_k)
         # the filter's own model assumed -K xi; the difference enters as a force on cart 1
-        xi = ctrl.Phi @ xi + Ge @ e[k] + ctrl.Gamma[:, 1] * (tau_k + (ctrl.K_total @ xi)[0]) / m1
+        xi = ctrl.coefficients.Phi @ xi + Ge @ e[k] + ctrl.coefficients.Gamma[:, 1] * (tau_k + (ctrl.coefficients.K_total @ xi)[0]) / m1
     assert np.allclose(tau, ref, rtol=1e-9, atol=1e-12)
 
 
@@ -121,6 +121,6 @@ def test_filter_init_from_measurement_is_bumpless(cfg):
     ctrl = HinfController(design, cfg_m)
     o = ctrl.step(cfg.qdi - 0.03, cfg.qdo - 0.02)
     assert o.xi == (-0.03, 0.0, 0.0, -0.02, 0.0)
-    assert o.tau_cmd == pytest.approx(-(ctrl.K_total[0, 0] * -0.03 + ctrl.K_total[0, 3] * -0.02))
+    assert o.tau_cmd == pytest.approx(-(ctrl.coefficients.K_total[0, 0] * -0.03 + ctrl.coefficients.K_total[0, 3] * -0.02))
     zero = HinfController(design, cfg)  # default: xi(0) = 0 as in the paper
     assert zero.step(cfg.qdi - 0.03, cfg.qdo - 0.02).tau == 0.0

@@ -12,7 +12,7 @@ from ecp_rt.cli import main
 from ecp_rt.errors import LogError
 from ecp_rt.logread import decode_array, open_log
 from ecp_rt.mcaplog import McapLogger, encode_array
-from ecp_rt.replay import design_from_log, logged_config, replay
+from ecp_rt.replay import coefficients_from_log, design_from_log, logged_config, replay
 
 
 def fast_run(path: Path, *extra: str) -> None:
@@ -71,6 +71,33 @@ def test_design_is_rebuilt_exactly_and_tampering_is_detected(logs: dict[str, Pat
         design_from_log(tampered, cfg)
     with pytest.raises(LogError, match="lacks 'Z'"):
         design_from_log({k: v for k, v in meta.items() if k != "Z"}, cfg)
+
+
+def test_replay_steps_on_the_logged_filter_not_a_recomputed_one(logs: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A machine whose matrix exponential rounds differently (simulated by nudging it) still replays exactly."""
+    import ecp_rt.control as control
+
+    exact_zoh = control.zoh_discretize
+    monkeypatch.setattr(control, "zoh_discretize", lambda F, dt: tuple(m * (1 + 1e-12) for m in exact_zoh(F, dt)))
+    res = replay(logs["hinf"])
+    assert res.design_source == "log" and res.exact and not res.notes
+    r = open_log(logs["hinf"])  # the nudge is real: a filter recomputed here differs from the logged one
+    recomputed = control.filter_coefficients(design_from_log(r.metadata()["design"], logged_config(r)), logged_config(r), 1000.0)
+    assert not np.array_equal(recomputed.Phi, decode_array(r.metadata()["design"]["Phi"]))
+
+
+def test_logged_filter_is_checked(logs: dict[str, Path]) -> None:
+    meta = open_log(logs["hinf"]).metadata()["design"]
+    coeffs = coefficients_from_log(meta)
+    assert coeffs is not None and coeffs.rate_hz == 1000.0 and coeffs.spectral_radius < 1.0
+    assert coefficients_from_log({k: v for k, v in meta.items() if k not in ("Phi", "Gamma", "GammaL", "K_total")}) is None
+    with pytest.raises(LogError, match="lacks 'GammaL'"):
+        coefficients_from_log({k: v for k, v in meta.items() if k != "GammaL"})
+    unstable = dict(meta, Phi=encode_array(decode_array(meta["Phi"]) * 2.0))
+    with pytest.raises(LogError, match="not stable"):
+        coefficients_from_log(unstable)
+    with pytest.raises(LogError, match="5x2"):
+        coefficients_from_log(dict(meta, GammaL=encode_array(np.zeros((2, 5)))))
 
 
 def test_cli_replay_text(logs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
