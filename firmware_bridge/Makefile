@@ -1,4 +1,5 @@
-# firmware_bridge: the ECP-210 interface board firmware core, built and tested on the host.
+# firmware_bridge: the ECP-210 interface board firmware core, built and tested on the host, and
+# the STM32F407 firmware image.
 #
 #   make test      build and run the host unit tests (gcc -std=c99 -Wall -Wextra -Werror -pedantic)
 #   make lib       build/libecpfw.so: the core as a shared library, for hil/fwcore.py (ctypes)
@@ -7,9 +8,11 @@
 #   make fuzz      libFuzzer harness (needs clang); FUZZ_SECONDS=20 by default
 #   make check-board  syntax check of the portable board main loop against board/board.h
 #   make all       test + lib + check-board
+#   make stm32     the STM32F407 firmware image: build/stm32f4/ecp210_fw.elf, .bin, .map
+#   make stm32-check  stm32, then check the image (vector table, tick vector, no allocator, sizes)
 #
-# Nothing here needs the target toolchain; board/stm32f4/ is built by the firmware project
-# with arm-none-eabi-gcc and the ST CMSIS headers (see board/README.md).
+# Only stm32 and stm32-check need the target toolchain (apt-get install gcc-arm-none-eabi
+# libnewlib-arm-none-eabi); everything else builds with the host compiler.
 
 ifeq ($(origin CC),default)
 CC = gcc
@@ -30,7 +33,7 @@ CORE_SRC := core/cobs.c core/crc.c core/proto.c core/proto_can.c core/encoder.c 
 CORE_HDR := $(wildcard core/*.h)
 CORE_OBJ := $(patsubst core/%.c,$(BUILD)/obj/%.o,$(CORE_SRC))
 
-.PHONY: all test lib bench sanitize fuzz check-board clean
+.PHONY: all test lib bench sanitize fuzz check-board stm32 stm32-check stm32-toolchain clean
 
 all: test lib check-board
 
@@ -74,6 +77,42 @@ fuzz: $(BUILD)/fuzz_rx
 
 check-board:
 	$(CC) $(STD_FLAGS) $(EXTRA_WARN) -fsyntax-only -Icore -Iboard board/main.c
+
+# STM32F407 reference port (board/stm32f4/): the core, the portable main loop and the port,
+# with the same strict warnings as the host build, into a linked, allocation-free image.
+ARM_PREFIX ?= arm-none-eabi-
+ARM_CC := $(ARM_PREFIX)gcc
+PYTHON ?= python3
+STM32_BUILD := $(BUILD)/stm32f4
+STM32_ELF := $(STM32_BUILD)/ecp210_fw.elf
+STM32_LD := board/stm32f4/stm32f407vg.ld
+STM32_SRC := $(wildcard board/stm32f4/*.c) board/main.c $(CORE_SRC)
+STM32_OBJ := $(patsubst %.c,$(STM32_BUILD)/obj/%.o,$(STM32_SRC))
+STM32_HDR := $(CORE_HDR) board/board.h $(wildcard board/stm32f4/*.h)
+STM32_ARCH := -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard
+STM32_CFLAGS := $(STD_FLAGS) $(EXTRA_WARN) $(STM32_ARCH) -Os -g -ffunction-sections -fdata-sections \
+	-Icore -Iboard -Iboard/stm32f4
+
+stm32-toolchain:
+	@command -v $(ARM_CC) >/dev/null 2>&1 && test -f "$$($(ARM_CC) $(STM32_ARCH) -print-file-name=libc.a)" || \
+	{ echo "make stm32: $(ARM_CC) with newlib not found; install it: apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi" >&2; exit 1; }
+
+$(STM32_BUILD)/obj/%.o: %.c $(STM32_HDR) | stm32-toolchain
+	@mkdir -p $(@D)
+	$(ARM_CC) $(STM32_CFLAGS) -c $< -o $@
+
+$(STM32_ELF): $(STM32_OBJ) $(STM32_LD) | stm32-toolchain
+	$(ARM_CC) $(STM32_ARCH) -nostartfiles -T $(STM32_LD) -Wl,--gc-sections \
+		-Wl,-Map=$(STM32_BUILD)/ecp210_fw.map -o $@ $(STM32_OBJ)
+
+$(STM32_BUILD)/ecp210_fw.bin: $(STM32_ELF)
+	$(ARM_PREFIX)objcopy -O binary $< $@
+
+stm32: $(STM32_ELF) $(STM32_BUILD)/ecp210_fw.bin
+	$(ARM_PREFIX)size $(STM32_ELF)
+
+stm32-check: stm32
+	$(PYTHON) board/stm32f4/check_image.py --prefix $(ARM_PREFIX) $(STM32_ELF)
 
 clean:
 	rm -rf $(BUILD)

@@ -1,9 +1,11 @@
 /*
  * board_stm32f4.c - reference port of board.h for an STM32F407 (168 MHz Cortex-M4F).
  *
- * Built by the firmware project with arm-none-eabi-gcc -std=c99 -mcpu=cortex-m4 -mthumb
- * -mfpu=fpv4-sp-d16 -mfloat-abi=hard, ST's CMSIS device header (stm32f4xx.h with STM32F407xx)
- * and its startup file; it is not compiled on the host. Register names are CMSIS.
+ * Built by `make stm32` (arm-none-eabi-gcc -std=c99 -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16
+ * -mfloat-abi=hard) with startup_stm32f407.c and stm32f407vg.ld into build/stm32f4/ecp210_fw.elf;
+ * `make stm32-check` verifies the image. Register names are CMSIS, from stm32f407_regs.h (a
+ * checked subset of ST's stm32f407xx.h), so the file also builds against the vendor headers.
+ * Compiled and link-checked only: not yet run on silicon.
  *
  * Clocks: HSE 8 MHz -> PLL (M 8, N 336, P 2) -> SYSCLK 168 MHz; AHB 168, APB1 42 (timers 84),
  * APB2 84 MHz. Flash 5 wait states.
@@ -30,7 +32,7 @@
  */
 #include "board.h"
 
-#include "stm32f4xx.h"
+#include "stm32f407_regs.h"
 
 #define RX_RING 256u
 
@@ -164,9 +166,9 @@ void board_init(void)
     CAN1->FFA1R &= ~1u;                /* FIFO0 */
     CAN1->FA1R |= 1u;
     CAN1->FMR &= ~CAN_FMR_FINIT;
+    /* Normal mode follows by itself after 11 recessive bits. Not waited for: a missing
+     * transceiver or a stuck bus must not hold up the boot (serial still works, the IWDG starts). */
     CAN1->MCR &= ~CAN_MCR_INRQ;
-    while ((CAN1->MSR & CAN_MSR_INAK) != 0u) {
-    }
 
     /* independent watchdog: 10 ms */
     IWDG->KR = 0x5555u;
@@ -247,7 +249,7 @@ void board_amp_write(uint16_t dac_code, int enable)
 
 size_t board_uart_rx(uint8_t *buf, size_t cap)
 {
-    uint32_t head = RX_RING - DMA2_Stream2->NDTR; /* next byte the DMA will write */
+    uint32_t head = (RX_RING - DMA2_Stream2->NDTR) % RX_RING; /* next byte the DMA will write */
     size_t n = 0;
     if (USART1->SR & USART_SR_ORE) {
         (void)USART1->DR; /* clear the overrun: lost bytes show up as bad frames in the core */
@@ -349,12 +351,13 @@ void board_unlock(uint32_t previous)
 
 void board_fatal(void)
 {
+    uint32_t last = board_time_us();
     board_amp_write(2048u, 0);
     for (;;) {
-        volatile uint32_t d;
-        GPIOD->ODR ^= 1u << 12;
-        for (d = 0; d < 2000000u; ++d) {
+        IWDG->KR = 0xAAAAu; /* every pass (10 ms timeout): stay here blinking, not reset-looping */
+        if (board_time_us() - last >= 250000u) {
+            last += 250000u;
+            GPIOD->ODR ^= 1u << 12;
         }
-        IWDG->KR = 0xAAAAu; /* stay here blinking rather than reset-looping */
     }
 }
