@@ -116,6 +116,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "cpu_affinity": Key(I, (lambda v: None if v >= -1 else "must be a CPU index or -1",)),
         "lock_memory": Key("bool"),
         "enable_grace_s": Key(F, (_positive,)),
+        "gil_switch_interval_us": Key(F, (lambda v: None if 0 <= v <= 5000 else "must be in 0..5000 us",)),
     },
     "safety": {
         "travel_min_m": Key(F),

@@ -283,8 +283,8 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
         if logger is not None:
             logger.write_metadata("config", {"json": json.dumps(cfg.data, sort_keys=True), "source": cfg.source})
             logger.write_metadata("design", design_metadata(controller, cfg, design))
-        if opts.mode == "realtime":
-            rt = apply_realtime(cfg)
+        if opts.mode != "fast":
+            rt = apply_realtime(cfg, scheduling=opts.mode == "realtime")
             for w in rt.warnings:
                 print(f"ecp-rt: warning: {w}", file=warn)
         if logger is not None:

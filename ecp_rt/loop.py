@@ -42,6 +42,7 @@ import gc
 import math
 import os
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable, Protocol
@@ -662,18 +663,32 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
-def apply_realtime(cfg: RigConfig) -> RealtimeSetup:
+def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
     """Real-time settings of the calling (loop) thread from ``cfg.loop``, each falling back with a warning.
+
+    - ``gil_switch_interval_us`` > 0: ``sys.setswitchinterval``. A thread that wakes for its
+      deadline while another (the log writer) holds the GIL waits until the holder is asked to let
+      go, after Python's default of 5 ms; a short interval bounds that wait.
+
+    With ``scheduling`` (``--realtime``), also:
 
     - ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` (no page faults on the hot path);
     - ``sched_fifo_priority`` > 0: ``SCHED_FIFO`` at that priority for this thread;
     - ``cpu_affinity`` >= 0: pin this thread to that CPU;
-    - always: timer slack 1 ns (``prctl(PR_SET_TIMERSLACK)``), so sleeps end on time.
+    - timer slack 1 ns (``prctl(PR_SET_TIMERSLACK)``), so sleeps end on time.
 
     Call it after starting other threads (the log writer), which keep the normal scheduler.
     """
     lp = cfg.section("loop")
     rt = RealtimeSetup()
+    switch_us = float(lp["gil_switch_interval_us"])
+    if switch_us > 0:
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(switch_us / 1e6)
+        rt.applied.append(f"GIL switch interval {switch_us:g} us (was {old_switch * 1e6:g} us)")
+        rt._undo.append(lambda: sys.setswitchinterval(old_switch))
+    if not scheduling:
+        return rt
     libc = _libc()
     if lp["lock_memory"]:
         if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:

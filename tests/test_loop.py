@@ -6,6 +6,7 @@ import math
 import os
 import random
 import signal
+import sys
 import time
 from typing import Any, Callable
 
@@ -14,6 +15,7 @@ import pytest
 from ecp_rt import loop as loop_mod
 from ecp_rt.backends.sim import SimBoard
 from ecp_rt.config import load_config
+from ecp_rt.errors import ConfigError
 from ecp_rt.control import ControlOutput, PIController
 from ecp_rt.hal import BoardError, BoardSample, Status
 from ecp_rt.loop import (
@@ -371,7 +373,7 @@ def test_realtime_setup_falls_back_with_warnings(monkeypatch: pytest.MonkeyPatch
     rt = apply_realtime(cfg)
     text = " ".join(rt.warnings)
     assert "mlockall failed" in text and "SCHED_FIFO priority 80 not permitted" in text and "cannot pin" in text
-    assert rt.applied == []
+    assert [a for a in rt.applied if not a.startswith("GIL switch interval")] == []
     rt.restore()
 
 
@@ -382,6 +384,18 @@ def test_realtime_setup_applies_and_restores() -> None:
     assert os.sched_getaffinity(0) == {min(cpus)} and any("pinned" in a for a in rt.applied)
     rt.restore()
     assert os.sched_getaffinity(0) == cpus
+
+
+def test_gil_switch_interval_is_set_in_real_time_runs_and_restored() -> None:
+    before = sys.getswitchinterval()
+    rt = apply_realtime(CFG.with_overrides({"loop": {"gil_switch_interval_us": 50.0}}), scheduling=False)
+    assert sys.getswitchinterval() == pytest.approx(50e-6) and rt.applied == [f"GIL switch interval 50 us (was {before * 1e6:g} us)"]
+    rt.restore()
+    assert sys.getswitchinterval() == before
+    rt = apply_realtime(CFG.with_overrides({"loop": {"gil_switch_interval_us": 0.0}}), scheduling=False)
+    assert rt.applied == [] and sys.getswitchinterval() == before  # 0: Python's own interval
+    with pytest.raises(ConfigError, match="gil_switch_interval_us"):
+        CFG.with_overrides({"loop": {"gil_switch_interval_us": -1.0}})
 
 
 def test_enable_grace_comes_from_the_config() -> None:
