@@ -16,7 +16,10 @@ Figures (medians over the runs):
    (loop only, and the whole command including start-up and the design), perturbed (the plant's
    slow path: a disturbance at every sub-step) and unperturbed.
 4. The host's own floor: wake-up lateness of a bare ``time.sleep`` loop to absolute 1 ms deadlines
-   (no plant, no controller, no logging). On a VM this is dominated by the hypervisor.
+   (no plant, no controller, no logging), and of the same loop in C (bench/timer_floor.c,
+   clock_nanosleep), with and without SCHED_FIFO. On a VM this is dominated by the hypervisor.
+5. With ``--gil-compare``: 1 kHz ``--realtime`` again with Python's own 5 ms GIL switch interval
+   (``loop.gil_switch_interval_us = 0``) instead of the configured one, to show what that setting buys.
 
 Targets (idle 2-core machine): 1 kHz lateness p99 <= 200 us, 0 overruns in 60 s, 0 log drops;
 fast mode >= 10x real time for a 10 s run.
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -71,6 +75,24 @@ def sleep_floor(seconds: float, period: float = 1e-3) -> dict:
         lat.append((now() - due) * 1e6)
     lat.sort()
     return {"p50": lat[n // 2], "p99": lat[int(n * 0.99)], "max": lat[-1]}
+
+
+_FLOOR_RE = re.compile(r"p50 ([\d.]+) us, p99 ([\d.]+) us, p99.9 ([\d.]+) us, max ([\d.]+) us; periods overrun (\d+)")
+
+
+def c_timer_floor(seconds: float, fifo: bool, tmp: Path) -> dict | None:
+    """bench/timer_floor.c at 1 kHz: the kernel timer's own lateness (us); None without a C compiler."""
+    exe = tmp / "timer_floor"
+    if not exe.exists():
+        src = Path(__file__).with_name("timer_floor.c")
+        if subprocess.run(["cc", "-O2", "-std=c99", "-o", str(exe), str(src)], capture_output=True, check=False).returncode:
+            return None
+    out = subprocess.run([str(exe), "1000", str(seconds), *(["fifo"] if fifo else [])], capture_output=True, text=True, check=False)
+    m = _FLOOR_RE.search(out.stdout)
+    if m is None:
+        return None
+    return {"p50": float(m[1]), "p99": float(m[2]), "p99.9": float(m[3]), "max": float(m[4]), "overruns": int(m[5]),
+            "fifo_refused": "refused" in out.stderr}  # fmt: skip
 
 
 def median(runs: list[dict], *path: str) -> float:
@@ -125,6 +147,7 @@ def main() -> None:
     ap.add_argument("--fast-duration", type=float, default=10.0, help="simulated seconds of the fast run (default 10)")
     ap.add_argument("--rates", default="1000,5000", help="real-time rates in Hz, comma-separated (default 1000,5000)")
     ap.add_argument("--only", choices=("realtime", "fast"), help="run only the real-time or only the fast-mode figures")
+    ap.add_argument("--gil-compare", action="store_true", help="also run 1 kHz --realtime with Python's 5 ms GIL switch interval")
     ap.add_argument("--json", action="store_true", help="print all figures as JSON")
     args = ap.parse_args()
 
@@ -141,6 +164,12 @@ def main() -> None:
         if text and realtime:
             print(f"host floor (bare sleep loop, 1 ms deadlines): lateness p50 {f['p50']:.0f}  p99 {f['p99']:.0f}  "
                   f"max {f['max']:.0f} us", flush=True)  # fmt: skip
+            for fifo in (False, True):
+                c = out[f"c_timer_floor{'_fifo' if fifo else ''}_us"] = c_timer_floor(min(args.duration, 10.0), fifo, tmp)
+                if c is not None:
+                    print(f"host floor (C clock_nanosleep{', SCHED_FIFO' if fifo and not c['fifo_refused'] else ''}): lateness "
+                          f"p50 {c['p50']:.0f}  p99 {c['p99']:.0f}  p99.9 {c['p99.9']:.0f}  max {c['max']:.0f} us, "
+                          f"{c['overruns']} periods overrun", flush=True)  # fmt: skip
             print(f"real time, perturbed scenario, {args.duration:g} s per run:", flush=True)
         dur = ["--duration", str(args.duration)]
         figures = []
@@ -148,6 +177,8 @@ def main() -> None:
             name = f"{rate / 1000:g}khz"
             figures += [(name, f"{rate / 1000:g} kHz", ["--rate", repr(rate)], RELAXED),
                         (f"{name}_realtime", f"{rate / 1000:g} kHz --realtime", ["--rate", repr(rate), "--realtime"], REALTIME)]  # fmt: skip
+        if realtime and args.gil_compare:
+            figures.append(("1khz_realtime_gil_5ms", "1 kHz --realtime, GIL 5 ms", ["--realtime"], REALTIME + "gil_switch_interval_us = 0\n"))
         for key, label, extra, cfg_text in figures:
             out[key] = summarize(label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)])
             if text:
