@@ -1,4 +1,4 @@
-"""The daemon's commands: ``ecp-rt run | replay | plot | export`` (added to ``ecp-rt`` by :func:`add_commands`)."""
+"""The daemon's commands: ``ecp-rt run | zero | replay | plot | export`` (added to ``ecp-rt`` by :func:`add_commands`)."""
 
 from __future__ import annotations
 
@@ -159,11 +159,29 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- zero --------------------------------------------------------------------------------------
+
+
+def cmd_zero(args: argparse.Namespace) -> int:
+    from ecp_rt.config import load_config
+    from ecp_rt.zeroing import zero_encoders
+
+    res = zero_encoders(load_config(args.config), args.backend, args.port, args.carts)
+    if args.json:
+        _print_json(res.as_dict())
+        return 0
+    print(f"board      {res.board}")
+    print(f"zeroed     cart(s) {res.carts}: counts {res.counts_before} -> {res.counts_after}")
+    q1, q2 = res.positions_after_m
+    print(f"positions  cart 1 {q1 * 1e3:.3f} mm, cart 2 {q2 * 1e3:.3f} mm (amplifier disabled)")
+    return 0
+
+
 # ---- parser -----------------------------------------------------------------------------------
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add the ``run``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
+    """Add the ``run``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
     fmt = argparse.RawDescriptionHelpFormatter
 
     p = subparsers.add_parser(
@@ -186,6 +204,21 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
     p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config; not for sim)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.set_defaults(func=cmd_run)
+
+    p = subparsers.add_parser(
+        "zero", help="make the carts' present positions the board's encoder origin", formatter_class=fmt,
+        description="Set the interface board's encoder counts to zero where the carts are now. Travel limits "
+        "and set points are positions from this origin. Put the carts at their reference positions by hand "
+        "first; the amplifier stays disabled throughout. The board keeps the origin until reset or power-down.",
+        epilog="exit codes: 0 zeroed, 2 bad config or arguments, 5 board unreachable, refused, or carts moving.",
+    )  # fmt: skip
+    p.add_argument("--backend", choices=sorted(b for b in BACKENDS if b != "sim"), required=True,
+                   help="interface board backend (the sim board starts every run at the scenario's initial state)")
+    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
+    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config)")
+    p.add_argument("--carts", choices=("1", "2", "both"), default="both", help="which encoders to zero (default: both)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=cmd_zero)
 
     p = subparsers.add_parser(
         "replay", help="re-run the controller on a log's measurements and compare the forces", formatter_class=fmt,

@@ -104,6 +104,10 @@ class BoardError(EcpRtError):
     exit_code = 5
 
 
+ZERO_CART1, ZERO_CART2 = 1, 2  # Board.zero_encoders selection (the wire's ZERO mask bits)
+ZERO_BOTH = ZERO_CART1 | ZERO_CART2
+
+
 class Board(abc.ABC):
     """An interface board (or a simulation of one) behind one small interface."""
 
@@ -136,6 +140,14 @@ class Board(abc.ABC):
     @abc.abstractmethod
     def estop(self) -> None:
         """Emergency stop: zero force and disable at once, from any state."""
+
+    @abc.abstractmethod
+    def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
+        """Make the present positions of the selected carts (``ZERO_CART1 | ZERO_CART2``) the encoder zero.
+
+        Travel limits and set points are positions relative to this origin. Only while disabled;
+        raises BoardError otherwise or if the board refuses.
+        """
 
     def link_stats(self) -> dict[str, Any]:
         """Counters of the link (bad frames, sequence gaps, duplicates, silences, ...) for the run log.

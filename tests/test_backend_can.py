@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from ecp_rt import protocol as p
 from ecp_rt.backends import can as cb
 from ecp_rt.backends.serial import LinkMonitor
-from ecp_rt.config import load_config
+from ecp_rt.config import RigConfig, load_config
 from ecp_rt.hal import BoardError, Status, make_board
 from hil.rig import CanBusLink, VirtualRig
 from hil.slcan import SlcanAdapter
@@ -72,12 +72,12 @@ def test_slcan_adapter_at_another_bit_rate_exchanges_nothing() -> None:
 class _BusRig:
     """A VirtualRig on a virtual CAN channel, in a thread; plus a listening node that sees every frame."""
 
-    def __init__(self, **kw: object) -> None:
+    def __init__(self, cfg: RigConfig = CFG, **kw: object) -> None:
         self.channel = _channel()
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self.monitor = can.Bus(interface="virtual", channel=self.channel)
         self.events: list[dict] = []
-        self.rig = VirtualRig(CFG, CanBusLink(self.bus), self.events.append, **kw)  # type: ignore[arg-type]
+        self.rig = VirtualRig(cfg, CanBusLink(self.bus), self.events.append, **kw)  # type: ignore[arg-type]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self.rig.run, args=(self._stop,), daemon=True)
         self._thread.start()
@@ -122,6 +122,23 @@ def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
     assert not bus_rig.rig.core.amp_enabled and bus_rig.rig.core.force_output == 0.0
     stats = board.link_stats()
     assert stats["bad_frames"] == 0 and stats["telemetry_unpaired"] == 0 and stats["other_host_frames"] == 0
+
+
+def test_zero_encoders_over_can() -> None:
+    at_rest = CFG.with_overrides({"initial": {"x0": [-0.02, 0.0, 0.0, -0.02, 0.0]}})  # carts still, mid-gap
+    rig = _BusRig(at_rest)
+    try:
+        board = rig.board()
+        board.open()
+        s = board.read_sample(0.5)
+        assert s is not None and s.counts != (0, 0)
+        board.zero_encoders()
+        s = board.read_sample(0.5)
+        assert s is not None and s.counts == (0, 0) and rig.rig.core.counts == (0, 0)
+        assert [e for e in rig.events if e["event"] == "zero"]
+        board.close()
+    finally:
+        rig.stop()
 
 
 def test_frame_budget_and_bus_load(bus_rig: _BusRig) -> None:

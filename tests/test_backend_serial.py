@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from ecp_rt import protocol as p
 from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
-from ecp_rt.hal import BoardError, Status, make_board
+from ecp_rt.hal import ZERO_CART1, BoardError, Status, make_board
 from hil.rig import SerialPtyLink, VirtualRig
 from hil_support import CorePort
 
@@ -168,6 +168,21 @@ def test_open_configures_the_board(core_board) -> None:
     assert not port.core.amp_enabled
     s = board.read_sample(0.1)
     assert s is not None and s.counts == (1000, 2000) and s.status == 0 and s.applied_force_n == 0.0
+
+
+def test_zero_encoders_on_the_board(core_board) -> None:
+    board, port = core_board
+    board.open()
+    board.zero_encoders(ZERO_CART1)
+    s = board.read_sample(0.1)
+    assert s is not None and s.counts == (0, 2000) and port.core.counts == (0, 2000)
+    board.zero_encoders()
+    s = board.read_sample(0.1)
+    assert s is not None and s.counts == (0, 0)
+    board.enable()
+    with pytest.raises(BoardError, match="while the amplifier is enabled"):
+        board.zero_encoders()
+    assert port.core.counts == (0, 0) and port.core.amp_enabled  # nothing was sent
 
 
 def test_enable_force_clamp_and_close(core_board) -> None:

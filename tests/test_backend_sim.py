@@ -9,7 +9,7 @@ import pytest
 from ecp_rt.backends import sim
 from ecp_rt.backends.sim import SimBoard
 from ecp_rt.config import load_config
-from ecp_rt.hal import Board, BoardError, Status, make_board
+from ecp_rt.hal import ZERO_CART2, Board, BoardError, Status, make_board
 from ecp_rt.loop import MonotonicClock, VirtualClock
 from ecp_rt.plant import SimulatedPlant
 
@@ -190,3 +190,19 @@ def test_real_time_samples_become_available_at_their_due_times() -> None:
     board.close()
     assert min(delays) >= -1e-4  # never before its due time (epoch measured just after open)
     assert sorted(delays)[100] < 5e-3  # median delivery close to the due time (loaded machines: loose)
+
+
+def test_zero_encoders_moves_the_origin_and_the_travel_limits_follow() -> None:
+    board, _ = virtual_board(CFG.with_overrides({"initial": {"x0": [-0.02, 0.0, 0.0, -0.02, 0.0]}}))  # still, mid-gap
+    s = board.read_sample(1.0)
+    assert s is not None and s.counts != (0, 0)
+    board.zero_encoders(ZERO_CART2)
+    s2 = board.read_sample(1.0)
+    assert s2 is not None and s2.counts == (s.counts[0], 0)
+    board.zero_encoders()
+    s3 = board.read_sample(1.0)
+    assert s3 is not None and s3.counts == (0, 0)
+    board.enable()
+    with pytest.raises(BoardError, match="while the amplifier is enabled"):
+        board.zero_encoders()
+    board.close()

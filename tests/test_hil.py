@@ -87,6 +87,23 @@ def test_serve_refuses_bad_options() -> None:
     assert r.returncode == 2 and "must be a probability in 0..1" in r.stderr
 
 
+@pytest.mark.hardware_like
+def test_zero_command_over_the_serial_pty(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path, "[initial]\nx0 = [-0.02, 0.0, 0.0, -0.02, 0.0]\n")  # carts still, mid-gap
+    with Rig("--transport", "serial", "--config", cfg) as rig:
+        ready = rig.wait_for("ready", 5)["counts"]
+        r = ecp_rt("zero", "--backend", "serial", "--port", rig.path, "--config", cfg, "--json")
+        assert r.returncode == 0, r.stderr
+        d = json.loads(r.stdout)
+        assert d["counts_before"] == ready and d["counts_after"] == [0, 0] and d["positions_after_m"] == [0.0, 0.0]
+        assert rig.wait_for("zero", 5)["counts"] == [0, 0]
+        r = ecp_rt("zero", "--backend", "serial", "--port", rig.path, "--config", cfg, "--carts", "1")
+        assert r.returncode == 0 and "cart(s) 1" in r.stdout, r.stderr
+        assert not rig.named("enable")  # zeroing never enables the amplifier
+    r = ecp_rt("zero", "--backend", "sim")
+    assert r.returncode == 2 and "invalid choice: 'sim'" in r.stderr
+
+
 # ---- the daemon over the rig --------------------------------------------------------------------
 
 

@@ -234,6 +234,10 @@ class CanBoard(LinkBoard):
             self._faults_hi = 0
         return ack.code, self._last_faults
 
+    def _zero(self, mask: int) -> int:
+        seq = self._next_ctl()
+        return self._request(p.CanControl.zero(seq, mask), p.MsgType.ZERO, seq, 0.05).code
+
     def _send_force(self, force_mn: int, answers: int, enable: bool) -> int:
         self._cmd_seq = (self._cmd_seq + 1) & 0xFF
         self._answered[self._cmd_seq] = answers & 0xFF

@@ -45,7 +45,7 @@ import serial  # type: ignore[import-untyped]
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
-from ecp_rt.hal import Board, BoardError, BoardInfo, BoardSample, Status, Units
+from ecp_rt.hal import ZERO_BOTH, Board, BoardError, BoardInfo, BoardSample, Status, Units
 
 __all__ = [
     "LINK_ERROR_BURST", "LINK_ERROR_LEAK", "BoardLimits", "LinkMonitor", "LinkBoard", "SerialBoard",
@@ -292,7 +292,7 @@ class LinkBoard(Board):
 
     Subclasses move the frames: :meth:`_connect`, :meth:`_disconnect`, :meth:`_pump` (receive and
     dispatch, calling :meth:`_on_telemetry`), :meth:`_hello`, :meth:`_configure`,
-    :meth:`_clear_faults`, :meth:`_send_force`, :meth:`_send_estop`, :meth:`_continue_after`.
+    :meth:`_clear_faults`, :meth:`_zero`, :meth:`_send_force`, :meth:`_send_estop`, :meth:`_continue_after`.
     """
 
     #: widths on the wire of the sample number and the board clock
@@ -352,6 +352,10 @@ class LinkBoard(Board):
     @abc.abstractmethod
     def _clear_faults(self) -> tuple[int, int]:
         """CLEAR_FAULT(all): returns (ack code, faults still latched as far as known)."""
+
+    @abc.abstractmethod
+    def _zero(self, mask: int) -> int:
+        """ZERO(mask): returns the ack code."""
 
     @abc.abstractmethod
     def _send_force(self, force_mn: int, answers: int, enable: bool) -> int:
@@ -545,6 +549,17 @@ class LinkBoard(Board):
         self._check()
         self._want_enabled = False
         self._send_force(0, self._answers, False)
+
+    def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
+        """ZERO the selected carts' counts on the board (refused while enabled). Samples received before
+        the board's ACK are dropped, so the next sample read counts from the new origin."""
+        self._check()
+        if self._want_enabled or self._last_status & _HAL_ENABLED:
+            raise BoardError("cannot zero the encoders while the amplifier is enabled: disable first")
+        code = self._zero(carts & ZERO_BOTH)
+        if code != p.AckCode.OK:
+            raise BoardError(f"the board ({self.where}) refused ZERO ({p.AckCode(code).name})")
+        self._pending.clear()
 
     def read_sample(self, timeout_s: float) -> BoardSample | None:
         """The next TELEMETRY sample (in order, none skipped), or None if none arrived within ``timeout_s``."""
@@ -784,6 +799,9 @@ class SerialBoard(LinkBoard):
     def _clear_faults(self) -> tuple[int, int]:
         reply = self._request(p.ClearFault(0xFFFF), 0.1)
         return reply.code, self._last_faults
+
+    def _zero(self, mask: int) -> int:
+        return self._request(p.Zero(mask), 0.1).code
 
     def _send_force(self, force_mn: int, answers: int, enable: bool) -> int:
         seq = self._send(p.ForceCommand(force_mn, answers & 0xFFFF, enable))

@@ -23,6 +23,8 @@ The simulated board behaves like the interface board's firmware (firmware_bridge
   that either cart has reached (they are coupled through the gap in both directions) is refused,
   i.e. zeroed; force away from it is applied. ``TRAVEL_LIMIT`` is set while a cart is at or past a limit.
 - **E-stop.** :meth:`SimBoard.estop` zeroes the force and disables at once and latches ``ESTOP``.
+- **Zero.** :meth:`SimBoard.zero_encoders` (disabled only) moves the encoder origin to the present
+  positions for the rest of the session; the travel limits follow it, as on the board.
 
 Encoder counts are the plant's quantized (and, if configured, noisy) encoders.
 """
@@ -33,7 +35,7 @@ from collections import deque
 
 from ecp_rt import __version__
 from ecp_rt.config import RigConfig
-from ecp_rt.hal import Board, BoardError, BoardInfo, BoardSample, Status, Units
+from ecp_rt.hal import ZERO_BOTH, ZERO_CART1, ZERO_CART2, Board, BoardError, BoardInfo, BoardSample, Status, Units
 from ecp_rt.loop import Clock, MonotonicClock
 from ecp_rt.plant import Disturbance, SimulatedPlant
 
@@ -84,6 +86,7 @@ class SimBoard(Board):
         self._latched = 0
         self._t_cmd = 0.0  # board time of the last write_force / enable (the watchdog's reference)
         self._q = (0.0, 0.0)  # positions of the newest sample (m), for the travel limits
+        self._zero = [0, 0]  # plant encoder counts at the encoder zero (zero_encoders)
         self.watchdog_trips = 0
 
     @property
@@ -104,6 +107,7 @@ class SimBoard(Board):
         self._produced = 0
         self._enabled, self._force, self._clamped, self._latched = False, 0.0, False, 0
         self._t_cmd = 0.0
+        self._zero = [0, 0]
         self._rx.clear()
         self._rx.append((self._epoch, self._latch(0, 0.0)))
         self._open = True
@@ -175,6 +179,17 @@ class SimBoard(Board):
         self._enabled, self._force, self._clamped = False, 0.0, False
         self._latched |= _ESTOP
 
+    def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
+        """Count from the present positions from the next sample on (this session: every open starts the plant anew)."""
+        self._check_open()
+        if self._enabled:
+            raise BoardError("cannot zero the encoders while the amplifier is enabled")
+        self._catch_up()
+        counts = self._plant.encoder_counts() if self._plant is not None else (0, 0)
+        for i, bit in enumerate((ZERO_CART1, ZERO_CART2)):
+            if carts & bit:
+                self._zero[i] = counts[i]
+
     # ---- simulation ------------------------------------------------------------------------------
 
     def _check_open(self) -> None:
@@ -210,7 +225,8 @@ class SimBoard(Board):
 
     def _latch(self, n: int, applied: float) -> BoardSample:
         assert self._plant is not None
-        counts = self._plant.encoder_counts()
+        raw = self._plant.encoder_counts()
+        counts = (raw[0] - self._zero[0], raw[1] - self._zero[1])
         q1, q2 = self._q = self.units.counts_to_m(counts)
         status = self._latched
         if self._enabled:
