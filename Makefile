@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run sim test bench clean
+.PHONY: run sim test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,7 +22,12 @@ sim: $(STAMP)
 
 test: $(STAMP)
 	$(MAKE) -C firmware_bridge test
+	$(MAKE) lint
 	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check ecp_rt hil bench tests firmware_bridge
+	$(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_control.py

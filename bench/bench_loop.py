@@ -10,7 +10,7 @@ lasts its duration and every overrun is counted instead of ending it.
 Figures (medians over the runs):
 
 1. 1 kHz for ``--duration`` s, logging on: lateness p50/p99/max, overruns, log drops, compute;
-   default mode and ``--realtime`` (SCHED_FIFO 80, mlockall, 1 ns timer slack where permitted).
+   default mode and ``--realtime`` (SCHED_FIFO 49, mlockall, 1 ns timer slack where permitted).
 2. The same at 5 kHz (``--rates`` picks the rates).
 3. ``--fast``: a ``--fast-duration`` s experiment at 1 kHz, how many times faster than real time
    (loop only, and the whole command including start-up and the design), perturbed (the plant's
@@ -18,8 +18,8 @@ Figures (medians over the runs):
 4. The host's own floor: wake-up lateness of a bare ``time.sleep`` loop to absolute 1 ms deadlines
    (no plant, no controller, no logging), and of the same loop in C (bench/timer_floor.c,
    clock_nanosleep), with and without SCHED_FIFO. On a VM this is dominated by the hypervisor.
-5. With ``--gil-compare``: 1 kHz ``--realtime`` again with Python's own 5 ms GIL switch interval
-   (``loop.gil_switch_interval_us = 0``) instead of the configured one, to show what that setting buys.
+5. With ``--gil-compare``: 1 kHz ``--realtime`` with the configured GIL switch interval and with
+   Python's own 5 ms (``loop.gil_switch_interval_us = 0``), runs interleaved, to show what it buys.
 
 Targets (idle 2-core machine): 1 kHz lateness p99 <= 200 us, 0 overruns in 60 s, 0 log drops;
 fast mode >= 10x real time for a 10 s run.
@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 RELAXED = "[loop]\nmax_consecutive_overruns = 1000000\n"
-REALTIME = RELAXED + "sched_fifo_priority = 80\nlock_memory = true\n"
+REALTIME = RELAXED  # --realtime with the configured defaults (SCHED_FIFO 49, mlockall)
 
 
 def ecp_rt_run(args: list[str], cfg_text: str, tmp: Path, scenario: str = "perturbed") -> dict:
@@ -126,17 +126,17 @@ def summarize(label: str, runs: list[dict]) -> dict:
 
 def print_rt(s: dict) -> None:
     la, co = s["lateness_us"], s["compute_us"]
-    print(f"  {s['label']:<28} lateness p50 {la['p50']:7.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us | "
+    print(f"  {s['label']:<32} lateness p50 {la['p50']:7.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us | "
           f"compute p50 {co['p50']:4.0f}  p99 {co['p99']:5.0f} us | overruns {s['overruns']:6.0f} | "
           f"log drops {s['log_dropped']:.0f}")  # fmt: skip
     for r in s["per_run"]:
         la = r["lateness_us"]
-        print(f"  {'':<30}run: p50 {la['p50']:5.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us, "
+        print(f"  {'':<34}run: p50 {la['p50']:5.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us, "
               f"overruns {r['overruns']}, drops {r['log_dropped']}")  # fmt: skip
     for w in s["warnings"]:
-        print(f"  {'':<30}{w}")
+        print(f"  {'':<34}{w}")
     for stop in s["stops"]:
-        print(f"  {'':<30}a run ended early: {stop}")
+        print(f"  {'':<34}a run ended early: {stop}")
     sys.stdout.flush()
 
 
@@ -177,12 +177,21 @@ def main() -> None:
             name = f"{rate / 1000:g}khz"
             figures += [(name, f"{rate / 1000:g} kHz", ["--rate", repr(rate)], RELAXED),
                         (f"{name}_realtime", f"{rate / 1000:g} kHz --realtime", ["--rate", repr(rate), "--realtime"], REALTIME)]  # fmt: skip
-        if realtime and args.gil_compare:
-            figures.append(("1khz_realtime_gil_5ms", "1 kHz --realtime, GIL 5 ms", ["--realtime"], REALTIME + "gil_switch_interval_us = 0\n"))
         for key, label, extra, cfg_text in figures:
             out[key] = summarize(label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)])
             if text:
                 print_rt(out[key])
+        if realtime and args.gil_compare:
+            # interleaved, so that the machine's changing load hits both settings alike
+            gil_runs: dict[str, list[dict]] = {"configured": [], "5 ms": []}
+            for _ in range(args.runs):
+                gil_runs["configured"].append(ecp_rt_run([*dur, "--realtime"], REALTIME, tmp))
+                gil_runs["5 ms"].append(ecp_rt_run([*dur, "--realtime"], REALTIME + "gil_switch_interval_us = 0\n", tmp))
+            for name, runs in gil_runs.items():
+                key = "gil_compare_" + name.replace(" ", "")
+                out[key] = summarize(f"1 kHz --realtime, GIL {name}", runs)
+                if text:
+                    print_rt(out[key])
         for scenario in ("perturbed", "unperturbed") if fast_mode else ():
             fast = [ecp_rt_run(["--fast", "--duration", str(args.fast_duration)], RELAXED, tmp, scenario) for _ in range(args.runs)]
             fa = out[f"fast_{scenario}"] = {

@@ -31,7 +31,7 @@ The hot path is plain Python on tuples (numpy's per-call overhead would dominate
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import Callable, NamedTuple, Protocol
 
 import numpy as np
 import scipy.linalg as sla
@@ -179,6 +179,7 @@ class HinfController:
         self._kc = design.model.coupling_stiffness
         self._k_spring = plant.k
         self._m1, self._m2 = plant.m1, plant.m2
+        self._backlash: Callable[[float, float, float], float]
         if ctl["filter_backlash"] == "deadzone":
             self._backlash, self._bl_param = deadzone_force, plant.c
         else:

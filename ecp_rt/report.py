@@ -16,7 +16,7 @@ from ecp_rt.scenarios import SCENARIOS, Trace, make_controller, metrics, run_clo
 PAPER_LAMBDA = {"lambda1": 0.01, "lambda2": 0.1, "lambda3": 0.01}
 
 # What the paper reports (section 4.3/4.4, Fig. 6-8); None where it gives no number.
-PAPER = {
+PAPER: dict[tuple[str, str], dict[str, float | None]] = {
     ("unperturbed", "hinf"): {"settling_time_s": 3.1, "peak_force_n": 4.9},
     ("unperturbed", "hinf-nominal"): {"settling_time_s": 6.2, "peak_force_n": 3.0},
     ("perturbed", "hinf"): {"settling_time_s": 5.0, "peak_force_n": None},

@@ -37,7 +37,7 @@ def _residual(A: np.ndarray, R: np.ndarray, Q: np.ndarray, X: np.ndarray) -> flo
     ax = A.T @ X
     xrx = X @ R @ X
     res = ax + ax.T - xrx + Q
-    scale = max(1.0, np.linalg.norm(Q) + 2 * np.linalg.norm(ax) + np.linalg.norm(xrx))
+    scale = max(1.0, float(np.linalg.norm(Q) + 2 * np.linalg.norm(ax) + np.linalg.norm(xrx)))
     return float(np.linalg.norm(res) / scale)
 
 
@@ -73,7 +73,7 @@ def solve_stabilizing_care(
             "singular_basis",
         )
     X = np.linalg.solve(U1.T, U2.T).T
-    asym = np.linalg.norm(X - X.T) / max(1.0, np.linalg.norm(X))
+    asym = float(np.linalg.norm(X - X.T)) / max(1.0, float(np.linalg.norm(X)))
     if asym > 1e-6:
         raise RiccatiError(f"{name}: computed solution is not symmetric (relative asymmetry {asym:.3g})", "asymmetric")
     X = 0.5 * (X + X.T)

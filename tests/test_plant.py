@@ -466,7 +466,7 @@ def test_closed_loop_trajectory_is_converged_in_the_substep_count(overrides):
     for substeps in (5, 20):
         p = SimulatedPlant(cfg_with(sim={"substeps": substeps, **overrides}))
         traj = []
-        for i in range(1500):
+        for _ in range(1500):
             x1, x2, x4, x5 = p.error_state()
             p.step(-30.0 * x4 - 4.0 * x5 - 10.0 * x1 - 1.0 * x2)
             traj.append(p.state)
