@@ -10,9 +10,10 @@
 #   make all       test + lib + check-board
 #   make stm32     the STM32F407 firmware image: build/stm32f4/ecp210_fw.elf, .bin, .map
 #   make stm32-check  stm32, then check the image (vector table, tick vector, no allocator, sizes)
+#   make test-cm4  the host unit tests built for Cortex-M4 and run in QEMU (mps2-an386)
 #
-# Only stm32 and stm32-check need the target toolchain (apt-get install gcc-arm-none-eabi
-# libnewlib-arm-none-eabi); everything else builds with the host compiler.
+# Only stm32, stm32-check and test-cm4 need the target toolchain (apt-get install gcc-arm-none-eabi
+# libnewlib-arm-none-eabi; test-cm4 also qemu-system-arm); everything else builds with the host compiler.
 
 ifeq ($(origin CC),default)
 CC = gcc
@@ -33,7 +34,7 @@ CORE_SRC := core/cobs.c core/crc.c core/proto.c core/proto_can.c core/encoder.c 
 CORE_HDR := $(wildcard core/*.h)
 CORE_OBJ := $(patsubst core/%.c,$(BUILD)/obj/%.o,$(CORE_SRC))
 
-.PHONY: all test lib bench sanitize fuzz check-board stm32 stm32-check stm32-toolchain clean
+.PHONY: all test lib bench sanitize fuzz check-board stm32 stm32-check stm32-toolchain test-cm4 clean
 
 all: test lib check-board
 
@@ -48,7 +49,7 @@ $(BUILD)/test_core: tests/test_core.c tests/harness.h $(CORE_OBJ) | $(BUILD)
 	$(CC) $(TEST_CFLAGS) -o $@ tests/test_core.c $(CORE_OBJ)
 
 test: $(BUILD)/test_core
-	./$(BUILD)/test_core
+	$(BUILD)/test_core
 
 $(BUILD)/libecpfw.so: $(CORE_SRC) $(CORE_HDR) | $(BUILD)
 	$(CC) $(CFLAGS_ALL) -fPIC -shared -fvisibility=default -o $@ $(CORE_SRC)
@@ -59,13 +60,13 @@ $(BUILD)/bench: tests/bench.c $(CORE_SRC) $(CORE_HDR) | $(BUILD)
 	$(CC) $(STD_FLAGS) -O2 -Icore -o $@ tests/bench.c $(CORE_SRC)
 
 bench: $(BUILD)/bench
-	./$(BUILD)/bench
+	$(BUILD)/bench
 
 $(BUILD)/test_core_san: tests/test_core.c tests/harness.h $(CORE_SRC) $(CORE_HDR) | $(BUILD)
 	$(CC) $(TEST_CFLAGS) -O1 -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -o $@ tests/test_core.c $(CORE_SRC)
 
 sanitize: $(BUILD)/test_core_san
-	./$(BUILD)/test_core_san
+	$(BUILD)/test_core_san
 
 $(BUILD)/fuzz_rx: tests/fuzz_rx.c $(CORE_SRC) $(CORE_HDR) | $(BUILD)
 	@command -v $(CLANG) >/dev/null 2>&1 || { echo "make fuzz: '$(CLANG)' not found (apt-get install clang); the deterministic stress tests in 'make test' still run" >&2; exit 1; }
@@ -73,7 +74,7 @@ $(BUILD)/fuzz_rx: tests/fuzz_rx.c $(CORE_SRC) $(CORE_HDR) | $(BUILD)
 
 fuzz: $(BUILD)/fuzz_rx
 	mkdir -p $(BUILD)/corpus
-	./$(BUILD)/fuzz_rx -max_total_time=$(FUZZ_SECONDS) -max_len=512 $(BUILD)/corpus
+	$(BUILD)/fuzz_rx -max_total_time=$(FUZZ_SECONDS) -max_len=512 $(BUILD)/corpus
 
 check-board:
 	$(CC) $(STD_FLAGS) $(EXTRA_WARN) -fsyntax-only -Icore -Iboard board/main.c
@@ -113,6 +114,26 @@ stm32: $(STM32_ELF) $(STM32_BUILD)/ecp210_fw.bin
 
 stm32-check: stm32
 	$(PYTHON) board/stm32f4/check_image.py --prefix $(ARM_PREFIX) $(STM32_ELF)
+
+# The host unit tests again on an emulated Cortex-M4 (QEMU's mps2-an386, newlib semihosting for
+# stdio and the exit status), linked with the very core objects of the STM32 image: the target's
+# 32-bit size_t, unsigned char, calling convention and FPU, not only the host's.
+QEMU_ARM ?= qemu-system-arm
+CM4_BUILD := $(BUILD)/cm4
+CM4_ELF := $(CM4_BUILD)/test_core.elf
+CM4_CORE_OBJ := $(patsubst %.c,$(STM32_BUILD)/obj/%.o,$(CORE_SRC))
+CM4_LD := tests/qemu_mps2/mps2_an386.ld
+
+$(CM4_ELF): tests/test_core.c tests/harness.h tests/qemu_mps2/startup.c $(CM4_LD) $(CM4_CORE_OBJ) | stm32-toolchain
+	@mkdir -p $(@D)
+	$(ARM_CC) $(TEST_CFLAGS) $(STM32_ARCH) -Os --specs=rdimon.specs -T $(CM4_LD) -o $@ \
+		tests/qemu_mps2/startup.c tests/test_core.c $(CM4_CORE_OBJ)
+
+test-cm4: $(CM4_ELF)
+	@command -v $(QEMU_ARM) >/dev/null 2>&1 || \
+	{ echo "make test-cm4: $(QEMU_ARM) not found; install it: apt-get install qemu-system-arm" >&2; exit 1; }
+	timeout 300 $(QEMU_ARM) -M mps2-an386 -nographic -monitor none -serial none \
+		-semihosting-config enable=on,target=native -kernel $(CM4_ELF)
 
 clean:
 	rm -rf $(BUILD)

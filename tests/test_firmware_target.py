@@ -8,6 +8,7 @@ whose tick vector points at Default_Handler must be rejected by the same checker
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import struct
 import subprocess
@@ -21,12 +22,14 @@ CHECKER = FW / "board" / "stm32f4" / "check_image.py"
 PREFIX = "arm-none-eabi-"
 TICK_VECTOR_WORD = 16 + 54  # TIM6_DAC_IRQn, after the SP and the 15 exception vectors
 
-# .ci/run installs the toolchain and sets ECP_RT_REQUIRE_ARM_GCC=1: there a missing compiler fails
+# .ci/run installs the tools and sets ECP_RT_REQUIRE_TARGET_TOOLS=1: there a missing tool fails
 # these tests (with make's install hint) instead of skipping them.
+REQUIRED = os.environ.get("ECP_RT_REQUIRE_TARGET_TOOLS") == "1"
 pytestmark = pytest.mark.skipif(
-    shutil.which(PREFIX + "gcc") is None and os.environ.get("ECP_RT_REQUIRE_ARM_GCC") != "1",
+    shutil.which(PREFIX + "gcc") is None and not REQUIRED,
     reason="arm-none-eabi-gcc not on PATH (apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi)",
 )
+PASSED_RE = re.compile(r"^ecpfw: (\d+) passed, (\d+) failed$", re.M)
 
 
 def run(*cmd: str) -> subprocess.CompletedProcess[str]:
@@ -68,3 +71,14 @@ def test_checker_rejects_tick_vector_on_default_handler(image: Path, tmp_path: P
     assert result.returncode == 1, result.stdout
     failed = [line for line in result.stdout.splitlines() if line.startswith("FAIL")]
     assert len(failed) == 1 and "TIM6_DAC_IRQHandler" in failed[0], result.stdout
+
+
+@pytest.mark.skipif(shutil.which("qemu-system-arm") is None and not REQUIRED, reason="qemu-system-arm not on PATH (apt-get install qemu-system-arm)")
+def test_core_unit_tests_pass_on_an_emulated_cortex_m4(tmp_path: Path) -> None:
+    """The same unit tests as `make test`, built with the image's core objects, on QEMU's mps2-an386."""
+    target = run("make", "-C", str(FW), f"BUILD={tmp_path}", "test-cm4")
+    assert target.returncode == 0, target.stdout + target.stderr
+    host = run("make", "-C", str(FW), f"BUILD={tmp_path / 'host'}", "test")
+    assert host.returncode == 0, host.stdout + host.stderr
+    (t_pass, t_fail), (h_pass, h_fail) = (map(int, PASSED_RE.findall(r.stdout)[-1]) for r in (target, host))
+    assert t_fail == h_fail == 0 and t_pass == h_pass > 0  # every host test also ran, and passed, on the target
