@@ -1,9 +1,10 @@
-"""The daemon's commands: ``ecp-rt run | zero | replay | plot | export`` (added to ``ecp-rt`` by :func:`add_commands`)."""
+"""The daemon's commands: ``ecp-rt run | status | zero | replay | plot | export`` (added to ``ecp-rt`` by :func:`add_commands`)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -160,12 +161,42 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-# ---- zero --------------------------------------------------------------------------------------
+# ---- status and zero ---------------------------------------------------------------------------
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import json
+
+    from ecp_rt.boardtools import BoardReport, board_status
+    from ecp_rt.config import load_config
+
+    header = not args.json
+
+    def show(r: BoardReport) -> None:
+        nonlocal header
+        if args.json:
+            print(json.dumps(r.as_dict()), flush=True)
+            return
+        if header:
+            header = False
+            print(f"board      {r.board}")
+            print(f"versions   protocol {r.protocol_version}, firmware {r.firmware_version}; sampling at {r.sample_rate_hz:g} Hz")
+        q1, q2 = r.positions_m
+        print(f"t {r.t_board_s:9.3f} s  cart 1 {q1 * 1e3:8.3f} mm  cart 2 {q2 * 1e3:8.3f} mm  counts {r.counts[0]:7d} {r.counts[1]:7d}"
+              f"  force {r.applied_force_n:6.3f} N  status {' '.join(r.status) or '-'}", flush=True)  # fmt: skip
+
+    def terminate(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends a --watch like Ctrl-C: the board is closed properly
+
+    signal.signal(signal.SIGTERM, terminate)
+    board_status(load_config(args.config), args.backend, args.port, watch_s=args.watch, on_report=show)
+    return 0
+
 
 
 def cmd_zero(args: argparse.Namespace) -> int:
     from ecp_rt.config import load_config
-    from ecp_rt.zeroing import zero_encoders
+    from ecp_rt.boardtools import zero_encoders
 
     res = zero_encoders(load_config(args.config), args.backend, args.port, args.carts)
     if args.json:
@@ -182,7 +213,7 @@ def cmd_zero(args: argparse.Namespace) -> int:
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add the ``run``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
+    """Add the ``run``, ``status``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
     fmt = argparse.RawDescriptionHelpFormatter
 
     p = subparsers.add_parser(
@@ -205,6 +236,22 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
     p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config; not for sim)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.set_defaults(func=cmd_run)
+
+    p = subparsers.add_parser(
+        "status", help="what the board is and reads: versions, counts, positions, status bits", formatter_class=fmt,
+        description="Open the board with the amplifier disabled and report its versions, sample rate, encoder "
+        "counts, positions and status bits; with --watch keep reporting (10 per second), e.g. to check that "
+        "each encoder counts up when its cart is pushed by hand toward +, and that the limit switches show.",
+        epilog="exit codes: 0 reported (also after Ctrl-C with --watch), 2 bad config or arguments, 5 board unreachable.\n"
+        + _EPILOG_UNITS,
+    )  # fmt: skip
+    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="interface board backend (default: sim)")
+    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
+    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config; not for sim)")
+    p.add_argument("--watch", type=_positive_float, nargs="?", const=math.inf, default=0.0, metavar="S",
+                   help="keep reporting for S seconds (no S: until Ctrl-C)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="one JSON object per report, one per line")
+    p.set_defaults(func=cmd_status)
 
     p = subparsers.add_parser(
         "zero", help="make the carts' present positions the board's encoder origin", formatter_class=fmt,

@@ -88,7 +88,7 @@ def test_serve_refuses_bad_options() -> None:
 
 
 @pytest.mark.hardware_like
-def test_zero_command_over_the_serial_pty(tmp_path: Path) -> None:
+def test_zero_and_status_commands_over_the_serial_pty(tmp_path: Path) -> None:
     cfg = write_config(tmp_path, "[initial]\nx0 = [-0.02, 0.0, 0.0, -0.02, 0.0]\n")  # carts still, mid-gap
     with Rig("--transport", "serial", "--config", cfg) as rig:
         ready = rig.wait_for("ready", 5)["counts"]
@@ -99,7 +99,11 @@ def test_zero_command_over_the_serial_pty(tmp_path: Path) -> None:
         assert rig.wait_for("zero", 5)["counts"] == [0, 0]
         r = ecp_rt("zero", "--backend", "serial", "--port", rig.path, "--config", cfg, "--carts", "1")
         assert r.returncode == 0 and "cart(s) 1" in r.stdout, r.stderr
-        assert not rig.named("enable")  # zeroing never enables the amplifier
+        r = ecp_rt("status", "--backend", "serial", "--port", rig.path, "--config", cfg, "--watch", "0.25", "--json")
+        assert r.returncode == 0, r.stderr
+        lines = [json.loads(line) for line in r.stdout.splitlines()]
+        assert len(lines) == 3 and lines[0]["counts"][0] == 0 and lines[0]["status"] == [], lines
+        assert not rig.named("enable")  # neither command enables the amplifier
     r = ecp_rt("zero", "--backend", "sim")
     assert r.returncode == 2 and "invalid choice: 'sim'" in r.stderr
 
