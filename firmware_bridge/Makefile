@@ -11,6 +11,7 @@
 #   make stm32     the STM32F407 firmware image: build/stm32f4/ecp210_fw.elf, .bin, .map
 #   make stm32-check  stm32, then check the image (vector table, tick vector, no allocator, sizes)
 #   make test-cm4  the host unit tests built for Cortex-M4 and run in QEMU (mps2-an386)
+#   make bench-cm4 the tick benchmark on that emulated Cortex-M4, in instructions per tick
 #
 # Only stm32, stm32-check and test-cm4 need the target toolchain (apt-get install gcc-arm-none-eabi
 # libnewlib-arm-none-eabi; test-cm4 also qemu-system-arm); everything else builds with the host compiler.
@@ -34,7 +35,7 @@ CORE_SRC := core/cobs.c core/crc.c core/proto.c core/proto_can.c core/encoder.c 
 CORE_HDR := $(wildcard core/*.h)
 CORE_OBJ := $(patsubst core/%.c,$(BUILD)/obj/%.o,$(CORE_SRC))
 
-.PHONY: all test lib bench sanitize fuzz check-board stm32 stm32-check stm32-toolchain test-cm4 clean
+.PHONY: all test lib bench sanitize fuzz check-board stm32 stm32-check stm32-toolchain test-cm4 bench-cm4 clean
 
 all: test lib check-board
 
@@ -134,6 +135,20 @@ test-cm4: $(CM4_ELF)
 	{ echo "make test-cm4: $(QEMU_ARM) not found; install it: apt-get install qemu-system-arm" >&2; exit 1; }
 	timeout 300 $(QEMU_ARM) -M mps2-an386 -nographic -monitor none -serial none \
 		-semihosting-config enable=on,target=native -kernel $(CM4_ELF)
+
+# The tick benchmark on the same emulated Cortex-M4, counting instructions (QEMU -icount).
+CM4_BENCH := $(CM4_BUILD)/bench.elf
+
+$(CM4_BENCH): tests/bench.c tests/qemu_mps2/startup.c $(CM4_LD) $(CM4_CORE_OBJ) | stm32-toolchain
+	@mkdir -p $(@D)
+	$(ARM_CC) $(STD_FLAGS) $(STM32_ARCH) -Os -DECPFW_BENCH_ICOUNT -Icore --specs=rdimon.specs -T $(CM4_LD) -o $@ \
+		tests/qemu_mps2/startup.c tests/bench.c $(CM4_CORE_OBJ)
+
+bench-cm4: $(CM4_BENCH)
+	@command -v $(QEMU_ARM) >/dev/null 2>&1 || \
+	{ echo "make bench-cm4: $(QEMU_ARM) not found; install it: apt-get install qemu-system-arm" >&2; exit 1; }
+	timeout 300 $(QEMU_ARM) -M mps2-an386 -nographic -monitor none -serial none -icount shift=0 \
+		-semihosting-config enable=on,target=native -kernel $(CM4_BENCH)
 
 clean:
 	rm -rf $(BUILD)

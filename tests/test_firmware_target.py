@@ -82,3 +82,16 @@ def test_core_unit_tests_pass_on_an_emulated_cortex_m4(tmp_path: Path) -> None:
     assert host.returncode == 0, host.stdout + host.stderr
     (t_pass, t_fail), (h_pass, h_fail) = (map(int, PASSED_RE.findall(r.stdout)[-1]) for r in (target, host))
     assert t_fail == h_fail == 0 and t_pass == h_pass > 0  # every host test also ran, and passed, on the target
+
+
+TICK_BUDGET_INSTRUCTIONS = 8400  # 10 % of a 1 ms period at 168 MHz, even at 2 cycles per instruction
+
+
+@pytest.mark.skipif(shutil.which("qemu-system-arm") is None and not REQUIRED, reason="qemu-system-arm not on PATH (apt-get install qemu-system-arm)")
+def test_board_tick_fits_its_instruction_budget_on_the_cortex_m4(tmp_path: Path) -> None:
+    """`make bench-cm4` counts instructions per tick (QEMU -icount: deterministic, not a timing)."""
+    result = run("make", "-C", str(FW), f"BUILD={tmp_path}", "bench-cm4")
+    assert result.returncode == 0, result.stdout + result.stderr
+    m = re.search(r"median ([\d.]+) instructions per tick", result.stdout)
+    assert m is not None, result.stdout
+    assert 100 < float(m.group(1)) < TICK_BUDGET_INSTRUCTIONS, result.stdout
