@@ -669,13 +669,14 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
     - ``gil_switch_interval_us`` > 0: ``sys.setswitchinterval``. A thread that wakes for its
       deadline while another (the log writer) holds the GIL waits until the holder is asked to let
       go, after Python's default of 5 ms; a short interval bounds that wait.
+    - timer slack 1 ns (``prctl(PR_SET_TIMERSLACK)``; the default 50 us lets the kernel end a
+      normal thread's sleep that much late). Neither needs a privilege.
 
     With ``scheduling`` (``--realtime``), also:
 
     - ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` (no page faults on the hot path);
     - ``sched_fifo_priority`` > 0: ``SCHED_FIFO`` at that priority for this thread;
-    - ``cpu_affinity`` >= 0: pin this thread to that CPU;
-    - timer slack 1 ns (``prctl(PR_SET_TIMERSLACK)``), so sleeps end on time.
+    - ``cpu_affinity`` >= 0: pin this thread to that CPU.
 
     Call it after starting other threads (the log writer), which keep the normal scheduler.
     """
@@ -687,9 +688,16 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
         sys.setswitchinterval(switch_us / 1e6)
         rt.applied.append(f"GIL switch interval {switch_us:g} us (was {old_switch * 1e6:g} us)")
         rt._undo.append(lambda: sys.setswitchinterval(old_switch))
+    libc = _libc()
+    if libc is not None:
+        old_slack = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if old_slack >= 0 and libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+            rt.applied.append(f"timer slack 1 ns (was {old_slack} ns)")
+            rt._undo.append(lambda: libc.prctl(_PR_SET_TIMERSLACK, old_slack, 0, 0, 0))
+        else:
+            rt.warnings.append("cannot set the timer slack (prctl); sleeps may end up to 50 us late")
     if not scheduling:
         return rt
-    libc = _libc()
     if lp["lock_memory"]:
         if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             rt.applied.append("mlockall(MCL_CURRENT|MCL_FUTURE)")
@@ -721,11 +729,4 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
             rt._undo.append(lambda: os.sched_setaffinity(0, old_cpus))
         except (OSError, AttributeError) as e:
             rt.warnings.append(f"cannot pin the loop to CPU {cpu} ({e}); running unpinned")
-    if libc is not None:
-        old_slack = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
-        if old_slack >= 0 and libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
-            rt.applied.append(f"timer slack 1 ns (was {old_slack} ns)")
-            rt._undo.append(lambda: libc.prctl(_PR_SET_TIMERSLACK, old_slack, 0, 0, 0))
-        else:
-            rt.warnings.append("cannot set the timer slack (prctl); sleeps may end up to 50 us late")
     return rt

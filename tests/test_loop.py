@@ -389,11 +389,13 @@ def test_realtime_setup_applies_and_restores() -> None:
 def test_gil_switch_interval_is_set_in_real_time_runs_and_restored() -> None:
     before = sys.getswitchinterval()
     rt = apply_realtime(CFG.with_overrides({"loop": {"gil_switch_interval_us": 50.0}}), scheduling=False)
-    assert sys.getswitchinterval() == pytest.approx(50e-6) and rt.applied == [f"GIL switch interval 50 us (was {before * 1e6:g} us)"]
+    assert sys.getswitchinterval() == pytest.approx(50e-6) and rt.applied[0] == f"GIL switch interval 50 us (was {before * 1e6:g} us)"
+    assert [a.split(" (")[0] for a in rt.applied[1:]] == ["timer slack 1 ns"]  # unprivileged, so also without --realtime
     rt.restore()
     assert sys.getswitchinterval() == before
     rt = apply_realtime(CFG.with_overrides({"loop": {"gil_switch_interval_us": 0.0}}), scheduling=False)
-    assert rt.applied == [] and sys.getswitchinterval() == before  # 0: Python's own interval
+    assert not any(a.startswith("GIL") for a in rt.applied) and sys.getswitchinterval() == before  # 0: Python's own
+    rt.restore()
     with pytest.raises(ConfigError, match="gil_switch_interval_us"):
         CFG.with_overrides({"loop": {"gil_switch_interval_us": -1.0}})
 
