@@ -130,12 +130,14 @@ def test_human_summary(capsys: pytest.CaptureFixture[str]) -> None:
 
 @pytest.mark.hardware_like
 def test_status_line_on_a_terminal(tmp_path: Path) -> None:
-    """stdout a terminal: the status line (~10 Hz, on stderr); --json: none."""
+    """stdout a terminal: the status line (~10 Hz of wall time, on stderr); --json: none.
+
+    Real time, so that the number of lines does not depend on how fast this machine simulates."""
     import pty
 
     for extra, want in (([], True), (["--json"], False)):
         master, slave = pty.openpty()
-        proc = subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", "run", "--fast", "--duration", "6", *extra],
+        proc = subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", *extra],
                                 stdout=slave, stderr=subprocess.PIPE)  # fmt: skip
         os.close(slave)
         err = proc.communicate(timeout=60)[1].decode()  # bytes: keep the carriage returns
