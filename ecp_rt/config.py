@@ -115,6 +115,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "sched_fifo_priority": Key(I, (lambda v: None if 0 <= v <= 99 else "must be in 0..99",)),
         "cpu_affinity": Key(I, (lambda v: None if v >= -1 else "must be a CPU index or -1",)),
         "lock_memory": Key("bool"),
+        "cpu_dma_latency_us": Key(I, (lambda v: None if v >= -1 else "must be >= 0 us, or -1 to leave it",)),
         "enable_grace_s": Key(F, (_positive,)),
         "gil_switch_interval_us": Key(F, (lambda v: None if 0 <= v <= 5000 else "must be in 0..5000 us",)),
     },

@@ -663,6 +663,27 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+
+
+def _hold_cpu_dma_latency(us: int, rt: RealtimeSetup, path: str = CPU_DMA_LATENCY) -> None:
+    """Ask the kernel's PM QoS to keep every CPU out of idle states slower to leave than ``us``
+    (0: no deep C-states) for as long as the file stays open; :meth:`RealtimeSetup.restore` closes it."""
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as e:
+        rt.warnings.append(f"cannot open {path} ({e.strerror}: needs root); deep CPU idle states may delay wake-ups")
+        return
+    try:
+        os.write(fd, int(us).to_bytes(4, sys.byteorder, signed=True))
+    except OSError as e:
+        os.close(fd)
+        rt.warnings.append(f"cannot set {path} to {us} us ({e.strerror}); deep CPU idle states may delay wake-ups")
+        return
+    rt.applied.append(f"CPU wake-up latency held at {us} us ({path})")
+    rt._undo.append(lambda: os.close(fd))
+
+
 def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
     """Real-time settings of the calling (loop) thread from ``cfg.loop``, each falling back with a warning.
 
@@ -676,6 +697,9 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
 
     - ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` (no page faults on the hot path);
     - ``sched_fifo_priority`` > 0: ``SCHED_FIFO`` at that priority for this thread;
+    - ``cpu_dma_latency_us`` >= 0: hold ``/dev/cpu_dma_latency`` at that value (PM QoS), so that
+      no CPU sleeps in an idle state that takes longer to leave (tens to hundreds of us for deep
+      C-states);
     - ``cpu_affinity`` >= 0: pin this thread to that CPU.
 
     Call it after starting other threads (the log writer), which keep the normal scheduler.
@@ -720,6 +744,9 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
                 f"SCHED_FIFO priority {prio} not permitted ({e}: needs CAP_SYS_NICE or an rtprio limit); "
                 "running with the normal scheduler"
             )
+    dma_us = int(lp["cpu_dma_latency_us"])
+    if dma_us >= 0:
+        _hold_cpu_dma_latency(dma_us, rt)
     cpu = int(lp["cpu_affinity"])
     if cpu >= 0:
         try:

@@ -8,6 +8,7 @@ import random
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable
 
 import pytest
@@ -369,7 +370,7 @@ def test_realtime_setup_falls_back_with_warnings(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
     monkeypatch.setattr(loop_mod, "_libc", lambda: None)
-    cfg = CFG.with_overrides({"loop": {"sched_fifo_priority": 80, "cpu_affinity": 0, "lock_memory": True}})
+    cfg = CFG.with_overrides({"loop": {"sched_fifo_priority": 80, "cpu_affinity": 0, "lock_memory": True, "cpu_dma_latency_us": -1}})
     rt = apply_realtime(cfg)
     text = " ".join(rt.warnings)
     assert "mlockall failed" in text and "SCHED_FIFO priority 80 not permitted" in text and "cannot pin" in text
@@ -384,6 +385,23 @@ def test_realtime_setup_applies_and_restores() -> None:
     assert os.sched_getaffinity(0) == {min(cpus)} and any("pinned" in a for a in rt.applied)
     rt.restore()
     assert os.sched_getaffinity(0) == cpus
+
+
+def test_cpu_dma_latency_is_held_while_running_and_released(tmp_path: Path) -> None:
+    qos = tmp_path / "cpu_dma_latency"  # a file in place of the PM QoS device: what was written, and when closed
+    qos.write_bytes(b"")
+    rt = loop_mod.RealtimeSetup()
+    loop_mod._hold_cpu_dma_latency(7, rt, str(qos))
+    assert qos.read_bytes() == (7).to_bytes(4, sys.byteorder) and rt.applied == [f"CPU wake-up latency held at 7 us ({qos})"]
+    def held() -> bool:
+        return any(os.path.realpath(f"/proc/self/fd/{fd}") == str(qos) for fd in os.listdir("/proc/self/fd"))
+
+    assert held()
+    rt.restore()
+    assert not held()  # closed: the kernel drops the request with the last close
+    missing = loop_mod.RealtimeSetup()
+    loop_mod._hold_cpu_dma_latency(0, missing, str(tmp_path / "absent"))
+    assert missing.applied == [] and "cannot open" in missing.warnings[0]
 
 
 def test_gil_switch_interval_is_set_in_real_time_runs_and_restored() -> None:
