@@ -41,7 +41,7 @@ class ZeroResult:
 def _sample(board: Board, what: str) -> BoardSample:
     s = board.read_sample(0.5)
     if s is None:
-        raise BoardError(f"no sample from the board {what} the ZERO within 0.5 s")
+        raise BoardError(f"no sample from the board {what} within 0.5 s")
     return s
 
 
@@ -52,9 +52,9 @@ def zero_encoders(cfg: RigConfig, backend: str, port: str | None, carts: str = "
     board = make_board(backend, cfg, port)
     info = board.open()
     try:
-        before = _sample(board, "before")
+        before = _sample(board, "before the ZERO")
         board.zero_encoders(CARTS[carts])
-        after = _sample(board, "after")
+        after = _sample(board, "after the ZERO")
     finally:
         board.close()
     mask = CARTS[carts]
@@ -114,33 +114,30 @@ def board_status(
 
     Every sample is read (none is left to queue up); ``on_report`` gets each report as it is made.
     """
+    report = on_report or (lambda r: None)
     board = make_board(backend, cfg, port)
     info = board.open()
+    last: BoardReport | None = None
     try:
-        first = board.read_sample(0.5)
-        if first is None:
-            raise BoardError("the board sends no samples (none within 0.5 s)")
+        first = _sample(board, "after opening it")
         last = _report(info, board, first)
-        if on_report is not None:
-            on_report(last)
+        report(last)
         # on the board's sample count, not its float time: reports exactly every_n samples apart
         every_n = max(1, round(every_s * info.sample_rate_hz))
         end = first.seq + watch_s * info.sample_rate_hz
         due = first.seq + every_n
-        try:
-            while watch_s > 0:
-                s = board.read_sample(0.5)
-                if s is None:
-                    raise BoardError("the board stopped sending samples (none within 0.5 s)")
-                if s.seq >= end:
-                    break
-                if s.seq >= due:
-                    due += every_n * ((s.seq - due) // every_n + 1)
-                    last = _report(info, board, s)
-                    if on_report is not None:
-                        on_report(last)
-        except KeyboardInterrupt:
-            pass  # the normal end of an open-ended --watch
+        while watch_s > 0:
+            s = _sample(board, "while watching")
+            if s.seq >= end:
+                break
+            if s.seq >= due:
+                due += every_n * ((s.seq - due) // every_n + 1)
+                last = _report(info, board, s)
+                report(last)
+    except KeyboardInterrupt:
+        if last is None:
+            raise
+        # else the normal end of an open-ended --watch
     finally:
         board.close()
     return last

@@ -213,6 +213,17 @@ def cmd_zero(args: argparse.Namespace) -> int:
 # ---- parser -----------------------------------------------------------------------------------
 
 
+def _board_options(p: argparse.ArgumentParser, *, sim: bool = True) -> None:
+    """``--backend``, ``--config`` and ``--port``, the way every command that opens a board takes them."""
+    if sim:
+        p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="interface board backend (default: sim)")
+    else:
+        p.add_argument("--backend", choices=sorted(b for b in BACKENDS if b != "sim"), required=True,
+                       help="interface board backend (the sim board starts every run at the scenario's initial state)")  # fmt: skip
+    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
+    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config" + ("; not for sim)" if sim else ")"))
+
+
 def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``run``, ``status``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
     fmt = argparse.RawDescriptionHelpFormatter
@@ -223,8 +234,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
         description="Regulate the ECP-210 two-cart plant: read each board sample, check it, step the "
         "controller, write the force, log the sample to MCAP. Runs until --duration or SIGINT/SIGTERM.",
     )  # fmt: skip
-    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="interface board backend (default: sim)")
-    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
+    _board_options(p)
     p.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds of board time (default: run until stopped)")
     p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control and sample rate, overrides loop.rate_hz")
     p.add_argument("--log", metavar="F.mcap", help="write every sample, the events and the metadata to this MCAP file")
@@ -234,7 +244,6 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
     p.add_argument("--controller", choices=CONTROLLERS, default="hinf",
                    help="hinf (paper, friction/backlash in the filter), hinf-nominal (linear filter) or pi (default: hinf)")  # fmt: skip
     p.add_argument("--scenario", choices=sorted(SCENARIOS), help="sim only: external forces (default: unperturbed)")
-    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config; not for sim)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.set_defaults(func=cmd_run)
 
@@ -246,9 +255,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
         epilog="exit codes: 0 reported (also after Ctrl-C with --watch), 2 bad config or arguments, 5 board unreachable.\n"
         + _EPILOG_UNITS,
     )  # fmt: skip
-    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="interface board backend (default: sim)")
-    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
-    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config; not for sim)")
+    _board_options(p)
     p.add_argument("--watch", type=_positive_float, nargs="?", const=math.inf, default=0.0, metavar="S",
                    help="keep reporting for S seconds (no S: until Ctrl-C)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object per report, one per line")
@@ -261,10 +268,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
         "first; the amplifier stays disabled throughout. The board keeps the origin until reset or power-down.",
         epilog="exit codes: 0 zeroed, 2 bad config or arguments, 5 board unreachable, refused, or carts moving.",
     )  # fmt: skip
-    p.add_argument("--backend", choices=sorted(b for b in BACKENDS if b != "sim"), required=True,
-                   help="interface board backend (the sim board starts every run at the scenario's initial state)")
-    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
-    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config)")
+    _board_options(p, sim=False)
     p.add_argument("--carts", choices=("1", "2", "both"), default="both", help="which encoders to zero (default: both)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=cmd_zero)

@@ -125,11 +125,15 @@ class FilterCoefficients:
             )
 
 
+def regulator_gains(ctl: dict) -> tuple[float, float, float, float, float]:
+    """The regulator's gains on xi (eq 36, ``tau_d = -lambda . xi``) from the ``[controller]`` section."""
+    return (0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"])
+
+
 def filter_coefficients(design: HinfDesign, cfg: RigConfig, rate_hz: float) -> FilterCoefficients:
     """The filter and gains of ``design`` discretized at ``rate_hz``; :class:`DesignError` if unstable."""
     m = design.model
-    ctl = cfg.section("controller")
-    gain_lambda = np.array([[0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"]]])
+    gain_lambda = np.array([regulator_gains(cfg.section("controller"))])
     C = m.C2 * m.noise_level_m  # unnormalized: picks x1, x4
     L = design.L
     F = m.A + (m.B1 @ m.B1.T / design.gamma**2 - m.B2 @ m.B2.T) @ design.P - L @ C
@@ -175,7 +179,7 @@ class HinfController:
         self._g2 = tuple(float(v) for v in Gam[:, 1])
         self._g5 = tuple(float(v) for v in Gam[:, 4])
         self._k = tuple(float(v) for v in coefficients.K_total[0])
-        self._kl = (0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"])
+        self._kl = regulator_gains(ctl)
         self._kc = design.model.coupling_stiffness
         self._k_spring = plant.k
         self._m1, self._m2 = plant.m1, plant.m2

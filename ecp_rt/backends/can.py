@@ -22,7 +22,6 @@ The protocol flows, supervision and status mapping are those of the serial drive
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import can
@@ -36,7 +35,6 @@ __all__ = ["CanBoard", "create_board"]
 
 _BOARD_IDS = (p.CanId.FAULT, p.CanId.TELEM_A, p.CanId.TELEM_B, p.CanId.ACK, p.CanId.INFO)
 _HOST_IDS = (p.CanId.ESTOP, p.CanId.FORCE_CMD, p.CanId.CONTROL, p.CanId.CONFIG)
-_REQUEST_ATTEMPTS = 3
 
 
 class CanBoard(LinkBoard):
@@ -174,21 +172,20 @@ class CanBoard(LinkBoard):
 
     def _request(self, msg: p.CanMessage, kind: int, ref: int, timeout_s: float) -> p.CanAck:
         """Send ``msg`` and wait for the ACK with ``kind``/``ref``, resending up to three times."""
-        for attempt in range(_REQUEST_ATTEMPTS):
-            if attempt:
-                self._counters["request_retries"] += 1
+
+        def send() -> int:
             self._acks.clear()
             self._send_frame(msg)
-            deadline = time.monotonic() + timeout_s
-            while True:
-                for ack in self._acks:
-                    if ack.kind == kind and ack.ref == ref:
-                        return ack
-                if time.monotonic() >= deadline:
-                    break
-                self._wait_until(deadline)
-        raise BoardError(f"no answer from the board ({self.where}) to {type(msg).__name__} after "
-                         f"{_REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+            return ref
+
+        def answer(ref_: int) -> p.CanAck | None:
+            return next((a for a in self._acks if a.kind == kind and a.ref == ref_), None)
+
+        ack = self._exchange(send, answer, timeout_s)
+        if ack is None:
+            raise BoardError(f"no answer from the board ({self.where}) to {type(msg).__name__} after "
+                             f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+        return ack
 
     def _next_ctl(self) -> int:
         self._ctl_seq = (self._ctl_seq + 1) & 0xFF
@@ -198,25 +195,25 @@ class CanBoard(LinkBoard):
 
     def _hello(self) -> p.HelloReply:
         timeout = 0.3  # 11 INFO pages, one per board tick
-        for attempt in range(_REQUEST_ATTEMPTS):
-            if attempt:
-                self._counters["request_retries"] += 1
+
+        def send() -> int:
             self._hello_reply = None
             self._info = p.InfoAssembler()
             self._acks.clear()
             seq = self._next_ctl()
             self._send_frame(p.CanControl.hello(seq))
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
-                self._wait_until(deadline)
-                for ack in self._acks:
-                    if ack.kind == p.MsgType.HELLO and ack.ref == seq and ack.code == p.AckCode.VERSION:
-                        raise BoardError(f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
-                                         "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
-                if self._hello_reply is not None:
-                    return self._hello_reply
+            return seq
+
+        def answer(seq: int) -> p.HelloReply | None:
+            if any(a.kind == p.MsgType.HELLO and a.ref == seq and a.code == p.AckCode.VERSION for a in self._acks):
+                raise self._version_refused()
+            return self._hello_reply
+
+        reply = self._exchange(send, answer, timeout)
+        if reply is not None:
+            return reply
         raise BoardError(
-            f"no INFO reply to HELLO on {self.where} within {_REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms: is the board "
+            f"no INFO reply to HELLO on {self.where} within {self.REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms: is the board "
             f"powered and on this bus, is the bit rate ({self.bitrate} bit/s) right, is the bus terminated?"
         )
 

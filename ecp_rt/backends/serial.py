@@ -39,7 +39,8 @@ import select
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import serial  # type: ignore[import-untyped]
 
@@ -57,10 +58,10 @@ LINK_ERROR_BURST = 10
 #: One error is forgiven per this many good samples: a sustained error rate above 1/LEAK latches a fault.
 LINK_ERROR_LEAK = 20
 
-_REQUEST_ATTEMPTS = 3
 
 _ST, _FL = p.Status, p.Fault
 _HAL_ENABLED = int(Status.ENABLED)
+_A = TypeVar("_A")  # the answer type of LinkBoard._exchange
 _FAULT_MAP = (
     (int(_FL.WATCHDOG), int(Status.WATCHDOG_TRIPPED)),
     (int(_FL.ESTOP), int(Status.ESTOP)),
@@ -299,6 +300,8 @@ class LinkBoard(Board):
     SEQ_BITS = 16
     TIME_BITS = 32
     LINK = "serial"
+    #: sends of a request (HELLO, CONFIG, CLEAR_FAULT, ZERO) before the board counts as not answering
+    REQUEST_ATTEMPTS = 3
 
     def __init__(self, cfg: RigConfig, where: str) -> None:
         self.cfg = cfg
@@ -371,6 +374,31 @@ class LinkBoard(Board):
         so that an echo of it is never taken for one of ours."""
 
     # ---- shared machinery ----------------------------------------------------------------------
+
+    def _exchange(self, send: Callable[[], int], answer: Callable[[int], _A | None], timeout_s: float) -> _A | None:
+        """Request and answer, resent up to :attr:`REQUEST_ATTEMPTS` times (resends are counted).
+
+        ``send`` sends the request and returns what identifies its answer (a seq or a page);
+        ``answer(key)`` is the answer received so far, or None. None if no attempt got one within
+        ``timeout_s``.
+        """
+        for attempt in range(self.REQUEST_ATTEMPTS):
+            if attempt:
+                self._counters["request_retries"] += 1
+            key = send()
+            deadline = time.monotonic() + timeout_s
+            while True:
+                got = answer(key)
+                if got is not None:
+                    return got
+                if time.monotonic() >= deadline:
+                    break
+                self._wait_until(deadline)
+        return None
+
+    def _version_refused(self) -> BoardError:
+        return BoardError(f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
+                          "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
 
     def _lost(self, what: str) -> BoardError:
         """Mark the link dead and return the error to raise."""
@@ -750,44 +778,41 @@ class SerialBoard(LinkBoard):
 
     def _request(self, msg: p.Message, timeout_s: float) -> p.Ack:
         """Send ``msg`` and wait for the ACK/NACK answering it, resending up to three times."""
-        for attempt in range(_REQUEST_ATTEMPTS):
-            if attempt:
-                self._counters["request_retries"] += 1
+
+        def send() -> int:
             self._replies.clear()
-            seq = self._send(msg)
-            deadline = time.monotonic() + timeout_s
-            while True:
-                for reply in self._replies:
-                    if reply.type == msg.TYPE and reply.seq == seq:
-                        return reply
-                if time.monotonic() >= deadline:
-                    break
-                self._wait_until(deadline)
-        raise BoardError(f"no answer from the board ({self.where}) to {p.MsgType(msg.TYPE).name} after "
-                         f"{_REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+            return self._send(msg)
+
+        def answer(seq: int) -> p.Ack | None:
+            return next((r for r in self._replies if r.type == msg.TYPE and r.seq == seq), None)
+
+        reply = self._exchange(send, answer, timeout_s)
+        if reply is None:
+            raise BoardError(f"no answer from the board ({self.where}) to {p.MsgType(msg.TYPE).name} after "
+                             f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+        return reply
 
     # ---- protocol flows ------------------------------------------------------------------------
 
     def _hello(self) -> p.HelloReply:
         timeout = 0.25
-        for attempt in range(_REQUEST_ATTEMPTS):
-            if attempt:
-                self._counters["request_retries"] += 1
+
+        def send() -> int:
             self._hello_reply = None
             self._replies.clear()
-            seq = self._send(p.Hello())
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
-                self._wait_until(deadline)
-                for reply in self._replies:
-                    if reply.type == p.MsgType.HELLO and reply.seq == seq and reply.code == p.AckCode.VERSION:
-                        raise BoardError(f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
-                                         "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
-                if self._hello_reply is not None:
-                    return self._hello_reply
+            return self._send(p.Hello())
+
+        def answer(seq: int) -> p.HelloReply | None:
+            if any(r.type == p.MsgType.HELLO and r.seq == seq and r.code == p.AckCode.VERSION for r in self._replies):
+                raise self._version_refused()
+            return self._hello_reply
+
+        reply = self._exchange(send, answer, timeout)
+        if reply is not None:
+            return reply
         echo = " (our own frames came back: a loopback, or TX wired to RX)" if self._counters["unexpected_frames"] else ""
         raise BoardError(
-            f"no HELLO_REPLY from {self.url!r} within {_REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms{echo}: is the "
+            f"no HELLO_REPLY from {self.url!r} within {self.REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms{echo}: is the "
             f"interface board connected and powered, is this its port, is the baud rate ({self.baudrate}) right?"
         )
 
