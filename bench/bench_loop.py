@@ -38,7 +38,7 @@ import tempfile
 import time
 from pathlib import Path
 
-RELAXED = "[loop]\nmax_consecutive_overruns = 1000000\n"
+RELAXED = Path(__file__).with_name("relaxed.toml").read_text()  # counts every overrun instead of stopping
 REALTIME = RELAXED  # --realtime with the configured defaults (SCHED_FIFO 49, mlockall)
 
 
