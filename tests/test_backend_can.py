@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from ecp_rt import protocol as p
 from ecp_rt.backends import can as cb
-from ecp_rt.backends.serial import LinkMonitor
+from ecp_rt.backends.link import LinkMonitor
 from ecp_rt.config import RigConfig, load_config
 from ecp_rt.hal import BoardError, Status, make_board
 from hil.rig import CanBusLink, VirtualRig

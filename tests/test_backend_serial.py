@@ -14,9 +14,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ecp_rt import protocol as p
+from ecp_rt.backends import link as lb
 from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
-from ecp_rt.hal import ZERO_CART1, BoardError, Status, make_board
+from ecp_rt.hal import ZERO_CART1, BoardError, Status, Units, make_board
 from hil.rig import SerialPtyLink, VirtualRig
 from hil_support import CorePort
 
@@ -36,15 +37,15 @@ def _reply(**changes: object) -> p.HelloReply:
 
 def test_status_mapping() -> None:
     S, F = p.Status, p.Fault
-    assert sb.map_status(S.ENABLED | S.SESSION | S.CONFIGURED, 0) == Status.ENABLED
-    assert sb.map_status(S.AT_SWITCH | S.PAST_TRAVEL | S.CLAMPED, 0) == Status.LIMIT_SWITCH | Status.TRAVEL_LIMIT | Status.FORCE_CLAMPED
-    assert sb.map_status(0, F.WATCHDOG) == Status.WATCHDOG_TRIPPED
-    assert sb.map_status(0, F.ESTOP) == Status.ESTOP
-    assert sb.map_status(0, F.ENC_JUMP) == sb.map_status(0, F.ENC_RANGE) == Status.ENCODER_FAULT
-    assert sb.map_status(0, F.AMP_FAULT) == sb.map_status(0, F.LSW_WIRING) == Status.BOARD_FAULT
-    assert sb.map_status(S.FAULT, F.LIMIT_HIT | F.TRAVEL_HIT | F.TICK_LATE) == 0  # warnings do not stop a run
+    assert lb.map_status(S.ENABLED | S.SESSION | S.CONFIGURED, 0) == Status.ENABLED
+    assert lb.map_status(S.AT_SWITCH | S.PAST_TRAVEL | S.CLAMPED, 0) == Status.LIMIT_SWITCH | Status.TRAVEL_LIMIT | Status.FORCE_CLAMPED
+    assert lb.map_status(0, F.WATCHDOG) == Status.WATCHDOG_TRIPPED
+    assert lb.map_status(0, F.ESTOP) == Status.ESTOP
+    assert lb.map_status(0, F.ENC_JUMP) == lb.map_status(0, F.ENC_RANGE) == Status.ENCODER_FAULT
+    assert lb.map_status(0, F.AMP_FAULT) == lb.map_status(0, F.LSW_WIRING) == Status.BOARD_FAULT
+    assert lb.map_status(S.FAULT, F.LIMIT_HIT | F.TRAVEL_HIT | F.TICK_LATE) == 0  # warnings do not stop a run
     for bit in p.Fault:
-        stops = bool(sb.map_status(0, bit) & Status.faults())
+        stops = bool(lb.map_status(0, bit) & Status.faults())
         assert stops == bool(bit & p.DISABLING_FAULTS), bit
 
 
@@ -52,7 +53,7 @@ def test_status_mapping() -> None:
 
 
 def test_monitor_unwraps_sequence_and_time() -> None:
-    m = sb.LinkMonitor(16, 32, 1000, 0.02)
+    m = lb.LinkMonitor(16, 32, 1000, 0.02)
     seq0, t0 = 65530, 2**32 - 3000
     got = [m.accept((seq0 + i) & 0xFFFF, (t0 + 1000 * i) & 0xFFFFFFFF, time.monotonic()) for i in range(10)]
     assert [g[0] for g in got] == [seq0 + i for i in range(10)]  # type: ignore[index]
@@ -61,7 +62,7 @@ def test_monitor_unwraps_sequence_and_time() -> None:
 
 
 def test_monitor_gaps_duplicates_stale() -> None:
-    m = sb.LinkMonitor(16, 32, 1000, 0.02)
+    m = lb.LinkMonitor(16, 32, 1000, 0.02)
     now = time.monotonic()
     assert m.accept(10, 10_000, now) == (10, 0.01)
     assert m.accept(10, 10_000, now) is None  # duplicate
@@ -73,7 +74,7 @@ def test_monitor_gaps_duplicates_stale() -> None:
 
 
 def test_monitor_can_gap_longer_than_the_8_bit_seq_wrap() -> None:
-    m = sb.LinkMonitor(8, 24, 1000, 0.02)
+    m = lb.LinkMonitor(8, 24, 1000, 0.02)
     now = time.monotonic()
     m.accept(200, 5_000_000 % 2**24, now)
     got = m.accept((200 + 300) & 0xFF, (5_000_000 + 300_000) % 2**24, now)  # 299 samples lost: seq wrapped past 256
@@ -83,19 +84,19 @@ def test_monitor_can_gap_longer_than_the_8_bit_seq_wrap() -> None:
 
 
 def test_monitor_burst_latches_and_rearm_clears() -> None:
-    m = sb.LinkMonitor(16, 32, 1000, 0.02)
-    m.bad_frame(sb.LINK_ERROR_BURST)
+    m = lb.LinkMonitor(16, 32, 1000, 0.02)
+    m.bad_frame(lb.LINK_ERROR_BURST)
     assert m.fault is None
     m.bad_frame()
     assert m.fault is not None and "burst" in m.fault
     m.rearm()
-    assert m.fault is None and m.counters["bad_frames"] == sb.LINK_ERROR_BURST + 1
+    assert m.fault is None and m.counters["bad_frames"] == lb.LINK_ERROR_BURST + 1
 
 
 @pytest.mark.parametrize("every, faults", [(5, True), (50, False)])
 def test_monitor_sustained_error_rate(every: int, faults: bool) -> None:
     """One lost sample every `every` samples: above 1/LINK_ERROR_LEAK it latches, below it never does."""
-    m = sb.LinkMonitor(16, 32, 1000, 0.02)
+    m = lb.LinkMonitor(16, 32, 1000, 0.02)
     seq = 0
     for i in range(5000):
         seq += 2 if i % every == 0 else 1
@@ -104,7 +105,7 @@ def test_monitor_sustained_error_rate(every: int, faults: bool) -> None:
 
 
 def test_monitor_silence() -> None:
-    m = sb.LinkMonitor(16, 32, 1000, 0.02)
+    m = lb.LinkMonitor(16, 32, 1000, 0.02)
     m.accept(1, 1000, time.monotonic())
     m.silence(m.last_rx + 0.01)
     assert m.fault is None
@@ -116,10 +117,10 @@ def test_monitor_silence() -> None:
 
 
 def test_limits_from_config() -> None:
-    lim = sb.BoardLimits.from_config(CFG, sb.Units(CFG))
-    assert lim == sb.BoardLimits(50_000, 10_000, (-22660, -22660), (22660, 22660), 1133)
+    lim = lb.BoardLimits.from_config(CFG, Units(CFG))
+    assert lim == lb.BoardLimits(50_000, 10_000, (-22660, -22660), (22660, 22660), 1133)
     assert lim.message() == p.Config(50_000, 10_000, (-22660, -22660), (22660, 22660), True, 1133)
-    lim.check(_reply(), sb.Units(CFG))
+    lim.check(_reply(), Units(CFG))
 
 
 @pytest.mark.parametrize(
@@ -133,7 +134,7 @@ def test_limits_from_config() -> None:
 def test_limits_refused(reply: p.HelloReply, overrides: dict, words: str) -> None:
     cfg = CFG.with_overrides(overrides) if overrides else CFG
     with pytest.raises(BoardError, match=words):
-        sb.BoardLimits.from_config(cfg, sb.Units(cfg)).check(reply, sb.Units(cfg))
+        lb.BoardLimits.from_config(cfg, Units(cfg)).check(reply, Units(cfg))
 
 
 # ---- against the firmware core, in-process --------------------------------------------------
@@ -248,7 +249,7 @@ def test_bad_frames_counted_then_link_fault_and_safe_reaction(core_board) -> Non
     port.inject(bytes(bad) * 3)
     s = board.read_sample(0.1)
     assert s is not None and not s.status & Status.LINK_FAULT and board.link_stats()["bad_crc"] == 3
-    port.inject(bytes(bad) * (sb.LINK_ERROR_BURST + 1))
+    port.inject(bytes(bad) * (lb.LINK_ERROR_BURST + 1))
     s = board.read_sample(0.1)
     assert s is not None and s.status & Status.LINK_FAULT and s.counts == (1000, 2000)
     assert board.link_stats()["link_fault"].startswith("link errors")

@@ -7,7 +7,7 @@ anything python-can opens by interface name: ``slcan`` (a USB-CAN adapter, or ``
 ``board.can_interface``, ``board.can_channel`` (``port`` overrides it) and ``board.can_bitrate``.
 
 The protocol flows, supervision and status mapping are those of the serial driver
-(:class:`ecp_rt.backends.serial.LinkBoard`); what differs on CAN:
+(:class:`ecp_rt.backends.link.LinkBoard`); what differs on CAN:
 
 - handshake: CONTROL(HELLO) answered by the 11 INFO pages of the HELLO reply (one per board tick);
 - configuration: the CONFIG pages one at a time, each acknowledged, then COMMIT (stop-and-wait);
@@ -27,7 +27,7 @@ from typing import Any
 import can
 
 from ecp_rt import protocol as p
-from ecp_rt.backends.serial import LinkBoard
+from ecp_rt.backends.link import LinkBoard
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import BoardError
 
