@@ -48,6 +48,10 @@ exit codes:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from ecp_rt.stop import StopFlag, install_signal_handlers
+
+    flag = StopFlag()
+    install_signal_handlers(flag)  # before the heavy imports: a signal while starting is a clean stop too
     from ecp_rt.daemon import RunOptions, run_daemon
 
     mode = "fast" if args.fast else "realtime" if args.realtime else "normal"
@@ -56,11 +60,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         mode=mode, controller=args.controller, scenario=args.scenario, port=args.port, command_line=list(sys.argv),
     )  # fmt: skip
     status = sys.stderr if (sys.stdout.isatty() and not args.json) else None
-    summary = run_daemon(opts, status_stream=status)
+    summary = run_daemon(opts, status_stream=status, stop_flag=flag)
     d = summary.data
     if args.json:
         _print_json(d)
-    else:
+    elif d["error"] is None:  # (a run that never started has only its error line, on stderr)
         print(f"stop       {d['stop_reason']}")
         print(f"samples    {d['samples']} ({d['control_ticks']} control ticks, {d['board_time_s']:.3f} s of board time, "
               f"{d['loop_wall_s']:.3f} s wall)")  # fmt: skip
@@ -73,7 +77,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"log        {d['log_path']}: {d['log_written']} samples, {d['log_dropped']} dropped")
         print(f"board      {'disabled, zero force (confirmed by its last sample)' if d['board_disabled'] else 'NOT confirmed disabled'}")
     if summary.exit_code not in (0, 130, 143):
-        print(f"ecp-rt: run stopped: {d['log_error'] or d['stop_reason']}", file=sys.stderr)
+        what = d["error"] or d["log_error"] or d["stop_reason"]
+        print(f"ecp-rt: {'run stopped: ' if d['error'] is None else ''}{what}", file=sys.stderr)
     return summary.exit_code
 
 

@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import IO, Any
@@ -24,7 +25,7 @@ from ecp_rt import __version__
 from ecp_rt.config import RigConfig, load_config
 from ecp_rt.control import Controller, FilterCoefficients, HinfController
 from ecp_rt.design import HinfDesign, design_from_config
-from ecp_rt.errors import EcpRtError, LogError
+from ecp_rt.errors import ConfigError, DesignError, EcpRtError, LogError
 from ecp_rt.hal import Board, BoardError, make_board
 from ecp_rt.loop import (
     SAFETY_STOPS,
@@ -36,9 +37,11 @@ from ecp_rt.loop import (
     RealtimeSetup,
     StopFlag,
     StopKind,
+    StopReason,
     VirtualClock,
     apply_realtime,
 )
+from ecp_rt.stop import install_signal_handlers
 from ecp_rt.mcaplog import McapLogger, encode_array
 from ecp_rt.scenarios import CONTROLLERS, SCENARIOS, make_controller
 
@@ -235,23 +238,49 @@ class StatusLine:
             self.stream.flush()
 
 
-def run_daemon(opts: RunOptions, *, status_stream: IO[str] | None = None, warn_stream: IO[str] | None = None) -> RunSummary:
+def run_daemon(
+    opts: RunOptions,
+    *,
+    status_stream: IO[str] | None = None,
+    warn_stream: IO[str] | None = None,
+    stop_flag: StopFlag | None = None,
+) -> RunSummary:
     """Run the controller against a board (see the module docstring); returns the exit code and summary.
 
+    Every way out returns a summary, also a run that never reached the loop (bad configuration,
+    failed design, unwritable log, board not reachable, a signal during start-up): its
+    ``stop_kind`` then names the stage and its exit code is that of :data:`EXIT_CODES`.
     ``status_stream``: where the live status line goes (None: no status line). ``warn_stream``:
     where warnings go (real-time settings that could not be applied), default stderr.
+    ``stop_flag``: a flag whose signal handlers the caller installed already (``ecp-rt run`` does
+    so before loading the controller); otherwise SIGINT/SIGTERM handlers are installed here.
     """
     warn = warn_stream if warn_stream is not None else sys.stderr
-    flag = StopFlag()
-    old_handlers: dict[signal.Signals, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(sig, flag.on_signal)
+    flag = stop_flag if stop_flag is not None else StopFlag()
+    old_handlers: dict[int, Any] = {}
+    if stop_flag is None and threading.current_thread() is threading.main_thread():
+        old_handlers = install_signal_handlers(flag)
     try:
         return _run(opts, flag, status_stream, warn)
+    except EcpRtError as e:
+        return _not_started(opts, flag, e)
     finally:
         for old, handler in old_handlers.items():
             signal.signal(old, handler)
+
+
+_STAGE_OF_ERROR = ((UsageError, "config"), (ConfigError, "config"), (DesignError, "design"), (LogError, "log"), (BoardError, "link"))
+
+
+def _not_started(opts: RunOptions, flag: StopFlag, error: EcpRtError) -> RunSummary:
+    """The summary of a run that failed before its loop: the error's exit code, or the signal's if one came first."""
+    signalled = flag.reason()
+    if signalled is not None and signalled.kind is StopKind.SIGNAL:
+        return _summary(opts, LoopResult.never_ran(signalled), rate_hz=None, board_opened=False, error=str(error))
+    stage = next((name for cls, name in _STAGE_OF_ERROR if isinstance(error, cls)), "error")
+    stop = StopReason(StopKind.ERROR, str(error))
+    return _summary(opts, LoopResult.never_ran(stop), rate_hz=None, board_opened=False, error=str(error),
+                    stage=(stage, error.exit_code))  # fmt: skip
 
 
 def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: IO[str]) -> RunSummary:
@@ -260,6 +289,9 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
     if opts.rate_hz is not None:
         cfg = cfg.with_overrides({"loop": {"rate_hz": opts.rate_hz}}, "--rate")
     controller, design = build_controller(opts.controller, cfg)
+    signalled = flag.reason()
+    if signalled is not None:  # stopped while starting: the board is never touched
+        return _summary(opts, LoopResult.never_ran(signalled), rate_hz=cfg.rate_hz, board_opened=False)
     clock: Clock = VirtualClock() if opts.mode == "fast" else MonotonicClock()
     logger: McapLogger | None = None
     if opts.log_path is not None:
@@ -293,7 +325,11 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
             board, controller, LoopSettings.from_config(cfg, opts.duration_s), clock=clock, logger=logger,
             stop_flag=flag, on_status=status, wait_for_log=opts.mode == "fast",
         )  # fmt: skip
-        result = loop.run()
+        try:
+            result = loop.run()
+        except Exception:  # a bug in the loop: it shut down safely; report it with the summary
+            traceback.print_exc(file=warn)
+            result = loop.result
     finally:
         if status is not None:
             status.end()
@@ -306,11 +342,31 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
                 log_stats = logger.close()
             except LogError as e:
                 log_error = str(e)
-    wall = time.perf_counter() - wall0
-    code = exit_code_for(result)
+    return _summary(opts, result, rate_hz=cfg.rate_hz, log_stats=log_stats, log_error=log_error, rt=rt,
+                    wall=time.perf_counter() - wall0)  # fmt: skip
+
+
+def _summary(
+    opts: RunOptions,
+    r: LoopResult,
+    *,
+    rate_hz: float | None,
+    board_opened: bool = True,
+    log_stats: Any = None,
+    log_error: str | None = None,
+    rt: RealtimeSetup | None = None,
+    wall: float = 0.0,
+    error: str | None = None,
+    stage: tuple[str, int] | None = None,
+) -> RunSummary:
+    """The exit code and the JSON summary of a run, one shape for every way out.
+
+    ``stage``: (stop kind, exit code) of a run that failed before its loop (``config``, ``design``,
+    ``log``, ``link``); ``error`` its message. ``board_disabled`` is None when the board was never opened.
+    """
+    code = stage[1] if stage is not None else exit_code_for(r)
     if log_error is not None and code == 0:
         code = LogError.exit_code
-    r = result
     data: dict[str, Any] = {
         "samples": r.samples,
         "control_ticks": r.control_ticks,
@@ -322,11 +378,12 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
         "log_written": log_stats.samples_written if log_stats is not None else 0,
         "log_path": str(opts.log_path) if opts.log_path is not None else None,
         "log_error": log_error,
-        "stop_reason": str(r.stop),
-        "stop_kind": r.stop.kind.value,
+        "stop_reason": f"{stage[0]}: {r.stop.message}" if stage is not None else str(r.stop),
+        "stop_kind": stage[0] if stage is not None else r.stop.kind.value,
         "exit_code": code,
+        "error": error,
         "final_error_m": r.final_error_m,
-        "board_disabled": r.board_disabled,
+        "board_disabled": r.board_disabled if board_opened else None,
         "board_time_s": r.board_time_s,
         "loop_wall_s": r.wall_s,
         "wall_s": wall,
@@ -335,7 +392,7 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
         "controller": opts.controller,
         "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else None,
         "mode": opts.mode,
-        "rate_hz": cfg.rate_hz,
+        "rate_hz": rate_hz,
         "realtime": rt.as_dict() if rt is not None else None,
     }
     return RunSummary(code, data)

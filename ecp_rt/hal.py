@@ -37,11 +37,12 @@ class Status(enum.IntFlag):
     ENCODER_FAULT = 1 << 6  # encoder error (e.g. quadrature error)
     BOARD_FAULT = 1 << 7  # any other board fault (latched)
     LINK_FAULT = 1 << 8  # set by the host driver: bad frames, sequence gaps or a stalled link
+    PROTOCOL_FAULT = 1 << 9  # set by the host driver: the board reported a state the host cannot interpret
 
     @classmethod
     def faults(cls) -> Status:
         """Bits that forbid applying force: the loop must stop safely when one is set."""
-        return cls.WATCHDOG_TRIPPED | cls.ESTOP | cls.ENCODER_FAULT | cls.BOARD_FAULT | cls.LINK_FAULT
+        return cls.WATCHDOG_TRIPPED | cls.ESTOP | cls.ENCODER_FAULT | cls.BOARD_FAULT | cls.LINK_FAULT | cls.PROTOCOL_FAULT
 
 
 class BoardSample(NamedTuple):
@@ -148,6 +149,14 @@ class Board(abc.ABC):
         Travel limits and set points are positions relative to this origin. Only while disabled;
         raises BoardError otherwise or if the board refuses.
         """
+
+    def fault_detail(self) -> dict[str, Any]:
+        """What lies behind the fault bits of the newest sample read, for the run log's ``fault`` event.
+
+        The board's own raw words and their names, and the driver's reason for LINK_FAULT or
+        PROTOCOL_FAULT (``link``, ``protocol``). Empty when the backend has nothing to add.
+        """
+        return {}
 
     def link_stats(self) -> dict[str, Any]:
         """Counters of the link (bad frames, sequence gaps, duplicates, silences, ...) for the run log.

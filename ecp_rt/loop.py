@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import enum
 import errno
 import gc
 import math
@@ -50,6 +49,7 @@ from typing import TYPE_CHECKING, Any, Callable, Protocol
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import Board, BoardError, BoardSample, Status
 from ecp_rt.mcaplog import Sample
+from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 
 if TYPE_CHECKING:
     from ecp_rt.control import Controller
@@ -112,66 +112,6 @@ class VirtualClock:
         self._t += dt_s
 
 
-# ---- stop reasons -----------------------------------------------------------------------------
-
-
-class StopKind(enum.Enum):
-    """Why a run ended."""
-
-    DURATION = "duration"  # the requested duration was reached
-    SIGNAL = "signal"  # SIGINT / SIGTERM
-    REQUEST = "request"  # stop requested by the program (not a signal)
-    FAULT = "fault"  # a board fault bit, or the board dropped the amplifier
-    TRAVEL = "travel"  # a cart outside the configured travel
-    JUMP = "jump"  # implausible encoder jump or non-finite position
-    NAN = "nan"  # the controller produced a non-finite force
-    OVERRUN = "overrun"  # too many consecutive deadline misses
-    LINK = "link"  # no sample from the board within the link timeout, or the board failed
-    LOG = "log"  # the log writer failed
-    ERROR = "error"  # an exception in the loop (a bug)
-
-
-SAFETY_STOPS = frozenset({StopKind.FAULT, StopKind.TRAVEL, StopKind.JUMP, StopKind.NAN, StopKind.OVERRUN})
-
-
-@dataclass(frozen=True)
-class StopReason:
-    """Why the loop stopped, in words; ``signum`` for a signal."""
-
-    kind: StopKind
-    message: str
-    signum: int | None = None
-
-    def __str__(self) -> str:
-        return f"{self.kind.value}: {self.message}"
-
-
-class StopFlag:
-    """Polled by the loop once per tick. :meth:`on_signal` can be installed as a signal handler:
-    it only stores the signal number (no other work in the handler)."""
-
-    __slots__ = ("value",)
-
-    def __init__(self) -> None:
-        self.value: int | StopReason | None = None
-
-    def on_signal(self, signum: int, frame: object = None) -> None:
-        """Signal handler: remember the signal."""
-        self.value = signum
-
-    def request(self, reason: StopReason) -> None:
-        """Ask the loop to stop at its next tick (from any thread)."""
-        self.value = reason
-
-    def reason(self) -> StopReason | None:
-        """The stop requested so far, as a :class:`StopReason`."""
-        v = self.value
-        if v is None or isinstance(v, StopReason):
-            return v
-        name = signal.Signals(v).name
-        return StopReason(StopKind.SIGNAL, f"{name} received", signum=v)
-
-
 # ---- settings and results ---------------------------------------------------------------------
 
 
@@ -222,6 +162,12 @@ class LoopResult:
     board_time_s: float  # board time covered by the control ticks (ticks x period)
     wall_s: float  # host wall-clock time of the cycle
     log_waits: int = 0  # times a --fast run waited for the log writer
+
+    @classmethod
+    def never_ran(cls, stop: StopReason) -> LoopResult:
+        """The result of a run stopped before its loop began (the board untouched)."""
+        nan = {"p50": _NAN, "p99": _NAN, "max": _NAN}
+        return cls(stop, 0, 0, 0, 0, dict(nan), dict(nan), None, False, 0.0, 0.0)
 
 
 class Histogram:
@@ -316,6 +262,7 @@ class ControlLoop:
         self._win_len = max(1, round(_DRIFT_WINDOW_S * self.settings.rate_hz))
         self._win_n = 0
         self._win_min = math.inf
+        self._fault_detail: dict[str, Any] = {}
 
     # ---- public ------------------------------------------------------------------------------
 
@@ -333,9 +280,10 @@ class ControlLoop:
                 reason = self._cycle()
         except KeyboardInterrupt:
             reason = StopReason(StopKind.SIGNAL, "SIGINT received (KeyboardInterrupt)", signum=int(signal.SIGINT))
+        except BoardError as e:  # the link failed: a stop like any other, with its summary
+            reason = StopReason(StopKind.LINK, str(e))
         except BaseException as e:
-            kind = StopKind.LINK if isinstance(e, BoardError) else StopKind.ERROR
-            reason = StopReason(kind, f"{type(e).__name__}: {e}")
+            reason = StopReason(StopKind.ERROR, f"{type(e).__name__}: {e}")
             raise
         finally:
             wall = time.perf_counter() - wall0
@@ -383,7 +331,7 @@ class ControlLoop:
             except Exception as e:  # noqa: BLE001
                 problems.append(f"estop: {type(e).__name__}: {e}")
         if reason.kind in SAFETY_STOPS or reason.kind in (StopKind.LINK, StopKind.ERROR):
-            self._event("fault", {"kind": reason.kind.value, "message": reason.message})
+            self._event("fault", {"kind": reason.kind.value, "message": reason.message, **self._fault_detail})
         self._event("disable", {"problems": problems})
         # Read back until the board reports the disabled state: samples queued before the disable
         # (a loop that fell behind) come first; each is logged, so seq stays contiguous.
@@ -438,7 +386,8 @@ class ControlLoop:
         log = logger.log_sample if logger is not None else None
         flag = self.stop_flag
         period, timeout = self.period, st.link_timeout_s
-        fault_mask, enabled_bit, switch_bit = int(Status.faults()), int(Status.ENABLED), int(Status.LIMIT_SWITCH)
+        fault_mask, enabled_bit = int(Status.faults()), int(Status.ENABLED)
+        link_bit, switch_bit, travel_bit = int(Status.LINK_FAULT), int(Status.LIMIT_SWITCH), int(Status.TRAVEL_LIMIT)
         enable_grace = max(1, round(st.enable_grace_s * st.rate_hz))
         tmin, tmax, max_step, qdo = st.travel_min_m, st.travel_max_m, st.max_step_m, st.qdo
         max_consec = st.max_consecutive_overruns
@@ -471,7 +420,7 @@ class ControlLoop:
                 # ---- safety checks: nothing below runs the controller on a bad sample
                 problem = None
                 if status & fault_mask:
-                    problem = StopReason(StopKind.FAULT, f"board fault {_bit_names(status & fault_mask)} (status 0x{status:x})")
+                    problem = self._fault_stop(status & fault_mask, link_bit)
                 elif status & switch_bit:
                     problem = StopReason(StopKind.TRAVEL, f"a limit switch is active (status 0x{status:x}): a cart is at an end of travel")
                 elif status & enabled_bit:
@@ -495,6 +444,11 @@ class ControlLoop:
                         problem = StopReason(
                             StopKind.TRAVEL,
                             f"cart position outside the travel [{tmin:g}, {tmax:g}] m: cart 1 {q1:+.6f} m, cart 2 {q2:+.6f} m",
+                        )
+                    elif status & travel_bit:
+                        problem = StopReason(
+                            StopKind.TRAVEL,
+                            f"the board reports a cart at or past a travel limit (status 0x{status:x}): cart 1 {q1:+.6f} m, cart 2 {q2:+.6f} m",
                         )
                 if problem is not None:
                     pending = None
@@ -570,6 +524,25 @@ class ControlLoop:
             h.n, h.max = sum(lat_bins), lat_max
             h = self.compute
             h.n, h.max = sum(cmp_bins), cmp_max
+
+    def _fault_stop(self, bits: int, link_bit: int) -> StopReason:
+        """The stop for a sample with fault bits: a link problem (LINK_FAULT) is a ``link`` stop, as a
+        lost link is; anything else a ``fault`` stop. The driver's reasons come with the message."""
+        try:
+            detail = self.board.fault_detail()
+        except Exception as e:  # noqa: BLE001 - diagnostics only: the stop must happen regardless
+            detail = {"detail_error": f"{type(e).__name__}: {e}"}
+        self._fault_detail = detail
+        if bits & link_bit:
+            return StopReason(StopKind.LINK, str(detail.get("link", "the driver latched a link fault")))
+        reason = f"board fault {_bit_names(bits)}"
+        board = detail.get("board")
+        if isinstance(board, dict):
+            reason += f" (status {board['status_bits']}, faults {board['fault_bits']}"
+            reason += f", inputs {board['input_bits']})" if board.get("inputs") is not None else ")"
+        if "protocol" in detail:
+            reason += f": the board reported a state the host cannot interpret: {detail['protocol']}"
+        return StopReason(StopKind.FAULT, reason)
 
     def _lateness_of(self, s: BoardSample, t: float) -> float:
         """Lateness (s) of sample ``s`` processed at host time ``t``; keeps the deadline grid and seq gaps.

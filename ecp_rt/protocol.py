@@ -1,4 +1,4 @@
-"""Host side of the ECP-210 interface-board wire protocol, version 1.0 (spec: ``docs/protocol.md``).
+"""Host side of the ECP-210 interface-board wire protocol, version 2.0 (spec: ``docs/protocol.md``).
 
 Pure Python (``struct`` only), no I/O: the serial and CAN backends move the bytes, this module
 turns them into typed messages and back. It is the same protocol as the board firmware's core
@@ -38,7 +38,8 @@ from ecp_rt.errors import EcpRtError
 __all__ = [
     "PROTO_MAJOR", "PROTO_MINOR", "CRC32C_CHECK", "ProtocolError",
     "crc32c", "cobs_encode", "cobs_decode",
-    "MsgType", "Status", "Fault", "Input", "Caps", "AckCode", "DISABLING_FAULTS",
+    "MsgType", "Status", "Fault", "Input", "Caps", "AckCode", "DISABLING_FAULTS", "WARNING_FAULTS",
+    "STATUS_KNOWN", "FAULT_KNOWN", "INPUT_KNOWN", "CAPS_KNOWN", "undefined_bits",
     "Hello", "ForceCommand", "Config", "ClearFault", "Estop", "Zero",
     "HelloReply", "Telemetry", "FaultReport", "Ack", "Nack", "Message",
     "Frame", "encode_frame", "decode_frame", "FrameDecoder", "DecoderStats",
@@ -46,10 +47,10 @@ __all__ = [
     "CanEstop", "CanFault", "CanForceCommand", "CanTelemetryA", "CanTelemetryB", "CanControl",
     "CanAck", "CanConfig", "CanInfo", "CanMessage", "CanSample",
     "can_encode", "can_decode", "config_pages", "info_pages", "CanTelemetryPairer", "InfoAssembler",
-    "HEADER_LEN", "CRC_LEN", "MAX_PAYLOAD", "MAX_RAW", "MAX_ENCODED", "MAX_WIRE", "iter_frames",
+    "CRC_VALID_REJECTS", "HEADER_LEN", "CRC_LEN", "MAX_PAYLOAD", "MAX_RAW", "MAX_ENCODED", "MAX_WIRE", "iter_frames",
 ]
 
-PROTO_MAJOR = 1
+PROTO_MAJOR = 2
 PROTO_MINOR = 0
 
 HEADER_LEN = 4
@@ -60,6 +61,12 @@ MAX_ENCODED = MAX_RAW + MAX_RAW // 254 + 1  # 57: COBS worst case
 MAX_WIRE = MAX_ENCODED + 1  # with the 0x00 delimiter
 
 CRC32C_CHECK = 0xE3069283  # crc32c(b"123456789")
+
+#: Bounds of a board's facts (HELLO_REPLY), the same as the firmware's own check at init.
+MAX_SAMPLE_PERIOD_US = 100_000
+MAX_COUNTS_PER_M = 1e9
+MAX_DAC_FULL_SCALE_MN = 1_000_000
+MAX_WATCHDOG_US = 10_000_000
 
 
 class ProtocolError(EcpRtError, ValueError):
@@ -191,8 +198,9 @@ class Status(IntFlag):
     AT_SWITCH = 1 << 4
     PAST_TRAVEL = 1 << 5
     ENABLE_REFUSED = 1 << 6
-    FAULT = 1 << 7
+    FAULT = 1 << 7  # a disabling fault is latched: the amplifier is held off
     CONFIGURED = 1 << 8
+    WARNING = 1 << 9  # a warning bit is latched (LIMIT_HIT, TRAVEL_HIT, TICK_LATE)
 
 
 class Fault(IntFlag):
@@ -211,6 +219,7 @@ class Fault(IntFlag):
 
 #: Faults that disable the amplifier and refuse enable until cleared; the others are warnings.
 DISABLING_FAULTS = Fault.WATCHDOG | Fault.ESTOP | Fault.ENC_JUMP | Fault.AMP_FAULT | Fault.LSW_WIRING | Fault.ENC_RANGE
+WARNING_FAULTS = Fault.LIMIT_HIT | Fault.TRAVEL_HIT | Fault.TICK_LATE
 
 
 class Input(IntFlag):
@@ -232,6 +241,13 @@ class Caps(IntFlag):
     LIMIT_SWITCHES = 1 << 2
     AMP_FAULT_IN = 1 << 3
     ESTOP_IN = 1 << 4
+
+
+#: The bits this protocol version defines in each flag word; any other bit is undefined (docs/protocol.md 1).
+STATUS_KNOWN = int(sum(Status))
+FAULT_KNOWN = int(sum(Fault))
+INPUT_KNOWN = int(sum(Input))
+CAPS_KNOWN = int(sum(Caps))
 
 
 class AckCode(IntEnum):
@@ -454,6 +470,43 @@ class HelloReply:
         v = cls.FMT.unpack(payload)
         return cls(v[0], v[1], (v[2], v[3], v[4]), v[5], v[6], v[7], (v[8], v[9]), v[10], v[11], v[12], v[13], v[14], v[15])
 
+    def check(self, link: Caps) -> None:
+        """Refuse a reply no board of this protocol can send (docs/protocol.md 5.7, the host's HELLO checks).
+
+        ``link`` is the capability bit of the link the reply came over. The ranges are those the
+        firmware checks of its own board at init (``ecpfw_init``), so a reply outside them is a
+        broken or foreign board, never a valid one. Raises :class:`ProtocolError` naming the field.
+        """
+        for name, problem in self._problems(link):
+            raise ProtocolError(f"HELLO_REPLY.{name} {problem}", reason="value")
+
+    def _problems(self, link: Caps) -> Iterable[tuple[str, str]]:
+        period, cpm = self.sample_period_us, self.counts_per_m
+        if self.caps & ~CAPS_KNOWN:
+            yield "caps", f"= {self.caps:#06x} has undefined bits {self.caps & ~CAPS_KNOWN:#06x}"
+        if not self.caps & link:
+            yield "caps", f"= {self.caps:#06x} does not include the link it came over ({link.name})"
+        if not 2 <= self.dac_bits <= 16:
+            yield "dac_bits", f"= {self.dac_bits} is outside 2 .. 16"
+        if not 0 < period <= MAX_SAMPLE_PERIOD_US:
+            yield "sample_period_us", f"= {period} is outside 1 .. {MAX_SAMPLE_PERIOD_US} us"
+        for i in (0, 1):
+            if not (math.isfinite(cpm[i]) and 0.0 < cpm[i] <= MAX_COUNTS_PER_M):
+                yield f"counts_per_m[{i}]", f"= {cpm[i]!r} is outside (0, {MAX_COUNTS_PER_M:g}] counts/m"
+        if not 0 < self.force_limit_max_mn <= 32767:
+            yield "force_limit_max_mn", f"= {self.force_limit_max_mn} mN is outside 1 .. 32767 mN"
+        if not self.force_limit_max_mn <= self.dac_full_scale_mn <= MAX_DAC_FULL_SCALE_MN:
+            yield "dac_full_scale_mn", (f"= {self.dac_full_scale_mn} mN: the ceiling force_limit_max_mn = {self.force_limit_max_mn} mN "
+                                        f"must be reachable without saturating the DAC, and full scale at most {MAX_DAC_FULL_SCALE_MN} mN")  # fmt: skip
+        if not 0 < self.force_limit_mn <= self.force_limit_max_mn:
+            yield "force_limit_mn", f"= {self.force_limit_mn} mN is outside 1 .. force_limit_max_mn = {self.force_limit_max_mn} mN"
+        wmin, wmax = self.watchdog_min_us, self.watchdog_max_us
+        if not 2 * period <= wmin <= wmax <= MAX_WATCHDOG_US:
+            yield "watchdog_min_us", (f"/ watchdog_max_us = {wmin} / {wmax} us: need 2 sample periods ({2 * period} us) <= min "
+                                      f"<= max <= {MAX_WATCHDOG_US} us")  # fmt: skip
+        if not wmin <= self.watchdog_us <= wmax:
+            yield "watchdog_us", f"= {self.watchdog_us} us is outside the board's own range {wmin} .. {wmax} us"
+
 
 @dataclass(frozen=True)
 class Telemetry:
@@ -599,6 +652,10 @@ def decode_frame(block: bytes | bytearray) -> Frame:
     if cls is None:
         raise ProtocolError(f"unknown message type 0x{mtype:02x}", reason="type")
     return Frame(seq, cls.unpack(bytes(body[HEADER_LEN:])))
+
+
+#: Reasons for rejecting a frame whose CRC matched: not line noise, but a sender speaking another protocol.
+CRC_VALID_REJECTS = ("header", "type", "length")
 
 
 @dataclass
@@ -912,7 +969,21 @@ class CanConfig:
         page, value = struct.unpack("<BI", data)
         if page > CanConfigPage.ENC_JUMP_MAX:
             raise ProtocolError(f"CONFIG page {page} unknown", reason="length")
+        if not config_value_fits(page, value):
+            raise ProtocolError(f"CONFIG page {CanConfigPage(page).name}: value {value:#x} does not fit the field", reason="length")
         return cls(page, value)
+
+
+def config_value_fits(page: int, value: int) -> bool:
+    """Whether ``value`` fits CAN CONFIG page ``page`` without truncation or undefined bits (COMMIT: 0)."""
+    P = CanConfigPage
+    if page == P.COMMIT:
+        return value == 0
+    if page == P.FLAGS:
+        return value & ~1 == 0
+    if page == P.ENC_JUMP_MAX:
+        return 0 <= value <= 0xFFFF
+    return page in tuple(P) and 0 <= value <= 0xFFFFFFFF
 
 
 @dataclass(frozen=True)
@@ -1044,6 +1115,24 @@ class CanTelemetryPairer:
             self.unpaired += 1 + (a is not None)
             return None
         return CanSample(msg.seq, (a.enc1, a.enc2), a.cmd_seq, msg.time_us24, msg.status, msg.faults, msg.force_mn)
+
+
+def undefined_bits(msg: HelloReply | Telemetry | FaultReport | CanFault) -> dict[str, int]:
+    """The undefined bits set in each flag word of a board -> host message (``{}``: none).
+
+    The codec decodes such a message (its layout is valid); the receiver must fail closed on it
+    (docs/protocol.md section 1): the host stops applying force and names the bits.
+    """
+    words: tuple[tuple[str, int, int], ...]
+    if isinstance(msg, HelloReply):
+        words = (("caps", msg.caps, CAPS_KNOWN),)
+    elif isinstance(msg, Telemetry):
+        words = (("status", msg.status, STATUS_KNOWN), ("faults", msg.faults, FAULT_KNOWN), ("inputs", msg.inputs, INPUT_KNOWN))
+    elif isinstance(msg, FaultReport):
+        words = (("faults", msg.faults, FAULT_KNOWN), ("new_faults", msg.new_faults, FAULT_KNOWN), ("status", msg.status, STATUS_KNOWN))
+    else:
+        words = (("faults", msg.faults, FAULT_KNOWN), ("new_faults", msg.new_faults, FAULT_KNOWN))
+    return {name: value & ~known for name, value, known in words if value & ~known}
 
 
 def iter_frames(chunks: Iterable[bytes]) -> Iterable[Frame]:

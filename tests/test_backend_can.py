@@ -103,7 +103,7 @@ def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
     board = bus_rig.board()
     info = board.open()
     assert info.name.startswith(f"ECP-210 interface board on virtual:{bus_rig.channel} (CAN")
-    assert (info.protocol_version, info.sample_rate_hz) == ("1.0", 1000.0)
+    assert (info.protocol_version, info.sample_rate_hz) == (f"{p.PROTO_MAJOR}.{p.PROTO_MINOR}", 1000.0)
     assert bus_rig.rig.core.config() == {"watchdog_us": 50_000, "force_limit_mn": 10_000, "travel_min": (-22660, -22660),
                                          "travel_max": (22660, 22660), "travel_limits": True, "enc_jump_max": 1133}  # fmt: skip
     board.enable()
@@ -167,21 +167,30 @@ def test_frame_budget_and_bus_load(bus_rig: _BusRig) -> None:
 
 
 def test_fault_bits_above_the_low_byte() -> None:
-    """ENC_RANGE (bit 8) is only in FAULT frames and status.FAULT; the driver still reports ENCODER_FAULT."""
+    """status.FAULT says a disabling fault is latched (ENC_RANGE, bit 8, only in FAULT frames): the driver
+    stops on it whatever the order of the frames and whether the FAULT frame arrives at all."""
     board = cb.CanBoard(CFG, "virtual", _channel(), 1_000_000)
     board.monitor = LinkMonitor(8, 24, 1000, 0.02)
+    ok = p.Status.SESSION | p.Status.ENABLED
 
     def sample(seq: int, status: int, faults: int) -> int:
         for m in (p.CanTelemetryA(1, 2, 0, seq), p.CanTelemetryB(seq * 1000, status, faults, 0, seq)):
             board._dispatch(can.Message(arbitration_id=m.ID, data=m.pack(), is_extended_id=False))
-        return board._pending.pop()[0].status
+        return board._pending.pop().sample.status
 
-    assert sample(1, p.Status.SESSION, 0) == 0
-    assert sample(2, p.Status.SESSION | p.Status.FAULT, 0) == Status.ENCODER_FAULT  # its FAULT frame missed
-    assert sample(3, p.Status.SESSION | p.Status.FAULT, p.Fault.LIMIT_HIT) == 0  # a warning only
-    f = p.CanFault(int(p.Fault.ENC_RANGE | p.Fault.LIMIT_HIT), int(p.Fault.ENC_RANGE), 4)
-    board._dispatch(can.Message(arbitration_id=f.ID, data=f.pack(), is_extended_id=False))
-    assert sample(4, p.Status.SESSION | p.Status.FAULT, p.Fault.LIMIT_HIT) == Status.ENCODER_FAULT
+    def fault_frame(faults: int) -> None:
+        f = p.CanFault(faults, faults, 4)
+        board._dispatch(can.Message(arbitration_id=f.ID, data=f.pack(), is_extended_id=False))
+
+    assert sample(1, ok, 0) == Status.ENABLED
+    assert sample(2, ok, p.Fault.LIMIT_HIT) == Status.ENABLED  # a warning only
+    assert sample(3, ok | p.Status.FAULT, 0) & Status.faults() == Status.PROTOCOL_FAULT  # its FAULT frame missed (yet)
+    fault_frame(int(p.Fault.ENC_RANGE | p.Fault.LIMIT_HIT))
+    assert sample(4, ok | p.Status.FAULT, p.Fault.LIMIT_HIT) & Status.faults() == Status.ENCODER_FAULT
+    assert board.link_stats()["protocol_fault"] is None
+    fault_frame(0x1000)  # a bit the host does not know: latched, every later sample stops
+    assert board.link_stats()["protocol_fault"] is not None and "0x1000" in board.link_stats()["protocol_fault"]
+    assert sample(5, ok, 0) & Status.PROTOCOL_FAULT
     cmd = p.CanForceCommand(1000, 1)
     board._dispatch(can.Message(arbitration_id=cmd.ID, data=cmd.pack(), is_extended_id=False))
     assert board.link_stats()["other_host_frames"] == 1  # another node commanding our board
@@ -199,28 +208,28 @@ def test_fuzzed_frames_never_crash_the_driver(frames: list[tuple[int, bytes, boo
         board._dispatch(can.Message(arbitration_id=arb, data=data, is_extended_id=extended))
     stats = board.link_stats()
     assert stats["samples"] == len(board._pending)
-    for sample, _, _ in board._pending:
-        assert isinstance(sample.counts[0], int) and -(2**23) <= sample.counts[0] < 2**23
+    for queued in board._pending:
+        assert isinstance(queued.sample.counts[0], int) and -(2**23) <= queued.sample.counts[0] < 2**23
 
 
 def test_protocol_major_mismatch_refused() -> None:
-    """A board that answers HELLO with protocol 2.1 INFO pages (played by a test node)."""
+    """A board that acknowledges HELLO but answers with protocol 7.1 INFO pages (played by a test node)."""
     channel = _channel()
     node = can.Bus(interface="virtual", channel=channel)
-    reply = p.HelloReply(2, 1, (2, 0, 0), 12, 3, 1000, (226600.0, 226600.0), 15000, 10000, 20000, 3000, 10**6, 20000)
+    reply = p.HelloReply(7, 1, (7, 0, 0), 12, 3, 1000, (226600.0, 226600.0), 15000, 10000, 20000, 3000, 10**6, 20000)
     stop = threading.Event()
 
     def fake_board() -> None:
         while not stop.is_set():
             m = node.recv(0.05)
             if m is not None and m.arbitration_id == p.CanId.CONTROL and m.data[0] == p.CanOp.HELLO:
-                for info in p.info_pages(reply):
-                    node.send(can.Message(arbitration_id=info.ID, data=info.pack(), is_extended_id=False))
+                for frame in (p.CanAck(p.MsgType.HELLO, p.AckCode.OK, m.data[1]), *p.info_pages(reply)):
+                    node.send(can.Message(arbitration_id=frame.ID, data=frame.pack(), is_extended_id=False))
 
     thread = threading.Thread(target=fake_board, daemon=True)
     thread.start()
     try:
-        with pytest.raises(BoardError, match="speaks wire protocol 2.1, this driver 1.0"):
+        with pytest.raises(BoardError, match=f"speaks wire protocol 7.1, this driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}"):
             cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
     finally:
         stop.set()
@@ -258,7 +267,7 @@ def test_slcan_across_processes_with_garbled_lines() -> None:
     with Rig("--transport", "slcan", "--corrupt", "0.01", "--seed", "3") as rig:
         board = cb.CanBoard(CFG, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0})
         info = board.open()
-        assert info.protocol_version == "1.0"
+        assert info.protocol_version == f"{p.PROTO_MAJOR}.{p.PROTO_MINOR}"
         board.enable()
         n = 0
         for _ in range(400):

@@ -25,7 +25,7 @@ CFG = load_config()
 
 
 def _reply(**changes: object) -> p.HelloReply:
-    base = dict(proto_major=1, proto_minor=0, fw_version=(1, 0, 0), dac_bits=12, caps=3, sample_period_us=1000,
+    base = dict(proto_major=p.PROTO_MAJOR, proto_minor=0, fw_version=(1, 0, 0), dac_bits=12, caps=3, sample_period_us=1000,
                 counts_per_m=(226600.0, 226600.0), force_limit_max_mn=15000, force_limit_mn=10000,
                 dac_full_scale_mn=20000, watchdog_min_us=3000, watchdog_max_us=1_000_000, watchdog_us=20000)  # fmt: skip
     base.update(changes)
@@ -35,18 +35,59 @@ def _reply(**changes: object) -> p.HelloReply:
 # ---- status mapping -------------------------------------------------------------------------
 
 
+def _words(status: int, faults: int = 0, inputs: int | None = 0, narrow: bool = False) -> tuple[int, str | None]:
+    return lb.map_status(lb.BoardWords(status, faults, inputs, narrow))
+
+
 def test_status_mapping() -> None:
-    S, F = p.Status, p.Fault
-    assert lb.map_status(S.ENABLED | S.SESSION | S.CONFIGURED, 0) == Status.ENABLED
-    assert lb.map_status(S.AT_SWITCH | S.PAST_TRAVEL | S.CLAMPED, 0) == Status.LIMIT_SWITCH | Status.TRAVEL_LIMIT | Status.FORCE_CLAMPED
-    assert lb.map_status(0, F.WATCHDOG) == Status.WATCHDOG_TRIPPED
-    assert lb.map_status(0, F.ESTOP) == Status.ESTOP
-    assert lb.map_status(0, F.ENC_JUMP) == lb.map_status(0, F.ENC_RANGE) == Status.ENCODER_FAULT
-    assert lb.map_status(0, F.AMP_FAULT) == lb.map_status(0, F.LSW_WIRING) == Status.BOARD_FAULT
-    assert lb.map_status(S.FAULT, F.LIMIT_HIT | F.TRAVEL_HIT | F.TICK_LATE) == 0  # warnings do not stop a run
+    S, F, In = p.Status, p.Fault, p.Input
+    idle = S.SESSION | S.CONFIGURED
+    run = idle | S.ENABLED
+    assert _words(run) == (Status.ENABLED, None)
+    assert _words(run | S.AT_SWITCH | S.PAST_TRAVEL | S.CLAMPED, inputs=In.LSW2_POS) == (
+        Status.ENABLED | Status.LIMIT_SWITCH | Status.TRAVEL_LIMIT | Status.FORCE_CLAMPED, None)
+    assert _words(idle | S.FAULT, F.WATCHDOG) == (Status.WATCHDOG_TRIPPED, None)
+    assert _words(idle | S.FAULT, F.ESTOP) == (Status.ESTOP, None)
+    assert _words(idle | S.FAULT, F.ENC_JUMP)[0] == _words(idle | S.FAULT, F.ENC_RANGE)[0] == Status.ENCODER_FAULT
+    assert _words(idle | S.FAULT, F.AMP_FAULT)[0] == _words(idle | S.FAULT, F.LSW_WIRING)[0] == Status.BOARD_FAULT
+    assert _words(run | S.WARNING, F.LIMIT_HIT | F.TRAVEL_HIT | F.TICK_LATE) == (Status.ENABLED, None)  # warnings run on
     for bit in p.Fault:
-        stops = bool(lb.map_status(0, bit) & Status.faults())
+        stops = bool(_words(idle | (S.FAULT if bit & p.DISABLING_FAULTS else S.WARNING), bit)[0] & Status.faults())
         assert stops == bool(bit & p.DISABLING_FAULTS), bit
+    # inputs that stop at once, before their fault latches
+    assert _words(run, 0, In.ESTOP)[0] & Status.ESTOP
+    assert _words(run, 0, In.AMP_FAULT)[0] & Status.BOARD_FAULT
+
+
+@pytest.mark.parametrize("status, faults, inputs, narrow, says", [
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.FAULT, 0, 0, False, "status.FAULT without a disabling fault"),
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.FAULT, 0x1000, 0, False, "undefined faults bits 0x1000"),
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.FAULT, 0, None, True, "on CAN the bits above 7"),
+    (p.Status.SESSION | p.Status.CONFIGURED | (1 << 12), 0, 0, False, "undefined status bits 0x1000"),
+    (p.Status.SESSION | p.Status.CONFIGURED, 0, 0x80, False, "undefined inputs bits 0x0080"),
+    (p.Status.SESSION | p.Status.CONFIGURED, p.Fault.ESTOP, 0, False, "ESTOP without status.FAULT"),
+    (p.Status.SESSION | p.Status.CONFIGURED, p.Fault.TICK_LATE, 0, False, "status.WARNING clear"),
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.WARNING, 0, 0, False, "status.WARNING set"),
+    (p.Status.CONFIGURED | p.Status.ENABLED, 0, 0, False, "no session"),
+    (p.Status.SESSION | p.Status.ENABLED, 0, 0, False, "CONFIGURED clear"),
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.ENABLE_REFUSED, 0, 0, False, "refuses to enable"),
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.ENABLED | p.Status.LIMIT_BLOCK, 0, 0, False, "LIMIT_BLOCK without"),
+    (p.Status.SESSION | p.Status.CONFIGURED | p.Status.CLAMPED, 0, 0, False, "while the amplifier is disabled"),
+    (p.Status.SESSION | p.Status.CONFIGURED, 0, p.Input.LSW1_NEG, False, "status.AT_SWITCH clear"),
+    (p.Status.SESSION | p.Status.CONFIGURED, 0, p.Input.ESTOP, False, "e-stop input active without"),
+    (p.Status.SESSION | p.Status.CONFIGURED, 0, p.Input.AMP_FAULT, False, "amplifier-fault input active without"),
+])  # fmt: skip
+def test_board_words_the_host_cannot_interpret(status: int, faults: int, inputs: int | None, narrow: bool, says: str) -> None:
+    """Each state the fail-closed rule refuses is named; CAN (narrow) sees only the low bytes."""
+    _, problem = _words(status, faults, inputs, narrow)
+    assert problem is not None and says in problem
+
+
+def test_can_words_are_judged_on_what_can_carries() -> None:
+    """On CAN, CONFIGURED and WARNING (bits 8, 9) are not in the telemetry: their absence is no contradiction."""
+    S, F = p.Status, p.Fault
+    assert _words(S.SESSION | S.ENABLED, F.TICK_LATE, None, narrow=True) == (Status.ENABLED, None)
+    assert _words(S.SESSION | S.FAULT, F.ENC_RANGE, None, narrow=True) == (Status.ENCODER_FAULT, None)
 
 
 # ---- link supervision -----------------------------------------------------------------------
@@ -163,7 +204,8 @@ def firmware_header_version() -> str:
 def test_open_configures_the_board(core_board) -> None:
     board, port = core_board
     info = board.open()
-    assert (info.protocol_version, info.firmware_version, info.sample_rate_hz) == ("1.0", firmware_header_version(), 1000.0)
+    assert (info.protocol_version, info.firmware_version, info.sample_rate_hz) == (
+        f"{p.PROTO_MAJOR}.{p.PROTO_MINOR}", firmware_header_version(), 1000.0)
     assert port.core.config() == {"watchdog_us": 50_000, "force_limit_mn": 10_000, "travel_min": (-22660, -22660),
                                   "travel_max": (22660, 22660), "travel_limits": True, "enc_jump_max": 1133}  # fmt: skip
     assert not port.core.amp_enabled
@@ -299,11 +341,11 @@ def test_no_reply_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_protocol_major_mismatch_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     class Future(CorePort):
         def write(self, data: bytes) -> int:
-            self.inject(p.encode_frame(_reply(proto_major=2, proto_minor=3), 1))
+            self.inject(p.encode_frame(_reply(proto_major=7, proto_minor=3), 1))
             return len(data)
 
     monkeypatch.setattr(sb.serial, "serial_for_url", lambda url, **kw: Future())
-    with pytest.raises(BoardError, match="speaks wire protocol 2.3, this driver 1.0"):
+    with pytest.raises(BoardError, match=f"speaks wire protocol 7.3, this driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}"):
         sb.create_board(CFG, "dev").open()
 
 

@@ -68,7 +68,7 @@ CASES = [
     ("TELEM_A", {"enc1": -8388607, "enc2": 1234567, "cmd_seq": 9, "seq": 10}, p.CanTelemetryA(-8388607, 1234567, 9, 10)),
     ("TELEM_B", {"time_us": 0xABCDEF, "status": 0x83, "faults": 0x21, "force": 9.999, "seq": 10},
      p.CanTelemetryB(0xABCDEF, 0x83, 0x21, 9999, 10)),
-    ("CONTROL", {"op": 1, "seq": 3, "proto_major": 1, "proto_minor": 0}, p.CanControl.hello(3)),
+    ("CONTROL", {"op": 1, "seq": 3, "proto_major": p.PROTO_MAJOR, "proto_minor": p.PROTO_MINOR}, p.CanControl.hello(3)),
     ("CONTROL", {"op": 2, "seq": 4, "clear_mask": 0xFFFF}, p.CanControl.clear_fault(4)),
     ("CONTROL", {"op": 3, "seq": 5, "zero_mask": 2}, p.CanControl.zero(5, 2)),
     ("ACK", {"kind": 3, "code": 2, "ref": 1}, p.CanAck(3, 2, 1)),

@@ -210,10 +210,13 @@ def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> Non
         board.open()
         board.enable()
         samples = []
+        first_fault = None
         for _ in range(2000):
             s = board.read_sample(0.2)
             assert s is not None
             samples.append(s)
+            if s.status & Status.faults() and first_fault is None:
+                first_fault = (s.seq, board.fault_detail(), board.link_stats())
             q1, q2 = board.units.counts_to_m(s.counts)
             board.write_force(controller.step(q1, q2).tau)
         stats = board.link_stats()
@@ -224,7 +227,7 @@ def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> Non
     assert seqs == sorted(set(seqs))  # no sample twice, none out of order
     steps = [max(abs(a.counts[i] - b.counts[i]) for i in (0, 1)) for a, b in zip(samples, samples[1:])]
     assert max(steps) < 200  # no corrupted value got through (the carts move < 1 mm per ms)
-    assert not any(s.status & Status.faults() for s in samples)  # isolated errors: counted, the run goes on
+    assert first_fault is None, first_fault  # isolated errors: counted, the run goes on
     assert stats["bad_frames"] > 0 and stats["bad_crc"] > 0  # corrupted telemetry, dropped by the CRC check
     assert stats["samples_lost"] > 0 and stats["seq_gaps"] > 0  # dropped (and corrupted) telemetry
     assert stats["duplicates"] > 0  # duplicated telemetry, never returned twice

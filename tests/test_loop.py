@@ -225,14 +225,16 @@ def test_nan_from_the_controller_never_reaches_the_board() -> None:
     assert_safe_end(board, log, StopKind.NAN)
 
 
-@pytest.mark.parametrize("bit", [Status.ENCODER_FAULT, Status.BOARD_FAULT, Status.LINK_FAULT, Status.ESTOP])
+@pytest.mark.parametrize("bit", [Status.ENCODER_FAULT, Status.BOARD_FAULT, Status.ESTOP, Status.PROTOCOL_FAULT, Status.LINK_FAULT])
 def test_fault_bit_stops_before_the_controller_runs(bit: Status) -> None:
+    """A fault bit is a safety stop (exit 6); a link fault is a link stop, like a lost link (exit 5)."""
     lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status | bit) if s.seq == 30 else s)
     r = lp.run()
-    assert r.stop.kind is StopKind.FAULT and bit.name in r.stop.message
+    kind = StopKind.LINK if bit is Status.LINK_FAULT else StopKind.FAULT
+    assert r.stop.kind is kind and (bit is Status.LINK_FAULT or bit.name in r.stop.message)
     assert ctl.n == r.control_ticks == 29  # samples 1..29; sample 30 never reached the controller
     assert log.samples[29].seq == 30 and log.samples[29].tau_n == 0.0 and math.isnan(log.samples[29].tau_cmd_n)
-    assert_safe_end(board, log, StopKind.FAULT)
+    assert_safe_end(board, log, kind)
 
 
 def test_watchdog_trip_of_the_board_stops_the_loop() -> None:
@@ -307,9 +309,9 @@ def test_board_error_is_a_link_stop() -> None:
         return s
 
     lp, board, _, log, _ = make(alter=fail)
-    with pytest.raises(BoardError):
-        lp.run()
-    assert lp.result.stop.kind is StopKind.LINK and board.forces[-1] == 0.0 and board.calls[-1] == "disable"
+    r = lp.run()  # not raised: a stop with its result, so the daemon can report it
+    assert r.stop.kind is StopKind.LINK and "cable pulled" in r.stop.message
+    assert board.forces[-1] == 0.0 and board.calls[-1] == "disable"
 
 
 # ---- stopping -----------------------------------------------------------------------------------

@@ -9,11 +9,13 @@ anything python-can opens by interface name: ``slcan`` (a USB-CAN adapter, or ``
 The protocol flows, supervision and status mapping are those of the serial driver
 (:class:`ecp_rt.backends.link.LinkBoard`); what differs on CAN:
 
-- handshake: CONTROL(HELLO) answered by the 11 INFO pages of the HELLO reply (one per board tick);
+- handshake: CONTROL(HELLO) answered by ACK(HELLO) and then the 11 INFO pages of the HELLO reply (one
+  per board tick); only pages after the ACK count, so a stale reply is never taken for this one;
 - configuration: the CONFIG pages one at a time, each acknowledged, then COMMIT (stop-and-wait);
 - narrower fields: counts int24, board time 24 bits, seq 8 bits (unwrapped with the board time),
-  status and faults as their low bytes; the full fault word comes with the board's FAULT frames
-  (ENC_RANGE, bit 8, is only visible there and through status.FAULT);
+  status and faults as their low bytes; the full fault word comes with the board's FAULT frames.
+  status.FAULT (bit 7) says that a disabling fault is latched, whatever its bit number, so the
+  host stops on it without depending on a FAULT frame or on the order the frames arrive in;
 - CAN's CRC drops corrupted frames in the controller; what reaches the driver and fails decoding
   (wrong DLC, unknown page) or cannot be parsed by the adapter's driver is counted as a bad frame;
   frames from another node on the board's host-side IDs (another controller commanding the board)
@@ -27,7 +29,7 @@ from typing import Any
 import can
 
 from ecp_rt import protocol as p
-from ecp_rt.backends.link import LinkBoard
+from ecp_rt.backends.link import BoardWords, LinkBoard, code_name
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import BoardError
 
@@ -51,6 +53,7 @@ class CanBoard(LinkBoard):
     SEQ_BITS = 8
     TIME_BITS = 24
     LINK = "CAN"
+    LINK_CAP = p.Caps.CAN
 
     def __init__(self, cfg: RigConfig, interface: str, channel: str, bitrate: int,
                  bus_kwargs: dict[str, Any] | None = None) -> None:  # fmt: skip
@@ -66,6 +69,7 @@ class CanBoard(LinkBoard):
         self._acks: list[p.CanAck] = []
         self._info = p.InfoAssembler()
         self._hello_reply: p.HelloReply | None = None
+        self._hello_seq: int | None = None  # the HELLO whose ACK came: INFO pages after it are its reply
         self._faults_hi = 0  # fault bits above the low byte, from FAULT frames
         self._answered = [0] * 256  # the sample seq each command seq answered (for the command lag)
         self._can_counters: dict[str, int] = {"bad_decode": 0, "bad_adapter": 0, "other_host_frames": 0, "ignored": 0}
@@ -151,21 +155,24 @@ class CanBoard(LinkBoard):
         if isinstance(m, (p.CanTelemetryA, p.CanTelemetryB)):
             s = self._pairer.feed(m)
             if s is not None:
-                faults = s.faults | self._faults_hi
-                if s.status & p.Status.FAULT and not faults:
-                    faults = int(p.Fault.ENC_RANGE)  # latched, above the low byte, its FAULT frame missed
+                words = BoardWords(s.status, s.faults | self._faults_hi, None, narrow=True)
                 lag = (s.seq - self._answered[s.cmd_seq]) & 0xFF
-                self._on_telemetry(s.seq, s.time_us24, s.enc, s.force_mn, s.status, faults, s.cmd_seq, lag, None)
+                self._on_telemetry(s.seq, s.time_us24, s.enc, s.force_mn, words, s.cmd_seq, lag, None)
         elif isinstance(m, p.CanAck):
             if m.code != p.AckCode.OK:
                 self._counters["nacks"] += 1
+            if m.kind == p.MsgType.HELLO and m.ref == self._hello_seq and m.code == p.AckCode.OK:
+                self._info = p.InfoAssembler()  # the reply to this HELLO starts now
+                self._hello_seq = None
             if len(self._acks) > 64:
                 del self._acks[:32]
             self._acks.append(m)
         elif isinstance(m, p.CanFault):
-            self._counters["fault_reports"] += 1
             self._faults_hi = m.faults & 0xFF00
+            self._on_fault_report(m.faults, p.undefined_bits(m))
         elif isinstance(m, p.CanInfo):
+            if self._hello_seq is not None:
+                return  # not (yet) a reply to our HELLO
             reply = self._info.feed(m)
             if reply is not None:
                 self._hello_reply = reply
@@ -200,7 +207,7 @@ class CanBoard(LinkBoard):
             self._hello_reply = None
             self._info = p.InfoAssembler()
             self._acks.clear()
-            seq = self._next_ctl()
+            seq = self._hello_seq = self._next_ctl()
             self._send_frame(p.CanControl.hello(seq))
             return seq
 
@@ -222,7 +229,7 @@ class CanBoard(LinkBoard):
             ack = self._request(page, p.MsgType.CONFIG, page.page, 0.05)
             if ack.code != p.AckCode.OK:
                 what = "COMMIT" if page.page == p.CanConfigPage.COMMIT else p.CanConfigPage(page.page).name
-                raise BoardError(f"the board refused CONFIG page {what} ({p.AckCode(ack.code).name}): {cfg}")
+                raise BoardError(f"the board refused CONFIG page {what} ({code_name(ack.code)}): {cfg}")
 
     def _clear_faults(self) -> tuple[int, int]:
         seq = self._next_ctl()

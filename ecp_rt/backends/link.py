@@ -35,13 +35,16 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import ZERO_BOTH, Board, BoardError, BoardInfo, BoardSample, Status, Units
 
-__all__ = ["LINK_ERROR_BURST", "LINK_ERROR_LEAK", "BoardLimits", "LinkMonitor", "LinkBoard", "map_status", "fault_names"]
+__all__ = [
+    "LINK_ERROR_BURST", "LINK_ERROR_LEAK", "BoardLimits", "BoardWords", "LinkMonitor", "LinkBoard", "map_status",
+    "bit_names", "fault_names",
+]
 
 
 #: Errors (bad frames, lost/duplicated/stale samples, frames the board rejected) tolerated in a burst.
@@ -52,12 +55,17 @@ LINK_ERROR_LEAK = 20
 
 _ST, _FL = p.Status, p.Fault
 _HAL_ENABLED = int(Status.ENABLED)
+_HAL_FAULTS = int(Status.faults())
 _A = TypeVar("_A")  # the answer type of LinkBoard._exchange
 _FAULT_MAP = (
     (int(_FL.WATCHDOG), int(Status.WATCHDOG_TRIPPED)),
     (int(_FL.ESTOP), int(Status.ESTOP)),
     (int(_FL.ENC_JUMP | _FL.ENC_RANGE), int(Status.ENCODER_FAULT)),
     (int(_FL.AMP_FAULT | _FL.LSW_WIRING), int(Status.BOARD_FAULT)),
+)
+_INPUT_MAP = (  # inputs that stop a run even before the board latches their fault
+    (int(p.Input.ESTOP), int(Status.ESTOP)),
+    (int(p.Input.AMP_FAULT), int(Status.BOARD_FAULT)),
 )
 _STATUS_MAP = (
     (int(_ST.ENABLED), int(Status.ENABLED)),
@@ -67,27 +75,120 @@ _STATUS_MAP = (
 )
 
 
-def map_status(status: int, faults: int) -> int:
-    """:class:`ecp_rt.hal.Status` bits of a sample from the board's status and latched fault bits.
+@dataclass(frozen=True)
+class BoardWords:
+    """The board's own words of one sample, raw, as far as the link carries them.
 
-    Disabling faults map to the HAL's fault bits (watchdog, e-stop, encoder, board); the warnings
-    (LIMIT_HIT, TRAVEL_HIT, TICK_LATE) do not stop a run: the state bits AT_SWITCH and PAST_TRAVEL
-    become LIMIT_SWITCH and TRAVEL_LIMIT.
+    ``narrow``: a CAN sample, whose ``status`` is the low byte of the board's and whose ``faults``
+    is the low byte joined with the bits above it from the latest FAULT frame; ``inputs`` is None
+    there (not on the CAN link).
+    """
+
+    status: int
+    faults: int
+    inputs: int | None = None
+    narrow: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        """The words and their names, for the run log's ``fault`` event."""
+        return {
+            "status": self.status, "status_bits": bit_names(p.Status, self.status),
+            "faults": self.faults, "fault_bits": bit_names(p.Fault, self.faults),
+            "inputs": self.inputs, "input_bits": None if self.inputs is None else bit_names(p.Input, self.inputs),
+            "narrow": self.narrow,
+        }  # fmt: skip
+
+
+def bit_names(flags: type[p.IntFlag], word: int) -> str:
+    """``"ENABLED|SESSION"`` for a word of ``flags``; undefined bits as ``bit12``; ``"none"`` for 0."""
+    names = [f.name for f in flags if word & f and f.name]
+    names += [f"bit{i}" for i in range(16) if word & ~int(sum(flags)) & (1 << i)]
+    return "|".join(names) if names else "none"
+
+
+def map_status(words: BoardWords) -> tuple[int, str | None]:
+    """The :class:`ecp_rt.hal.Status` bits of a sample, and what in the board's words the host cannot accept.
+
+    The fail-closed rule (docs/protocol.md 4): disabling faults map to the HAL's fault bits
+    (watchdog, e-stop, encoder, board); AT_SWITCH and PAST_TRAVEL become LIMIT_SWITCH and
+    TRAVEL_LIMIT, the warnings (LIMIT_HIT, TRAVEL_HIT, TICK_LATE) nothing. Anything else the host
+    cannot interpret (an undefined bit, status.FAULT without a disabling fault it knows, words that
+    contradict each other, a board without our session or configuration) is returned as the second
+    item, and the caller adds :attr:`~ecp_rt.hal.Status.PROTOCOL_FAULT`: it stops the run.
     """
     out = 0
     for board_bit, hal_bit in _STATUS_MAP:
-        if status & board_bit:
+        if words.status & board_bit:
             out |= hal_bit
     for board_bits, hal_bit in _FAULT_MAP:
-        if faults & board_bits:
+        if words.faults & board_bits:
             out |= hal_bit
-    return out
+    for input_bits, hal_bit in _INPUT_MAP:
+        if (words.inputs or 0) & input_bits:
+            out |= hal_bit
+    problems = _contradictions(words)
+    return out, "; ".join(problems) if problems else None
+
+
+def _contradictions(words: BoardWords) -> list[str]:
+    st, fl, inp = words.status, words.faults, words.inputs
+    S, F = p.Status, p.Fault
+    visible_st = 0xFF if words.narrow else 0xFFFF
+    problems = []
+    for name, word, known in (("status", st, p.STATUS_KNOWN), ("faults", fl, p.FAULT_KNOWN), ("inputs", inp or 0, p.INPUT_KNOWN)):
+        if word & ~known:
+            problems.append(f"undefined {name} bits {word & ~known:#06x}")
+    disabling = fl & p.DISABLING_FAULTS
+    if st & S.FAULT and not disabling:
+        where = " (on CAN the bits above 7 come only with the FAULT frame)" if words.narrow else ""
+        problems.append(f"status.FAULT without a disabling fault the host knows (faults {fl:#06x}){where}")
+    if disabling & (0xFF if words.narrow else 0xFFFF) and not st & S.FAULT:
+        problems.append(f"disabling fault {bit_names(F, disabling)} without status.FAULT")
+    if not st & S.SESSION:
+        problems.append("the board reports no session with this host (reset, or a HELLO from elsewhere)")
+    if st & S.ENABLE_REFUSED:
+        problems.append("the board refuses to enable the amplifier (status.ENABLE_REFUSED)")
+    if st & S.LIMIT_BLOCK and not st & (S.AT_SWITCH | S.PAST_TRAVEL):
+        problems.append("status.LIMIT_BLOCK without a limit switch or travel limit reached")
+    if st & (S.CLAMPED | S.LIMIT_BLOCK) and not st & S.ENABLED:
+        problems.append("status.CLAMPED / LIMIT_BLOCK while the amplifier is disabled")
+    if visible_st & S.WARNING:
+        if bool(st & S.WARNING) != bool(fl & p.WARNING_FAULTS):
+            problems.append(f"status.WARNING {'set' if st & S.WARNING else 'clear'} but warning faults {fl & p.WARNING_FAULTS:#06x}")
+        if not st & S.CONFIGURED:
+            problems.append("the board runs on its defaults, not the host's CONFIG (status.CONFIGURED clear: reset?)")
+    if inp is not None:
+        switches = inp & (p.Input.LSW1_NEG | p.Input.LSW1_POS | p.Input.LSW2_NEG | p.Input.LSW2_POS)
+        if bool(switches) != bool(st & S.AT_SWITCH):
+            problems.append(f"limit-switch inputs {switches:#04x} but status.AT_SWITCH {'set' if st & S.AT_SWITCH else 'clear'}")
+        if inp & p.Input.AMP_FAULT and not fl & F.AMP_FAULT:
+            problems.append("amplifier-fault input active without the AMP_FAULT fault")
+        if inp & p.Input.ESTOP and not fl & F.ESTOP:
+            problems.append("e-stop input active without the ESTOP fault")
+    return problems
 
 
 def fault_names(faults: int) -> str:
-    """``"WATCHDOG|ESTOP"`` for a board fault word, ``"none"`` when 0."""
-    names = [f.name for f in p.Fault if faults & f and f.name]
-    return "|".join(names) if names else "none"
+    """``"WATCHDOG|ESTOP"`` for a board fault word (undefined bits as ``bit12``), ``"none"`` when 0."""
+    return bit_names(p.Fault, faults)
+
+
+class _Queued(NamedTuple):
+    """A received sample waiting for :meth:`LinkBoard.read_sample`, with what the driver knows of it."""
+
+    sample: BoardSample
+    seq_raw: int  # the sample number as on the wire
+    cmd_seq: int  # the command seq the board echoed
+    words: BoardWords
+    problem: str | None  # what in the words the host could not accept
+
+
+def code_name(code: int) -> str:
+    """The name of an ACK/NACK code, also for a code this protocol does not define."""
+    try:
+        return p.AckCode(code).name
+    except ValueError:
+        return f"undefined code {code}"
 
 
 def _after(seq: int, ref: int) -> bool:
@@ -286,6 +387,8 @@ class LinkBoard(Board):
     SEQ_BITS = 16
     TIME_BITS = 32
     LINK = "serial"
+    #: the HELLO reply's capability bit of this link (a board must say it has the link it answers on)
+    LINK_CAP = p.Caps.SERIAL
     #: sends of a request (HELLO, CONFIG, CLEAR_FAULT, ZERO) before the board counts as not answering
     REQUEST_ATTEMPTS = 3
 
@@ -300,17 +403,23 @@ class LinkBoard(Board):
         self.monitor: LinkMonitor | None = None
         self._open = False
         self._dead: str | None = None
-        self._pending: deque[tuple[BoardSample, int, int]] = deque()  # (sample, raw seq, cmd_seq echoed)
+        self._pending: deque[_Queued] = deque()
         self._answers = 0
         self._newest = 0  # seq of the newest sample received
         self._want_enabled = False
+        self._running = False  # enabled by enable() and not disabled since: the driver guards the output itself
+        self._dying = False  # inside _lost: the last-gasp sends must not recurse
         self._last_status = 0
         self._last_faults = 0
+        self._protocol_fault: str | None = None  # latched: a board frame the host cannot interpret
+        self._read_words: BoardWords | None = None  # the board's words of the newest sample read ...
+        self._read_problem: str | None = None  # ... and what in them the host could not accept
         self._cmd_sent: dict[int, float] = {}
         self._rtt: deque[float] = deque(maxlen=4096)
         self._counters: dict[str, int] = {
             "commands_sent": 0, "frames_received": 0, "unexpected_frames": 0, "nacks": 0, "fault_reports": 0,
-            "request_retries": 0, "late_commands": 0, "commands_coalesced": 0,
+            "request_retries": 0, "late_commands": 0, "commands_coalesced": 0, "protocol_faults": 0,
+            "driver_disables": 0, "last_gasp_frames": 0,
         }  # fmt: skip
 
     # ---- link-specific hooks -------------------------------------------------------------------
@@ -387,13 +496,30 @@ class LinkBoard(Board):
                           "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
 
     def _lost(self, what: str) -> BoardError:
-        """Mark the link dead and return the error to raise."""
-        self._dead = f"{self.LINK} link to the board lost ({self.where}): {what}"
-        self._want_enabled = False
+        """Mark the link dead and return the error to raise, after a last try at zero force, disable, ESTOP.
+
+        The port may still carry a frame out even when receiving failed (or the failure was one
+        bad moment); the board's watchdog is the backstop when it does not.
+        """
+        message = f"{self.LINK} link to the board lost ({self.where}): {what}"
+        if self._dying or self._dead is not None:
+            return BoardError(self._dead or message)
+        self._dying = True
+        self._want_enabled = self._running = False
+        sent = []
+        for name, send in (("disable", lambda: self._send_force(0, self._answers, False)), ("ESTOP", self._send_estop)):
+            try:
+                send()
+                sent.append(name)
+            except BoardError:
+                pass
+        self._dying = False
+        self._counters["last_gasp_frames"] = len(sent)
+        self._dead = f"{message} ({' and '.join(sent) + ' sent' if sent else 'disable and ESTOP could not be sent'})"
         return BoardError(self._dead)
 
     def _check(self) -> None:
-        if self._dead is not None:
+        if self._dead is not None and not self._dying:
             raise BoardError(self._dead)
         if not self._open:
             raise BoardError(f"the {self.LINK} board ({self.where}) is not open")
@@ -406,9 +532,9 @@ class LinkBoard(Board):
             self.monitor.silence(time.monotonic())
         return got
 
-    def _on_telemetry(self, seq_raw: int, time_raw: int, enc: tuple[int, int], force_mn: int, status: int,
-                      faults: int, cmd_seq: int, cmd_lag: int, rx_bad: int | None) -> None:  # fmt: skip
-        """One telemetry sample as received: supervise it and queue it for :meth:`read_sample`."""
+    def _on_telemetry(self, seq_raw: int, time_raw: int, enc: tuple[int, int], force_mn: int, words: BoardWords,
+                      cmd_seq: int, cmd_lag: int, rx_bad: int | None) -> None:  # fmt: skip
+        """One telemetry sample as received: supervise it, interpret the board's words, queue it for :meth:`read_sample`."""
         mon = self.monitor
         if mon is None:
             return
@@ -423,24 +549,54 @@ class LinkBoard(Board):
         sent = self._cmd_sent.pop(cmd_seq, None)
         if sent is not None:
             self._rtt.append(now - sent)
-        if status & p.Status.ENABLED and cmd_lag > 1:
+        if words.status & p.Status.ENABLED and cmd_lag > 1:
             self._counters["late_commands"] += 1
-        self._last_status, self._last_faults = status, faults
-        hal = map_status(status, faults)
+        self._last_status, self._last_faults = words.status, words.faults
+        hal, problem = map_status(words)
+        if problem is not None:
+            self._counters["protocol_faults"] += 1
+            hal |= int(Status.PROTOCOL_FAULT)
+        if self._protocol_fault is not None:
+            hal |= int(Status.PROTOCOL_FAULT)
         if mon.fault is not None:
             hal |= int(Status.LINK_FAULT)
-            if self._want_enabled:
-                self._want_enabled = False  # the driver's own safe reaction: zero force, disable
-                self._send_force(0, seq_raw, False)
+        if hal & Status.LINK_FAULT or (self._running and hal & _HAL_FAULTS):
+            self._guard_output(seq_raw)
         sample = BoardSample(seq32, t_s, enc, hal, Units.millinewton_to_newton(force_mn))
-        self._pending.append((sample, seq_raw, cmd_seq))
+        self._pending.append(_Queued(sample, seq_raw, cmd_seq, words, problem))
+
+    def _guard_output(self, answers: int) -> None:
+        """The driver's own safe reaction to a fault: zero force and disable at once, before the loop
+        has even read the sample (the loop then stops on it)."""
+        if self._want_enabled:
+            self._want_enabled = self._running = False
+            self._counters["driver_disables"] += 1
+            self._send_force(0, answers, False)
+
+    def _on_fault_report(self, faults: int, undefined: dict[str, int]) -> None:
+        """A FAULT frame: undefined bits latch a protocol fault; a disabling fault while running disables at once."""
+        self._counters["fault_reports"] += 1
+        if undefined:
+            words = ", ".join(f"{name} {bits:#06x}" for name, bits in undefined.items())
+            self.latch_protocol_fault(f"a FAULT frame with undefined bits ({words}; faults {fault_names(faults)})")
+        elif faults & p.DISABLING_FAULTS and self._running:
+            self._guard_output(self._answers)
+
+    def latch_protocol_fault(self, reason: str) -> None:
+        """The board sent something the host cannot interpret: every following sample carries
+        PROTOCOL_FAULT until :meth:`enable` (an explicit re-enable), and the output is guarded now."""
+        if self._protocol_fault is None:
+            self._protocol_fault = reason
+            self._counters["protocol_faults"] += 1
+        self._guard_output(self._answers)
 
     def _take(self) -> BoardSample:
-        sample, seq_raw, _ = self._pending.popleft()
-        self._answers = seq_raw
-        return sample
+        item = self._pending.popleft()
+        self._answers = item.seq_raw
+        self._read_words, self._read_problem = item.words, item.problem
+        return item.sample
 
-    def _next(self, deadline: float) -> tuple[BoardSample, int, int] | None:
+    def _next(self, deadline: float) -> _Queued | None:
         """Pop the next queued sample with its raw seq and echoed cmd_seq, waiting until ``deadline``."""
         while not self._pending:
             if time.monotonic() >= deadline:
@@ -466,6 +622,10 @@ class LinkBoard(Board):
                 )
             if reply.sample_period_us <= 0:
                 raise BoardError(f"the board ({self.where}) reports a sample period of {reply.sample_period_us} us")
+            try:
+                reply.check(self.LINK_CAP)
+            except p.ProtocolError as e:
+                raise BoardError(f"the board ({self.where}) sent an implausible HELLO reply, not used: {e}") from None
             self.limits.check(reply, self.units)
             self.reply = reply
             self.monitor = LinkMonitor(self.SEQ_BITS, self.TIME_BITS, reply.sample_period_us, self.link_timeout_s)
@@ -473,7 +633,7 @@ class LinkBoard(Board):
             first = self._next(time.monotonic() + max(0.2, 20 * reply.sample_period_us / 1e6))
             if first is None:
                 raise BoardError(f"the board ({self.where}) answered the handshake but sends no telemetry")
-            self._continue_after(first[2])
+            self._continue_after(first.cmd_seq)
             self._pending.clear()
         except BaseException:
             self._open = False
@@ -495,7 +655,7 @@ class LinkBoard(Board):
         try:
             if self._dead is None and self.reply is not None:
                 period = self.reply.sample_period_us / 1e6
-                self._want_enabled = False
+                self._want_enabled = self._running = False
                 for _ in range(3):
                     sent_at = self._newest
                     seq = self._send_force(0, self._answers, False)
@@ -514,7 +674,7 @@ class LinkBoard(Board):
             item = self._next(deadline)
             if item is None:
                 return False
-            sample, _, echo = item
+            sample, echo = item.sample, item.cmd_seq
             if _after(sample.seq, sent_at) and echo in mine and not sample.status & _HAL_ENABLED and sample.applied_force_n == 0.0:
                 return True
 
@@ -528,12 +688,13 @@ class LinkBoard(Board):
         self._check()
         assert self.reply is not None and self.monitor is not None
         self.monitor.rearm()
+        self._protocol_fault = None
         code, still = self._clear_faults()
         if code == p.AckCode.STILL_ACTIVE:
             raise BoardError(f"cannot enable: the board's fault(s) {fault_names(still)} are still active "
                              "(e-stop pressed, amplifier fault, limit-switch wiring or encoder range?)")  # fmt: skip
         if code != p.AckCode.OK:
-            raise BoardError(f"cannot enable: the board refused CLEAR_FAULT ({p.AckCode(code).name})")
+            raise BoardError(f"cannot enable: the board refused CLEAR_FAULT ({code_name(code)})")
         timeout = max(0.1, 20 * self.reply.sample_period_us / 1e6)
         deadline = time.monotonic() + timeout
         self._want_enabled = True
@@ -544,12 +705,13 @@ class LinkBoard(Board):
             if item is None:
                 self.disable()
                 raise BoardError(f"the board ({self.where}) did not enable within {timeout * 1e3:.0f} ms")
-            sample, seq_raw, echo = item
+            sample, seq_raw, echo = item.sample, item.seq_raw, item.cmd_seq
             if not _after(sample.seq, sent_at):
                 continue  # taken before the command went out
             if echo in mine:
                 if sample.status & _HAL_ENABLED:
                     self._pending.appendleft(item)
+                    self._running = True
                     return
                 self.disable()
                 raise BoardError(f"the board refused to enable (faults {fault_names(self._last_faults)}, "
@@ -561,7 +723,7 @@ class LinkBoard(Board):
     def disable(self) -> None:
         """Command zero force and disable the amplifier (applied at the board's next tick)."""
         self._check()
-        self._want_enabled = False
+        self._want_enabled = self._running = False
         self._send_force(0, self._answers, False)
 
     def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
@@ -572,7 +734,7 @@ class LinkBoard(Board):
             raise BoardError("cannot zero the encoders while the amplifier is enabled: disable first")
         code = self._zero(carts & ZERO_BOTH)
         if code != p.AckCode.OK:
-            raise BoardError(f"the board ({self.where}) refused ZERO ({p.AckCode(code).name})")
+            raise BoardError(f"the board ({self.where}) refused ZERO ({code_name(code)})")
         self._pending.clear()
 
     def read_sample(self, timeout_s: float) -> BoardSample | None:
@@ -611,7 +773,7 @@ class LinkBoard(Board):
         A board that is not open has nothing enabled by us: nothing to do. Raises BoardError when the
         frame cannot be sent (then only the board's watchdog stops the motor).
         """
-        self._want_enabled = False
+        self._want_enabled = self._running = False
         if not self._open:
             return
         if self._dead is not None:
@@ -619,6 +781,18 @@ class LinkBoard(Board):
         self._send_estop()
 
     # ---- diagnostics ---------------------------------------------------------------------------
+
+    def fault_detail(self) -> dict[str, Any]:
+        """The board's words of the newest sample read and the driver's reasons (see :meth:`Board.fault_detail`)."""
+        out: dict[str, Any] = {}
+        if self._read_words is not None:
+            out["board"] = self._read_words.as_dict()
+        protocol = "; ".join(r for r in (self._read_problem, self._protocol_fault) if r)
+        if protocol:
+            out["protocol"] = protocol
+        if self.monitor is not None and self.monitor.fault is not None:
+            out["link"] = self.monitor.fault
+        return out
 
     def link_stats(self) -> dict[str, Any]:
         """Every link counter by name (for the run log): samples, gaps, bad frames by reason, round trips, ..."""
@@ -633,6 +807,7 @@ class LinkBoard(Board):
             out["round_trip_p50_us"] = rtt[len(rtt) // 2] * 1e6
             out["round_trip_p99_us"] = rtt[min(len(rtt) - 1, int(0.99 * len(rtt)))] * 1e6
         out["board_faults"] = fault_names(self._last_faults)
+        out["protocol_fault"] = self._protocol_fault
         out["dead"] = self._dead
         return out
 

@@ -18,7 +18,7 @@ from typing import Any
 import serial  # type: ignore[import-untyped]
 
 from ecp_rt import protocol as p
-from ecp_rt.backends.link import LinkBoard
+from ecp_rt.backends.link import BoardWords, LinkBoard, code_name
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import BoardError
 
@@ -50,6 +50,7 @@ class SerialBoard(LinkBoard):
         self._seq = 0
         self._decoder = p.FrameDecoder()
         self._bad_seen = 0
+        self._malformed_seen = 0
         self._replies: list[p.Ack] = []
         self._hello_reply: p.HelloReply | None = None
 
@@ -71,7 +72,7 @@ class SerialBoard(LinkBoard):
         except (serial.SerialException, OSError):
             pass
         self._decoder = p.FrameDecoder()
-        self._bad_seen = 0
+        self._bad_seen = self._malformed_seen = 0
 
     def _disconnect(self) -> None:
         port, self._port = self._port, None
@@ -124,6 +125,13 @@ class SerialBoard(LinkBoard):
             if self.monitor is not None:
                 self.monitor.bad_frame(bad - self._bad_seen)
             self._bad_seen = bad
+            malformed = sum(self._decoder.stats.by_reason.get(r, 0) for r in p.CRC_VALID_REJECTS)
+            if malformed != self._malformed_seen:
+                self._malformed_seen = malformed
+                self.latch_protocol_fault(
+                    "a CRC-valid frame the host cannot decode (reserved header byte, unknown type, wrong length or a "
+                    f"reserved field set; rejects so far: {self._decoder.stats.by_reason}): the board speaks another protocol"
+                )
         for frame in frames:
             self._dispatch(frame)
         return True
@@ -132,8 +140,8 @@ class SerialBoard(LinkBoard):
         msg = frame.message
         self._counters["frames_received"] += 1
         if isinstance(msg, p.Telemetry):
-            self._on_telemetry(frame.seq, msg.time_us, msg.enc, msg.force_mn, msg.status, msg.faults,
-                               msg.cmd_seq, msg.cmd_lag, msg.rx_bad)  # fmt: skip
+            words = BoardWords(msg.status, msg.faults, msg.inputs)
+            self._on_telemetry(frame.seq, msg.time_us, msg.enc, msg.force_mn, words, msg.cmd_seq, msg.cmd_lag, msg.rx_bad)
         elif isinstance(msg, p.Ack):  # ACK or NACK
             if isinstance(msg, p.Nack):
                 self._counters["nacks"] += 1
@@ -141,7 +149,7 @@ class SerialBoard(LinkBoard):
                 del self._replies[:32]
             self._replies.append(msg)
         elif isinstance(msg, p.FaultReport):
-            self._counters["fault_reports"] += 1
+            self._on_fault_report(msg.faults, p.undefined_bits(msg))
         elif isinstance(msg, p.HelloReply):
             self._hello_reply = msg
         else:  # a host->board type: an echo or a second host on the line
@@ -192,7 +200,7 @@ class SerialBoard(LinkBoard):
     def _configure(self, cfg: p.Config) -> None:
         reply = self._request(cfg, 0.1)
         if reply.code != p.AckCode.OK:
-            raise BoardError(f"the board refused CONFIG ({p.AckCode(reply.code).name}): {cfg}")
+            raise BoardError(f"the board refused CONFIG ({code_name(reply.code)}): {cfg}")
 
     def _clear_faults(self) -> tuple[int, int]:
         reply = self._request(p.ClearFault(0xFFFF), 0.1)

@@ -78,8 +78,11 @@ static uint16_t compose_status(const ecpfw_ctx_t *ctx)
     if (ctx->enable_refused) {
         st |= ECP_ST_ENABLE_REFUSED;
     }
-    if (ctx->faults != 0u) {
+    if ((ctx->faults & ECP_FLT_DISABLING_MASK) != 0u) {
         st |= ECP_ST_FAULT;
+    }
+    if ((ctx->faults & ECP_FLT_WARNING_MASK) != 0u) {
+        st |= ECP_ST_WARNING;
     }
     if (ctx->configured) {
         st |= ECP_ST_CONFIGURED;
@@ -203,6 +206,7 @@ static int do_hello(ecpfw_ctx_t *ctx, unsigned link, uint8_t major)
 {
     set_enabled(ctx, 0); /* a new session starts disabled */
     ctx->have_seq &= (uint8_t)~LINK_BIT(link);
+    ctx->cmd_valid = 0;  /* cmd_lag reads 255 (none) until this session's first command */
     ctx->events |= ECPFW_EV_HELLO;
     if (major != ECP_PROTO_MAJOR) {
         ctx->session &= (uint8_t)~LINK_BIT(link);
@@ -287,6 +291,7 @@ static void do_command(ecpfw_ctx_t *ctx, unsigned link, const ecp_force_command_
     ctx->cmd_seq = seq;
     ctx->cmd_link = (uint8_t)link;
     ctx->cmd_fresh = 1;
+    ctx->cmd_valid = 1;
 }
 
 /* ---- serial RX ----------------------------------------------------------------------- */
@@ -336,17 +341,19 @@ static int handle_frame(ecpfw_ctx_t *ctx, uint8_t *block, size_t n)
         ecp_hello_t h;
         uint8_t p[ECP_LEN_HELLO_REPLY];
         ecp_hello_reply_t r;
+        int compatible;
         if (ecp_unpack_hello(f.payload, f.len, &h) != 0) {
             bad = 1;
             break;
         }
         ctx->stats.rx_frames++;
-        if (!do_hello(ctx, ECPFW_LINK_SERIAL, h.proto_major)) {
-            tx_ack(ctx, f.type, f.seq, ECP_NACK_VERSION);
-        }
+        compatible = do_hello(ctx, ECPFW_LINK_SERIAL, h.proto_major);
         hello_reply_fill(ctx, &r);
         ecp_pack_hello_reply(&r, p);
-        tx_event(ctx, ECP_MSG_HELLO_REPLY, p, sizeof p);
+        tx_event(ctx, ECP_MSG_HELLO_REPLY, p, sizeof p); /* the reply first: it names our version */
+        if (!compatible) {
+            tx_ack(ctx, f.type, f.seq, ECP_NACK_VERSION);
+        }
         return 1;
     }
     case ECP_MSG_FORCE_COMMAND: {
@@ -447,6 +454,16 @@ static void can_stage(ecp_config_t *c, uint8_t page, uint32_t v)
     }
 }
 
+/* The serial message type a CAN CONTROL op stands for (the ACK's kind). */
+static uint8_t can_op_kind(uint8_t op)
+{
+    switch (op) {
+    case ECP_CAN_OP_HELLO: return ECP_MSG_HELLO;
+    case ECP_CAN_OP_CLEAR_FAULT: return ECP_MSG_CLEAR_FAULT;
+    default: return ECP_MSG_ZERO;
+    }
+}
+
 static int can_bad(ecpfw_ctx_t *ctx)
 {
     ctx->stats.can_rx_bad++;
@@ -503,15 +520,19 @@ int ecpfw_rx_can(ecpfw_ctx_t *ctx, uint16_t id, const uint8_t *data, uint8_t dlc
     if (id == ECP_CAN_ID_CONTROL) {
         uint8_t op, seq;
         uint16_t arg;
-        if (ecp_can_unpack_control(&f, &op, &seq, &arg) != 0) {
+        int r = ecp_can_unpack_control(&f, &op, &seq, &arg);
+        if (r < 0) {
+            return can_bad(ctx);
+        }
+        if (r != 0) { /* a known op with an argument it cannot take: refused, never acted upon */
+            can_ack(ctx, can_op_kind(op), ECP_NACK_MALFORMED, seq);
             return can_bad(ctx);
         }
         ctx->stats.can_rx_frames++;
         if (op == ECP_CAN_OP_HELLO) {
-            if (!do_hello(ctx, ECPFW_LINK_CAN, (uint8_t)(arg & 0xFFu))) {
-                can_ack(ctx, ECP_MSG_HELLO, ECP_NACK_VERSION, seq);
-            }
-            ctx->can_info_next = 0; /* (re)send all INFO pages */
+            int compatible = do_hello(ctx, ECPFW_LINK_CAN, (uint8_t)(arg & 0xFFu));
+            can_ack(ctx, ECP_MSG_HELLO, compatible ? ECP_ACK_OK : ECP_NACK_VERSION, seq);
+            ctx->can_info_next = 0; /* then all INFO pages, which name our version */
         } else if (op == ECP_CAN_OP_CLEAR_FAULT) {
             can_ack(ctx, ECP_MSG_CLEAR_FAULT, do_clear(ctx, arg), seq);
         } else {
@@ -522,16 +543,25 @@ int ecpfw_rx_can(ecpfw_ctx_t *ctx, uint16_t id, const uint8_t *data, uint8_t dlc
     {
         uint8_t page;
         uint32_t value;
-        if (ecp_can_unpack_config(&f, &page, &value) != 0) {
+        int r = ecp_can_unpack_config(&f, &page, &value);
+        if (r < 0) {
+            return can_bad(ctx);
+        }
+        if (r != 0) {
+            /* a value its field cannot hold: refused, and the staged set is spoiled, so that a
+             * COMMIT cannot apply what the host did not ask for */
+            ctx->can_cfg_poisoned = 1;
+            can_ack(ctx, ECP_MSG_CONFIG, ECP_NACK_MALFORMED, page);
             return can_bad(ctx);
         }
         ctx->stats.can_rx_frames++;
         if (page == ECP_CAN_CFG_COMMIT) {
             ecp_config_t staged = ctx->cfg_staged;
-            uint8_t code = do_config(ctx, &staged);
+            uint8_t code = ctx->can_cfg_poisoned ? ECP_NACK_BAD_VALUE : do_config(ctx, &staged);
             if (code != ECP_ACK_OK) {
                 ctx->cfg_staged = ctx->cfg; /* a refused commit discards the staged pages */
             }
+            ctx->can_cfg_poisoned = 0;
             can_ack(ctx, ECP_MSG_CONFIG, code, page);
         } else {
             can_stage(&ctx->cfg_staged, page, value);
@@ -710,7 +740,9 @@ void ecpfw_tick(ecpfw_ctx_t *ctx, uint32_t now_us, const uint16_t enc_raw[2], ui
         t.status = compose_status(ctx);
         t.faults = ctx->faults;
         t.cmd_seq = ctx->cmd_seq;
-        if (ctx->cmd_link == ECPFW_LINK_CAN) {
+        if (!ctx->cmd_valid) {
+            lag = 255u; /* none yet in this session */
+        } else if (ctx->cmd_link == ECPFW_LINK_CAN) {
             lag = (uint32_t)((ctx->sample - ctx->cmd_answers) & 0xFFu);
         } else {
             lag = (uint32_t)((ctx->sample - ctx->cmd_answers) & 0xFFFFu);
@@ -802,7 +834,7 @@ void ecpfw_board_defaults(ecpfw_board_t *b)
     b->dac_full_scale_mn = 20000;
     b->watchdog_min_us = 3000u;
     b->watchdog_max_us = 1000000u;
-    b->caps = ECP_CAP_SERIAL | ECP_CAP_CAN | ECP_CAP_LIMIT_SWITCHES | ECP_CAP_AMP_FAULT_IN;
+    b->caps = ECP_CAP_SERIAL | ECP_CAP_CAN | ECP_CAP_LIMIT_SWITCHES | ECP_CAP_AMP_FAULT_IN | ECP_CAP_ESTOP_IN;
     b->dac_bits = 12u;
     b->fw_version[0] = ECPFW_VERSION_MAJOR;
     b->fw_version[1] = ECPFW_VERSION_MINOR;
@@ -842,11 +874,11 @@ int ecpfw_config_check(const ecpfw_board_t *b, const ecp_config_t *c)
 static int board_check(const ecpfw_board_t *b)
 {
     unsigned i;
-    if (b->sample_period_us == 0u || b->sample_period_us > 100000u) {
+    if (b->sample_period_us == 0u || b->sample_period_us > ECPFW_MAX_SAMPLE_PERIOD_US) {
         return -1;
     }
     for (i = 0; i < 2u; ++i) {
-        if (!(b->counts_per_m[i] > 0.0f) || b->counts_per_m[i] > 1.0e9f) { /* also rejects NaN */
+        if (!(b->counts_per_m[i] > 0.0f) || b->counts_per_m[i] > ECPFW_MAX_COUNTS_PER_M) { /* also rejects NaN */
             return -1;
         }
     }
@@ -856,10 +888,14 @@ static int board_check(const ecpfw_board_t *b)
     if (b->force_limit_max_mn <= 0 || b->force_limit_max_mn > INT16_MAX) {
         return -1;
     }
-    if (b->dac_full_scale_mn < b->force_limit_max_mn) {
+    if (b->dac_full_scale_mn < b->force_limit_max_mn || b->dac_full_scale_mn > ECPFW_MAX_DAC_FULL_SCALE_MN) {
         return -1; /* the ceiling must be reachable without DAC saturation */
     }
-    if (b->watchdog_min_us < 2u * b->sample_period_us || b->watchdog_max_us < b->watchdog_min_us) {
+    if (b->watchdog_min_us < 2u * b->sample_period_us || b->watchdog_max_us < b->watchdog_min_us ||
+        b->watchdog_max_us > ECPFW_MAX_WATCHDOG_US) {
+        return -1;
+    }
+    if ((b->caps & (uint16_t)~ECP_CAP_KNOWN_MASK) != 0u) {
         return -1;
     }
     return ecpfw_config_check(b, &b->defaults);

@@ -46,9 +46,15 @@
 #include "proto.h"
 #include "proto_can.h"
 
-#define ECPFW_VERSION_MAJOR 1u
-#define ECPFW_VERSION_MINOR 1u
+#define ECPFW_VERSION_MAJOR 2u
+#define ECPFW_VERSION_MINOR 0u
 #define ECPFW_VERSION_PATCH 0u
+
+/* Bounds of the board facts that ecpfw_init accepts; the host checks HELLO_REPLY against the same. */
+#define ECPFW_MAX_SAMPLE_PERIOD_US 100000u
+#define ECPFW_MAX_COUNTS_PER_M 1.0e9f
+#define ECPFW_MAX_DAC_FULL_SCALE_MN 1000000
+#define ECPFW_MAX_WATCHDOG_US 10000000u
 
 #define ECPFW_TX_RING 1024u /* serial TX buffer, bytes (about 26 telemetry frames) */
 #define ECPFW_CAN_TXQ 16u   /* sporadic CAN TX queue, frames */
@@ -145,6 +151,7 @@ typedef struct {
     uint8_t have_seq;        /* bit per link: last_seq is valid */
     uint8_t cmd_flags;
     uint8_t cmd_fresh;
+    uint8_t cmd_valid;       /* a command arrived since the last HELLO: cmd_answers is meaningful */
     uint8_t cmd_link;
     uint8_t configured;
     uint8_t enable_refused;
@@ -156,6 +163,7 @@ typedef struct {
     uint8_t can_credit;      /* sporadic CAN frames allowed until the next tick */
     uint8_t can_info_next;   /* next INFO page to send, ECP_CAN_INFO_PAGES when none */
     uint8_t can_fault_pending; /* can_fault holds a FAULT report not yet handed out */
+    uint8_t can_cfg_poisoned;  /* a CONFIG page was refused: the next COMMIT is refused too */
     ecp_can_frame_t can_fault;
     ecp_can_frame_t can_tel[2];
     ecp_can_frame_t can_q[ECPFW_CAN_TXQ];
@@ -164,7 +172,8 @@ typedef struct {
 
 /* Fill b with the nominal ECP-210 board: 1 kHz, 226600 counts/m, 12-bit DAC, 20 N full scale,
  * 15 N ceiling, 10 N limit, 20 ms watchdog (3 ms .. 1 s), travel limits off, jump check 2000
- * counts/tick. The amplifier scale is a placeholder: set it from the identified amplifier gain. */
+ * counts/tick, the inputs of the reference board (limit switches, amplifier fault, e-stop). The
+ * amplifier scale is a placeholder: set it from the identified amplifier gain. */
 void ecpfw_board_defaults(ecpfw_board_t *b);
 
 /* Check a runtime configuration against the board: 0 if acceptable, -1 otherwise. */

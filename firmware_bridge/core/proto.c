@@ -205,7 +205,7 @@ int ecp_unpack_hello_reply(const uint8_t *p, size_t n, ecp_hello_reply_t *m)
     m->watchdog_min_us = ecp_get_u32(p + 32);
     m->watchdog_max_us = ecp_get_u32(p + 36);
     m->watchdog_us = ecp_get_u32(p + 40);
-    return 0;
+    return (m->caps & (uint16_t)~ECP_CAP_KNOWN_MASK) != 0u ? ECP_UNPACK_UNDEFINED_BITS : 0;
 }
 
 int ecp_unpack_telemetry(const uint8_t *p, size_t n, ecp_telemetry_t *m)
@@ -223,6 +223,10 @@ int ecp_unpack_telemetry(const uint8_t *p, size_t n, ecp_telemetry_t *m)
     m->cmd_lag = p[22];
     m->inputs = p[23];
     m->rx_bad = ecp_get_u16(p + 24);
+    if ((m->status & (uint16_t)~ECP_ST_KNOWN_MASK) != 0u || (m->faults & (uint16_t)~ECP_FLT_KNOWN_MASK) != 0u ||
+        (m->inputs & (uint8_t)~ECP_IN_KNOWN_MASK) != 0u) {
+        return ECP_UNPACK_UNDEFINED_BITS;
+    }
     return 0;
 }
 
@@ -236,6 +240,9 @@ int ecp_unpack_fault(const uint8_t *p, size_t n, ecp_fault_t *m)
     m->new_faults = ecp_get_u16(p + 6);
     m->status = ecp_get_u16(p + 8);
     m->sample = ecp_get_u16(p + 10);
+    if (((m->faults | m->new_faults) & (uint16_t)~ECP_FLT_KNOWN_MASK) != 0u || (m->status & (uint16_t)~ECP_ST_KNOWN_MASK) != 0u) {
+        return ECP_UNPACK_UNDEFINED_BITS;
+    }
     return 0;
 }
 

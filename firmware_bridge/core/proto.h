@@ -1,5 +1,5 @@
 /*
- * proto.h - ECP-210 bridge serial protocol v1.0: frame codec and message payloads.
+ * proto.h - ECP-210 bridge serial protocol v2.0: frame codec and message payloads.
  *
  * Normative description: docs/protocol.md. Summary:
  *
@@ -21,7 +21,7 @@
 
 #include "cobs.h"
 
-#define ECP_PROTO_MAJOR 1u
+#define ECP_PROTO_MAJOR 2u
 #define ECP_PROTO_MINOR 0u
 
 #define ECP_HEADER_LEN 4u
@@ -69,8 +69,10 @@ int ecp_payload_len(uint8_t type);
 #define ECP_ST_AT_SWITCH (1u << 4)      /* some limit switch input is active */
 #define ECP_ST_PAST_TRAVEL (1u << 5)    /* some cart is at or past a soft travel limit */
 #define ECP_ST_ENABLE_REFUSED (1u << 6) /* the last command asked for enable and was refused */
-#define ECP_ST_FAULT (1u << 7)          /* some fault bit is latched */
+#define ECP_ST_FAULT (1u << 7)          /* a disabling fault is latched: the amplifier is held off */
 #define ECP_ST_CONFIGURED (1u << 8)     /* a host CONFIG is in force (else board defaults) */
+#define ECP_ST_WARNING (1u << 9)        /* a warning bit is latched (LIMIT_HIT, TRAVEL_HIT, TICK_LATE) */
+#define ECP_ST_KNOWN_MASK 0x03FFu
 
 /* ---- fault bits (latched until CLEAR_FAULT and the cause is gone) ----------------------- */
 #define ECP_FLT_WATCHDOG (1u << 0)   /* no valid force command within the timeout while enabled */
@@ -84,6 +86,7 @@ int ecp_payload_len(uint8_t type);
 #define ECP_FLT_ENC_RANGE (1u << 8)  /* an encoder count saturated at the int32 range */
 /* Faults that disable the amplifier and refuse enable until cleared. Others are warnings. */
 #define ECP_FLT_DISABLING_MASK (ECP_FLT_WATCHDOG | ECP_FLT_ESTOP | ECP_FLT_ENC_JUMP | ECP_FLT_AMP_FAULT | ECP_FLT_LSW_WIRING | ECP_FLT_ENC_RANGE)
+#define ECP_FLT_WARNING_MASK (ECP_FLT_LIMIT_HIT | ECP_FLT_TRAVEL_HIT | ECP_FLT_TICK_LATE)
 #define ECP_FLT_KNOWN_MASK 0x01FFu
 
 /* ---- input bits (ecpfw_tick, telemetry "inputs"); 1 = active, the board layer normalises
@@ -106,6 +109,7 @@ int ecp_payload_len(uint8_t type);
 #define ECP_CAP_LIMIT_SWITCHES (1u << 2)
 #define ECP_CAP_AMP_FAULT_IN (1u << 3)
 #define ECP_CAP_ESTOP_IN (1u << 4)
+#define ECP_CAP_KNOWN_MASK 0x001Fu
 /* ZERO mask */
 #define ECP_ZERO_ENC1 (1u << 0)
 #define ECP_ZERO_ENC2 (1u << 1)
@@ -198,7 +202,13 @@ size_t ecp_pack_telemetry(const ecp_telemetry_t *m, uint8_t *p);
 size_t ecp_pack_fault(const ecp_fault_t *m, uint8_t *p);
 size_t ecp_pack_ack(const ecp_ack_t *m, uint8_t *p);
 
-/* Unpack n bytes; return 0, or -1 if n is not the exact length or a reserved field is set. */
+/* Unpack n bytes. Return 0 for a valid payload; -1 if n is not the exact length, a reserved field
+ * is not zero or (host->board types) an undefined bit is set: the frame is malformed, never acted
+ * upon. The board->host unpackers (HELLO_REPLY, TELEMETRY, FAULT) return ECP_UNPACK_UNDEFINED_BITS
+ * when the layout is valid but a flag word (caps, status, faults, new_faults, inputs) has a bit
+ * this protocol version does not define: the fields are filled, and the receiver must fail closed
+ * (stop applying force, name the bits), not ignore them (docs/protocol.md section 1). */
+#define ECP_UNPACK_UNDEFINED_BITS 1
 int ecp_unpack_hello(const uint8_t *p, size_t n, ecp_hello_t *m);
 int ecp_unpack_force_command(const uint8_t *p, size_t n, ecp_force_command_t *m);
 int ecp_unpack_config(const uint8_t *p, size_t n, ecp_config_t *m);

@@ -99,11 +99,7 @@ int ecp_can_unpack_control(const ecp_can_frame_t *f, uint8_t *op, uint8_t *seq, 
     switch (f->data[0]) {
     case ECP_CAN_OP_HELLO:
     case ECP_CAN_OP_CLEAR_FAULT:
-        break;
     case ECP_CAN_OP_ZERO:
-        if ((a & (uint16_t)~(ECP_ZERO_ENC1 | ECP_ZERO_ENC2)) != 0u) {
-            return -1;
-        }
         break;
     default:
         return -1;
@@ -111,6 +107,9 @@ int ecp_can_unpack_control(const ecp_can_frame_t *f, uint8_t *op, uint8_t *seq, 
     *op = f->data[0];
     *seq = f->data[1];
     *arg = a;
+    if (*op == ECP_CAN_OP_ZERO && (a & (uint16_t)~(ECP_ZERO_ENC1 | ECP_ZERO_ENC2)) != 0u) {
+        return ECP_UNPACK_UNDEFINED_BITS;
+    }
     return 0;
 }
 
@@ -121,6 +120,22 @@ void ecp_can_pack_config(uint8_t page, uint32_t value, ecp_can_frame_t *f)
     ecp_put_u32(f->data + 1, value);
 }
 
+int ecp_can_config_value_ok(uint8_t page, uint32_t value)
+{
+    switch (page) {
+    case ECP_CAN_CFG_COMMIT: return value == 0u;
+    case ECP_CAN_CFG_FLAGS: return (value & ~(uint32_t)ECP_CFG_TRAVEL_LIMITS) == 0u;
+    case ECP_CAN_CFG_ENC_JUMP_MAX: return value <= 0xFFFFu;
+    case ECP_CAN_CFG_WATCHDOG_US:
+    case ECP_CAN_CFG_FORCE_LIMIT_MN:
+    case ECP_CAN_CFG_TRAVEL_MIN1:
+    case ECP_CAN_CFG_TRAVEL_MAX1:
+    case ECP_CAN_CFG_TRAVEL_MIN2:
+    case ECP_CAN_CFG_TRAVEL_MAX2: return 1; /* 32-bit fields: every value fits */
+    default: return 0;
+    }
+}
+
 int ecp_can_unpack_config(const ecp_can_frame_t *f, uint8_t *page, uint32_t *value)
 {
     if (f->id != ECP_CAN_ID_CONFIG || f->dlc != ECP_CAN_DLC_CONFIG || f->data[0] >= ECP_CAN_CFG_PAGES) {
@@ -128,7 +143,7 @@ int ecp_can_unpack_config(const ecp_can_frame_t *f, uint8_t *page, uint32_t *val
     }
     *page = f->data[0];
     *value = ecp_get_u32(f->data + 1);
-    return 0;
+    return ecp_can_config_value_ok(*page, *value) ? 0 : ECP_UNPACK_UNDEFINED_BITS;
 }
 
 void ecp_can_pack_ack(uint8_t kind, uint8_t code, uint8_t ref, ecp_can_frame_t *f)
@@ -166,7 +181,7 @@ int ecp_can_unpack_fault(const ecp_can_frame_t *f, uint16_t *faults, uint16_t *n
     *faults = ecp_get_u16(f->data + 0);
     *new_faults = ecp_get_u16(f->data + 2);
     *sample = f->data[4];
-    return 0;
+    return ((*faults | *new_faults) & (uint16_t)~ECP_FLT_KNOWN_MASK) != 0u ? ECP_UNPACK_UNDEFINED_BITS : 0;
 }
 
 void ecp_can_pack_estop(uint8_t reason, ecp_can_frame_t *f)

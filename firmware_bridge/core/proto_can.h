@@ -95,11 +95,18 @@ void ecp_can_pack_telem(const ecp_telemetry_t *m, uint8_t seq, ecp_can_frame_t *
 int ecp_can_unpack_telem_a(const ecp_can_frame_t *f, int32_t enc[2], uint8_t *cmd_seq, uint8_t *seq);
 int ecp_can_unpack_telem_b(const ecp_can_frame_t *f, uint32_t *time_us24, uint8_t *status, uint8_t *faults, int16_t *force_mn, uint8_t *seq);
 
-/* Sporadic frames. */
+/* Sporadic frames. The unpackers return 0, -1 for a malformed frame (wrong id or DLC, unknown op
+ * or page), or ECP_UNPACK_UNDEFINED_BITS when op/page are known but the argument or value has
+ * undefined bits or does not fit its field (a ZERO mask above bit 1, CONFIG flags above bit 0, an
+ * enc_jump_max above 16 bits, a COMMIT value other than 0): the fields are filled so that the
+ * board can answer NACK(MALFORMED) for that op or page. FAULT: ECP_UNPACK_UNDEFINED_BITS when a
+ * fault word has an undefined bit (the receiver fails closed). */
 void ecp_can_pack_control(uint8_t op, uint8_t seq, uint16_t arg, ecp_can_frame_t *f);
 int ecp_can_unpack_control(const ecp_can_frame_t *f, uint8_t *op, uint8_t *seq, uint16_t *arg);
 void ecp_can_pack_config(uint8_t page, uint32_t value, ecp_can_frame_t *f);
 int ecp_can_unpack_config(const ecp_can_frame_t *f, uint8_t *page, uint32_t *value);
+/* 1 if value fits CONFIG page `page` (0..ECP_CAN_CFG_PAGES-1) without truncation or undefined bits. */
+int ecp_can_config_value_ok(uint8_t page, uint32_t value);
 void ecp_can_pack_ack(uint8_t kind, uint8_t code, uint8_t ref, ecp_can_frame_t *f);
 int ecp_can_unpack_ack(const ecp_can_frame_t *f, uint8_t *kind, uint8_t *code, uint8_t *ref);
 void ecp_can_pack_fault(uint16_t faults, uint16_t new_faults, uint8_t sample, ecp_can_frame_t *f);

@@ -387,6 +387,10 @@ TEST(codec_roundtrip_all_messages)
         CHECK(frame_roundtrip(ECP_MSG_HELLO_REPLY, 3, p, n));
         CHECK_EQ(ecp_unpack_hello_reply(p, n, &b), 0);
         CHECK(b.counts_per_m[1] == 226666.5f && b.sample_period_us == 884 && b.caps == 0x1F);
+        a.caps = 0x3F; /* bit 5 is not defined */
+        ecp_pack_hello_reply(&a, p);
+        CHECK_EQ(ecp_unpack_hello_reply(p, n, &b), ECP_UNPACK_UNDEFINED_BITS);
+        CHECK_EQ(b.caps, 0x3F);
     }
     {
         ecp_telemetry_t a, b;
@@ -405,6 +409,25 @@ TEST(codec_roundtrip_all_messages)
         CHECK_EQ(ecp_unpack_telemetry(p, n, &b), 0);
         CHECK(b.time_us == a.time_us && b.enc[0] == a.enc[0] && b.enc[1] == a.enc[1] && b.force_mn == a.force_mn);
         CHECK(b.status == a.status && b.faults == a.faults && b.cmd_seq == a.cmd_seq && b.cmd_lag == 1 && b.inputs == 0x3F && b.rx_bad == 7);
+        /* an undefined bit in status, faults or inputs: decoded, flagged for the receiver to fail closed */
+        a.status = 0x1FF | (1u << 10);
+        ecp_pack_telemetry(&a, p);
+        CHECK_EQ(ecp_unpack_telemetry(p, n, &b), ECP_UNPACK_UNDEFINED_BITS);
+        CHECK_EQ(b.status, a.status);
+        a.status = 0x3FF;
+        a.faults = 0x1000;
+        ecp_pack_telemetry(&a, p);
+        CHECK_EQ(ecp_unpack_telemetry(p, n, &b), ECP_UNPACK_UNDEFINED_BITS);
+        CHECK_EQ(b.faults, 0x1000);
+        a.faults = 0x1FF;
+        a.inputs = 0x40;
+        ecp_pack_telemetry(&a, p);
+        CHECK_EQ(ecp_unpack_telemetry(p, n, &b), ECP_UNPACK_UNDEFINED_BITS);
+        a.inputs = 0x3F;
+        ecp_pack_telemetry(&a, p);
+        CHECK_EQ(ecp_unpack_telemetry(p, n, &b), 0);
+        p[26] = 1; /* the reserved u16: a layout error */
+        CHECK_EQ(ecp_unpack_telemetry(p, n, &b), -1);
     }
     {
         ecp_fault_t a = {123, 3, 1, 0x80, 9}, b;
@@ -412,6 +435,13 @@ TEST(codec_roundtrip_all_messages)
         CHECK(frame_roundtrip(ECP_MSG_FAULT, 5, p, n));
         CHECK_EQ(ecp_unpack_fault(p, n, &b), 0);
         CHECK(b.time_us == 123 && b.faults == 3 && b.new_faults == 1 && b.status == 0x80 && b.sample == 9);
+        a.new_faults = 0x1000;
+        ecp_pack_fault(&a, p);
+        CHECK_EQ(ecp_unpack_fault(p, n, &b), ECP_UNPACK_UNDEFINED_BITS);
+        a.new_faults = 1;
+        a.status = 0x400;
+        ecp_pack_fault(&a, p);
+        CHECK_EQ(ecp_unpack_fault(p, n, &b), ECP_UNPACK_UNDEFINED_BITS);
     }
     {
         ecp_ack_t a = {ECP_MSG_CONFIG, ECP_NACK_BUSY, 77}, b;
@@ -674,12 +704,12 @@ TEST(core_hello_reply)
         CHECK(r.watchdog_min_us == 3000 && r.watchdog_max_us == 1000000 && r.dac_full_scale_mn == 20000);
     }
     CHECK(ecpfw_status(&c) & ECP_ST_SESSION);
-    /* incompatible major: NACK(VERSION) + reply, no session */
-    CHECK_EQ(send_hello(&c, 2), 1);
+    /* incompatible major: the reply (naming our version) first, then NACK(VERSION); no session */
+    CHECK_EQ(send_hello(&c, (uint8_t)(ECP_PROTO_MAJOR + 1u)), 1);
     n = drain(&c, fr, MAX_FRAMES);
     CHECK_EQ(n, 2);
-    CHECK(find(fr, n, ECP_MSG_NACK) != NULL && find(fr, n, ECP_MSG_NACK)->payload[1] == ECP_NACK_VERSION);
-    CHECK(find(fr, n, ECP_MSG_HELLO_REPLY) != NULL);
+    CHECK_EQ(fr[0].type, ECP_MSG_HELLO_REPLY);
+    CHECK(fr[1].type == ECP_MSG_NACK && fr[1].payload[0] == ECP_MSG_HELLO && fr[1].payload[1] == ECP_NACK_VERSION);
     CHECK((ecpfw_status(&c) & ECP_ST_SESSION) == 0);
 }
 
@@ -724,6 +754,56 @@ TEST(core_enable_and_telemetry)
     CHECK_EQ(ecpfw_force_output_mn(&c), 0);
     CHECK_EQ(ecpfw_dac_code(&c), 2048);
     CHECK_EQ(ecpfw_faults(&c), 0); /* a disable is not a fault */
+}
+
+TEST(core_status_fault_means_a_disabling_fault)
+{
+    ecpfw_ctx_t c;
+    ecp_telemetry_t t;
+    setup(&c);
+    CHECK_EQ(send_cmd(&c, 1000, 1), 1);
+    tick(&c);
+    CHECK_EQ(ecpfw_amp_enabled(&c), 1);
+    drain_discard(&c);
+    /* a warning (a late tick) sets WARNING, never FAULT, and the amplifier stays on */
+    now += 5000u;
+    CHECK_EQ(send_cmd(&c, 1000, 1), 1);
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK(t.faults == ECP_FLT_TICK_LATE && (t.status & ECP_ST_WARNING) && !(t.status & ECP_ST_FAULT));
+    CHECK(t.status & ECP_ST_ENABLED);
+    /* a disabling fault sets FAULT (whatever its bit number: ENC_RANGE is above the CAN low byte) */
+    c.enc[1].saturated = 1;
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK((t.faults & ECP_FLT_ENC_RANGE) && (t.status & ECP_ST_FAULT) && (t.status & ECP_ST_WARNING));
+    CHECK(!(t.status & ECP_ST_ENABLED) && t.force_mn == 0);
+    c.enc[1].saturated = 0;
+    CHECK_EQ(send_clear(&c, 0xFFFF), 1);
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK(t.faults == 0 && !(t.status & (ECP_ST_FAULT | ECP_ST_WARNING)));
+}
+
+TEST(core_cmd_lag_none_before_the_first_command_of_a_session)
+{
+    ecpfw_ctx_t c;
+    ecp_telemetry_t t;
+    setup(&c);
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK_EQ(t.cmd_lag, 255); /* no command yet */
+    CHECK_EQ(send_cmd(&c, 0, 0), 1);
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK_EQ(t.cmd_lag, 1);
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK_EQ(t.cmd_lag, 2); /* the same command, one sample older */
+    CHECK_EQ(send_hello(&c, ECP_PROTO_MAJOR), 1);
+    tick(&c);
+    t = last_telemetry(&c);
+    CHECK_EQ(t.cmd_lag, 255); /* a new session: none again */
 }
 
 TEST(core_watchdog_trip_and_explicit_reenable)
@@ -1276,10 +1356,14 @@ TEST(can_session_commands_and_budget)
     CHECK_EQ(ecpfw_init(&c, &bd), 0);
     now = 0;
     raw[0] = raw[1] = 0;
-    /* HELLO over CAN: the reply is the INFO pages, at most one sporadic frame per tick */
+    /* HELLO over CAN: ACK(HELLO, OK, seq) first, then the INFO pages, at most one sporadic frame per tick */
     ecp_can_pack_control(ECP_CAN_OP_HELLO, 1, ECP_PROTO_MAJOR, &f);
     CHECK_EQ(can_send(&c, &f), 1);
     memset(&info, 0, sizeof info);
+    tick(&c);
+    n = can_drain(&c, out, 32);
+    CHECK(n == 3u && out[2].id == ECP_CAN_ID_ACK);
+    CHECK(out[2].data[0] == ECP_MSG_HELLO && out[2].data[1] == ECP_ACK_OK && out[2].data[2] == 1);
     for (i = 0; i < 15; ++i) {
         size_t k, sporadic = 0;
         tick(&c);
@@ -1299,7 +1383,7 @@ TEST(can_session_commands_and_budget)
         if (sporadic > sporadic_max) sporadic_max = sporadic;
     }
     CHECK_EQ(sporadic_max, 1);
-    CHECK(info.proto_major == 1 && info.sample_period_us == 1000 && info.counts_per_m[1] == 226600.0f && info.watchdog_us == 20000);
+    CHECK(info.proto_major == ECP_PROTO_MAJOR && info.sample_period_us == 1000 && info.counts_per_m[1] == 226600.0f && info.watchdog_us == 20000);
     CHECK(ecpfw_status(&c) & ECP_ST_SESSION);
     /* command -> enable; telemetry carries the 8-bit command seq */
     m.answers = (uint16_t)(c.sample - 1u);
@@ -1380,6 +1464,102 @@ TEST(can_session_commands_and_budget)
         }
         CHECK(acks >= 7u);
     }
+}
+
+/* The ACK frames among out[0..n): count those of `kind` with `code` (and ref, unless ref < 0). */
+static size_t count_acks(const canf_t *out, size_t n, uint8_t kind, uint8_t code, int ref)
+{
+    size_t i, hits = 0;
+    for (i = 0; i < n; ++i) {
+        if (out[i].id == ECP_CAN_ID_ACK && out[i].data[0] == kind && out[i].data[1] == code && (ref < 0 || out[i].data[2] == ref)) {
+            hits++;
+        }
+    }
+    return hits;
+}
+
+/* Sporadic frames of the next `ticks` ticks (telemetry left out). */
+static size_t can_sporadic(ecpfw_ctx_t *c, canf_t *out, size_t max, unsigned ticks)
+{
+    size_t n = 0;
+    canf_t buf[8];
+    unsigned t;
+    for (t = 0; t < ticks; ++t) {
+        size_t k, m;
+        tick(c);
+        m = can_drain(c, buf, 8);
+        for (k = 0; k < m && k < 8u; ++k) {
+            if (buf[k].id != ECP_CAN_ID_TELEM_A && buf[k].id != ECP_CAN_ID_TELEM_B && n < max) {
+                out[n++] = buf[k];
+            }
+        }
+    }
+    return n;
+}
+
+TEST(can_config_refuses_values_it_cannot_hold)
+{
+    ecpfw_ctx_t c;
+    ecpfw_board_t bd;
+    ecp_can_frame_t f;
+    canf_t out[32];
+    size_t n;
+    ecpfw_board_defaults(&bd);
+    CHECK_EQ(ecpfw_init(&c, &bd), 0);
+    now = 0;
+    raw[0] = raw[1] = 0;
+    ecp_can_pack_control(ECP_CAN_OP_HELLO, 1, ECP_PROTO_MAJOR, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    can_sporadic(&c, out, 32, 15);
+    /* enc_jump_max = 0x10000 does not fit its 16 bits: NACK(MALFORMED), and the COMMIT after it is
+     * refused, so the jump check can never be switched off by truncation */
+    ecp_can_pack_config(ECP_CAN_CFG_ENC_JUMP_MAX, 0x10000u, &f);
+    CHECK_EQ(can_send(&c, &f), -1);
+    ecp_can_pack_config(ECP_CAN_CFG_COMMIT, 0u, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    n = can_sporadic(&c, out, 32, 4);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_CONFIG, ECP_NACK_MALFORMED, ECP_CAN_CFG_ENC_JUMP_MAX), 1);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_CONFIG, ECP_NACK_BAD_VALUE, ECP_CAN_CFG_COMMIT), 1);
+    CHECK_EQ(ecpfw_config(&c)->enc_jump_max, 2000);
+    CHECK_EQ(c.configured, 0);
+    /* undefined flag bits, a COMMIT value other than 0: refused the same way */
+    ecp_can_pack_config(ECP_CAN_CFG_FLAGS, 0x2u, &f);
+    CHECK_EQ(can_send(&c, &f), -1);
+    ecp_can_pack_config(ECP_CAN_CFG_COMMIT, 1u, &f);
+    CHECK_EQ(can_send(&c, &f), -1);
+    n = can_sporadic(&c, out, 32, 4);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_CONFIG, ECP_NACK_MALFORMED, -1), 2);
+    CHECK_EQ(ecpfw_config(&c)->flags, 0);
+    /* the malformed COMMIT spoiled the staging as well: the next COMMIT is refused, the one after
+     * that applies a clean set */
+    ecp_can_pack_config(ECP_CAN_CFG_ENC_JUMP_MAX, 0xFFFFu, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    ecp_can_pack_config(ECP_CAN_CFG_COMMIT, 0u, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    n = can_sporadic(&c, out, 32, 4);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_CONFIG, ECP_NACK_BAD_VALUE, ECP_CAN_CFG_COMMIT), 1);
+    CHECK_EQ(ecpfw_config(&c)->enc_jump_max, 2000);
+    ecp_can_pack_config(ECP_CAN_CFG_ENC_JUMP_MAX, 0xFFFFu, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    ecp_can_pack_config(ECP_CAN_CFG_COMMIT, 0u, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    n = can_sporadic(&c, out, 32, 6);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_CONFIG, ECP_ACK_OK, ECP_CAN_CFG_COMMIT), 1);
+    CHECK_EQ(ecpfw_config(&c)->enc_jump_max, 0xFFFF);
+    /* a ZERO with an undefined mask bit: NACK(ZERO, MALFORMED), the counts untouched */
+    ecp_can_pack_control(ECP_CAN_OP_ZERO, 9, 0x4u, &f);
+    CHECK_EQ(can_send(&c, &f), -1);
+    n = can_sporadic(&c, out, 32, 2);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_ZERO, ECP_NACK_MALFORMED, 9), 1);
+    CHECK_EQ(ecpfw_take_events(&c) & ECPFW_EV_ZERO, 0);
+    /* an incompatible CAN HELLO: NACK(VERSION), the INFO pages still follow */
+    ecp_can_pack_control(ECP_CAN_OP_HELLO, 3, ECP_PROTO_MAJOR + 1u, &f);
+    CHECK_EQ(can_send(&c, &f), 1);
+    n = can_sporadic(&c, out, 32, 14);
+    CHECK_EQ(count_acks(out, n, ECP_MSG_HELLO, ECP_NACK_VERSION, 3), 1);
+    CHECK_EQ(out[0].id, ECP_CAN_ID_ACK);
+    CHECK_EQ(n, 1u + ECP_CAN_INFO_PAGES);
+    CHECK((ecpfw_status(&c) & ECP_ST_SESSION) == 0);
 }
 
 /* ---- deterministic random-frame stress ---------------------------------------------- */
@@ -1505,6 +1685,8 @@ int main(void)
     RUN(core_init_and_silence_before_hello);
     RUN(core_hello_reply);
     RUN(core_enable_and_telemetry);
+    RUN(core_status_fault_means_a_disabling_fault);
+    RUN(core_cmd_lag_none_before_the_first_command_of_a_session);
     RUN(core_watchdog_trip_and_explicit_reenable);
     RUN(core_duplicate_commands_do_not_feed_watchdog);
     RUN(core_force_clamp);
@@ -1519,6 +1701,7 @@ int main(void)
     RUN(core_zero_command);
     RUN(can_pack_unpack);
     RUN(can_session_commands_and_budget);
+    RUN(can_config_refuses_values_it_cannot_hold);
     RUN(stress_random_frames);
     RUN(stress_random_can);
     return harness_report("ecpfw");
