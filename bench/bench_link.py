@@ -15,6 +15,11 @@ CAN at 1 kHz: frames per sample (target <= 4) and bus load at 1 Mbit/s (target <
 every frame on python-can's ``virtual`` bus (driver + rig in-process, worst-case bit stuffing as in
 docs/protocol.md section 7), and the daemon over SLCAN (``ecp-rt run --backend can``) for --can-duration s.
 
+Command coverage over SLCAN: the share of enabled board ticks whose fresh force command answered the
+sample just before (a command that misses its tick is overwritten by the next one), counted by the rig;
+the driver with ecp-rt's SLCAN bus (``ecp_rt.backends.slcan``) and, for comparison, with python-can's
+stock ``slcan`` bus, each in-process against ``ecp-hil serve --transport slcan`` for --can-duration s.
+
 Both rig and daemon ask for SCHED_FIFO (rig 20, daemon 10 through loop.sched_fifo_priority); a machine
 that refuses it runs them normally (the daemon's JSON says so). The run configuration keeps the loop going
 through overruns (to count them) and uses a 0.1 s link timeout / 0.2 s watchdog, so a scheduling gap of the
@@ -232,6 +237,40 @@ def can_slcan(duration: float, cfg_path: str) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def slcan_coverage(duration: float, stock: bool) -> dict[str, Any]:
+    """The CAN driver in-process over the rig's SLCAN pty at 1 kHz; ``stock``: python-can's own slcan bus."""
+    from can.interfaces.slcan import slcanBus
+
+    from ecp_rt.backends import can as can_backend
+
+    cfg = load_config()
+    rig = RigProcess("--transport", "slcan", "--realtime", "20")
+    ours = can_backend.SlcanBus
+    if stock:
+        can_backend.SlcanBus = slcanBus  # type: ignore[misc]
+    board = CanBoard(cfg, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0})
+    controller = make_controller("hinf", cfg)
+    try:
+        board.open()
+        board.enable()
+        for _ in range(int(duration * cfg.rate_hz)):
+            s = board.read_sample(0.5)
+            if s is None:
+                break
+            q1, q2 = board.units.counts_to_m(s.counts)
+            board.write_force(controller.step(q1, q2).tau)
+        link = board.link_stats()
+    finally:
+        board.close()
+        can_backend.SlcanBus = ours  # type: ignore[misc]
+        stats = rig.stop()
+    return {
+        "coverage_pct": 100.0 * stats["commands_on_time"] / max(1, stats["ticks_enabled"]),
+        "ticks_enabled": stats["ticks_enabled"], "late_commands": link["late_commands"],
+        "round_trip_p50_us": stats["round_trip_us"]["p50"], "round_trip_p99_us": stats["round_trip_us"]["p99"],
+    }  # fmt: skip
+
+
 def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, v in runs[0].items():
@@ -258,6 +297,8 @@ def main() -> None:
             "serial": _median([serial_run(a.duration, cfg_path, a.spin_us) for _ in range(a.repeat)]),
             "can_virtual": _median([can_virtual(a.can_duration) for _ in range(a.repeat)]),
             "can_slcan": _median([can_slcan(a.can_duration, cfg_path) for _ in range(a.repeat)]),
+            "slcan_coverage": _median([slcan_coverage(a.can_duration, stock=False) for _ in range(a.repeat)]),
+            "slcan_coverage_stock": _median([slcan_coverage(a.can_duration, stock=True) for _ in range(a.repeat)]),
         }
     if a.json:
         print(json.dumps(out, indent=2))
@@ -280,6 +321,10 @@ def main() -> None:
     print(f"CAN over SLCAN {a.can_duration:g} s       {cs['control_ticks']} ticks, {cs['overruns']} overruns, "
           f"{cs['frames_per_sample_mean']:.2f} frames/sample, round trip p50 {cs['round_trip_p50_us']:.0f} us, "
           f"p99 {cs['round_trip_p99_us']:.0f} us; stop: {cs['stop']}")  # fmt: skip
+    for key, label in (("slcan_coverage", "ecp-rt's SLCAN bus "), ("slcan_coverage_stock", "python-can's slcan")):
+        c = out[key]
+        print(f"SLCAN coverage, {label}  {c['coverage_pct']:.1f} % of {c['ticks_enabled']} ticks answered on time; "
+              f"round trip p50 {c['round_trip_p50_us']:.0f} us, p99 {c['round_trip_p99_us']:.0f} us")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ control (one command per line on stdin):
   stall MS                            the board sends nothing for MS ms (its tick and watchdog go on)
   disconnect                          close the pseudo-terminal (the board runs on, unconnected)
   estop                               press the board's e-stop
+  noise HEX                           raw bytes on the line to the host, between frames (serial, slcan)
   stats                               print a stats event
 
 events (JSON lines): ready, hello, config, enable, disable, watchdog_trip, fault, limit_hit, clear,

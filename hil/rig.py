@@ -166,6 +166,10 @@ class Link(abc.ABC, Generic[ToHost, ToBoard]):
     def close(self) -> None:
         """Disconnect (idempotent)."""
 
+    def inject(self, data: bytes) -> None:
+        """Raw bytes on the line to the host, between frames (noise); only a byte-stream link has a line."""
+        raise ValueError(f"the {self.name} link carries frames, not bytes: no line to put noise on")
+
 
 class _PtyLink(Link[ToHost, ToBoard]):
     """A pseudo-terminal: the host opens :attr:`path`; the rig keeps both ends until :meth:`close`."""
@@ -220,6 +224,10 @@ class _PtyLink(Link[ToHost, ToBoard]):
                 return
             self.counters["bytes_out"] += n
             del self._out[:n]
+
+    def inject(self, data: bytes) -> None:
+        self.counters["noise_bytes"] = self.counters.get("noise_bytes", 0) + len(data)
+        self._write(data, 0)
 
     def close(self) -> None:
         if self.closed:
@@ -481,6 +489,9 @@ class VirtualRig:
         self._seq_mask = link.SEQ_MASK
         self._last_cmd_seq: int | None = None
         self._last_cmd_sample = -1
+        self._fresh_answers: int | None = None  # the sample the newest command since the last tick answered
+        self.ticks_enabled = 0
+        self.commands_on_time = 0  # ticks (while enabled) whose fresh command answered the sample just before
         self._faults_prev = 0
         self._enabled_at: float | None = None  # wall time of the first enable
         self._stall_until: float | None = None
@@ -497,7 +508,7 @@ class VirtualRig:
 
     def _control(self, text: str) -> None:
         """``drop P``, ``corrupt P``, ``duplicate P``, ``delay MS [P]``, ``direction D``, ``faults off``,
-        ``stall MS``, ``disconnect``, ``estop``, ``stats``."""
+        ``stall MS``, ``disconnect``, ``estop``, ``noise HEX`` (raw bytes to the host), ``stats``."""
         words = text.split()
         if not words:
             return
@@ -518,6 +529,8 @@ class VirtualRig:
                 self._disconnect()
             elif cmd == "estop" and not args:
                 self.core.estop()
+            elif cmd == "noise" and len(args) == 1:
+                self.link.inject(bytes.fromhex(args[0]))
             elif cmd == "stats" and not args:
                 self._event("stats", **self.stats())
             else:
@@ -617,6 +630,11 @@ class VirtualRig:
 
     def _tick(self) -> None:
         core, plant = self.core, self.plant
+        if core.amp_enabled:  # command coverage: did the command for the previous sample arrive in time?
+            self.ticks_enabled += 1
+            if self._fresh_answers == (self.sample - 1) & self._seq_mask:
+                self.commands_on_time += 1
+        self._fresh_answers = None
         c1, c2 = self.counts = plant.encoder_counts()
         core.tick((self.sample * self._period_us) & 0xFFFFFFFF, (c1 & 0xFFFF, c2 & 0xFFFF), self._inputs())
         seq = self.sample & self._seq_mask
@@ -647,6 +665,7 @@ class VirtualRig:
             if cmd is not None and cmd[0] != self._last_cmd_seq:
                 self._last_cmd_seq = cmd[0]
                 self._last_cmd_sample = self.sample - 1
+                self._fresh_answers = cmd[1] & self._seq_mask
                 a = cmd[1] & self._seq_mask
                 if not self._answered[a] and self._t_tel[a]:
                     self._answered[a] = True
@@ -734,6 +753,8 @@ class VirtualRig:
             "lateness_us": self.lateness.summary(),
             "late_ticks": self.late_ticks,
             "round_trip_us": self.round_trip.summary(),
+            "ticks_enabled": self.ticks_enabled,
+            "commands_on_time": self.commands_on_time,
             "stall_dropped": self.stall_dropped,
             "core": self.core.stats(),
             "faults_to_host": dict(self.to_host.counters),

@@ -30,6 +30,7 @@ import can
 
 from ecp_rt import protocol as p
 from ecp_rt.backends.link import BoardWords, LinkBoard, code_name
+from ecp_rt.backends.slcan import SlcanBus, SlcanLineError
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import BoardError
 
@@ -72,15 +73,20 @@ class CanBoard(LinkBoard):
         self._hello_seq: int | None = None  # the HELLO whose ACK came: INFO pages after it are its reply
         self._faults_hi = 0  # fault bits above the low byte, from FAULT frames
         self._answered = [0] * 256  # the sample seq each command seq answered (for the command lag)
-        self._can_counters: dict[str, int] = {"bad_decode": 0, "bad_adapter": 0, "other_host_frames": 0, "ignored": 0}
+        self._can_counters: dict[str, int] = {
+            "bad_decode": 0, "bad_adapter": 0, "adapter_refused": 0, "other_host_frames": 0, "ignored": 0,
+        }  # fmt: skip
 
     # ---- bus I/O -------------------------------------------------------------------------------
 
     def _connect(self) -> None:
         filters = [{"can_id": int(i), "can_mask": 0x7FF, "extended": False} for i in (*_BOARD_IDS, *_HOST_IDS)]
         try:
-            self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
-                                can_filters=filters, **self.bus_kwargs)  # fmt: skip
+            if self.interface == "slcan":  # python-can's, with a non-blocking, noise-proof receive side
+                self._bus = SlcanBus(self.channel, bitrate=self.bitrate, can_filters=filters, **self.bus_kwargs)
+            else:
+                self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
+                                    can_filters=filters, **self.bus_kwargs)  # fmt: skip
         except (can.CanError, OSError, ValueError, ImportError, TypeError) as e:
             raise BoardError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {e}") from None
         self._pairer = p.CanTelemetryPairer()
@@ -114,10 +120,21 @@ class CanBoard(LinkBoard):
         while True:
             try:
                 msg = self._bus.recv(wait)
+            except SlcanLineError as e:
+                # a line the adapter's driver cannot parse (noise on the adapter's serial side), or the
+                # adapter refusing one of our commands (BEL): counted, the line dropped, the link goes on
+                self._can_counters["adapter_refused" if e.refused else "bad_adapter"] += 1
+                if self.monitor is not None and e.refused:
+                    self.monitor.error()
+                elif self.monitor is not None:
+                    self.monitor.bad_frame()
+                got = True
+                wait = 0.0
+                continue
             except (can.CanOperationError, OSError) as e:
                 raise self._lost(f"receive failed: {e}") from None
             except (ValueError, IndexError, UnicodeDecodeError, can.CanError):
-                # a line the adapter's driver cannot parse (slcan over a noisy serial link)
+                # another interface's driver failing on a frame it cannot parse: the same
                 self._can_counters["bad_adapter"] += 1
                 if self.monitor is not None:
                     self.monitor.bad_frame()
