@@ -354,10 +354,10 @@ class LinkMonitor:
                 lost = gap - 1
                 c["seq_gaps"] += 1
                 c["samples_lost"] += lost
-                self.error(lost)
-                if lost > self._max_gap:
+                if lost > self._max_gap:  # named for what it is, before it also overflows the burst budget
                     self._latch(f"{lost} samples lost in a row ({lost * self.period_us / 1e3:g} ms > "
                                 f"board.link_timeout_s = {self.link_timeout_s * 1e3:g} ms)")  # fmt: skip
+                self.error(lost)
             else:
                 self._bucket = max(0.0, self._bucket - 1.0 / LINK_ERROR_LEAK)
             self._seq += gap
@@ -620,8 +620,6 @@ class LinkBoard(Board):
                     f"the board ({self.where}) speaks wire protocol {reply.proto_major}.{reply.proto_minor}, this "
                     f"driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}: update the firmware or ecp-rt so that the major versions match"
                 )
-            if reply.sample_period_us <= 0:
-                raise BoardError(f"the board ({self.where}) reports a sample period of {reply.sample_period_us} us")
             try:
                 reply.check(self.LINK_CAP)
             except p.ProtocolError as e:
