@@ -53,8 +53,9 @@ EXIT_CODES: dict[int, str] = {
     2: "bad configuration or arguments",
     3: "infeasible or failed H-infinity design",
     4: "the log cannot be written (or writing it failed during the run)",
-    5: "the board cannot be opened, or the link to it was lost",
-    EXIT_SAFETY_STOP: "safety stop: board fault, travel limit, implausible encoder jump, non-finite force, overruns",
+    5: "the board cannot be opened, refused or sent an implausible HELLO reply, or the link to it failed",
+    EXIT_SAFETY_STOP: "safety stop: board fault, a board state the daemon cannot interpret (fail closed), travel "
+    "limit, implausible encoder jump, non-finite force, overruns",
     130: "stopped by SIGINT (Ctrl-C), cleanly",
     143: "stopped by SIGTERM, cleanly",
 }

@@ -163,6 +163,21 @@ def test_safety_stop_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "run stopped: travel" in err
 
 
+def test_safety_stop_mid_run_on_the_sim_backend(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The sim board reports a cart at the travel limit mid-run: the same safe stop as on a real board (exit 6,
+    the summary, the fault event), and no force on that sample or after it."""
+    cfg = tmp_path / "travel.toml"
+    cfg.write_text("[safety]\ntravel_max_m = 0.025\n")  # cart 2 heads for its set point at +0.03 m
+    log = tmp_path / "run.mcap"
+    code, d, err = run_cli(capsys, "--fast", "--duration", "5", "--config", str(cfg), "--log", str(log), "--json")
+    assert code == 6 == d["exit_code"] and d["stop_kind"] == "travel" and d["board_disabled"], d
+    assert 0 < d["control_ticks"] < 5000 and "travel" in d["stop_reason"]
+    events = {e.kind: e.detail for e in open_log(log).events()}
+    assert events["fault"]["kind"] == "travel" and events["shutdown"]["board_disabled"]
+    after = [s for s in open_log(log).samples()][d["control_ticks"] :]
+    assert after and all(s.tau_n == 0.0 and math.isnan(s.tau_cmd_n) for s in after)
+
+
 # ---- signals and SIGKILL ------------------------------------------------------------------------------
 
 
