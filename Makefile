@@ -21,7 +21,8 @@ sim: $(STAMP)
 	$(BIN)/ecp-rt sim --scenario unperturbed --controller hinf --compare hinf-nominal
 
 test: $(STAMP)
-	$(MAKE) -C firmware_bridge test
+	$(MAKE) -C firmware_bridge test sanitize
+	$(MAKE) -C firmware_bridge fuzz-if-available FUZZ_SECONDS=20
 	$(MAKE) lint
 	$(BIN)/python -m pytest
 

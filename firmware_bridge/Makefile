@@ -5,7 +5,8 @@
 #   make lib       build/libecpfw.so: the core as a shared library, for hil/fwcore.py (ctypes)
 #   make bench     median time of one board tick (decode a command, watchdog, limits, telemetry)
 #   make sanitize  the unit tests again under AddressSanitizer + UndefinedBehaviorSanitizer
-#   make fuzz      libFuzzer harness (needs clang); FUZZ_SECONDS=20 by default
+#   make fuzz      libFuzzer harness (needs clang); FUZZ_SECONDS=20 by default, from the seeds in
+#                  tests/fuzz_seeds (written by tests/fuzz_seeds.py) and what earlier runs found
 #   make check-board  syntax check of the portable board main loop against board/board.h
 #   make all       test + lib + check-board
 #   make stm32     the STM32F407 firmware image: build/stm32f4/ecp210_fw.elf, .bin, .map
@@ -35,7 +36,7 @@ CORE_SRC := core/cobs.c core/crc.c core/proto.c core/proto_can.c core/encoder.c 
 CORE_HDR := $(wildcard core/*.h)
 CORE_OBJ := $(patsubst core/%.c,$(BUILD)/obj/%.o,$(CORE_SRC))
 
-.PHONY: all test lib bench sanitize fuzz check-board stm32 stm32-check stm32-toolchain test-cm4 bench-cm4 clean
+.PHONY: all test lib bench sanitize fuzz fuzz-if-available check-board stm32 stm32-check stm32-toolchain test-cm4 bench-cm4 clean
 
 all: test lib check-board
 
@@ -73,9 +74,21 @@ $(BUILD)/fuzz_rx: tests/fuzz_rx.c $(CORE_SRC) $(CORE_HDR) | $(BUILD)
 	@command -v $(CLANG) >/dev/null 2>&1 || { echo "make fuzz: '$(CLANG)' not found (apt-get install clang); the deterministic stress tests in 'make test' still run" >&2; exit 1; }
 	$(CLANG) -std=c99 -Wall -Wextra -Werror -g -O1 -Icore -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o $@ tests/fuzz_rx.c $(CORE_SRC)
 
+# The fuzz run of `make test` (top level): where clang and its fuzzer runtime are installed, else a
+# note saying so (an error when ECP_RT_REQUIRE_TARGET_TOOLS=1, as in CI).
+fuzz-if-available: | $(BUILD)
+	@if printf 'int LLVMFuzzerTestOneInput(const unsigned char *d, unsigned long n) { (void)d; (void)n; return 0; }\n' | \
+	    $(CLANG) -fsanitize=fuzzer,address -x c - -o $(BUILD)/.fuzz_probe >/dev/null 2>&1; then \
+	    $(MAKE) --no-print-directory fuzz FUZZ_SECONDS=$(FUZZ_SECONDS); \
+	elif [ "$$ECP_RT_REQUIRE_TARGET_TOOLS" = 1 ]; then \
+	    echo "fuzz: clang with its fuzzer runtime is required here (apt-get install clang libclang-rt-14-dev)" >&2; exit 1; \
+	else \
+	    echo "fuzz: skipped, no clang with its fuzzer runtime (apt-get install clang libclang-rt-14-dev)"; \
+	fi
+
 fuzz: $(BUILD)/fuzz_rx
 	mkdir -p $(BUILD)/corpus
-	$(BUILD)/fuzz_rx -max_total_time=$(FUZZ_SECONDS) -max_len=512 $(BUILD)/corpus
+	$(BUILD)/fuzz_rx -max_total_time=$(FUZZ_SECONDS) -max_len=512 -print_final_stats=1 $(BUILD)/corpus tests/fuzz_seeds
 
 check-board:
 	$(CC) $(STD_FLAGS) $(EXTRA_WARN) -fsyntax-only -Icore -Iboard board/main.c
