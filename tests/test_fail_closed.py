@@ -23,19 +23,29 @@ from ecp_rt import protocol as p
 from ecp_rt.backends.link import LINK_ERROR_BURST
 from ecp_rt.daemon import RunOptions, run_daemon
 from ecp_rt.logread import open_log
-from hil_support import RELAXED, ecp_rt
+from hil_support import ecp_rt
 from spec_board import Script, SpecBoard
 
 S, F, In = p.Status, p.Fault, p.Input
 LINKS = ["serial", "can", "slcan"]
 pytestmark = pytest.mark.hardware_like
 
+# Ride over scheduling gaps of a shared machine (the spec board is a thread of the test process): the
+# cases are about what the daemon does with what the board says, not about its timeouts.
+CONFIG = """\
+[loop]
+max_consecutive_overruns = 1000000
+[board]
+watchdog_timeout_s = 0.5
+link_timeout_s = 0.25
+"""
+
 
 def run_against(board: SpecBoard, tmp_path: Path, duration: float = 3.0) -> tuple[int, dict[str, Any], Path]:
     """``ecp-rt run`` against ``board``: the exit code, the JSON summary, the log."""
     cfg = tmp_path / "rig.toml"
     extra = {"can": '[board]\ncan_interface = "virtual"\n', "slcan": "[board]\nslcan_sleep_after_open_s = 0.0\n"}
-    cfg.write_text(RELAXED.replace("[board]\n", extra.get(board.link, "[board]\n")))
+    cfg.write_text(CONFIG.replace("[board]\n", extra.get(board.link, "[board]\n")))
     log = tmp_path / "run.mcap"
     backend = "serial" if board.link == "serial" else "can"
     if board.link == "can":  # python-can's virtual bus exists only inside this process
@@ -154,7 +164,7 @@ def test_crc_valid_frame_with_a_reserved_field_set(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("link", LINKS)
 @pytest.mark.parametrize("script, says", [
-    (Script(silent=True), "no sample from the board for 100 ms"),
+    (Script(silent=True), "no sample from the board for 250 ms"),
     (Script(corrupt_every=2), "link errors"),
     (Script(seq_jump=500), "samples lost in a row"),
 ], ids=["silence", "corruption", "seq-jump"])  # fmt: skip
