@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run sim test lint bench clean
+.PHONY: run sim test stress-test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,10 @@ test: $(STAMP)
 	$(MAKE) -C firmware_bridge fuzz-if-available FUZZ_SECONDS=20
 	$(MAKE) lint
 	$(BIN)/python -m pytest
+
+stress-test: $(STAMP)
+	mkdir -p build
+	bench/stress_test.sh
 
 lint: $(STAMP)
 	$(BIN)/ruff check ecp_rt hil bench tests firmware_bridge
