@@ -27,21 +27,10 @@ from ecp_rt.control import Controller, FilterCoefficients, HinfController
 from ecp_rt.design import HinfDesign, design_from_config
 from ecp_rt.errors import ConfigError, DesignError, EcpRtError, LogError
 from ecp_rt.hal import Board, BoardError, make_board
-from ecp_rt.loop import (
-    SAFETY_STOPS,
-    Clock,
-    ControlLoop,
-    LoopResult,
-    LoopSettings,
-    MonotonicClock,
-    RealtimeSetup,
-    StopFlag,
-    StopKind,
-    StopReason,
-    VirtualClock,
-    apply_realtime,
-)
-from ecp_rt.stop import install_signal_handlers
+from ecp_rt.clock import Clock, MonotonicClock, VirtualClock
+from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
+from ecp_rt.realtime import RealtimeSetup, apply_realtime
+from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason, install_signal_handlers
 from ecp_rt.mcaplog import McapLogger, encode_array
 from ecp_rt.scenarios import CONTROLLERS, SCENARIOS, make_controller
 

@@ -22,9 +22,8 @@ processing minus its deadline; *compute* is the time from there to the completed
 A tick *misses its deadline* (an overrun) when its force is written after the next sample's
 deadline; ``max_consecutive_overruns`` misses in a row stop the run.
 
-Clocks. :class:`MonotonicClock` is the host's monotonic clock (a real-time run);
-:class:`VirtualClock` is a simulated one that only moves when a board waits on it (a ``--fast``
-run, faster than real time). The loop code is the same for both: only the clock object differs.
+Clocks (:mod:`ecp_rt.clock`): the host's monotonic clock for a real-time run, a virtual one that
+only moves when a board waits on it for a ``--fast`` run. The loop code is the same for both.
 
 Stopping. Every way out of :meth:`ControlLoop.run` (end of the duration, a stop request or signal,
 a safety stop, a lost link, an exception) commands zero force, disables the amplifier, logs a final
@@ -34,21 +33,18 @@ only stores the signal number in a :class:`StopFlag`; the loop polls it once per
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-import errno
 import gc
 import math
-import os
 import signal
-import sys
 import time
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Protocol
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
 
+from ecp_rt.clock import Clock
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import Board, BoardError, BoardSample, Status
 from ecp_rt.mcaplog import Sample
+from ecp_rt.realtime import LatencyHistogram
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 
 if TYPE_CHECKING:
@@ -64,52 +60,6 @@ _LOG_BACKLOG_LOW = 200  # ... until it is down to this many
 _DRIFT_WINDOW_S = 0.25  # the deadline grid follows a slower board clock, window by window ...
 _DRIFT_MAX = 200e-6  # ... by at most this fraction of the elapsed time (crystals: tens of ppm)
 _FINAL_READS_MAX = 10_000  # samples read back at shutdown, at most, until the board reports disabled
-
-
-# ---- clocks -----------------------------------------------------------------------------------
-
-
-class Clock(Protocol):
-    """Time base shared by the loop, the logger and a simulated board (seconds)."""
-
-    def now(self) -> float:
-        """Current time (s)."""
-
-    def sleep_until(self, t: float) -> None:
-        """Return at time ``t`` (at once if it has passed)."""
-
-
-class MonotonicClock:
-    """The host's monotonic clock; :meth:`sleep_until` sleeps to an absolute deadline."""
-
-    now = staticmethod(time.monotonic)
-
-    @staticmethod
-    def sleep_until(t: float) -> None:
-        """Sleep until the monotonic clock reads ``t``."""
-        d = t - time.monotonic()
-        if d > 0.0:
-            time.sleep(d)
-
-
-class VirtualClock:
-    """A simulated clock: waiting on it jumps to the deadline at once (faster-than-real-time runs)."""
-
-    def __init__(self, start_s: float = 0.0) -> None:
-        self._t = float(start_s)
-
-    def now(self) -> float:
-        """Current virtual time (s)."""
-        return self._t
-
-    def sleep_until(self, t: float) -> None:
-        """Advance to ``t`` if it lies ahead."""
-        if t > self._t:
-            self._t = t
-
-    def advance(self, dt_s: float) -> None:
-        """Let ``dt_s`` of virtual time pass (simulated work, e.g. a slow controller in a test)."""
-        self._t += dt_s
 
 
 # ---- settings and results ---------------------------------------------------------------------
@@ -170,31 +120,6 @@ class LoopResult:
         return cls(stop, 0, 0, 0, 0, dict(nan), dict(nan), None, False, 0.0, 0.0)
 
 
-class Histogram:
-    """Counts of values in 1 us bins (bounded memory for runs of any length), exact maximum."""
-
-    def __init__(self) -> None:
-        self.bins = [0] * (_HIST_BINS + 1)
-        self.max = 0.0
-        self.n = 0
-
-    def percentile(self, q: float) -> float:
-        """The ``q``-quantile (0..1) to 1 us: the lower edge of the bin that holds it."""
-        if self.n == 0:
-            return _NAN
-        rank = max(1, math.ceil(q * self.n))
-        acc = 0
-        for i, c in enumerate(self.bins):
-            acc += c
-            if acc >= rank:
-                return self.max if i == _HIST_BINS else float(i)
-        return self.max
-
-    def summary(self) -> dict[str, float]:
-        """``p50``, ``p99``, ``max`` (NaN without values)."""
-        return {"p50": self.percentile(0.5), "p99": self.percentile(0.99), "max": self.max if self.n else _NAN}
-
-
 StatusCallback = Callable[[int, float, float, float, float, int], None]
 """Called every few ticks: (control ticks, board time s, q2 - qdo m, force N, max lateness since last call us, overruns)."""
 
@@ -246,8 +171,8 @@ class ControlLoop:
         self._reset_counters()
 
     def _reset_counters(self) -> None:
-        self.lateness = Histogram()
-        self.compute = Histogram()
+        self.lateness = LatencyHistogram(_HIST_BINS)
+        self.compute = LatencyHistogram(_HIST_BINS)
         self.samples = 0
         self.control_ticks = 0
         self.overruns = 0
@@ -598,135 +523,3 @@ class ControlLoop:
 def _bit_names(bits: int) -> str:
     names = [b.name for b in Status if b & bits and b.name]
     return "|".join(names) if names else "0"
-
-
-# ---- real-time niceties -----------------------------------------------------------------------
-
-
-@dataclass
-class RealtimeSetup:
-    """What :func:`apply_realtime` did (``applied``) and could not do (``warnings``); :meth:`restore` undoes it."""
-
-    applied: list[str] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-    _undo: list[Callable[[], None]] = field(default_factory=list, repr=False)
-
-    def restore(self) -> None:
-        """Undo the settings of the calling thread, newest first (for in-process runs; idempotent)."""
-        while self._undo:
-            try:
-                self._undo.pop()()
-            except OSError:
-                pass
-
-    def as_dict(self) -> dict[str, list[str]]:
-        """For the run metadata and the JSON summary."""
-        return {"applied": list(self.applied), "warnings": list(self.warnings)}
-
-
-_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
-
-
-def _libc() -> ctypes.CDLL | None:
-    name = ctypes.util.find_library("c")
-    try:
-        return ctypes.CDLL(name, use_errno=True) if name else ctypes.CDLL(None, use_errno=True)
-    except OSError:
-        return None
-
-
-CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
-
-
-def _hold_cpu_dma_latency(us: int, rt: RealtimeSetup, path: str = CPU_DMA_LATENCY) -> None:
-    """Ask the kernel's PM QoS to keep every CPU out of idle states slower to leave than ``us``
-    (0: no deep C-states) for as long as the file stays open; :meth:`RealtimeSetup.restore` closes it."""
-    try:
-        fd = os.open(path, os.O_WRONLY)
-    except OSError as e:
-        rt.warnings.append(f"cannot open {path} ({e.strerror}: needs root); deep CPU idle states may delay wake-ups")
-        return
-    try:
-        os.write(fd, int(us).to_bytes(4, sys.byteorder, signed=True))
-    except OSError as e:
-        os.close(fd)
-        rt.warnings.append(f"cannot set {path} to {us} us ({e.strerror}); deep CPU idle states may delay wake-ups")
-        return
-    rt.applied.append(f"CPU wake-up latency held at {us} us ({path})")
-    rt._undo.append(lambda: os.close(fd))
-
-
-def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
-    """Real-time settings of the calling (loop) thread from ``cfg.loop``, each falling back with a warning.
-
-    - ``gil_switch_interval_us`` > 0: ``sys.setswitchinterval``. A thread that wakes for its
-      deadline while another (the log writer) holds the GIL waits until the holder is asked to let
-      go, after Python's default of 5 ms; a short interval bounds that wait.
-    - timer slack 1 ns (``prctl(PR_SET_TIMERSLACK)``; the default 50 us lets the kernel end a
-      normal thread's sleep that much late). Neither needs a privilege.
-
-    With ``scheduling`` (``--realtime``), also:
-
-    - ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` (no page faults on the hot path);
-    - ``sched_fifo_priority`` > 0: ``SCHED_FIFO`` at that priority for this thread;
-    - ``cpu_dma_latency_us`` >= 0: hold ``/dev/cpu_dma_latency`` at that value (PM QoS), so that
-      no CPU sleeps in an idle state that takes longer to leave (tens to hundreds of us for deep
-      C-states);
-    - ``cpu_affinity`` >= 0: pin this thread to that CPU.
-
-    Call it after starting other threads (the log writer), which keep the normal scheduler.
-    """
-    lp = cfg.section("loop")
-    rt = RealtimeSetup()
-    switch_us = float(lp["gil_switch_interval_us"])
-    if switch_us > 0:
-        old_switch = sys.getswitchinterval()
-        sys.setswitchinterval(switch_us / 1e6)
-        rt.applied.append(f"GIL switch interval {switch_us:g} us (was {old_switch * 1e6:g} us)")
-        rt._undo.append(lambda: sys.setswitchinterval(old_switch))
-    libc = _libc()
-    if libc is not None:
-        old_slack = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
-        if old_slack >= 0 and libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
-            rt.applied.append(f"timer slack 1 ns (was {old_slack} ns)")
-            rt._undo.append(lambda: libc.prctl(_PR_SET_TIMERSLACK, old_slack, 0, 0, 0))
-        else:
-            rt.warnings.append("cannot set the timer slack (prctl); sleeps may end up to 50 us late")
-    if not scheduling:
-        return rt
-    if lp["lock_memory"]:
-        if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
-            rt.applied.append("mlockall(MCL_CURRENT|MCL_FUTURE)")
-            rt._undo.append(libc.munlockall)
-        else:
-            err = ctypes.get_errno() if libc is not None else 0
-            rt.warnings.append(
-                f"mlockall failed ({errno.errorcode.get(err, err) if err else 'no libc'}: needs CAP_IPC_LOCK or a "
-                "larger RLIMIT_MEMLOCK, see ulimit -l); memory is not locked, page faults may delay ticks"
-            )
-    prio = int(lp["sched_fifo_priority"])
-    if prio > 0:
-        try:
-            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            rt.applied.append(f"SCHED_FIFO priority {prio}")
-            rt._undo.append(lambda: os.sched_setscheduler(0, old_policy, old_param))
-        except (OSError, AttributeError) as e:
-            rt.warnings.append(
-                f"SCHED_FIFO priority {prio} not permitted ({e}: needs CAP_SYS_NICE or an rtprio limit); "
-                "running with the normal scheduler"
-            )
-    dma_us = int(lp["cpu_dma_latency_us"])
-    if dma_us >= 0:
-        _hold_cpu_dma_latency(dma_us, rt)
-    cpu = int(lp["cpu_affinity"])
-    if cpu >= 0:
-        try:
-            old_cpus = os.sched_getaffinity(0)
-            os.sched_setaffinity(0, {cpu})
-            rt.applied.append(f"pinned to CPU {cpu}")
-            rt._undo.append(lambda: os.sched_setaffinity(0, old_cpus))
-        except (OSError, AttributeError) as e:
-            rt.warnings.append(f"cannot pin the loop to CPU {cpu} ({e}); running unpinned")
-    return rt

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import threading
@@ -20,6 +19,7 @@ from ecp_rt.cliargs import jsonable as _jsonable
 from ecp_rt.cliargs import nonnegative_float as _nonnegative
 from ecp_rt.config import load_config
 from ecp_rt.errors import EcpRtError
+from ecp_rt.realtime import set_sched_fifo
 from hil.faults import DIRECTIONS, FaultSettings
 from hil.rig import SerialPtyLink, SlcanPtyLink, VirtualRig
 
@@ -56,10 +56,9 @@ def _emit(event: dict[str, Any]) -> None:
 
 def _realtime(priority: int) -> dict[str, Any]:
     """SCHED_FIFO for this process (the tick loop's thread), falling back to the normal scheduler."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError, ValueError) as e:
-        return {"applied": False, "warning": f"SCHED_FIFO priority {priority} not permitted ({e}); normal scheduling"}
+    problem = set_sched_fifo(priority)
+    if problem is not None:
+        return {"applied": False, "warning": problem}
     return {"applied": True, "sched_fifo_priority": priority}
 
 

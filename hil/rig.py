@@ -35,8 +35,6 @@ Events (``emit``, one dict each; ``ecp-hil serve`` prints them as JSON lines): `
 from __future__ import annotations
 
 import abc
-import ctypes
-import ctypes.util
 import math
 import os
 import queue
@@ -52,12 +50,13 @@ import can
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
 from ecp_rt.plant import SimulatedPlant
+from ecp_rt.realtime import LatencyHistogram, set_timer_slack
 from hil import fwcore
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
 from hil.fwcore import FirmwareCore
 from hil.slcan import SlcanAdapter
 
-__all__ = ["Link", "SerialPtyLink", "SlcanPtyLink", "CanBusLink", "VirtualRig", "Histogram", "set_timer_slack"]
+__all__ = ["Link", "SerialPtyLink", "SlcanPtyLink", "CanBusLink", "VirtualRig"]
 
 Emit = Callable[[dict[str, Any]], None]
 CanFrame = tuple[int, bytes]
@@ -67,49 +66,7 @@ ToBoard = TypeVar("ToBoard")
 _POWER_UP_STEP = 500  # counts per tick while walking the counters to the initial positions
 _OUT_CAP = 16384  # bytes queued for a host that does not read, beyond which new frames are dropped
 _LATE_EVENT_INTERVAL_S = 1.0
-
-
-class Histogram:
-    """Counts in 1 us bins up to 20 ms (bounded memory), exact maximum; percentiles to 1 us."""
-
-    _N = 20_000
-
-    def __init__(self) -> None:
-        self.bins = [0] * (self._N + 1)
-        self.n = 0
-        self.max = 0.0
-
-    def add(self, us: float) -> None:
-        i = int(us)
-        self.bins[i if 0 <= i < self._N else self._N] += 1
-        self.n += 1
-        if us > self.max:
-            self.max = us
-
-    def percentile(self, q: float) -> float:
-        if not self.n:
-            return math.nan
-        rank = max(1, math.ceil(q * self.n))
-        acc = 0
-        for i, c in enumerate(self.bins):
-            acc += c
-            if acc >= rank:
-                return self.max if i == self._N else float(i)
-        return self.max
-
-    def summary(self) -> dict[str, float]:
-        """``n``, ``p50``, ``p99``, ``max`` in us (NaN without values)."""
-        return {"n": self.n, "p50": self.percentile(0.5), "p99": self.percentile(0.99), "max": self.max if self.n else math.nan}
-
-
-def set_timer_slack(ns: int = 1) -> bool:
-    """``prctl(PR_SET_TIMERSLACK, ns)`` for the calling thread, so waits end on time; False if not possible."""
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name, use_errno=True) if name else ctypes.CDLL(None, use_errno=True)
-        return bool(libc.prctl(29, ns, 0, 0, 0) == 0)
-    except (OSError, AttributeError):
-        return False
+_HIST_MAX_US = 20_000  # lateness and round-trip histograms: 1 us bins up to 20 ms
 
 
 # ---- links ------------------------------------------------------------------------------------
@@ -479,8 +436,8 @@ class VirtualRig:
         self.spin_s = spin_s
         self.sample = 0  # ticks done = the telemetry seq of the next tick
         self.counts = self.plant.encoder_counts()  # the plant's absolute counts at the last tick
-        self.lateness = Histogram()
-        self.round_trip = Histogram()
+        self.lateness = LatencyHistogram(_HIST_MAX_US)
+        self.round_trip = LatencyHistogram(_HIST_MAX_US)
         self.late_ticks = 0
         self.stall_dropped = 0
         self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()
@@ -722,7 +679,7 @@ class VirtualRig:
 
     def run(self, stop: threading.Event) -> None:
         """Tick on absolute deadlines until ``stop`` is set; then emit ``stats``."""
-        set_timer_slack(1)
+        set_timer_slack(1)  # so waits end on time (a warning would have nowhere to go: best effort)
         period = self.period_s
         t0 = time.monotonic()
         k = 0
@@ -750,9 +707,9 @@ class VirtualRig:
         """Tick timing, round trips (telemetry out -> the command answering it in), core and fault counters."""
         return {
             "ticks": self.sample,
-            "lateness_us": self.lateness.summary(),
+            "lateness_us": {"n": self.lateness.n, **self.lateness.summary()},
             "late_ticks": self.late_ticks,
-            "round_trip_us": self.round_trip.summary(),
+            "round_trip_us": {"n": self.round_trip.n, **self.round_trip.summary()},
             "ticks_enabled": self.ticks_enabled,
             "commands_on_time": self.commands_on_time,
             "stall_dropped": self.stall_dropped,

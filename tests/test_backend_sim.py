@@ -10,7 +10,7 @@ from ecp_rt.backends import sim
 from ecp_rt.backends.sim import SimBoard
 from ecp_rt.config import load_config
 from ecp_rt.hal import ZERO_CART2, Board, BoardError, Status, make_board
-from ecp_rt.loop import MonotonicClock, VirtualClock
+from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.plant import SimulatedPlant
 
 CFG = load_config()

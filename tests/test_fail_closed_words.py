@@ -16,7 +16,9 @@ from hypothesis import strategies as st
 from ecp_rt import protocol as p
 from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
-from ecp_rt.loop import SAFETY_STOPS, ControlLoop, LoopSettings, MonotonicClock, StopKind
+from ecp_rt.clock import MonotonicClock
+from ecp_rt.loop import ControlLoop, LoopSettings
+from ecp_rt.stop import SAFETY_STOPS, StopKind
 from ecp_rt.scenarios import make_controller
 from spec_board import Script, SpecBoard, SpecPort
 from test_loop import ListLogger

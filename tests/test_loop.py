@@ -13,24 +13,16 @@ from typing import Any, Callable
 
 import pytest
 
-from ecp_rt import loop as loop_mod
+from ecp_rt import realtime as realtime_mod
 from ecp_rt.backends.sim import SimBoard
 from ecp_rt.config import load_config
 from ecp_rt.errors import ConfigError
 from ecp_rt.control import ControlOutput, PIController
 from ecp_rt.hal import BoardError, BoardSample, Status
-from ecp_rt.loop import (
-    ControlLoop,
-    Histogram,
-    LoopSettings,
-    MonotonicClock,
-    StopFlag,
-    StopKind,
-    StopReason,
-    VirtualClock,
-    apply_realtime,
-    guard_force,
-)
+from ecp_rt.clock import MonotonicClock, VirtualClock
+from ecp_rt.loop import ControlLoop, LoopSettings, guard_force
+from ecp_rt.realtime import LatencyHistogram, apply_realtime
+from ecp_rt.stop import StopFlag, StopKind, StopReason
 from ecp_rt.mcaplog import Sample
 
 CFG = load_config()
@@ -357,12 +349,12 @@ def test_run_twice_starts_afresh() -> None:
 
 def test_guard_force_and_histogram() -> None:
     assert guard_force(1.5) == 1.5 and guard_force(math.nan) == 0.0 and guard_force(math.inf) == 0.0
-    h = Histogram()
+    h = LatencyHistogram()
     for v in range(1, 101):
         h.bins[v] += 1
     h.n, h.max = 100, 100.7
     assert h.percentile(0.5) == 50.0 and h.percentile(0.99) == 99.0 and h.summary()["max"] == 100.7
-    assert math.isnan(Histogram().percentile(0.5))
+    assert math.isnan(LatencyHistogram().percentile(0.5))
 
 
 def test_realtime_setup_falls_back_with_warnings(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -371,7 +363,7 @@ def test_realtime_setup_falls_back_with_warnings(monkeypatch: pytest.MonkeyPatch
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
-    monkeypatch.setattr(loop_mod, "_libc", lambda: None)
+    monkeypatch.setattr(realtime_mod, "_libc", lambda: None)
     cfg = CFG.with_overrides({"loop": {"sched_fifo_priority": 80, "cpu_affinity": 0, "lock_memory": True, "cpu_dma_latency_us": -1}})
     rt = apply_realtime(cfg)
     text = " ".join(rt.warnings)
@@ -392,8 +384,8 @@ def test_realtime_setup_applies_and_restores() -> None:
 def test_cpu_dma_latency_is_held_while_running_and_released(tmp_path: Path) -> None:
     qos = tmp_path / "cpu_dma_latency"  # a file in place of the PM QoS device: what was written, and when closed
     qos.write_bytes(b"")
-    rt = loop_mod.RealtimeSetup()
-    loop_mod._hold_cpu_dma_latency(7, rt, str(qos))
+    rt = realtime_mod.RealtimeSetup()
+    realtime_mod._hold_cpu_dma_latency(7, rt, str(qos))
     assert qos.read_bytes() == (7).to_bytes(4, sys.byteorder) and rt.applied == [f"CPU wake-up latency held at 7 us ({qos})"]
     def held() -> bool:
         return any(os.path.realpath(f"/proc/self/fd/{fd}") == str(qos) for fd in os.listdir("/proc/self/fd"))
@@ -401,8 +393,8 @@ def test_cpu_dma_latency_is_held_while_running_and_released(tmp_path: Path) -> N
     assert held()
     rt.restore()
     assert not held()  # closed: the kernel drops the request with the last close
-    missing = loop_mod.RealtimeSetup()
-    loop_mod._hold_cpu_dma_latency(0, missing, str(tmp_path / "absent"))
+    missing = realtime_mod.RealtimeSetup()
+    realtime_mod._hold_cpu_dma_latency(0, missing, str(tmp_path / "absent"))
     assert missing.applied == [] and "cannot open" in missing.warnings[0]
 
 

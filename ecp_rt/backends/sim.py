@@ -4,9 +4,9 @@ The simulated board behaves like the interface board's firmware (firmware_bridge
 
 - **Sample clock.** Sample ``n`` is latched at board time ``n / rate_hz`` and becomes available at
   host time ``epoch + n / rate_hz`` on the board's clock (``epoch``: when :meth:`SimBoard.open` was
-  called). With a :class:`~ecp_rt.loop.MonotonicClock` that is the wall clock (a real-time run:
+  called). With a :class:`~ecp_rt.clock.MonotonicClock` that is the wall clock (a real-time run:
   :meth:`SimBoard.read_sample` blocks until the sample is due); with a
-  :class:`~ecp_rt.loop.VirtualClock` waiting jumps ahead (a ``--fast`` run: the next sample at once).
+  :class:`~ecp_rt.clock.VirtualClock` waiting jumps ahead (a ``--fast`` run: the next sample at once).
   Every sample is delivered, in order, with a contiguous sequence number: a host that falls behind
   reads the backlog, as from a driver's receive queue.
 - **Force.** A force written while sample ``n`` is the newest (board time in ``[n, n+1) / rate``) is
@@ -36,7 +36,7 @@ from collections import deque
 from ecp_rt import __version__
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import ZERO_BOTH, ZERO_CART1, ZERO_CART2, Board, BoardError, BoardInfo, BoardSample, Status, Units
-from ecp_rt.loop import Clock, MonotonicClock
+from ecp_rt.clock import Clock, MonotonicClock
 from ecp_rt.plant import Disturbance, SimulatedPlant
 
 _U32 = 0xFFFFFFFF
