@@ -22,7 +22,8 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from ecp_rt.errors import LogError
-from ecp_rt.mcaplog import EVENT_TOPIC, SAMPLE_SCHEMA_NAME, SAMPLE_TOPIC, Sample, unpack_sample
+from ecp_rt.mcaplog import EVENT_TOPIC, SAMPLE_TOPIC
+from ecp_rt.sample import SAMPLE_SCHEMA_NAME, Sample, unpack_sample
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_SIZE_LIMIT = 1 << 30  # a damaged length field must not make the reader allocate GiBs

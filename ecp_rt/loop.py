@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any, Callable
 from ecp_rt.clock import Clock
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import Board, BoardError, BoardSample, Status
-from ecp_rt.mcaplog import Sample
+from ecp_rt.sample import Sample
 from ecp_rt.realtime import LatencyHistogram
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 

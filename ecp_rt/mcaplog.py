@@ -36,40 +36,17 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from types import TracebackType
-from typing import IO, TYPE_CHECKING, Any, Callable, Mapping, NamedTuple, Sequence, Union
+from typing import IO, Any, Callable, Mapping, NamedTuple
 
 from mcap.writer import CompressionType, Writer
 
 from ecp_rt import __version__
 from ecp_rt.errors import LogError
-
-if TYPE_CHECKING:
-    from numpy.typing import NDArray
-
-FloatVector = Union[Sequence[float], "NDArray[Any]"]
-IntVector = Union[Sequence[int], "NDArray[Any]"]
+from ecp_rt.sample import SAMPLE_MSGDEF, SAMPLE_SCHEMA_NAME, SAMPLE_STRUCT, Sample, pack_sample
 
 SAMPLE_TOPIC = "/sample"
 EVENT_TOPIC = "/event"
-SAMPLE_SCHEMA_NAME = "ecp_rt/msg/Sample"
 EVENT_SCHEMA_NAME = "ecp_rt.Event"
-
-SAMPLE_MSGDEF = """\
-# One control-loop tick of ecp-rt (ECP Model 210, two carts). SI units unless stated.
-float64 t_host_s      # host monotonic time [s]
-float64 t_board_s     # board sample clock [s]
-uint32 seq            # board sequence number
-int32[2] counts       # encoder counts of cart 1 and cart 2
-float64[2] q_m        # measured positions of cart 1 and cart 2 [m]
-float64[5] xi         # filter state x1..x5 [m, m/s, m s, m, m/s]
-float64 tau_d_n       # regulator force tau_d [N]
-float64 u_n           # attenuator force u [N]
-float64 tau_cmd_n     # commanded force tau_d + u [N]
-float64 tau_n         # saturated force sent to the board [N]
-float32 lateness_us   # lateness of the tick against its deadline [us]
-float32 compute_us    # compute time of the tick [us]
-uint32 status         # board status bits
-"""
 
 EVENT_JSON_SCHEMA = {
     "title": EVENT_SCHEMA_NAME,
@@ -83,11 +60,6 @@ EVENT_JSON_SCHEMA = {
     "required": ["t_host_s", "kind", "detail"],
 }
 
-# CDR little-endian: 4-byte encapsulation header, then the fields aligned to their own size
-# relative to the end of the header (4 pad bytes after counts align q_m to 8). 132-byte payload.
-CDR_LE_HEADER = b"\x00\x01\x00\x00"
-SAMPLE_STRUCT = struct.Struct("<4sddI2i4x2d5d4d2fI")
-
 # Bytes one sample adds to a chunk before compression: record opcode + length (9), message
 # header (22), CDR message (136). Used to size chunks in samples.
 SAMPLE_RECORD_BYTES = 9 + 22 + SAMPLE_STRUCT.size
@@ -97,60 +69,6 @@ _U32 = 0xFFFFFFFF
 # (a steady 1 kHz drain is ~0.2 ms and releases it by waiting). Without it the loop thread could
 # wait for the GIL up to the interpreter's switch interval, 5 ms.
 _GIL_HOLD_S = 0.0005
-
-
-class Sample(NamedTuple):
-    """One control-loop tick, filled by the loop and handed to :meth:`McapLogger.log_sample`.
-
-    The logger keeps a reference until its writer thread has packed the sample (a few ms later):
-    pass tuples, or arrays that the loop does not modify in place afterwards (``xi.copy()``).
-    Samples read back from a log hold tuples.
-    """
-
-    t_host_s: float
-    """Host monotonic time of the tick [s]."""
-    t_board_s: float
-    """Board sample clock [s]."""
-    seq: int
-    """Board sequence number (logged modulo 2**32)."""
-    counts: IntVector
-    """Encoder counts of cart 1 and cart 2 (2 values)."""
-    q_m: FloatVector
-    """Measured positions of cart 1 and cart 2 [m] (2 values)."""
-    xi: FloatVector
-    """Filter state x1..x5 (5 values)."""
-    tau_d_n: float
-    """Regulator force tau_d [N]."""
-    u_n: float
-    """Attenuator force u [N]."""
-    tau_cmd_n: float
-    """Commanded force tau_d + u [N]."""
-    tau_n: float
-    """Saturated force sent to the board [N]."""
-    lateness_us: float
-    """Lateness of the tick against its deadline [us]."""
-    compute_us: float
-    """Compute time of the tick [us]."""
-    status: int
-    """Board status bits."""
-
-
-def pack_sample(s: Sample) -> bytes:
-    """Encode a sample as one CDR (little-endian) message of the ``ecp_rt/msg/Sample`` schema."""
-    c, q, x = s.counts, s.q_m, s.xi
-    return SAMPLE_STRUCT.pack(
-        CDR_LE_HEADER, s.t_host_s, s.t_board_s, s.seq & _U32, c[0], c[1], q[0], q[1],
-        x[0], x[1], x[2], x[3], x[4], s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n,
-        s.lateness_us, s.compute_us, s.status & _U32,
-    )  # fmt: skip
-
-
-def unpack_sample(data: bytes) -> Sample:
-    """Decode one ``ecp_rt/msg/Sample`` CDR message (the inverse of :func:`pack_sample`)."""
-    if len(data) != SAMPLE_STRUCT.size or data[:2] != CDR_LE_HEADER[:2]:
-        raise ValueError(f"not an ecp_rt/msg/Sample CDR little-endian message ({len(data)} bytes)")
-    v = SAMPLE_STRUCT.unpack(data)
-    return Sample(v[1], v[2], v[3], v[4:6], v[6:8], v[8:13], *v[13:])
 
 
 def encode_array(a: Any) -> str:
@@ -453,15 +371,4 @@ class McapLogger:
         self._write_event(_Event(self._clock(), "drop", json.dumps(detail, sort_keys=True)))
 
 
-__all__ = [
-    "EVENT_TOPIC",
-    "SAMPLE_MSGDEF",
-    "SAMPLE_TOPIC",
-    "LogStats",
-    "McapLogger",
-    "Sample",
-    "encode_array",
-    "pack_sample",
-    "unpack_sample",
-    "versions_metadata",
-]
+__all__ = ["EVENT_TOPIC", "SAMPLE_TOPIC", "LogStats", "McapLogger", "encode_array", "versions_metadata"]

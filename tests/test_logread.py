@@ -17,7 +17,8 @@ import pytest
 
 from ecp_rt.errors import EcpRtError, LogError
 from ecp_rt.logread import CSV_COLUMNS, open_log, to_csv
-from ecp_rt.mcaplog import McapLogger, Sample
+from ecp_rt.mcaplog import McapLogger
+from ecp_rt.sample import Sample
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -138,7 +139,8 @@ WRITER_SCRIPT = textwrap.dedent(
     """
     import math, sys, time
     sys.path.insert(0, sys.argv[2])
-    from ecp_rt.mcaplog import McapLogger, Sample
+    from ecp_rt.mcaplog import McapLogger
+    from ecp_rt.sample import Sample
     """
 ) + inspect.getsource(make_sample) + textwrap.dedent(
     """

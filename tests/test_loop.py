@@ -23,7 +23,7 @@ from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.loop import ControlLoop, LoopSettings, guard_force
 from ecp_rt.realtime import LatencyHistogram, apply_realtime
 from ecp_rt.stop import StopFlag, StopKind, StopReason
-from ecp_rt.mcaplog import Sample
+from ecp_rt.sample import Sample
 
 CFG = load_config()
 PERIOD = 1.0 / CFG.rate_hz

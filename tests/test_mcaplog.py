@@ -13,15 +13,8 @@ from mcap.reader import make_reader
 
 from ecp_rt.errors import EcpRtError, LogError
 from ecp_rt.logread import decode_array, open_log
-from ecp_rt.mcaplog import (
-    SAMPLE_RECORD_BYTES,
-    SAMPLE_STRUCT,
-    McapLogger,
-    Sample,
-    encode_array,
-    pack_sample,
-    unpack_sample,
-)
+from ecp_rt.mcaplog import SAMPLE_RECORD_BYTES, McapLogger, encode_array
+from ecp_rt.sample import SAMPLE_STRUCT, Sample, pack_sample, unpack_sample
 
 COUNTS_PER_M = 226_600.0
 
