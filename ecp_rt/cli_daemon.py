@@ -109,7 +109,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def _plot_replay(res: Any, out_dir: str) -> list[Path]:
     from ecp_rt.plots import RunSignals, plot_runs
-    from ecp_rt.replay import logged_config
+    from ecp_rt.runlog import logged_config
     from ecp_rt.logread import open_log
 
     cfg = logged_config(open_log(res.log_path))
@@ -132,7 +132,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ecp_rt.errors import EcpRtError, LogError
     from ecp_rt.logread import open_log
     from ecp_rt.plots import RunSignals, plot_runs
-    from ecp_rt.replay import logged_config
+    from ecp_rt.runlog import logged_config
 
     reader = open_log(args.log)
     try:

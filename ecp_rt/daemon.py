@@ -22,17 +22,16 @@ from datetime import datetime, timezone
 from typing import IO, Any
 
 from ecp_rt import __version__
-from ecp_rt.config import RigConfig, load_config
-from ecp_rt.control import Controller, FilterCoefficients, HinfController
-from ecp_rt.design import HinfDesign, design_from_config
-from ecp_rt.errors import ConfigError, DesignError, EcpRtError, LogError
-from ecp_rt.hal import Board, BoardError, make_board
 from ecp_rt.clock import Clock, MonotonicClock, VirtualClock
+from ecp_rt.config import RigConfig, load_config
+from ecp_rt.errors import ConfigError, DesignError, EcpRtError, LogError, UsageError
+from ecp_rt.hal import Board, BoardError, make_board
 from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
+from ecp_rt.mcaplog import McapLogger
 from ecp_rt.realtime import RealtimeSetup, apply_realtime
+from ecp_rt.runlog import build_controller, config_metadata, design_metadata
+from ecp_rt.scenarios import SCENARIOS
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason, install_signal_handlers
-from ecp_rt.mcaplog import McapLogger, encode_array
-from ecp_rt.scenarios import CONTROLLERS, SCENARIOS, make_controller
 
 MODES = ("normal", "realtime", "fast")
 EXIT_SAFETY_STOP = 6
@@ -48,71 +47,6 @@ EXIT_CODES: dict[int, str] = {
     130: "stopped by SIGINT (Ctrl-C), cleanly",
     143: "stopped by SIGTERM, cleanly",
 }
-
-
-class UsageError(EcpRtError):
-    """Options that do not go together (e.g. ``--fast`` with a real board)."""
-
-    exit_code = 2
-
-
-def build_controller(
-    name: str, cfg: RigConfig, design: HinfDesign | None = None, coefficients: FilterCoefficients | None = None
-) -> tuple[Controller, HinfDesign | None]:
-    """The controller ``name`` at ``cfg.rate_hz`` and the H-infinity design behind it (None for PI).
-
-    The one place controllers are built, for the daemon and for replay: with the same ``cfg``,
-    ``design`` and ``coefficients`` the result steps bit-identically. The design is computed from
-    ``cfg`` if not given, and the filter discretized from it unless ``coefficients`` (from a log) are.
-    """
-    if name not in CONTROLLERS:
-        raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    if name != "pi" and design is None:
-        design = design_from_config(cfg)
-    controller = make_controller(name, cfg, design, rate_hz=cfg.rate_hz, coefficients=coefficients)
-    return controller, (design if name != "pi" else None)
-
-
-def design_metadata(controller: Controller, cfg: RigConfig, design: HinfDesign | None) -> dict[str, str]:
-    """The ``design`` metadata record: everything replay needs to rebuild the controller exactly.
-
-    For the H-infinity controllers this includes the discretized filter the run stepped on
-    (``Phi``, ``Gamma``, ``GammaL``, ``K_total`` at ``filter_rate_hz``), so that replay does not
-    depend on recomputing a matrix exponential bit for bit.
-    """
-    meta = {"controller": controller.name}
-    if design is None or not isinstance(controller, HinfController):
-        pi = cfg.section("pi")
-        meta.update({"kp": encode_array(pi["kp"]), "ki": encode_array(pi["ki"])})
-        return meta
-    m = design.model
-    meta.update(
-        {
-            "gamma": encode_array(design.gamma),
-            "gamma_min": encode_array(design.gamma_min),
-            "gamma_min_unperturbed": encode_array(design.gamma_min_unperturbed),
-            "epsilon": encode_array(design.epsilon),
-            "P": encode_array(design.P),
-            "Z": encode_array(design.Z),
-            "K": encode_array(design.K),
-            "L": encode_array(design.L),
-            "residual_P": encode_array(design.residual_P),
-            "residual_Z": encode_array(design.residual_Z),
-            "checks": json.dumps(design.checks),
-            "coupling_choice": m.coupling_choice,
-            "coupling_stiffness_n_per_m": encode_array(m.coupling_stiffness),
-            "noise_level_m": encode_array(m.noise_level_m),
-            "disturbance_level_n": encode_array(m.disturbance_level_n),
-            "rho": encode_array(m.rho),
-        }
-    )
-    for mat in ("A", "B1", "B2", "C1", "C2", "D12", "D21"):
-        meta[mat] = encode_array(getattr(m, mat))
-    c = controller.coefficients
-    meta["filter_rate_hz"] = encode_array(c.rate_hz)
-    for mat in ("Phi", "Gamma", "GammaL", "K_total"):
-        meta[mat] = encode_array(getattr(c, mat))
-    return meta
 
 
 @dataclass
@@ -303,7 +237,7 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
                 "the controller is discretized at the loop rate; make them equal (--rate)"
             )
         if logger is not None:
-            logger.write_metadata("config", {"json": json.dumps(cfg.data, sort_keys=True), "source": cfg.source})
+            logger.write_metadata("config", config_metadata(cfg))
             logger.write_metadata("design", design_metadata(controller, cfg, design))
         if opts.mode != "fast":
             rt = apply_realtime(cfg, scheduling=opts.mode == "realtime")

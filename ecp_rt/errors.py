@@ -31,3 +31,9 @@ class LogError(EcpRtError):
     """An MCAP run log cannot be written or read (unwritable path, not MCAP, empty, damaged)."""
 
     exit_code = 4
+
+
+class UsageError(EcpRtError):
+    """Options that do not go together (e.g. ``--fast`` with a real board), or an unknown name."""
+
+    exit_code = 2

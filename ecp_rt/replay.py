@@ -4,7 +4,7 @@ With the log's own configuration, the controller is rebuilt from the logged ``co
 ``design`` metadata (the design model is recomputed from the config and checked against the
 logged matrices; P, Z and gamma are taken from the log, so no Riccati solver runs, and the
 filter steps on the logged discretization, so no matrix exponential is recomputed) through the
-same :func:`ecp_rt.daemon.build_controller` the daemon used. Positions come from the logged
+same :func:`ecp_rt.runlog.build_controller` the daemon used. Positions come from the logged
 encoder counts through :class:`ecp_rt.hal.Units` exactly as in the loop, and the step is plain
 IEEE float arithmetic, so the replayed forces equal the logged ones bit for bit on any machine
 (with the smooth backlash law in the filter, only where the C library computes tanh alike).
@@ -18,7 +18,6 @@ event); in a log cut short (no ``shutdown``), every sample but those with an all
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,15 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from ecp_rt.config import RigConfig, config_from_dict, load_config
-from ecp_rt.design import HinfDesign, design_model
+from ecp_rt.config import load_config
 from ecp_rt.control import FilterCoefficients
-from ecp_rt.errors import DesignError, LogError
+from ecp_rt.design import HinfDesign
+from ecp_rt.errors import LogError
 from ecp_rt.hal import Units
-from ecp_rt.logread import LogReader, decode_array, open_log
+from ecp_rt.logread import LogReader, open_log
 from ecp_rt.loop import guard_force
-
-_MATRICES = ("A", "B1", "B2", "C1", "C2", "D12", "D21")
+from ecp_rt.runlog import build_controller, coefficients_from_log, design_from_log, logged_config
 
 
 @dataclass
@@ -78,73 +76,6 @@ class ReplayResult:
         return {"exact": self.exact, **{k: getattr(self, k) for k in keys}}
 
 
-def logged_config(reader: LogReader) -> RigConfig:
-    """The merged configuration the run used (its ``config`` metadata record)."""
-    meta = reader.metadata().get("config")
-    if meta is None or "json" not in meta:
-        raise LogError(f"{reader.path} has no 'config' metadata record: it was not written by `ecp-rt run`")
-    try:
-        data = json.loads(meta["json"])
-    except json.JSONDecodeError as e:
-        raise LogError(f"{reader.path}: the logged config is not valid JSON ({e})") from None
-    return config_from_dict(data, source=f"{reader.path} (logged config)")
-
-
-def design_from_log(meta: dict[str, str], cfg: RigConfig, where: str = "log") -> HinfDesign:
-    """The H-infinity design of a run, rebuilt from its ``design`` metadata and its config.
-
-    The design model (A, B1, ...) is recomputed from ``cfg`` and must equal the logged matrices
-    exactly; P, Z, gamma come from the log. Raises :class:`LogError` if anything is missing or differs.
-    """
-    try:
-        model = design_model(cfg.plant, cfg.section("design"), cfg.section("controller"))
-        for name in _MATRICES:
-            logged = decode_array(meta[name])
-            mine = getattr(model, name)
-            if logged.shape != mine.shape or not np.array_equal(logged, mine):
-                raise LogError(
-                    f"{where}: the design model recomputed from the logged config differs from the logged one "
-                    f"(matrix {name}): the log was written by an incompatible version of ecp-rt"
-                )
-        design = HinfDesign(
-            model=model,
-            gamma=float(json.loads(meta["gamma"])),
-            gamma_min=float(json.loads(meta["gamma_min"])),
-            epsilon=float(json.loads(meta["epsilon"])),
-            P=decode_array(meta["P"]),
-            Z=decode_array(meta["Z"]),
-            residual_P=float(json.loads(meta["residual_P"])),
-            residual_Z=float(json.loads(meta["residual_Z"])),
-            gamma_min_unperturbed=float(json.loads(meta["gamma_min_unperturbed"])),
-            checks=json.loads(meta["checks"]),
-        )
-    except KeyError as e:
-        raise LogError(f"{where}: the logged design lacks {e.args[0]!r}") from None
-    except (ValueError, TypeError) as e:
-        raise LogError(f"{where}: the logged design is damaged ({e})") from None
-    if not np.array_equal(design.K, decode_array(meta["K"])):
-        raise LogError(f"{where}: K = B2'P recomputed from the logged P differs from the logged K")
-    return design
-
-
-def coefficients_from_log(meta: dict[str, str], where: str = "log") -> FilterCoefficients | None:
-    """The discretized filter a run stepped on, from its ``design`` metadata; None for a log
-    written before ecp-rt logged it. Raises :class:`LogError` if it is there but damaged."""
-    if "Phi" not in meta:
-        return None
-    try:
-        coeffs = FilterCoefficients(
-            rate_hz=float(decode_array(meta["filter_rate_hz"])),
-            **{name: decode_array(meta[name]) for name in ("Phi", "Gamma", "GammaL", "K_total")},
-        )
-        coeffs.check(f"{where}: logged filter")
-    except KeyError as e:
-        raise LogError(f"{where}: the logged filter lacks {e.args[0]!r}") from None
-    except (ValueError, TypeError, DesignError) as e:
-        raise LogError(f"{where}: the logged filter is damaged ({e})") from None
-    return coeffs
-
-
 def _control_ticks(reader: LogReader) -> int | None:
     n = None
     for ev in reader.events():
@@ -166,8 +97,6 @@ def replay(
     ``controller``: another controller name (default: the logged one). ``keep_signals``: keep
     per-sample arrays in the result (for plots).
     """
-    from ecp_rt.daemon import build_controller
-
     reader = open_log(path)
     meta = reader.metadata()
     cfg_log = logged_config(reader)

@@ -17,7 +17,8 @@ from ecp_rt.cli import main
 from ecp_rt.config import load_config
 from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
-from ecp_rt.replay import logged_config, replay
+from ecp_rt.replay import replay
+from ecp_rt.runlog import logged_config
 from ecp_rt.plant import SimulatedPlant
 from ecp_rt.scenarios import SCENARIOS, make_controller
 

@@ -12,7 +12,8 @@ from ecp_rt.cli import main
 from ecp_rt.errors import LogError
 from ecp_rt.logread import decode_array, open_log
 from ecp_rt.mcaplog import McapLogger, encode_array
-from ecp_rt.replay import coefficients_from_log, design_from_log, logged_config, replay
+from ecp_rt.replay import replay
+from ecp_rt.runlog import coefficients_from_log, design_from_log, logged_config
 
 
 def fast_run(path: Path, *extra: str) -> None:
