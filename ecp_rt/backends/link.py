@@ -35,6 +35,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import IntFlag
 from typing import Any, NamedTuple, TypeVar
 
 from ecp_rt import protocol as p
@@ -99,10 +100,11 @@ class BoardWords:
         }  # fmt: skip
 
 
-def bit_names(flags: type[p.IntFlag], word: int) -> str:
+def bit_names(flags: type[IntFlag], word: int) -> str:
     """``"ENABLED|SESSION"`` for a word of ``flags``; undefined bits as ``bit12``; ``"none"`` for 0."""
     names = [f.name for f in flags if word & f and f.name]
-    names += [f"bit{i}" for i in range(16) if word & ~int(sum(flags)) & (1 << i)]
+    known = sum(int(f) for f in flags)
+    names += [f"bit{i}" for i in range(16) if word & ~known & (1 << i)]
     return "|".join(names) if names else "none"
 
 
