@@ -109,10 +109,8 @@ def _check_options(opts: RunOptions) -> None:
 
 def _open_board(opts: RunOptions, cfg: RigConfig, clock: Clock) -> Board:
     if opts.backend == "sim":
-        from ecp_rt.backends import sim
-
-        scenario = SCENARIOS[opts.scenario or "unperturbed"]
-        return sim.create_board(cfg, None, clock=clock, disturbance=scenario.disturbance)
+        disturbance = SCENARIOS[opts.scenario or "unperturbed"].disturbance
+        return make_board("sim", cfg, clock=clock, disturbance=disturbance)
     return make_board(opts.backend, cfg, opts.port)
 
 

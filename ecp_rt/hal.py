@@ -175,7 +175,8 @@ class Board(abc.ABC):
 
 
 # Backends by name: module path of each, imported on demand (so python-can is not imported for `sim`).
-# Each module provides ``create_board(cfg: RigConfig, port: str | None) -> Board``.
+# Each module provides ``create_board(cfg: RigConfig, port: str | None, **options) -> Board``; the
+# options are the backend's own (the sim's clock and disturbance), refused by the others.
 BACKENDS: dict[str, str] = {
     "sim": "ecp_rt.backends.sim",
     "serial": "ecp_rt.backends.serial",
@@ -183,12 +184,20 @@ BACKENDS: dict[str, str] = {
 }
 
 
-def make_board(name: str, cfg: RigConfig, port: str | None = None) -> Board:
-    """A board of the named backend configured from ``cfg``; ``port`` overrides the configured device/channel."""
+def make_board(name: str, cfg: RigConfig, port: str | None = None, **options: Any) -> Board:
+    """A board of the named backend configured from ``cfg``; ``port`` overrides the configured device/channel.
+
+    ``options`` go to the backend: the ``sim`` backend takes ``clock`` and ``disturbance``.
+    """
     if name not in BACKENDS:
         raise EcpRtError(f"unknown backend {name!r}; available: {', '.join(BACKENDS)}")
     try:
         module = importlib.import_module(BACKENDS[name])
     except ModuleNotFoundError as exc:
         raise EcpRtError(f"backend {name!r} is not available in this installation ({exc})") from None
-    return module.create_board(cfg, port)
+    try:
+        return module.create_board(cfg, port, **options)  # type: ignore[no-any-return]
+    except TypeError as e:
+        if options and "unexpected keyword" in str(e):
+            raise EcpRtError(f"backend {name!r} takes no options {sorted(options)}") from None
+        raise

@@ -9,6 +9,7 @@ import pytest
 from ecp_rt.backends import sim
 from ecp_rt.backends.sim import SimBoard
 from ecp_rt.config import load_config
+from ecp_rt.errors import EcpRtError
 from ecp_rt.hal import ZERO_CART2, Board, BoardError, Status, make_board
 from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.plant import SimulatedPlant
@@ -41,6 +42,14 @@ def test_registry_and_lifecycle() -> None:
     board.estop()  # from any state
     with pytest.raises(BoardError, match="no port"):
         sim.create_board(CFG, "/dev/ttyACM0")
+
+
+def test_made_through_the_hal_registry_like_every_backend() -> None:
+    clock = VirtualClock()
+    board = make_board("sim", CFG, clock=clock)
+    assert isinstance(board, SimBoard) and board.clock is clock
+    with pytest.raises(EcpRtError, match="backend 'serial' takes no options \\['clock'\\]"):
+        make_board("serial", CFG, clock=clock)
 
 
 def test_samples_on_the_board_clock_and_disabled_means_zero_force() -> None:
