@@ -7,6 +7,7 @@ arguments, 3 for an infeasible design), never in a traceback.
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict
 import sys
 from typing import Any, Sequence
 
@@ -23,7 +24,7 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def _params(cfg: RigConfig) -> dict[str, Any]:
-    return {**cfg.section("plant"), "qdo": cfg.qdo, "qdi": cfg.qdi, "force_limit_n": cfg.force_limit_n, "rate_hz": cfg.rate_hz}
+    return {**asdict(cfg.plant), "qdo": cfg.qdo, "qdi": cfg.qdi, "force_limit_n": cfg.force_limit_n, "rate_hz": cfg.rate_hz}
 
 
 def cmd_design(args: argparse.Namespace) -> int:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
@@ -139,7 +139,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
 
 @dataclass(frozen=True)
 class PlantParams:
-    """Physical parameters of the two-cart plant (eq 28), SI units."""
+    """``[plant]``: physical parameters of the two-cart plant (eq 28), SI units."""
 
     m1: float
     m2: float
@@ -153,37 +153,169 @@ class PlantParams:
 
 
 @dataclass(frozen=True)
+class SimulationSection:
+    """``[simulation]``: the simulated plant's models and integration."""
+
+    backlash_model: str
+    friction_model: str
+    dahl_sigma1: tuple[float, float]
+    noise_std_m: float
+    noise_seed: int
+    substeps: int
+
+
+@dataclass(frozen=True)
+class EncoderSection:
+    """``[encoder]``."""
+
+    counts_per_m: float
+
+
+@dataclass(frozen=True)
+class ActuatorSection:
+    """``[actuator]``."""
+
+    force_limit_n: float
+
+
+@dataclass(frozen=True)
+class SetpointSection:
+    """``[setpoint]``."""
+
+    qdo: float
+
+
+@dataclass(frozen=True)
+class InitialSection:
+    """``[initial]``: the initial state in error coordinates x1..x5 (eq 32)."""
+
+    x0: tuple[float, float, float, float, float]
+
+
+@dataclass(frozen=True)
+class DesignSection:
+    """``[design]``: the H-infinity design's model and weights."""
+
+    coupling: float | str
+    smooth_backlash: str
+    rho: float
+    noise_level_m: float
+    disturbance_level_n: float
+    epsilon: float
+    gamma_factor: float
+    bisection_rel_tol: float
+    gamma: float | None = None
+
+
+@dataclass(frozen=True)
+class ControllerSection:
+    """``[controller]``: the regulator gains (eq 36) and the filter's options."""
+
+    lambda1: float
+    lambda2: float
+    lambda3: float
+    filter_backlash: str
+    integral: str
+    filter_init: str
+
+
+@dataclass(frozen=True)
+class PiSection:
+    """``[pi]``: the paper's PI baseline."""
+
+    kp: float
+    ki: float
+
+
+@dataclass(frozen=True)
+class LoopSection:
+    """``[loop]``: the control loop's rate, overrun policy and real-time settings."""
+
+    rate_hz: float
+    max_consecutive_overruns: int
+    sched_fifo_priority: int
+    cpu_affinity: int
+    lock_memory: bool
+    cpu_dma_latency_us: int
+    enable_grace_s: float
+    gil_switch_interval_us: float
+
+
+@dataclass(frozen=True)
+class SafetySection:
+    """``[safety]``: travel limits and the encoder-jump limit (the daemon's and, configured, the board's)."""
+
+    travel_min_m: float
+    travel_max_m: float
+    max_step_m: float
+
+
+@dataclass(frozen=True)
+class BoardSection:
+    """``[board]``: the interface board's links and timeouts."""
+
+    serial_port: str
+    serial_baudrate: int
+    can_interface: str
+    can_channel: str
+    can_bitrate: int
+    slcan_sleep_after_open_s: float
+    watchdog_timeout_s: float
+    link_timeout_s: float
+
+
+#: The typed view of each section (their fields are the section's keys; tests/test_config.py checks it).
+SECTION_TYPES: dict[str, type] = {
+    "plant": PlantParams, "simulation": SimulationSection, "encoder": EncoderSection, "actuator": ActuatorSection,
+    "setpoint": SetpointSection, "initial": InitialSection, "design": DesignSection, "controller": ControllerSection,
+    "pi": PiSection, "loop": LoopSection, "safety": SafetySection, "board": BoardSection,
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
 class RigConfig:
-    """A validated configuration: the raw merged tables plus typed views of the main sections."""
+    """A validated configuration: the merged tables (``data``, as in the TOML) and one typed, frozen
+    view per section (``cfg.loop.rate_hz``, ``cfg.board.link_timeout_s``, ...), built once."""
 
     data: dict[str, dict[str, Any]]
     source: str
+    plant: PlantParams = field(init=False)
+    simulation: SimulationSection = field(init=False)
+    encoder: EncoderSection = field(init=False)
+    actuator: ActuatorSection = field(init=False)
+    setpoint: SetpointSection = field(init=False)
+    initial: InitialSection = field(init=False)
+    design: DesignSection = field(init=False)
+    controller: ControllerSection = field(init=False)
+    pi: PiSection = field(init=False)
+    loop: LoopSection = field(init=False)
+    safety: SafetySection = field(init=False)
+    board: BoardSection = field(init=False)
 
-    @property
-    def plant(self) -> PlantParams:
-        return PlantParams(**self.data["plant"])
-
-    def section(self, name: str) -> dict[str, Any]:
-        """A copy of one validated table, e.g. ``cfg.section("design")``."""
-        return dict(self.data[name])
+    def __post_init__(self) -> None:
+        for name, cls in SECTION_TYPES.items():
+            values = {k: tuple(v) if isinstance(v, list) else v for k, v in self.data[name].items()}
+            object.__setattr__(self, name, cls(**values))
 
     @property
     def rate_hz(self) -> float:
-        return float(self.data["loop"]["rate_hz"])
+        """``loop.rate_hz``: the control and sample rate (Hz)."""
+        return self.loop.rate_hz
 
     @property
     def qdo(self) -> float:
-        return float(self.data["setpoint"]["qdo"])
+        """``setpoint.qdo``: the cart-2 set point (m)."""
+        return self.setpoint.qdo
 
     @property
     def qdi(self) -> float:
         """Cart-1 set point, eq 32: qdi = qdo - (a + b) - c/2."""
-        p = self.data["plant"]
-        return self.qdo - p["ab"] - p["c"] / 2.0
+        return self.qdo - self.plant.ab - self.plant.c / 2.0
 
     @property
     def force_limit_n(self) -> float:
-        return float(self.data["actuator"]["force_limit_n"])
+        """``actuator.force_limit_n`` (N)."""
+        return self.actuator.force_limit_n
 
     def with_overrides(self, overrides: dict[str, dict[str, Any]], source: str = "override") -> RigConfig:
         """A new validated config with some keys replaced, e.g. ``{"loop": {"rate_hz": 500.0}}``."""

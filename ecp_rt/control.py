@@ -36,7 +36,7 @@ from typing import Callable, NamedTuple, Protocol
 import numpy as np
 import scipy.linalg as sla
 
-from ecp_rt.config import RigConfig
+from ecp_rt.config import ControllerSection, RigConfig
 from ecp_rt.design import HinfDesign
 from ecp_rt.errors import DesignError
 from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
@@ -125,15 +125,15 @@ class FilterCoefficients:
             )
 
 
-def regulator_gains(ctl: dict) -> tuple[float, float, float, float, float]:
+def regulator_gains(ctl: ControllerSection) -> tuple[float, float, float, float, float]:
     """The regulator's gains on xi (eq 36, ``tau_d = -lambda . xi``) from the ``[controller]`` section."""
-    return (0.0, 0.0, ctl["lambda1"], ctl["lambda2"], ctl["lambda3"])
+    return (0.0, 0.0, ctl.lambda1, ctl.lambda2, ctl.lambda3)
 
 
 def filter_coefficients(design: HinfDesign, cfg: RigConfig, rate_hz: float) -> FilterCoefficients:
     """The filter and gains of ``design`` discretized at ``rate_hz``; :class:`DesignError` if unstable."""
     m = design.model
-    gain_lambda = np.array([regulator_gains(cfg.section("controller"))])
+    gain_lambda = np.array([regulator_gains(cfg.controller)])
     C = m.C2 * m.noise_level_m  # unnormalized: picks x1, x4
     L = design.L
     F = m.A + (m.B1 @ m.B1.T / design.gamma**2 - m.B2 @ m.B2.T) @ design.P - L @ C
@@ -164,7 +164,7 @@ class HinfController:
         self.nonlinear_terms = nonlinear_terms
         self.design = design
         plant = cfg.plant
-        ctl = cfg.section("controller")
+        ctl = cfg.controller
         if coefficients is None:
             coefficients = filter_coefficients(design, cfg, self.rate_hz)
         elif coefficients.rate_hz != self.rate_hz:
@@ -184,13 +184,13 @@ class HinfController:
         self._k_spring = plant.k
         self._m1, self._m2 = plant.m1, plant.m2
         self._backlash: Callable[[float, float, float], float]
-        if ctl["filter_backlash"] == "deadzone":
+        if ctl.filter_backlash == "deadzone":
             self._backlash, self._bl_param = deadzone_force, plant.c
         else:
-            self._backlash, self._bl_param = smooth_force, smooth_eta_scale(plant.c, cfg.section("design")["smooth_backlash"])
+            self._backlash, self._bl_param = smooth_force, smooth_eta_scale(plant.c, cfg.design.smooth_backlash)
         self._fc1, self._fc2 = plant.fc1, plant.fc2
-        self._measured_integral = ctl["integral"] == "measured"
-        self._init_from_measurement = ctl["filter_init"] == "measurement"
+        self._measured_integral = ctl.integral == "measured"
+        self._init_from_measurement = ctl.filter_init == "measurement"
         self._dt = 1.0 / self.rate_hz
         self.reset()
 
@@ -259,8 +259,7 @@ class PIController:
     def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
         self.name = "pi"
         self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
-        pi = cfg.section("pi")
-        self.kp, self.ki = pi["kp"], pi["ki"]
+        self.kp, self.ki = cfg.pi.kp, cfg.pi.ki
         self.qdo = cfg.qdo
         self.force_limit = cfg.force_limit_n
         self._dt = 1.0 / self.rate_hz

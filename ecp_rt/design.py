@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ecp_rt.config import PlantParams, RigConfig
+from ecp_rt.config import ControllerSection, DesignSection, PlantParams, RigConfig
 from ecp_rt.errors import DesignError
 from ecp_rt.model import smooth_eta_scale, smooth_force_slope
 from ecp_rt.riccati import RiccatiError, RiccatiSolution, solve_stabilizing_care
@@ -110,12 +110,12 @@ def coupling_stiffness(plant: PlantParams, choice: str | float, smooth_shape: st
     raise DesignError(f"unknown design.coupling {choice!r}")
 
 
-def design_model(plant: PlantParams, design: dict, controller: dict) -> DesignModel:
+def design_model(plant: PlantParams, design: DesignSection, controller: ControllerSection) -> DesignModel:
     """Linearization of f1 (eq 38) at x = 0 with the configured coupling stiffness and weights (eq 22)."""
-    kc, kc_name = coupling_stiffness(plant, design["coupling"], design["smooth_backlash"])
+    kc, kc_name = coupling_stiffness(plant, design.coupling, design.smooth_backlash)
     m1, m2 = plant.m1, plant.m2
-    l1, l2, l3 = controller["lambda1"], controller["lambda2"], controller["lambda3"]
-    n0, d0, rho = design["noise_level_m"], design["disturbance_level_n"], design["rho"]
+    l1, l2, l3 = controller.lambda1, controller.lambda2, controller.lambda3
+    n0, d0, rho = design.noise_level_m, design.disturbance_level_n, design.rho
     A = np.array(
         [
             [0.0, 1.0, 0.0, 0.0, 0.0],
@@ -238,14 +238,14 @@ def design_from_config(cfg: RigConfig, *, gamma: float | None = None, gamma_fact
     ``gamma`` (absolute) overrides ``gamma_factor``; both default to the config's design section
     (``design.gamma`` if present, else ``design.gamma_factor`` times gamma_min).
     """
-    d = cfg.section("design")
-    m = design_model(cfg.plant, d, cfg.section("controller"))
+    d = cfg.design
+    m = design_model(cfg.plant, d, cfg.controller)
     checks = check_assumptions(m)
-    eps = d["epsilon"]
-    gmin = gamma_min(m, eps, d["bisection_rel_tol"])
+    eps = d.epsilon
+    gmin = gamma_min(m, eps, d.bisection_rel_tol)
     if gamma is None and gamma_factor is None:
-        gamma = d.get("gamma")
-        gamma_factor = d["gamma_factor"]
+        gamma = d.gamma
+        gamma_factor = d.gamma_factor
     if gamma is None:
         assert gamma_factor is not None
         if not gamma_factor > 1.0:
@@ -257,7 +257,7 @@ def design_from_config(cfg: RigConfig, *, gamma: float | None = None, gamma_fact
         sol_p, sol_z = solve_riccatis(m, gamma, eps)
     except RiccatiError as exc:
         raise InfeasibleGamma(gamma, gmin, str(exc)) from None
-    gmin0 = gamma_min(m, 0.0, d["bisection_rel_tol"]) if eps > 0 else gmin
+    gmin0 = gamma_min(m, 0.0, d.bisection_rel_tol) if eps > 0 else gmin
     return HinfDesign(m, gamma, gmin, eps, sol_p.X, sol_z.X, sol_p.residual, sol_z.residual, gmin0, checks)
 
 

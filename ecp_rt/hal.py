@@ -69,7 +69,7 @@ class Units:
     """The single place where counts/metres and newtons/commands are converted, from the config."""
 
     def __init__(self, cfg: RigConfig) -> None:
-        cpm = cfg.section("encoder")["counts_per_m"]
+        cpm = cfg.encoder.counts_per_m
         self.counts_per_m = (cpm, cpm)
         self.force_limit_n = cfg.force_limit_n
 

@@ -82,17 +82,17 @@ class LoopSettings:
     @classmethod
     def from_config(cls, cfg: RigConfig, duration_s: float | None = None) -> LoopSettings:
         """Settings of ``cfg``; ``duration_s=None`` runs until stopped."""
-        lp, sf, bd = cfg.section("loop"), cfg.section("safety"), cfg.section("board")
+        lp, sf = cfg.loop, cfg.safety
         return cls(
             rate_hz=cfg.rate_hz,
-            max_consecutive_overruns=int(lp["max_consecutive_overruns"]),
-            travel_min_m=float(sf["travel_min_m"]),
-            travel_max_m=float(sf["travel_max_m"]),
-            max_step_m=float(sf["max_step_m"]),
-            link_timeout_s=float(bd["link_timeout_s"]),
+            max_consecutive_overruns=lp.max_consecutive_overruns,
+            travel_min_m=sf.travel_min_m,
+            travel_max_m=sf.travel_max_m,
+            max_step_m=sf.max_step_m,
+            link_timeout_s=cfg.board.link_timeout_s,
             qdo=cfg.qdo,
             duration_s=duration_s,
-            enable_grace_s=float(lp["enable_grace_s"]),
+            enable_grace_s=lp.enable_grace_s,
         )
 
 

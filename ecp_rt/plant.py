@@ -128,7 +128,7 @@ class SimulatedPlant:
         cfg: validated rig configuration (plant, simulation, encoder, actuator, setpoint, loop).
         x0: initial state in the paper's error coordinates (eq 32), ``(x1, x2, x3, x4, x5)``;
             ``qi = x1 + qdi``, ``vi = x2``, ``qo = x4 + qdo``, ``vo = x5`` (``x3`` is a controller
-            state and is ignored). Default: ``cfg.section("initial")["x0"]``.
+            state and is ignored). Default: ``cfg.initial.x0``.
         disturbance: ``w(t) -> (w11, w12)`` in N, evaluated once per sub-step at its midpoint.
         rate_hz: control rate; the period ``dt = 1 / rate_hz``. Default ``cfg.rate_hz``.
 
@@ -151,7 +151,7 @@ class SimulatedPlant:
         rate_hz: float | None = None,
     ) -> None:
         p = cfg.plant
-        sim = cfg.section("simulation")
+        sim = cfg.simulation
         self._m1, self._m2 = float(p.m1), float(p.m2)
         self._im1, self._im2 = 1.0 / self._m1, 1.0 / self._m2
         self._sg1, self._sg2 = float(p.sigma01), float(p.sigma02)
@@ -159,11 +159,11 @@ class SimulatedPlant:
         self._k = float(p.k)
         self._half = 0.5 * float(p.c)
         self._off = float(p.ab) + 0.5 * float(p.c)
-        self._smooth = sim["backlash_model"] == "smooth"
-        self._hs = model.smooth_eta_scale(float(p.c), cfg.section("design")["smooth_backlash"])
-        self._dahl = sim["friction_model"] == "dahl"
+        self._smooth = sim.backlash_model == "smooth"
+        self._hs = model.smooth_eta_scale(float(p.c), cfg.design.smooth_backlash)
+        self._dahl = sim.friction_model == "dahl"
         self._fast = not (self._smooth or self._dahl)  # dead zone + Coulomb: inlined hot path
-        s1, s2 = sim["dahl_sigma1"]
+        s1, s2 = sim.dahl_sigma1
         self._sig1, self._sig2 = float(s1), float(s2)
         self._flim = cfg.force_limit_n
         self._qdi, self._qdo = cfg.qdi, cfg.qdo
@@ -172,12 +172,12 @@ class SimulatedPlant:
         if not (math.isfinite(rate) and rate > 0.0):
             raise ValueError(f"rate_hz must be a finite number > 0, got {rate_hz!r}")
         self.dt = 1.0 / rate
-        self.substeps = int(sim["substeps"])
+        self.substeps = sim.substeps
         self._h = self.dt / self.substeps
         self._tol = 1e-10 * self._h
 
         if x0 is None:
-            x0 = cfg.section("initial")["x0"]
+            x0 = cfg.initial.x0
         x = [float(v) for v in x0]
         if len(x) != 5 or not all(math.isfinite(v) for v in x):
             raise ValueError(f"x0 must be 5 finite numbers (x1, x2, x3, x4, x5), got {list(x0)!r}")
@@ -201,10 +201,9 @@ class SimulatedPlant:
         self._dahlp: tuple[float, ...] = ()
         self._w_last = (0.0, 0.0)
 
-        enc = cfg.section("encoder")
-        self._cpm = float(enc["counts_per_m"])
-        self._noise_std = float(sim["noise_std_m"])
-        self._rng = np.random.default_rng(int(sim["noise_seed"]))
+        self._cpm = cfg.encoder.counts_per_m
+        self._noise_std = sim.noise_std_m
+        self._rng = np.random.default_rng(sim.noise_seed)
         self._noise: list[float] = []
         self._noise_i = 0
         self._counts = (0, 0)

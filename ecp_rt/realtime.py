@@ -160,9 +160,9 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
 
     Call it after starting other threads (the log writer), which keep the normal scheduler.
     """
-    lp = cfg.section("loop")
+    lp = cfg.loop
     rt = RealtimeSetup()
-    switch_us = float(lp["gil_switch_interval_us"])
+    switch_us = lp.gil_switch_interval_us
     if switch_us > 0:
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(switch_us / 1e6)
@@ -177,7 +177,7 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
         rt.warnings.append("cannot set the timer slack (prctl); sleeps may end up to 50 us late")
     if not scheduling:
         return rt
-    if lp["lock_memory"]:
+    if lp.lock_memory:
         if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             rt.applied.append("mlockall(MCL_CURRENT|MCL_FUTURE)")
             rt._undo.append(libc.munlockall)
@@ -187,7 +187,7 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
                 f"mlockall failed ({errno.errorcode.get(err, err) if err else 'no libc'}: needs CAP_IPC_LOCK or a "
                 "larger RLIMIT_MEMLOCK, see ulimit -l); memory is not locked, page faults may delay ticks"
             )
-    prio = int(lp["sched_fifo_priority"])
+    prio = lp.sched_fifo_priority
     if prio > 0:
         old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
         problem = set_sched_fifo(prio)
@@ -196,10 +196,10 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
             rt._undo.append(lambda: os.sched_setscheduler(0, old_policy, old_param))
         else:
             rt.warnings.append(problem)
-    dma_us = int(lp["cpu_dma_latency_us"])
+    dma_us = lp.cpu_dma_latency_us
     if dma_us >= 0:
         _hold_cpu_dma_latency(dma_us, rt)
-    cpu = int(lp["cpu_affinity"])
+    cpu = lp.cpu_affinity
     if cpu >= 0:
         try:
             old_cpus = os.sched_getaffinity(0)

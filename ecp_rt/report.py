@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import platform
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -13,7 +13,7 @@ from ecp_rt.design import DesignModel, design_from_config, design_model, gamma_m
 from ecp_rt.model import smooth_eta_scale, smooth_force
 from ecp_rt.scenarios import SCENARIOS, Trace, make_controller, metrics, run_closed_loop
 
-PAPER_LAMBDA = {"lambda1": 0.01, "lambda2": 0.1, "lambda3": 0.01}
+PAPER_LAMBDA = (0.01, 0.1, 0.01)  # the paper's lambda1, lambda2, lambda3
 
 # What the paper reports (section 4.3/4.4, Fig. 6-8); None where it gives no number.
 PAPER: dict[tuple[str, str], dict[str, float | None]] = {
@@ -37,14 +37,13 @@ class Report:
 
 def paper_design_model(cfg: RigConfig) -> DesignModel:
     """The paper's literal design problem: rho = 1, unit noise and disturbance levels in SI, its lambdas."""
-    d = cfg.section("design")
-    d.update(rho=1.0, noise_level_m=1.0, disturbance_level_n=1.0)
-    return design_model(cfg.plant, d, {**cfg.section("controller"), **PAPER_LAMBDA})
+    d = replace(cfg.design, rho=1.0, noise_level_m=1.0, disturbance_level_n=1.0)
+    l1, l2, l3 = PAPER_LAMBDA
+    return design_model(cfg.plant, d, replace(cfg.controller, lambda1=l1, lambda2=l2, lambda3=l3))
 
 
 def _paper_gamma_min(cfg: RigConfig) -> float:
-    d = cfg.section("design")
-    return gamma_min(paper_design_model(cfg), d["epsilon"], d["bisection_rel_tol"])
+    return gamma_min(paper_design_model(cfg), cfg.design.epsilon, cfg.design.bisection_rel_tol)
 
 
 def _backlash_fit(cfg: RigConfig, trace: Trace) -> dict:

@@ -59,8 +59,7 @@ def design_metadata(controller: Controller, cfg: RigConfig, design: HinfDesign |
     """
     meta = {"controller": controller.name}
     if design is None or not isinstance(controller, HinfController):
-        pi = cfg.section("pi")
-        meta.update({"kp": encode_array(pi["kp"]), "ki": encode_array(pi["ki"])})
+        meta.update({"kp": encode_array(cfg.pi.kp), "ki": encode_array(cfg.pi.ki)})
         return meta
     m = design.model
     meta.update(
@@ -111,7 +110,7 @@ def design_from_log(meta: dict[str, str], cfg: RigConfig, where: str = "log") ->
     exactly; P, Z, gamma come from the log. Raises :class:`LogError` if anything is missing or differs.
     """
     try:
-        model = design_model(cfg.plant, cfg.section("design"), cfg.section("controller"))
+        model = design_model(cfg.plant, cfg.design, cfg.controller)
         for name in _MATRICES:
             logged = decode_array(meta[name])
             mine = getattr(model, name)

@@ -101,7 +101,7 @@ def run_closed_loop(cfg: RigConfig, controller: Controller, scenario: Scenario, 
     f = np.array([(o.tau_cmd, o.tau, o.tau_d, o.u) for o in out]).reshape(-1, 4)
     # the smooth law's force at the same deflection d = x1 - x4, for Fig. 5 (off the simulation loop)
     p = cfg.plant
-    h = smooth_eta_scale(p.c, cfg.section("design")["smooth_backlash"])
+    h = smooth_eta_scale(p.c, cfg.design.smooth_backlash)
     smooth = np.array([smooth_force(d, p.k, h) for d in r[:, 1] - r[:, 3]])
     return Trace(r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], smooth)
 

@@ -70,7 +70,7 @@ def _read_control(rig: VirtualRig) -> None:
 def cmd_serve(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     faults = FaultSettings(args.drop, args.corrupt, args.duplicate, args.delay_prob, args.delay_ms, args.fault_direction)
-    link = SerialPtyLink() if args.transport == "serial" else SlcanPtyLink(int(cfg.section("board")["can_bitrate"]))
+    link = SerialPtyLink() if args.transport == "serial" else SlcanPtyLink(cfg.board.can_bitrate)
     try:
         rig = VirtualRig(
             cfg, link, _emit, faults=faults, seed=args.seed, board_counts_per_m=args.counts_per_m,

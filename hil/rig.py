@@ -422,15 +422,14 @@ class VirtualRig:
         period_us = round(1e6 / cfg.rate_hz)
         if abs(period_us - 1e6 / cfg.rate_hz) > 1e-6:
             raise ValueError(f"loop.rate_hz = {cfg.rate_hz:g} Hz is not a whole number of microseconds per sample")
-        cpm = float(cfg.section("encoder")["counts_per_m"]) if board_counts_per_m is None else float(board_counts_per_m)
+        cpm = cfg.encoder.counts_per_m if board_counts_per_m is None else float(board_counts_per_m)
         self.board = fwcore.board_defaults().with_(sample_period_us=period_us, counts_per_m=(cpm, cpm))
         self.core = FirmwareCore(self.board)
         self.plant = SimulatedPlant(cfg)
         self.period_s = period_us / 1e6
         self._period_us = period_us
         if switches_m is None:
-            safety = cfg.section("safety")
-            switches_m = (float(safety["travel_min_m"]) - 0.01, float(safety["travel_max_m"]) + 0.01)
+            switches_m = (cfg.safety.travel_min_m - 0.01, cfg.safety.travel_max_m + 0.01)
         self.switches_m = switches_m
         self.stall_at_s, self.stall_ms, self.disconnect_at_s = stall_at_s, stall_ms, disconnect_at_s
         self.spin_s = spin_s

@@ -16,7 +16,7 @@ from ecp_rt.plant import SimulatedPlant
 
 CFG = load_config()
 DT = 1.0 / CFG.rate_hz
-WATCHDOG_S = CFG.section("board")["watchdog_timeout_s"]
+WATCHDOG_S = CFG.board.watchdog_timeout_s
 
 
 def virtual_board(cfg=CFG, **kw) -> tuple[SimBoard, VirtualClock]:

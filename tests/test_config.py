@@ -18,7 +18,7 @@ def test_defaults_match_design_doc_table():
     cfg = load_config()
     p = cfg.plant
     assert (p.m1, p.m2, p.sigma01, p.sigma02, p.fc1, p.fc2, p.k, p.c, p.ab) == (1.3, 1.0, 2.0, 1.5, 0.3, 0.2, 400.0, 0.01, 0.005)
-    assert cfg.section("encoder")["counts_per_m"] == pytest.approx(2266 * 100)
+    assert cfg.encoder.counts_per_m == pytest.approx(2266 * 100)
     assert cfg.force_limit_n == 10.0 and cfg.rate_hz == 1000.0
     assert cfg.qdi == pytest.approx(0.030 - 0.005 - 0.005)
 
@@ -70,3 +70,25 @@ def test_default_text_documents_units():
     text = default_config_text()
     for unit in ("kg", "N s/m", "N/m", "counts/m", "Hz"):
         assert unit in text
+
+
+def test_typed_sections_match_the_schema_and_the_values() -> None:
+    """One frozen dataclass per section, with exactly the section's keys, holding the validated values."""
+    import dataclasses
+
+    from ecp_rt.config import SCHEMA, SECTION_TYPES
+
+    cfg = load_config()
+    assert set(SECTION_TYPES) == set(SCHEMA)
+    for name, cls in SECTION_TYPES.items():
+        assert {f.name for f in dataclasses.fields(cls)} == set(SCHEMA[name]), name
+        view = getattr(cfg, name)
+        assert isinstance(view, cls)
+        for key, value in cfg.data[name].items():
+            got = getattr(view, key)
+            assert got == (tuple(value) if isinstance(value, list) else value), (name, key)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(view, next(iter(SCHEMA[name])), 0)
+    changed = cfg.with_overrides({"loop": {"rate_hz": 500}})
+    assert changed.loop.rate_hz == 500.0 and isinstance(changed.loop.rate_hz, float) and cfg.loop.rate_hz == 1000.0
+    assert changed.board.can_bitrate == 1_000_000 and isinstance(changed.safety.travel_max_m, float)

@@ -1,5 +1,7 @@
 """H-infinity design: model, assumptions, Riccati solutions, gamma_min against a textbook synthesis."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.linalg as sla
@@ -50,19 +52,18 @@ def test_riccati_solver_refuses_imaginary_axis_modes():
 
 
 def test_design_model_is_linearization_of_f1_with_explicit_coupling(cfg):
-    d = cfg.section("design")
-    m = design_model(cfg.plant, d, cfg.section("controller"))
+    m = design_model(cfg.plant, cfg.design, cfg.controller)
     p = cfg.plant
     assert m.coupling_stiffness == p.k
     # x2' row: -T/m1 with T = k (x1 - x4), minus the regulator of eq 36
-    l = cfg.section("controller")
-    assert np.allclose(m.A[1], [-p.k / p.m1, -p.sigma01 / p.m1, -l["lambda1"] / p.m1, (p.k - l["lambda2"]) / p.m1, -l["lambda3"] / p.m1])
+    l = cfg.controller
+    assert np.allclose(m.A[1], [-p.k / p.m1, -p.sigma01 / p.m1, -l.lambda1 / p.m1, (p.k - l.lambda2) / p.m1, -l.lambda3 / p.m1])
     assert np.allclose(m.A[4], [p.k / p.m2, 0, 0, -p.k / p.m2, -p.sigma02 / p.m2])
     # A3, A4 hold exactly in the normalized form
     assert np.allclose(m.D12.T @ m.C1, 0) and np.allclose(m.D12.T @ m.D12, 1)
     assert np.allclose(m.B1 @ m.D21.T, 0) and np.allclose(m.D21 @ m.D21.T, np.eye(2))
-    d["coupling"] = "contact"
-    assert design_model(cfg.plant, d, cfg.section("controller")).coupling_stiffness < p.k
+    contact = dataclasses.replace(cfg.design, coupling="contact")
+    assert design_model(cfg.plant, contact, cfg.controller).coupling_stiffness < p.k
 
 
 def test_literal_tangent_is_refused_with_reason(cfg):
@@ -73,7 +74,7 @@ def test_literal_tangent_is_refused_with_reason(cfg):
 
 def test_default_design_solutions_are_verified(cfg):
     des = design_from_config(cfg)
-    assert des.gamma == pytest.approx(cfg.section("design")["gamma_factor"] * des.gamma_min)
+    assert des.gamma == pytest.approx(cfg.design.gamma_factor * des.gamma_min)
     for X, res in ((des.P, des.residual_P), (des.Z, des.residual_Z)):
         assert np.allclose(X, X.T)
         assert np.min(np.linalg.eigvalsh(X)) > 0
@@ -112,7 +113,7 @@ def test_feasibility_is_monotone_around_gamma_min(cfg):
 
 @pytest.mark.parametrize("weights", ["default", "paper"])
 def test_gamma_min_agrees_with_textbook_hinfsyn(cfg, weights):
-    m = design_model(cfg.plant, cfg.section("design"), cfg.section("controller")) if weights == "default" else paper_model(cfg)
+    m = design_model(cfg.plant, cfg.design, cfg.controller) if weights == "default" else paper_model(cfg)
     ours = gamma_min(m, epsilon=0.0, rel_tol=1e-6)
     ref = hinfsyn_gamma(m)
     assert ours == pytest.approx(ref, rel=0.01)

@@ -167,7 +167,7 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
         finally:
             daemon.kill()
             daemon.wait()
-    watchdog_ms = load_config(cfg).section("board")["watchdog_timeout_s"] * 1e3
+    watchdog_ms = load_config(cfg).board.watchdog_timeout_s * 1e3
     assert trip["force_n"] == 0.0 and trip["amp_enabled"] is False and trip["watchdog_ms"] == watchdog_ms
     # measured on the board's clock from the tick that received the last command: timeout + 2 ticks at most
     assert watchdog_ms < trip["since_last_command_ms"] <= watchdog_ms + 2.0

@@ -234,7 +234,7 @@ def test_watchdog_trip_of_the_board_stops_the_loop() -> None:
     board.drop_writes_after = 20  # the commands stop reaching the board
     r = lp.run()
     assert r.stop.kind is StopKind.FAULT and "WATCHDOG_TRIPPED" in r.stop.message
-    assert r.control_ticks == 20 + int(round(CFG.section("board")["watchdog_timeout_s"] / PERIOD))
+    assert r.control_ticks == 20 + int(round(CFG.board.watchdog_timeout_s / PERIOD))
     assert log.events[-1][0] == "shutdown"
 
 

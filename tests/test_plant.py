@@ -50,7 +50,7 @@ def block_exact(t: float, v0: float, m: float, s: float, fc: float) -> tuple[flo
 
 def test_initial_state_maps_error_coordinates_to_physical():
     p = SimulatedPlant(BASE)
-    x1, _, _, x4, _ = BASE.section("initial")["x0"]
+    x1, _, _, x4, _ = BASE.initial.x0
     qi, vi, qo, vo = p.state
     assert qi == pytest.approx(x1 + BASE.qdi, abs=1e-15)
     assert qo == pytest.approx(x4 + BASE.qdo, abs=1e-15)
@@ -509,7 +509,7 @@ def test_energy_never_increases_without_input(x1, x2, x4, x5, friction, backlash
 
 
 def test_quantization_to_counts():
-    cpm = BASE.section("encoder")["counts_per_m"]
+    cpm = BASE.encoder.counts_per_m
     p = SimulatedPlant(BASE, x0=[0.0, 0.037, 0.0, 0.0, -0.011])
     for _ in range(30):
         p.step(0.0)
@@ -524,7 +524,7 @@ def test_quantization_to_counts():
 
 def test_noise_is_seeded_and_reads_do_not_redraw():
     cfg = cfg_with(sim={"noise_std_m": 2e-5, "noise_seed": 7})
-    cpm = cfg.section("encoder")["counts_per_m"]
+    cpm = cfg.encoder.counts_per_m
 
     def record(c):
         p = SimulatedPlant(c, x0=[0.0] * 5)

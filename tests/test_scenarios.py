@@ -66,7 +66,7 @@ def test_trace_is_consistent(runs, cfg):
     assert np.all(np.abs(trace.tau) <= cfg.force_limit_n)
     assert np.allclose(trace.tau_d + trace.u, trace.tau_cmd)
     # quantized measurements: within one count of the true positions (no noise by default)
-    cpm = cfg.section("encoder")["counts_per_m"]
+    cpm = cfg.encoder.counts_per_m
     true_q = np.column_stack([trace.x[:, 0] + cfg.qdi, trace.x[:, 2] + cfg.qdo])
     assert np.max(np.abs(trace.y - true_q)) <= 0.5 / cpm + 1e-12
     assert m["duration_s"] == pytest.approx(10.0)

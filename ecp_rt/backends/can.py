@@ -282,7 +282,6 @@ class CanBoard(LinkBoard):
 
 def create_board(cfg: RigConfig, port: str | None = None) -> CanBoard:
     """The CAN board of ``cfg`` (HAL entry point): ``port`` overrides ``board.can_channel``."""
-    b = cfg.section("board")
-    interface = str(b["can_interface"])
-    kwargs = {"sleep_after_open": float(b["slcan_sleep_after_open_s"])} if interface == "slcan" else {}
-    return CanBoard(cfg, interface, port if port is not None else str(b["can_channel"]), int(b["can_bitrate"]), kwargs)
+    b = cfg.board
+    kwargs = {"sleep_after_open": b.slcan_sleep_after_open_s} if b.can_interface == "slcan" else {}
+    return CanBoard(cfg, b.can_interface, port if port is not None else b.can_channel, b.can_bitrate, kwargs)

@@ -217,13 +217,13 @@ class BoardLimits:
     @classmethod
     def from_config(cls, cfg: RigConfig, units: Units) -> BoardLimits:
         """``board.watchdog_timeout_s``, ``actuator.force_limit_n``, ``safety.travel_*_m`` and ``safety.max_step_m``."""
-        safety = cfg.section("safety")
-        tmin, tmax = float(safety["travel_min_m"]), float(safety["travel_max_m"])
+        safety = cfg.safety
+        tmin, tmax = safety.travel_min_m, safety.travel_max_m
         if not tmin < tmax:
             raise BoardError(f"safety.travel_min_m = {tmin:g} m must be below safety.travel_max_m = {tmax:g} m")
-        step = units.m_to_counts((float(safety["max_step_m"]), float(safety["max_step_m"])))
+        step = units.m_to_counts((safety.max_step_m, safety.max_step_m))
         return cls(
-            watchdog_us=_us(float(cfg.section("board")["watchdog_timeout_s"])),
+            watchdog_us=_us(cfg.board.watchdog_timeout_s),
             force_limit_mn=Units.newton_to_millinewton(units.force_limit_n),
             travel_min=units.m_to_counts((tmin, tmin)),
             travel_max=units.m_to_counts((tmax, tmax)),
@@ -398,8 +398,7 @@ class LinkBoard(Board):
         self.cfg = cfg
         self.units = Units(cfg)
         self.where = where
-        bcfg = cfg.section("board")
-        self.link_timeout_s = float(bcfg["link_timeout_s"])
+        self.link_timeout_s = cfg.board.link_timeout_s
         self.limits = BoardLimits.from_config(cfg, self.units)
         self.reply: p.HelloReply | None = None
         self.monitor: LinkMonitor | None = None

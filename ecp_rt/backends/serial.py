@@ -230,5 +230,4 @@ class SerialBoard(LinkBoard):
 
 def create_board(cfg: RigConfig, port: str | None = None) -> SerialBoard:
     """The serial board of ``cfg`` (HAL entry point): ``port`` overrides ``board.serial_port``."""
-    bcfg = cfg.section("board")
-    return SerialBoard(cfg, port if port is not None else str(bcfg["serial_port"]), int(bcfg["serial_baudrate"]))
+    return SerialBoard(cfg, port if port is not None else cfg.board.serial_port, cfg.board.serial_baudrate)

@@ -72,9 +72,8 @@ class SimBoard(Board):
         self._x0 = x0
         self.rate_hz = cfg.rate_hz
         self._dt = 1.0 / self.rate_hz
-        self._watchdog_s = float(cfg.section("board")["watchdog_timeout_s"])
-        safety = cfg.section("safety")
-        self._tmin, self._tmax = float(safety["travel_min_m"]), float(safety["travel_max_m"])
+        self._watchdog_s = cfg.board.watchdog_timeout_s
+        self._tmin, self._tmax = cfg.safety.travel_min_m, cfg.safety.travel_max_m
         self._plant: SimulatedPlant | None = None
         self._open = False
         self._rx: deque[tuple[float, BoardSample]] = deque()
@@ -111,10 +110,9 @@ class SimBoard(Board):
         self._rx.clear()
         self._rx.append((self._epoch, self._latch(0, 0.0)))
         self._open = True
-        p, sim = self.cfg.section("plant"), self.cfg.section("simulation")
+        p, sim = self.cfg.plant, self.cfg.simulation
         return BoardInfo(
-            name=f"ecp-rt simulated ECP-210 ({sim['backlash_model']} backlash c = {p['c']:g} m, "
-            f"{sim['friction_model']} friction)",
+            name=f"ecp-rt simulated ECP-210 ({sim.backlash_model} backlash c = {p.c:g} m, {sim.friction_model} friction)",
             protocol_version="sim",
             firmware_version=__version__,
             sample_rate_hz=self.rate_hz,
