@@ -2,7 +2,7 @@
 
     python bench/bench_control.py [--repeat 7] [--json]
 
-Targets (issue 2): one controller step <= 20 us median in CPython; a 10 s closed-loop simulation
+Targets: one controller step <= 20 us median in CPython; a 10 s closed-loop simulation
 at 1 kHz in <= 1 s wall (>= 10x faster than real time).
 """
 

@@ -1,7 +1,7 @@
 """Robustness scan of the design knobs: closed-loop runs over a grid and a set of plant/IC perturbations.
 
 The defaults in ecp_rt/data/default_rig.toml were chosen with this script (see docs/design.md,
-"Tuning"): it prints, per grid point and controller, how many perturbed cases meet the issue's
+"Tuning"): it prints, per grid point and controller, how many perturbed cases meet the
 targets (settling within 0.5 mm by 3.1 s and final error <= 0.1 mm at 10 s) and the spread of the
 metrics. Usage:
 

@@ -1,4 +1,4 @@
-"""Command line: ``ecp-rt design | sim | config`` (and the daemon's commands as they land).
+"""Command line: ``ecp-rt design | sim | report | config``, and the daemon's commands from :mod:`ecp_rt.cli_daemon`.
 
 User mistakes end in one clear line on stderr and a non-zero exit code (2 for bad configuration or
 arguments, 3 for an infeasible design), never in a traceback.

@@ -1,7 +1,7 @@
 """H-infinity design of the paper (eq 16-24): design model, assumptions A1-A4, Riccati solutions, gamma_min.
 
 Pure functions, no I/O. The design model is the linearization of f1 (eq 38) at the origin with an
-explicit coupling stiffness (DESIGN.md 2.1) and physically scaled weights (DESIGN.md 2.3):
+explicit coupling stiffness and physically scaled weights (docs/design.md section 3):
 
 * disturbances ``w = [w01/n0, w02/n0, w11/d0, w12/d0]`` normalized by the expected noise level ``n0`` (m)
   and force-disturbance level ``d0`` (N), so that ``B1 = g1(0) diag(n0, n0, d0, d0)``;

@@ -116,7 +116,7 @@ def settling_time(t: np.ndarray, err: np.ndarray, band: float = SETTLING_BAND_M)
 
 
 def metrics(trace: Trace) -> dict:
-    """The issue's metrics of a run (x4 is the cart-2 error)."""
+    """The metrics of a run (docs/design.md section 9; x4 is the cart-2 error)."""
     t, x4 = trace.t, trace.x[:, 2]
     dt = float(t[1] - t[0]) if t.size > 1 else 0.0
     late = t >= RMS_FROM_S

@@ -122,6 +122,6 @@ def test_gamma_min_agrees_with_textbook_hinfsyn(cfg, weights):
 def test_paper_weights_make_gamma_099_infeasible(cfg):
     m = paper_model(cfg)
     gmin = gamma_min(m, epsilon=1e-5)
-    assert 1.5 < gmin < 1.7  # DESIGN.md 2.2: about 1.60 with the default rig
+    assert 1.5 < gmin < 1.7  # about 1.60 with the default rig (docs/design.md, deviation 4)
     with pytest.raises(RiccatiError):
         solve_riccatis(m, 0.99, 1e-5)

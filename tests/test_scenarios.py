@@ -1,4 +1,5 @@
-"""The paper's experiments in simulation, against the issue's targets (default rig, paper's initial conditions).
+"""The paper's experiments in simulation, against the design targets of docs/design.md section 7 (default rig,
+paper's initial conditions).
 
 The default weights and gains were chosen with bench/scan_design.py for robustness over a set of
 plant and initial-condition perturbations (docs/design.md, "Tuning"); these tests check the
