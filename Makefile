@@ -32,6 +32,7 @@ stress-test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check ecp_rt hil bench tests firmware_bridge
+	$(BIN)/ruff format --check ecp_rt hil bench tests firmware_bridge
 	$(BIN)/mypy
 
 bench: $(STAMP)

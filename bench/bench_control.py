@@ -1,4 +1,5 @@
-"""Controller and simulation speed: prints medians (the machine may be shared: rerun on an idle one).
+"""Controller and simulation speed: prints medians (the machine may be shared: rerun on an idle
+one).
 
     python bench/bench_control.py [--repeat 7] [--json]
 
@@ -20,7 +21,8 @@ from ecp_rt.scenarios import SCENARIOS, make_controller, run_closed_loop
 
 
 def step_us(controller, y_seq, repeat: int) -> float:
-    """Median over ``repeat`` runs of the mean time per step over ``y_seq`` (a recorded closed loop)."""
+    """Median over ``repeat`` runs of the mean time per step over ``y_seq`` (a recorded closed
+    loop)."""
     runs = []
     for _ in range(repeat):
         controller.reset()
@@ -32,7 +34,9 @@ def step_us(controller, y_seq, repeat: int) -> float:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--repeat", type=int, default=7)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
@@ -63,9 +67,15 @@ def main() -> None:
         return
     for name, us in out["controller_step_us"].items():
         print(f"controller step {name:13s} median {us:6.2f} us   (target <= 20 us)")
-    print(f"plant step (10 sub-steps)     {out['plant_step_us']:6.2f} us   (one pass over the perturbed run)")
+    print(
+        f"plant step (10 sub-steps)     {out['plant_step_us']:6.2f} us   (one pass over the "
+        "perturbed run)"
+    )
     for scenario, wall in out["sim_10s_wall_s"].items():
-        print(f"10 s closed loop at 1 kHz, {scenario:11s} median {wall:5.3f} s wall = {10.0 / wall:5.1f}x real time (target >= 10x)")
+        print(
+            f"10 s closed loop at 1 kHz, {scenario:11s} median {wall:5.3f} s wall = "
+            f"{10.0 / wall:5.1f}x real time (target >= 10x)"
+        )
 
 
 if __name__ == "__main__":

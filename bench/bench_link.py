@@ -1,29 +1,33 @@
 """Link benchmarks against the virtual rig: prints figures (medians over --repeat runs).
 
-    python bench/bench_link.py [--duration 60] [--can-duration 10] [--repeat 1] [--spin-us 0] [--json]
+    python bench/bench_link.py [--duration 60] [--can-duration 10] [--repeat 1] [--spin-us 0]
+                               [--json]
 
-Serial over a pseudo-terminal (``ecp-hil serve --transport serial`` + ``ecp-rt run --backend serial``):
+Serial over a pseudo-terminal (``ecp-hil serve --transport serial`` + ``ecp-rt run --backend
+serial``):
 
-- round trip, measured by the rig on one clock: a TELEMETRY frame leaves the board -> the FORCE_COMMAND
-  answering it arrives (pty both ways, the driver's decode, the H-infinity step, the encode); target
-  p99 <= 500 us (the command must land before the next tick);
+- round trip, measured by the rig on one clock: a TELEMETRY frame leaves the board -> the
+  FORCE_COMMAND answering it arrives (pty both ways, the driver's decode, the H-infinity step, the
+  encode); target p99 <= 500 us (the command must land before the next tick);
 - the daemon's loop at 1 kHz for --duration s: overruns (target 0), lateness, compute;
-- for context, the raw pseudo-terminal ping-pong between two processes on this machine, and the driver's
-  per-sample protocol work (decode one telemetry frame, encode one command).
+- for context, the raw pseudo-terminal ping-pong between two processes on this machine, and the
+  driver's per-sample protocol work (decode one telemetry frame, encode one command).
 
-CAN at 1 kHz: frames per sample (target <= 4) and bus load at 1 Mbit/s (target < 50 %), from the DLC of
-every frame on python-can's ``virtual`` bus (driver + rig in-process, worst-case bit stuffing as in
-docs/protocol.md section 7), and the daemon over SLCAN (``ecp-rt run --backend can``) for --can-duration s.
+CAN at 1 kHz: frames per sample (target <= 4) and bus load at 1 Mbit/s (target < 50 %), from the DLC
+of every frame on python-can's ``virtual`` bus (driver + rig in-process, worst-case bit stuffing as
+in docs/protocol.md section 7), and the daemon over SLCAN (``ecp-rt run --backend can``) for
+--can-duration s.
 
 Command coverage over SLCAN: the share of enabled board ticks whose fresh force command answered the
-sample just before (a command that misses its tick is overwritten by the next one), counted by the rig;
-the driver with ecp-rt's SLCAN bus (``ecp_rt.backends.slcan``) and, for comparison, with python-can's
-stock ``slcan`` bus, each in-process against ``ecp-hil serve --transport slcan`` for --can-duration s.
+sample just before (a command that misses its tick is overwritten by the next one), counted by the
+rig; the driver with ecp-rt's SLCAN bus (``ecp_rt.backends.slcan``) and, for comparison, with
+python-can's stock ``slcan`` bus, each in-process against ``ecp-hil serve --transport slcan`` for
+--can-duration s.
 
-Both rig and daemon ask for SCHED_FIFO (rig 20, daemon 10 through loop.sched_fifo_priority); a machine
-that refuses it runs them normally (the daemon's JSON says so). The run configuration keeps the loop going
-through overruns (to count them) and uses a 0.1 s link timeout / 0.2 s watchdog, so a scheduling gap of the
-machine shows in the figures instead of ending the run.
+Both rig and daemon ask for SCHED_FIFO (rig 20, daemon 10 through loop.sched_fifo_priority); a
+machine that refuses it runs them normally (the daemon's JSON says so). The run configuration keeps
+the loop going through overruns (to count them) and uses a 0.1 s link timeout / 0.2 s watchdog, so a
+scheduling gap of the machine shows in the figures instead of ending the run.
 """
 
 from __future__ import annotations
@@ -50,11 +54,11 @@ import can
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from ecp_rt import protocol as p  # noqa: E402
-from ecp_rt.backends.can import CanBoard  # noqa: E402
-from ecp_rt.config import load_config  # noqa: E402
-from ecp_rt.scenarios import make_controller  # noqa: E402
-from hil.rig import CanBusLink, VirtualRig  # noqa: E402
+from ecp_rt import protocol as p
+from ecp_rt.backends.can import CanBoard
+from ecp_rt.config import load_config
+from ecp_rt.scenarios import make_controller
+from hil.rig import CanBusLink, VirtualRig
 
 BENCH_CONFIG = """\
 [loop]
@@ -67,12 +71,14 @@ watchdog_timeout_s = 0.2
 
 
 def frame_bits(dlc: int) -> int:
-    """Worst-case bits on the bus of a classic 11-bit frame (interframe space included), protocol.md 7."""
+    """Worst-case bits on the bus of a classic 11-bit frame (interframe space included), protocol.md
+    7."""
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
 def codec_us(n: int = 5000) -> dict[str, float]:
-    """The serial driver's per-sample protocol work: decode one TELEMETRY frame, encode one FORCE_COMMAND (us)."""
+    """The serial driver's per-sample protocol work: decode one TELEMETRY frame, encode one
+    FORCE_COMMAND (us)."""
     wire = p.encode_frame(p.Telemetry(123456, (-2266, 2266), 1500, 0x103, 0, 77, 1, 0, 0), 42)
     dec = p.FrameDecoder()
     t = time.perf_counter()
@@ -115,7 +121,8 @@ def pty_ping_pong(n: int = 2000) -> dict[str, float]:
 
 
 def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the parent dies (no orphaned rigs after a crashed run)."""
+    """In the child before exec: SIGTERM when the parent dies (no orphaned rigs after a crashed
+    run)."""
     libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
     libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
 
@@ -124,8 +131,14 @@ class RigProcess:
     """``ecp-hil serve`` as a subprocess, its events collected."""
 
     def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", *args], cwd=REPO, text=True,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=_die_with_parent)  # fmt: skip
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "hil.cli", "serve", *args],
+            cwd=REPO,
+            text=True,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            preexec_fn=_die_with_parent,
+        )
         assert self.proc.stdout is not None
         self.path = self.proc.stdout.readline().strip()
         self.events: list[dict[str, Any]] = []
@@ -147,9 +160,26 @@ class RigProcess:
 
 def daemon_run(backend: str, port: str, duration: float, cfg_path: str) -> dict[str, Any]:
     r = subprocess.run(
-        [sys.executable, "-m", "ecp_rt.cli", "run", "--backend", backend, "--port", port, "--duration", str(duration),
-         "--json", "--realtime", "--config", cfg_path], cwd=REPO, capture_output=True, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "ecp_rt.cli",
+            "run",
+            "--backend",
+            backend,
+            "--port",
+            port,
+            "--duration",
+            str(duration),
+            "--json",
+            "--realtime",
+            "--config",
+            cfg_path,
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     if not r.stdout.strip():
         raise RuntimeError(f"ecp-rt run failed (exit {r.returncode}): {r.stderr.strip()}")
     summary: dict[str, Any] = json.loads(r.stdout)
@@ -163,15 +193,24 @@ def serial_run(duration: float, cfg_path: str, spin_us: float) -> dict[str, Any]
     finally:
         stats = rig.stop()
     return {
-        "round_trip_p50_us": stats["round_trip_us"]["p50"], "round_trip_p99_us": stats["round_trip_us"]["p99"],
-        "round_trips": stats["round_trip_us"]["n"], "overruns": d["overruns"], "control_ticks": d["control_ticks"],
-        "seq_gaps": d["seq_gaps"], "stop": d["stop_reason"], "loop_lateness_p50_us": d["lateness_us"]["p50"],
-        "loop_lateness_p99_us": d["lateness_us"]["p99"], "loop_lateness_max_us": d["lateness_us"]["max"],
-        "compute_p50_us": d["compute_us"]["p50"], "compute_p99_us": d["compute_us"]["p99"],
-        "rig_tick_late_p50_us": stats["lateness_us"]["p50"], "rig_tick_late_p99_us": stats["lateness_us"]["p99"],
-        "rig_late_ticks": stats["late_ticks"], "watchdog_trips": stats["core"]["watchdog_trips"],
+        "round_trip_p50_us": stats["round_trip_us"]["p50"],
+        "round_trip_p99_us": stats["round_trip_us"]["p99"],
+        "round_trips": stats["round_trip_us"]["n"],
+        "overruns": d["overruns"],
+        "control_ticks": d["control_ticks"],
+        "seq_gaps": d["seq_gaps"],
+        "stop": d["stop_reason"],
+        "loop_lateness_p50_us": d["lateness_us"]["p50"],
+        "loop_lateness_p99_us": d["lateness_us"]["p99"],
+        "loop_lateness_max_us": d["lateness_us"]["max"],
+        "compute_p50_us": d["compute_us"]["p50"],
+        "compute_p99_us": d["compute_us"]["p99"],
+        "rig_tick_late_p50_us": stats["lateness_us"]["p50"],
+        "rig_tick_late_p99_us": stats["lateness_us"]["p99"],
+        "rig_late_ticks": stats["late_ticks"],
+        "watchdog_trips": stats["core"]["watchdog_trips"],
         "daemon_realtime": d["realtime"],
-    }  # fmt: skip
+    }
 
 
 def can_virtual(duration: float) -> dict[str, Any]:
@@ -213,12 +252,15 @@ def can_virtual(duration: float) -> dict[str, Any]:
     frames = sorted(len(w) for w in samples)
     bits = sorted(sum(frame_bits(d) for d in w) for w in samples)
     return {
-        "samples": len(samples), "frames_per_sample_mean": sum(frames) / len(frames),
-        "frames_per_sample_p99": frames[int(0.99 * len(frames))], "frames_per_sample_max": frames[-1],
-        "bus_load_mean_pct": sum(bits) / len(bits) / 1000 * 100, "bus_load_p99_window_pct": bits[int(0.99 * len(bits))] / 10,
+        "samples": len(samples),
+        "frames_per_sample_mean": sum(frames) / len(frames),
+        "frames_per_sample_p99": frames[int(0.99 * len(frames))],
+        "frames_per_sample_max": frames[-1],
+        "bus_load_mean_pct": sum(bits) / len(bits) / 1000 * 100,
+        "bus_load_p99_window_pct": bits[int(0.99 * len(bits))] / 10,
         "design_worst_case_pct": (2 * frame_bits(8) + 2 * frame_bits(5)) / 10,
         "commands_coalesced": board.link_stats()["commands_coalesced"],
-    }  # fmt: skip
+    }
 
 
 def can_slcan(duration: float, cfg_path: str) -> dict[str, Any]:
@@ -230,15 +272,23 @@ def can_slcan(duration: float, cfg_path: str) -> dict[str, Any]:
     core = stats["core"]
     ticks = d["samples"]
     return {
-        "control_ticks": d["control_ticks"], "overruns": d["overruns"], "stop": d["stop_reason"],
-        "frames_per_sample_mean": (core["can_tx_frames"] + core["can_rx_frames"] + core["can_rx_bad"]) / max(1, ticks),
-        "loop_lateness_p50_us": d["lateness_us"]["p50"], "loop_lateness_p99_us": d["lateness_us"]["p99"],
-        "round_trip_p50_us": stats["round_trip_us"]["p50"], "round_trip_p99_us": stats["round_trip_us"]["p99"],
-    }  # fmt: skip
+        "control_ticks": d["control_ticks"],
+        "overruns": d["overruns"],
+        "stop": d["stop_reason"],
+        "frames_per_sample_mean": (
+            core["can_tx_frames"] + core["can_rx_frames"] + core["can_rx_bad"]
+        )
+        / max(1, ticks),
+        "loop_lateness_p50_us": d["lateness_us"]["p50"],
+        "loop_lateness_p99_us": d["lateness_us"]["p99"],
+        "round_trip_p50_us": stats["round_trip_us"]["p50"],
+        "round_trip_p99_us": stats["round_trip_us"]["p99"],
+    }
 
 
 def slcan_coverage(duration: float, stock: bool) -> dict[str, Any]:
-    """The CAN driver in-process over the rig's SLCAN pty at 1 kHz; ``stock``: python-can's own slcan bus."""
+    """The CAN driver in-process over the rig's SLCAN pty at 1 kHz; ``stock``: python-can's own
+    slcan bus."""
     from can.interfaces.slcan import slcanBus
 
     from ecp_rt.backends import can as can_backend
@@ -266,9 +316,11 @@ def slcan_coverage(duration: float, stock: bool) -> dict[str, Any]:
         stats = rig.stop()
     return {
         "coverage_pct": 100.0 * stats["commands_on_time"] / max(1, stats["ticks_enabled"]),
-        "ticks_enabled": stats["ticks_enabled"], "late_commands": link["late_commands"],
-        "round_trip_p50_us": stats["round_trip_us"]["p50"], "round_trip_p99_us": stats["round_trip_us"]["p99"],
-    }  # fmt: skip
+        "ticks_enabled": stats["ticks_enabled"],
+        "late_commands": link["late_commands"],
+        "round_trip_p50_us": stats["round_trip_us"]["p50"],
+        "round_trip_p99_us": stats["round_trip_us"]["p99"],
+    }
 
 
 def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -281,11 +333,22 @@ def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=60.0, help="serial closed-loop run, s (default 60)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--duration", type=float, default=60.0, help="serial closed-loop run, s (default 60)"
+    )
     ap.add_argument("--can-duration", type=float, default=10.0, help="CAN runs, s (default 10)")
-    ap.add_argument("--repeat", type=int, default=1, help="runs per figure, medians printed (default 1)")
-    ap.add_argument("--spin-us", type=float, default=0.0, help="the rig's busy-wait before each tick (default 0)")
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="runs per figure, medians printed (default 1)"
+    )
+    ap.add_argument(
+        "--spin-us",
+        type=float,
+        default=0.0,
+        help="the rig's busy-wait before each tick (default 0)",
+    )
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -294,37 +357,81 @@ def main() -> None:
         out = {
             "codec_us": _median([codec_us() for _ in range(a.repeat)]),
             "pty_ping_pong_us": _median([pty_ping_pong() for _ in range(a.repeat)]),
-            "serial": _median([serial_run(a.duration, cfg_path, a.spin_us) for _ in range(a.repeat)]),
+            "serial": _median(
+                [serial_run(a.duration, cfg_path, a.spin_us) for _ in range(a.repeat)]
+            ),
             "can_virtual": _median([can_virtual(a.can_duration) for _ in range(a.repeat)]),
             "can_slcan": _median([can_slcan(a.can_duration, cfg_path) for _ in range(a.repeat)]),
-            "slcan_coverage": _median([slcan_coverage(a.can_duration, stock=False) for _ in range(a.repeat)]),
-            "slcan_coverage_stock": _median([slcan_coverage(a.can_duration, stock=True) for _ in range(a.repeat)]),
+            "slcan_coverage": _median(
+                [slcan_coverage(a.can_duration, stock=False) for _ in range(a.repeat)]
+            ),
+            "slcan_coverage_stock": _median(
+                [slcan_coverage(a.can_duration, stock=True) for _ in range(a.repeat)]
+            ),
         }
     if a.json:
         print(json.dumps(out, indent=2))
         return
-    s, cv, cs, pp, cc = out["serial"], out["can_virtual"], out["can_slcan"], out["pty_ping_pong_us"], out["codec_us"]
-    print(f"serial codec per sample     decode telemetry {cc['decode_telemetry']:.1f} us, encode command {cc['encode_command']:.1f} us")
+    s, cv, cs, pp, cc = (
+        out["serial"],
+        out["can_virtual"],
+        out["can_slcan"],
+        out["pty_ping_pong_us"],
+        out["codec_us"],
+    )
+    print(
+        f"serial codec per sample     decode telemetry {cc['decode_telemetry']:.1f} us, encode "
+        f"command {cc['encode_command']:.1f} us"
+    )
     print(f"pty ping-pong (context)     p50 {pp['p50']:.0f} us, p99 {pp['p99']:.0f} us")
-    print(f"serial round trip           p50 {s['round_trip_p50_us']:.0f} us, p99 {s['round_trip_p99_us']:.0f} us "
-          f"(target p99 <= 500 us; {s['round_trips']} commands)")  # fmt: skip
-    print(f"serial closed loop {a.duration:g} s    {s['control_ticks']} ticks, {s['overruns']} overruns (target 0), "
-          f"{s['seq_gaps']} seq gaps, stop: {s['stop']}")  # fmt: skip
-    print(f"  loop lateness             p50 {s['loop_lateness_p50_us']:.0f} us, p99 {s['loop_lateness_p99_us']:.0f} us, "
-          f"max {s['loop_lateness_max_us']:.0f} us; compute p50 {s['compute_p50_us']:.0f} us, p99 {s['compute_p99_us']:.0f} us")  # fmt: skip
-    print(f"  rig tick lateness         p50 {s['rig_tick_late_p50_us']:.0f} us, p99 {s['rig_tick_late_p99_us']:.0f} us, "
-          f"{s['rig_late_ticks']} ticks > 1 ms late; board watchdog trips {s['watchdog_trips']}")  # fmt: skip
-    print(f"CAN frames per sample       mean {cv['frames_per_sample_mean']:.2f}, p99 {cv['frames_per_sample_p99']}, "
-          f"max {cv['frames_per_sample_max']} (target <= 4; virtual bus, {cv['samples']} samples)")  # fmt: skip
-    print(f"CAN bus load at 1 Mbit/s    mean {cv['bus_load_mean_pct']:.1f} %, p99 window {cv['bus_load_p99_window_pct']:.1f} %, "
-          f"design worst case {cv['design_worst_case_pct']:.1f} % (target < 50 %)")  # fmt: skip
-    print(f"CAN over SLCAN {a.can_duration:g} s       {cs['control_ticks']} ticks, {cs['overruns']} overruns, "
-          f"{cs['frames_per_sample_mean']:.2f} frames/sample, round trip p50 {cs['round_trip_p50_us']:.0f} us, "
-          f"p99 {cs['round_trip_p99_us']:.0f} us; stop: {cs['stop']}")  # fmt: skip
-    for key, label in (("slcan_coverage", "ecp-rt's SLCAN bus "), ("slcan_coverage_stock", "python-can's slcan")):
+    print(
+        f"serial round trip           p50 {s['round_trip_p50_us']:.0f} us, p99 "
+        f"{s['round_trip_p99_us']:.0f} us "
+        f"(target p99 <= 500 us; {s['round_trips']} commands)"
+    )
+    print(
+        f"serial closed loop {a.duration:g} s    {s['control_ticks']} ticks, {s['overruns']} "
+        "overruns (target 0), "
+        f"{s['seq_gaps']} seq gaps, stop: {s['stop']}"
+    )
+    print(
+        f"  loop lateness             p50 {s['loop_lateness_p50_us']:.0f} us, p99 "
+        f"{s['loop_lateness_p99_us']:.0f} us, "
+        f"max {s['loop_lateness_max_us']:.0f} us; compute p50 {s['compute_p50_us']:.0f} us, p99 "
+        f"{s['compute_p99_us']:.0f} us"
+    )
+    print(
+        f"  rig tick lateness         p50 {s['rig_tick_late_p50_us']:.0f} us, p99 "
+        f"{s['rig_tick_late_p99_us']:.0f} us, "
+        f"{s['rig_late_ticks']} ticks > 1 ms late; board watchdog trips {s['watchdog_trips']}"
+    )
+    print(
+        f"CAN frames per sample       mean {cv['frames_per_sample_mean']:.2f}, p99 "
+        f"{cv['frames_per_sample_p99']}, "
+        f"max {cv['frames_per_sample_max']} (target <= 4; virtual bus, {cv['samples']} samples)"
+    )
+    print(
+        f"CAN bus load at 1 Mbit/s    mean {cv['bus_load_mean_pct']:.1f} %, p99 window "
+        f"{cv['bus_load_p99_window_pct']:.1f} %, "
+        f"design worst case {cv['design_worst_case_pct']:.1f} % (target < 50 %)"
+    )
+    print(
+        f"CAN over SLCAN {a.can_duration:g} s       {cs['control_ticks']} ticks, {cs['overruns']} "
+        "overruns, "
+        f"{cs['frames_per_sample_mean']:.2f} frames/sample, round trip p50 "
+        f"{cs['round_trip_p50_us']:.0f} us, "
+        f"p99 {cs['round_trip_p99_us']:.0f} us; stop: {cs['stop']}"
+    )
+    for key, label in (
+        ("slcan_coverage", "ecp-rt's SLCAN bus "),
+        ("slcan_coverage_stock", "python-can's slcan"),
+    ):
         c = out[key]
-        print(f"SLCAN coverage, {label}  {c['coverage_pct']:.1f} % of {c['ticks_enabled']} ticks answered on time; "
-              f"round trip p50 {c['round_trip_p50_us']:.0f} us, p99 {c['round_trip_p99_us']:.0f} us")  # fmt: skip
+        print(
+            f"SLCAN coverage, {label}  {c['coverage_pct']:.1f} % of {c['ticks_enabled']} ticks "
+            "answered on time; "
+            f"round trip p50 {c['round_trip_p50_us']:.0f} us, p99 {c['round_trip_p99_us']:.0f} us"
+        )
 
 
 if __name__ == "__main__":

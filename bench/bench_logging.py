@@ -29,8 +29,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ecp_rt.mcaplog import McapLogger  # noqa: E402
-from ecp_rt.sample import Sample  # noqa: E402
+from ecp_rt.mcaplog import McapLogger
+from ecp_rt.sample import Sample
 
 COUNTS_PER_M = 226_600.0  # 2266 counts/cm
 DT = 1e-3
@@ -69,9 +69,22 @@ def realistic_run(seconds: float = 60.0, seed: int = 1) -> list[Sample]:
         compute = 140.0 + abs(rng.gauss(0, 25.0))
         t_host += DT + rng.gauss(0, 8e-6)
         out.append(
-            Sample(t_host, t, n, (c1, c2), qm, tuple(xi), tau_d, u, tau_cmd, tau,
-                   lateness, compute, 0x1 | (0x4 if tau != tau_cmd else 0))
-        )  # fmt: skip
+            Sample(
+                t_host,
+                t,
+                n,
+                (c1, c2),
+                qm,
+                tuple(xi),
+                tau_d,
+                u,
+                tau_cmd,
+                tau,
+                lateness,
+                compute,
+                0x1 | (0x4 if tau != tau_cmd else 0),
+            )
+        )
         # plant: backlash dead zone, viscous + Coulomb friction (stiction), semi-implicit Euler
         d = qi - qo
         tb = k * (d - c / 2) if d >= c / 2 else k * (d + c / 2) if d <= -c / 2 else 0.0
@@ -94,10 +107,13 @@ def realistic_run(seconds: float = 60.0, seed: int = 1) -> list[Sample]:
     return out
 
 
-def write_log(path: Path, samples: list[Sample], compression: str = "zstd") -> tuple[float, float, int]:
+def write_log(
+    path: Path, samples: list[Sample], compression: str = "zstd"
+) -> tuple[float, float, int]:
     """Queue all samples with the writer asleep, then time ``close()``.
 
-    Returns (wall-clock s, CPU s of the process: the writer thread, the main thread only waits, bytes).
+    Returns (wall-clock s, CPU s of the process: the writer thread, the main thread only waits,
+    bytes).
     """
     log = McapLogger(path, queue_size=len(samples) + 100, poll_s=3600.0, compression=compression)
     log.write_metadata("config", {"toml": "# bench\n"})
@@ -153,7 +169,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--json", action="store_true", help="also measure a JSON encoding for comparison")
+    ap.add_argument(
+        "--json", action="store_true", help="also measure a JSON encoding for comparison"
+    )
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -170,14 +188,19 @@ def main() -> None:
                 rates.append(n / dt)
                 cpu_rates.append(n / cpu)
             print(
-                f"  {comp:4s}: writer throughput {statistics.median(rates):9,.0f} samples/s wall-clock "
-                f"(median; min {min(rates):,.0f}), {statistics.median(cpu_rates):9,.0f} samples per CPU-second; "
+                f"  {comp:4s}: writer throughput {statistics.median(rates):9,.0f} samples/s "
+                "wall-clock "
+                f"(median; min {min(rates):,.0f}), {statistics.median(cpu_rates):9,.0f} samples "
+                "per CPU-second; "
                 f"{size / n:6.1f} bytes/sample, {size / 1e6:.2f} MB for the run"
             )
     print(f"  loop side: log_sample {loop_side_cost_ns(samples):.0f} ns (median)")
     if args.json:
         json_size, json_rate = json_encoding(samples)
-        print(f"  JSON encoding, for comparison: {json_size:.1f} bytes/sample, {json_rate:,.0f} samples/s")
+        print(
+            f"  JSON encoding, for comparison: {json_size:.1f} bytes/sample, {json_rate:,.0f} "
+            "samples/s"
+        )
 
 
 if __name__ == "__main__":

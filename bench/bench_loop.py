@@ -1,4 +1,5 @@
-"""Benchmark of the control loop on the sim backend, as the daemon runs it (`ecp-rt run` subprocesses).
+"""Benchmark of the control loop on the sim backend, as the daemon runs it (`ecp-rt run`
+subprocesses).
 
     python bench/bench_loop.py [--duration 60] [--runs 3] [--fast-duration 10] [--json]
 
@@ -38,7 +39,8 @@ import tempfile
 import time
 from pathlib import Path
 
-RELAXED = Path(__file__).with_name("relaxed.toml").read_text()  # counts every overrun instead of stopping
+# counts every overrun instead of stopping
+RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
 REALTIME = RELAXED  # --realtime with the configured defaults (SCHED_FIFO 49, mlockall)
 
 
@@ -47,8 +49,22 @@ def ecp_rt_run(args: list[str], cfg_text: str, tmp: Path, scenario: str = "pertu
     cfg = tmp / "bench.toml"
     cfg.write_text(cfg_text)
     log = tmp / "bench.mcap"
-    cmd = [sys.executable, "-m", "ecp_rt.cli", "run", "--backend", "sim", "--scenario", scenario,
-           "--config", str(cfg), "--log", str(log), "--json", *args]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "ecp_rt.cli",
+        "run",
+        "--backend",
+        "sim",
+        "--scenario",
+        scenario,
+        "--config",
+        str(cfg),
+        "--log",
+        str(log),
+        "--json",
+        *args,
+    ]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0
@@ -77,22 +93,38 @@ def sleep_floor(seconds: float, period: float = 1e-3) -> dict:
     return {"p50": lat[n // 2], "p99": lat[int(n * 0.99)], "max": lat[-1]}
 
 
-_FLOOR_RE = re.compile(r"p50 ([\d.]+) us, p99 ([\d.]+) us, p99.9 ([\d.]+) us, max ([\d.]+) us; periods overrun (\d+)")
+_FLOOR_RE = re.compile(
+    r"p50 ([\d.]+) us, p99 ([\d.]+) us, p99.9 ([\d.]+) us, max ([\d.]+) us; periods overrun (\d+)"
+)
 
 
 def c_timer_floor(seconds: float, fifo: bool, tmp: Path) -> dict | None:
-    """bench/timer_floor.c at 1 kHz: the kernel timer's own lateness (us); None without a C compiler."""
+    """bench/timer_floor.c at 1 kHz: the kernel timer's own lateness (us); None without a C
+    compiler."""
     exe = tmp / "timer_floor"
     if not exe.exists():
         src = Path(__file__).with_name("timer_floor.c")
-        if subprocess.run(["cc", "-O2", "-std=c99", "-o", str(exe), str(src)], capture_output=True, check=False).returncode:
+        if subprocess.run(
+            ["cc", "-O2", "-std=c99", "-o", str(exe), str(src)], capture_output=True, check=False
+        ).returncode:
             return None
-    out = subprocess.run([str(exe), "1000", str(seconds), *(["fifo"] if fifo else [])], capture_output=True, text=True, check=False)
+    out = subprocess.run(
+        [str(exe), "1000", str(seconds), *(["fifo"] if fifo else [])],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     m = _FLOOR_RE.search(out.stdout)
     if m is None:
         return None
-    return {"p50": float(m[1]), "p99": float(m[2]), "p99.9": float(m[3]), "max": float(m[4]), "overruns": int(m[5]),
-            "fifo_refused": "refused" in out.stderr}  # fmt: skip
+    return {
+        "p50": float(m[1]),
+        "p99": float(m[2]),
+        "p99.9": float(m[3]),
+        "max": float(m[4]),
+        "overruns": int(m[5]),
+        "fifo_refused": "refused" in out.stderr,
+    }
 
 
 def median(runs: list[dict], *path: str) -> float:
@@ -116,9 +148,14 @@ def summarize(label: str, runs: list[dict]) -> dict:
         "samples": median(runs, "samples"),
         "stops": [r["stop_reason"] for r in runs if r["stop_kind"] != "duration"],
         "per_run": [
-            {"lateness_us": r["lateness_us"], "overruns": r["overruns"], "log_dropped": r["log_dropped"],
-             "compute_us": r["compute_us"]} for r in runs
-        ],  # fmt: skip
+            {
+                "lateness_us": r["lateness_us"],
+                "overruns": r["overruns"],
+                "log_dropped": r["log_dropped"],
+                "compute_us": r["compute_us"],
+            }
+            for r in runs
+        ],
         "warnings": sorted({w for r in runs for w in r["warnings"]}),
     }
     return s
@@ -126,13 +163,18 @@ def summarize(label: str, runs: list[dict]) -> dict:
 
 def print_rt(s: dict) -> None:
     la, co = s["lateness_us"], s["compute_us"]
-    print(f"  {s['label']:<32} lateness p50 {la['p50']:7.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us | "
-          f"compute p50 {co['p50']:4.0f}  p99 {co['p99']:5.0f} us | overruns {s['overruns']:6.0f} | "
-          f"log drops {s['log_dropped']:.0f}")  # fmt: skip
+    print(
+        f"  {s['label']:<32} lateness p50 {la['p50']:7.0f}  p99 {la['p99']:7.0f}  max "
+        f"{la['max']:8.0f} us | "
+        f"compute p50 {co['p50']:4.0f}  p99 {co['p99']:5.0f} us | overruns {s['overruns']:6.0f} | "
+        f"log drops {s['log_dropped']:.0f}"
+    )
     for r in s["per_run"]:
         la = r["lateness_us"]
-        print(f"  {'':<34}run: p50 {la['p50']:5.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us, "
-              f"overruns {r['overruns']}, drops {r['log_dropped']}")  # fmt: skip
+        print(
+            f"  {'':<34}run: p50 {la['p50']:5.0f}  p99 {la['p99']:7.0f}  max {la['max']:8.0f} us, "
+            f"overruns {r['overruns']}, drops {r['log_dropped']}"
+        )
     for w in s["warnings"]:
         print(f"  {'':<34}{w}")
     for stop in s["stops"]:
@@ -141,44 +183,98 @@ def print_rt(s: dict) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=60.0, help="seconds per real-time run (default 60)")
-    ap.add_argument("--runs", type=int, default=3, help="runs per figure; medians are quoted (default 3)")
-    ap.add_argument("--fast-duration", type=float, default=10.0, help="simulated seconds of the fast run (default 10)")
-    ap.add_argument("--rates", default="1000,5000", help="real-time rates in Hz, comma-separated (default 1000,5000)")
-    ap.add_argument("--only", choices=("realtime", "fast"), help="run only the real-time or only the fast-mode figures")
-    ap.add_argument("--gil-compare", action="store_true", help="also run 1 kHz --realtime with Python's 5 ms GIL switch interval")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--duration", type=float, default=60.0, help="seconds per real-time run (default 60)"
+    )
+    ap.add_argument(
+        "--runs", type=int, default=3, help="runs per figure; medians are quoted (default 3)"
+    )
+    ap.add_argument(
+        "--fast-duration",
+        type=float,
+        default=10.0,
+        help="simulated seconds of the fast run (default 10)",
+    )
+    ap.add_argument(
+        "--rates",
+        default="1000,5000",
+        help="real-time rates in Hz, comma-separated (default 1000,5000)",
+    )
+    ap.add_argument(
+        "--only",
+        choices=("realtime", "fast"),
+        help="run only the real-time or only the fast-mode figures",
+    )
+    ap.add_argument(
+        "--gil-compare",
+        action="store_true",
+        help="also run 1 kHz --realtime with Python's 5 ms GIL switch interval",
+    )
     ap.add_argument("--json", action="store_true", help="print all figures as JSON")
     args = ap.parse_args()
 
     text = not args.json
     out: dict = {"cpus": os.cpu_count(), "load_before": os.getloadavg()}
     if text:
-        print(f"ecp-rt loop benchmark: sim backend, hinf controller, logging on; {args.runs} runs each, medians; "
-              f"{out['cpus']} CPUs; load {out['load_before'][0]:.2f}", flush=True)  # fmt: skip
+        print(
+            f"ecp-rt loop benchmark: sim backend, hinf controller, logging on; {args.runs} runs "
+            "each, medians; "
+            f"{out['cpus']} CPUs; load {out['load_before'][0]:.2f}",
+            flush=True,
+        )
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         realtime, fast_mode = args.only != "fast", args.only != "realtime"
-        floor = [] if not realtime else [sleep_floor(min(args.duration, 10.0)) for _ in range(args.runs)]
-        f = out["sleep_floor_us"] = {k: statistics.median(x[k] for x in floor) for k in ("p50", "p99", "max")} if floor else {}
+        floor = (
+            []
+            if not realtime
+            else [sleep_floor(min(args.duration, 10.0)) for _ in range(args.runs)]
+        )
+        f = out["sleep_floor_us"] = (
+            {k: statistics.median(x[k] for x in floor) for k in ("p50", "p99", "max")}
+            if floor
+            else {}
+        )
         if text and realtime:
-            print(f"host floor (bare sleep loop, 1 ms deadlines): lateness p50 {f['p50']:.0f}  p99 {f['p99']:.0f}  "
-                  f"max {f['max']:.0f} us", flush=True)  # fmt: skip
+            print(
+                f"host floor (bare sleep loop, 1 ms deadlines): lateness p50 {f['p50']:.0f}  p99 "
+                f"{f['p99']:.0f}  "
+                f"max {f['max']:.0f} us",
+                flush=True,
+            )
             for fifo in (False, True):
-                c = out[f"c_timer_floor{'_fifo' if fifo else ''}_us"] = c_timer_floor(min(args.duration, 10.0), fifo, tmp)
+                c = out[f"c_timer_floor{'_fifo' if fifo else ''}_us"] = c_timer_floor(
+                    min(args.duration, 10.0), fifo, tmp
+                )
                 if c is not None:
-                    print(f"host floor (C clock_nanosleep{', SCHED_FIFO' if fifo and not c['fifo_refused'] else ''}): lateness "
-                          f"p50 {c['p50']:.0f}  p99 {c['p99']:.0f}  p99.9 {c['p99.9']:.0f}  max {c['max']:.0f} us, "
-                          f"{c['overruns']} periods overrun", flush=True)  # fmt: skip
+                    fifo_note = ", SCHED_FIFO" if fifo and not c["fifo_refused"] else ""
+                    print(
+                        f"host floor (C clock_nanosleep{fifo_note}): lateness p50 {c['p50']:.0f}  "
+                        f"p99 {c['p99']:.0f}  p99.9 {c['p99.9']:.0f}  max {c['max']:.0f} us, "
+                        f"{c['overruns']} periods overrun",
+                        flush=True,
+                    )
             print(f"real time, perturbed scenario, {args.duration:g} s per run:", flush=True)
         dur = ["--duration", str(args.duration)]
         figures = []
         for rate in (float(r) for r in args.rates.split(",")) if realtime else ():
             name = f"{rate / 1000:g}khz"
-            figures += [(name, f"{rate / 1000:g} kHz", ["--rate", repr(rate)], RELAXED),
-                        (f"{name}_realtime", f"{rate / 1000:g} kHz --realtime", ["--rate", repr(rate), "--realtime"], REALTIME)]  # fmt: skip
+            figures += [
+                (name, f"{rate / 1000:g} kHz", ["--rate", repr(rate)], RELAXED),
+                (
+                    f"{name}_realtime",
+                    f"{rate / 1000:g} kHz --realtime",
+                    ["--rate", repr(rate), "--realtime"],
+                    REALTIME,
+                ),
+            ]
         for key, label, extra, cfg_text in figures:
-            out[key] = summarize(label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)])
+            out[key] = summarize(
+                label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)]
+            )
             if text:
                 print_rt(out[key])
         if realtime and args.gil_compare:
@@ -186,35 +282,50 @@ def main() -> None:
             gil_runs: dict[str, list[dict]] = {"configured": [], "5 ms": []}
             for _ in range(args.runs):
                 gil_runs["configured"].append(ecp_rt_run([*dur, "--realtime"], REALTIME, tmp))
-                gil_runs["5 ms"].append(ecp_rt_run([*dur, "--realtime"], REALTIME + "gil_switch_interval_us = 0\n", tmp))
+                gil_runs["5 ms"].append(
+                    ecp_rt_run([*dur, "--realtime"], REALTIME + "gil_switch_interval_us = 0\n", tmp)
+                )
             for name, runs in gil_runs.items():
                 key = "gil_compare_" + name.replace(" ", "")
                 out[key] = summarize(f"1 kHz --realtime, GIL {name}", runs)
                 if text:
                     print_rt(out[key])
         for scenario in ("perturbed", "unperturbed") if fast_mode else ():
-            fast = [ecp_rt_run(["--fast", "--duration", str(args.fast_duration)], RELAXED, tmp, scenario) for _ in range(args.runs)]
+            fast = [
+                ecp_rt_run(
+                    ["--fast", "--duration", str(args.fast_duration)], RELAXED, tmp, scenario
+                )
+                for _ in range(args.runs)
+            ]
             fa = out[f"fast_{scenario}"] = {
                 "scenario": scenario,
                 "simulated_s": args.fast_duration,
                 "speed_loop_x": median(fast, "speed_vs_real_time"),
-                "speed_command_x": statistics.median(args.fast_duration / r["command_wall_s"] for r in fast),
+                "speed_command_x": statistics.median(
+                    args.fast_duration / r["command_wall_s"] for r in fast
+                ),
                 "loop_wall_s": median(fast, "loop_wall_s"),
                 "command_wall_s": statistics.median(r["command_wall_s"] for r in fast),
                 "log_dropped": median(fast, "log_dropped"),
                 "per_run_speed_loop_x": [r["speed_vs_real_time"] for r in fast],
             }
             if text:
-                print(f"fast mode, {fa['simulated_s']:g} s at 1 kHz, {scenario}: {fa['speed_loop_x']:.1f}x real time (loop, "
-                      f"{fa['loop_wall_s']:.2f} s), {fa['speed_command_x']:.1f}x for the whole command ({fa['command_wall_s']:.2f} s "
-                      f"incl. start-up and design); log drops {fa['log_dropped']:.0f}; runs "
-                      f"{', '.join(f'{x:.1f}x' for x in fa['per_run_speed_loop_x'])}", flush=True)  # fmt: skip
+                print(
+                    f"fast mode, {fa['simulated_s']:g} s at 1 kHz, {scenario}: "
+                    f"{fa['speed_loop_x']:.1f}x real time (loop, "
+                    f"{fa['loop_wall_s']:.2f} s), {fa['speed_command_x']:.1f}x for the whole "
+                    f"command ({fa['command_wall_s']:.2f} s "
+                    f"incl. start-up and design); log drops {fa['log_dropped']:.0f}; runs "
+                    f"{', '.join(f'{x:.1f}x' for x in fa['per_run_speed_loop_x'])}",
+                    flush=True,
+                )
     out["load_after"] = os.getloadavg()
     if text:
         print(f"load after: {out['load_after'][0]:.2f}")
     else:
         json.dump(out, sys.stdout, indent=2)
         print()
+
 
 if __name__ == "__main__":
     main()

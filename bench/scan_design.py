@@ -1,4 +1,5 @@
-"""Robustness scan of the design knobs: closed-loop runs over a grid and a set of plant/IC perturbations.
+"""Robustness scan of the design knobs: closed-loop runs over a grid and a set of plant/IC
+perturbations.
 
 The defaults in ecp_rt/data/default_rig.toml were chosen with this script (see docs/design.md,
 "Tuning"): it prints, per grid point and controller, how many perturbed cases meet the
@@ -33,27 +34,50 @@ PERTURBATIONS: dict[str, dict] = {
 def evaluate(args: tuple) -> dict:
     (rho, noise, lambda1, factor), controller, duration, integral = args
     base = load_config().with_overrides(
-        {"design": {"rho": rho, "noise_level_m": noise, "gamma_factor": factor}, "controller": {"lambda1": lambda1, "integral": integral}}
+        {
+            "design": {"rho": rho, "noise_level_m": noise, "gamma_factor": factor},
+            "controller": {"lambda1": lambda1, "integral": integral},
+        }
     )
     design = design_from_config(base)  # designed for the nominal plant, run on the perturbed ones
     cases = {}
     for name, override in PERTURBATIONS.items():
         cfg = base.with_overrides(override, name) if override else base
-        trace = run_closed_loop(cfg, make_controller(controller, cfg, design), SCENARIOS["unperturbed"], duration)
+        trace = run_closed_loop(
+            cfg, make_controller(controller, cfg, design), SCENARIOS["unperturbed"], duration
+        )
         cases[name] = metrics(trace)
-    ok = sum(1 for m in cases.values() if m["settling_time_s"] is not None and m["settling_time_s"] <= 3.1 and m["final_error_m"] <= 1e-4)
-    return {"rho": rho, "noise": noise, "lambda1": lambda1, "gamma_factor": factor, "controller": controller, "ok": ok, "cases": cases}
+    ok = sum(
+        1
+        for m in cases.values()
+        if m["settling_time_s"] is not None
+        and m["settling_time_s"] <= 3.1
+        and m["final_error_m"] <= 1e-4
+    )
+    return {
+        "rho": rho,
+        "noise": noise,
+        "lambda1": lambda1,
+        "gamma_factor": factor,
+        "controller": controller,
+        "ok": ok,
+        "cases": cases,
+    }
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--rho", type=float, nargs="+", default=[50.0, 100.0, 200.0])
     p.add_argument("--noise", type=float, nargs="+", default=[1e-3, 2e-3])
     p.add_argument("--lambda1", type=float, nargs="+", default=[200.0, 300.0, 500.0])
     p.add_argument("--gamma-factor", type=float, nargs="+", default=[1.5, 2.5])
     p.add_argument("--controllers", nargs="+", default=["hinf", "hinf-nominal"])
     p.add_argument("--duration", type=float, default=10.0)
-    p.add_argument("--integral", choices=["filter", "measured"], default="filter", help="controller.integral")
+    p.add_argument(
+        "--integral", choices=["filter", "measured"], default="filter", help="controller.integral"
+    )
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
@@ -67,10 +91,15 @@ def main() -> None:
             settle = [m["settling_time_s"] for m in r["cases"].values()]
             final = [m["final_error_m"] * 1e3 for m in r["cases"].values()]
             peak = [m["peak_force_n"] for m in r["cases"].values()]
-            fmt = lambda xs, f: " ".join("  -  " if x is None else format(x, f) for x in xs)  # noqa: E731
+
+            def fmt(xs: list, f: str) -> str:
+                return " ".join("  -  " if x is None else format(x, f) for x in xs)
+
             print(
-                f"rho {r['rho']:5g} noise {r['noise']:.0e} l1 {r['lambda1']:4g} gf {r['gamma_factor']:3g} {r['controller']:12s} "
-                f"ok {r['ok']}/{len(settle)} | settle {fmt(settle, '5.2f')} | final mm {fmt(final, '5.3f')} | peak N {fmt(peak, '4.1f')}",
+                f"rho {r['rho']:5g} noise {r['noise']:.0e} l1 {r['lambda1']:4g} gf "
+                f"{r['gamma_factor']:3g} {r['controller']:12s} "
+                f"ok {r['ok']}/{len(settle)} | settle {fmt(settle, '5.2f')} | final mm "
+                f"{fmt(final, '5.3f')} | peak N {fmt(peak, '4.1f')}",
                 flush=True,
             )
 

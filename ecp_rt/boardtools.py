@@ -18,7 +18,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from ecp_rt.config import RigConfig
-from ecp_rt.hal import ZERO_BOTH, ZERO_CART1, ZERO_CART2, Board, BoardError, BoardInfo, BoardSample, Status, make_board
+from ecp_rt.hal import (
+    ZERO_BOTH,
+    ZERO_CART1,
+    ZERO_CART2,
+    Board,
+    BoardError,
+    BoardInfo,
+    BoardSample,
+    Status,
+    make_board,
+)
 
 CARTS = {"1": ZERO_CART1, "2": ZERO_CART2, "both": ZERO_BOTH}
 
@@ -45,8 +55,11 @@ def _sample(board: Board, what: str) -> BoardSample:
     return s
 
 
-def zero_encoders(cfg: RigConfig, backend: str, port: str | None, carts: str = "both") -> ZeroResult:
-    """Open the board (amplifier stays disabled), ZERO the selected carts, confirm on a fresh sample, close."""
+def zero_encoders(
+    cfg: RigConfig, backend: str, port: str | None, carts: str = "both"
+) -> ZeroResult:
+    """Open the board (amplifier stays disabled), ZERO the selected carts, confirm on a fresh
+    sample, close."""
     if carts not in CARTS:
         raise ValueError(f"carts must be one of {', '.join(CARTS)}, got {carts!r}")
     board = make_board(backend, cfg, port)
@@ -62,10 +75,13 @@ def zero_encoders(cfg: RigConfig, backend: str, port: str | None, carts: str = "
         # a cart may move by a count or so between the ZERO and the sample (vibration, a hand on it)
         if mask & bit and abs(after.counts[i]) > 2:
             raise BoardError(
-                f"cart {i + 1} reads {after.counts[i]} counts right after the ZERO (expected about 0): "
+                f"cart {i + 1} reads {after.counts[i]} counts right after the ZERO (expected about "
+                "0): "
                 "was it moving? Hold the carts still and zero again"
             )
-    return ZeroResult(info.name, carts, before.counts, after.counts, board.units.counts_to_m(after.counts))
+    return ZeroResult(
+        info.name, carts, before.counts, after.counts, board.units.counts_to_m(after.counts)
+    )
 
 
 @dataclass
@@ -95,9 +111,17 @@ def status_names(bits: int) -> list[str]:
 
 def _report(info: BoardInfo, board: Board, s: BoardSample) -> BoardReport:
     return BoardReport(
-        info.name, info.protocol_version, info.firmware_version, info.sample_rate_hz, s.seq, s.t_board_s,
-        s.counts, board.units.counts_to_m(s.counts), s.applied_force_n, status_names(s.status),
-    )  # fmt: skip
+        info.name,
+        info.protocol_version,
+        info.firmware_version,
+        info.sample_rate_hz,
+        s.seq,
+        s.t_board_s,
+        s.counts,
+        board.units.counts_to_m(s.counts),
+        s.applied_force_n,
+        status_names(s.status),
+    )
 
 
 def board_status(
@@ -110,7 +134,8 @@ def board_status(
     on_report: Callable[[BoardReport], None] | None = None,
 ) -> BoardReport:
     """Open the board (amplifier disabled), report its first sample and, for ``watch_s`` seconds of
-    board time (``math.inf``: until Ctrl-C), one sample every ``every_s``; close. Returns the last report.
+    board time (``math.inf``: until Ctrl-C), one sample every ``every_s``; close. Returns the last
+    report.
 
     Every sample is read (none is left to queue up); ``on_report`` gets each report as it is made.
     """

@@ -1,4 +1,5 @@
-"""Command line: ``ecp-rt design | sim | report | config``, and the daemon's commands from :mod:`ecp_rt.cli_daemon`.
+"""Command line: ``ecp-rt design | sim | report | config``, and the daemon's commands from
+:mod:`ecp_rt.cli_daemon`.
 
 User mistakes end in one clear line on stderr and a non-zero exit code (2 for bad configuration or
 arguments, 3 for an infeasible design), never in a traceback.
@@ -7,10 +8,10 @@ arguments, 3 for an infeasible design), never in a traceback.
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict
 import sys
-from typing import Any, Sequence
-
+from collections.abc import Sequence
+from dataclasses import asdict
+from typing import Any
 
 from ecp_rt import __version__
 from ecp_rt.cliargs import EPILOG_UNITS as EPILOG
@@ -19,15 +20,27 @@ from ecp_rt.cliargs import print_json as _print_json
 from ecp_rt.config import RigConfig, default_config_text, load_config
 from ecp_rt.errors import EcpRtError
 
+
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults (default: built-in ECP-210 values)")
+    p.add_argument(
+        "--config",
+        metavar="F",
+        help="rig configuration TOML merged over the defaults (default: built-in ECP-210 values)",
+    )
 
 
 def _params(cfg: RigConfig) -> dict[str, Any]:
-    return {**asdict(cfg.plant), "qdo": cfg.qdo, "qdi": cfg.qdi, "force_limit_n": cfg.force_limit_n, "rate_hz": cfg.rate_hz}
+    return {
+        **asdict(cfg.plant),
+        "qdo": cfg.qdo,
+        "qdi": cfg.qdi,
+        "force_limit_n": cfg.force_limit_n,
+        "rate_hz": cfg.rate_hz,
+    }
 
 
 def cmd_design(args: argparse.Namespace) -> int:
+    """``ecp-rt design``: the H-infinity design and its checks."""
     from ecp_rt.design import InfeasibleGamma, design_from_config
 
     cfg = load_config(args.config)
@@ -35,21 +48,38 @@ def cmd_design(args: argparse.Namespace) -> int:
         des = design_from_config(cfg, gamma=args.gamma, gamma_factor=args.gamma_factor)
     except InfeasibleGamma as exc:
         if args.json:
-            _print_json({"feasible": False, "gamma": exc.gamma, "gamma_min": exc.gamma_min, "error": str(exc), "params": _params(cfg)})
+            _print_json(
+                {
+                    "feasible": False,
+                    "gamma": exc.gamma,
+                    "gamma_min": exc.gamma_min,
+                    "error": str(exc),
+                    "params": _params(cfg),
+                }
+            )
         raise
     if args.json:
         _print_json({**des.to_dict(), "params": _params(cfg)})
         return 0
-    print(f"coupling stiffness : {des.model.coupling_stiffness:g} N/m ({des.model.coupling_choice})")
-    print(f"gamma_min          : {des.gamma_min:.6g} (epsilon = {des.epsilon:g}); unperturbed {des.gamma_min_unperturbed:.6g}")
+    print(
+        f"coupling stiffness : {des.model.coupling_stiffness:g} N/m ({des.model.coupling_choice})"
+    )
+    print(
+        f"gamma_min          : {des.gamma_min:.6g} (epsilon = {des.epsilon:g}); unperturbed "
+        f"{des.gamma_min_unperturbed:.6g}"
+    )
     print(f"gamma              : {des.gamma:.6g}")
     print(f"residuals          : eq 23 {des.residual_P:.2e}, eq 24 {des.residual_Z:.2e}")
     print("K = B2'P           : " + " ".join(f"{v:.5g}" for v in des.K[0]))
-    print("assumptions        : " + ", ".join(f"{name}: {'ok' if ok else 'FAIL'}" for name, ok in des.checks.items()))
+    print(
+        "assumptions        : "
+        + ", ".join(f"{name}: {'ok' if ok else 'FAIL'}" for name, ok in des.checks.items())
+    )
     return 0
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    """``ecp-rt sim``: a paper scenario in closed loop, metrics and figures."""
     from ecp_rt.design import design_from_config
     from ecp_rt.plots import RunSignals, plot_runs, plot_transmitted_force
     from ecp_rt.scenarios import SCENARIOS, make_controller, metrics, run_closed_loop
@@ -64,14 +94,28 @@ def cmd_sim(args: argparse.Namespace) -> int:
         controller = make_controller(name, cfg, design)
         traces[name] = run_closed_loop(cfg, controller, SCENARIOS[args.scenario], args.duration)
     trace = traces[args.controller]
-    result = {"scenario": args.scenario, "controller": args.controller, "rate_hz": cfg.rate_hz, **metrics(trace)}
+    result = {
+        "scenario": args.scenario,
+        "controller": args.controller,
+        "rate_hz": cfg.rate_hz,
+        **metrics(trace),
+    }
     if args.compare:
-        result["compare"] = {name: metrics(t) for name, t in traces.items() if name != args.controller}
+        result["compare"] = {
+            name: metrics(t) for name, t in traces.items() if name != args.controller
+        }
     if args.plot:
-        runs = [RunSignals(n, t.t, t.x[:, 0], t.x[:, 2], t.xi[:, 1], t.xi[:, 4], t.tau) for n, t in traces.items()]
+        runs = [
+            RunSignals(n, t.t, t.x[:, 0], t.x[:, 2], t.xi[:, 1], t.xi[:, 4], t.tau)
+            for n, t in traces.items()
+        ]
         stem = "_".join([args.scenario, *names])
         files = plot_runs(runs, args.plot, stem)
-        files.append(plot_transmitted_force(trace.t, trace.transmitted, trace.transmitted_smooth, args.plot, stem))
+        files.append(
+            plot_transmitted_force(
+                trace.t, trace.transmitted, trace.transmitted_smooth, args.plot, stem
+            )
+        )
         result["plots"] = [str(f) for f in files]
     if args.json:
         _print_json(result)
@@ -82,6 +126,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    """``ecp-rt report``: the paper's figures next to the simulated ones, as markdown."""
     from pathlib import Path
 
     from ecp_rt.report import build_report, to_json, to_markdown
@@ -103,6 +148,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_config(args: argparse.Namespace) -> int:
+    """``ecp-rt config``: the defaults or a merged, validated configuration."""
     if args.defaults:
         sys.stdout.write(default_config_text())
         return 0
@@ -112,51 +158,112 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``ecp-rt`` argument parser with every command."""
     parser = argparse.ArgumentParser(
         prog="ecp-rt",
-        description="Discontinuous H-infinity regulator for the ECP Model 210 rectilinear plant with backlash and friction.",
+        description="Discontinuous H-infinity regulator for the ECP Model 210 rectilinear plant "
+        "with backlash and friction.",
         epilog=EPILOG,
     )
     parser.add_argument("--version", action="version", version=f"ecp-rt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("design", help="solve the H-infinity design (eq 16-24) and print gamma, P, Z, K", epilog=EPILOG)
+    p = sub.add_parser(
+        "design",
+        help="solve the H-infinity design (eq 16-24) and print gamma, P, Z, K",
+        epilog=EPILOG,
+    )
     _add_config(p)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--gamma", type=_positive_float, metavar="G", help="absolute attenuation level (must exceed gamma_min)")
-    g.add_argument("--gamma-factor", type=_positive_float, metavar="F", help="gamma = F x gamma_min (F > 1; default from the config)")
-    p.add_argument("--json", action="store_true", help="print one JSON object (matrices as nested lists, normalized form)")
+    g.add_argument(
+        "--gamma",
+        type=_positive_float,
+        metavar="G",
+        help="absolute attenuation level (must exceed gamma_min)",
+    )
+    g.add_argument(
+        "--gamma-factor",
+        type=_positive_float,
+        metavar="F",
+        help="gamma = F x gamma_min (F > 1; default from the config)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object (matrices as nested lists, normalized form)",
+    )
     p.set_defaults(func=cmd_design)
 
     from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
 
-    p = sub.add_parser("sim", help="closed-loop simulation of one of the paper's experiments", epilog=EPILOG)
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="unperturbed", help="experiment (default: unperturbed, Fig. 6)")
-    p.add_argument("--controller", choices=CONTROLLERS, default="hinf", help="controller (default: hinf)")
-    p.add_argument(
-        "--compare", choices=CONTROLLERS, action="append", default=[], metavar="CONTROLLER",
-        help="also run this controller (repeatable): its metrics under 'compare', its curves in the same figures",
+    p = sub.add_parser(
+        "sim", help="closed-loop simulation of one of the paper's experiments", epilog=EPILOG
     )
-    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated time in s (default 10)")
-    p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control rate, overrides loop.rate_hz")
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="unperturbed",
+        help="experiment (default: unperturbed, Fig. 6)",
+    )
+    p.add_argument(
+        "--controller", choices=CONTROLLERS, default="hinf", help="controller (default: hinf)"
+    )
+    p.add_argument(
+        "--compare",
+        choices=CONTROLLERS,
+        action="append",
+        default=[],
+        metavar="CONTROLLER",
+        help="also run this controller (repeatable): its metrics under 'compare', its curves in "
+        "the same figures",
+    )
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="simulated time in s (default 10)",
+    )
+    p.add_argument(
+        "--rate", type=_positive_float, metavar="HZ", help="control rate, overrides loop.rate_hz"
+    )
     _add_config(p)
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--plot", metavar="DIR", help="write paper-style PNG figures into DIR")
     p.set_defaults(func=cmd_sim)
 
-    p = sub.add_parser("report", help="run the paper's experiments and tabulate paper vs. simulation (docs/results.md)", epilog=EPILOG)
+    p = sub.add_parser(
+        "report",
+        help="run the paper's experiments and tabulate paper vs. simulation (docs/results.md)",
+        epilog=EPILOG,
+    )
     _add_config(p)
-    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated time per run (default 10)")
-    p.add_argument("-o", "--output", metavar="FILE", help="write the Markdown table to FILE instead of stdout")
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="simulated time per run (default 10)",
+    )
+    p.add_argument(
+        "-o", "--output", metavar="FILE", help="write the Markdown table to FILE instead of stdout"
+    )
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead")
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("config", help="validate a configuration or print the defaults", epilog=EPILOG)
+    p = sub.add_parser(
+        "config", help="validate a configuration or print the defaults", epilog=EPILOG
+    )
     _add_config(p)
-    p.add_argument("--defaults", action="store_true", help="print the default configuration with units and provenance")
+    p.add_argument(
+        "--defaults",
+        action="store_true",
+        help="print the default configuration with units and provenance",
+    )
     p.add_argument("--json", action="store_true", help="print the merged configuration as JSON")
     p.set_defaults(func=cmd_config)
     from ecp_rt.cli_daemon import add_commands
+
     add_commands(sub)
     return parser
 

@@ -1,4 +1,5 @@
-"""The daemon's commands: ``ecp-rt run | status | zero | replay | plot | export`` (added to ``ecp-rt`` by :func:`add_commands`)."""
+"""The daemon's commands: ``ecp-rt run | status | zero | replay | plot | export`` (added to
+``ecp-rt`` by :func:`add_commands`)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from ecp_rt.cliargs import positive_float as _positive_float
 from ecp_rt.cliargs import print_json as _print_json
 from ecp_rt.hal import BACKENDS
 from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
+
 
 def _us(v: float | None) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:.0f} us"
@@ -34,7 +36,8 @@ modes:
               (loop.cpu_dma_latency_us); each falls back with a warning when not permitted
   (both real-time modes set 1 ns timer slack and Python's GIL switch interval to
   loop.gil_switch_interval_us)
-  --fast      sim only: a virtual clock, as fast as the CPU allows; the same loop and controller code
+  --fast      sim only: a virtual clock, as fast as the CPU allows; the same loop and controller
+  code
 
 The board's sample clock paces the loop; tick k is due at t0 + k/rate. A tick that writes its force
 after the next sample is due is an overrun; loop.max_consecutive_overruns in a row stop the run.
@@ -48,17 +51,27 @@ exit codes:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """``ecp-rt run``: the daemon (see :mod:`ecp_rt.daemon`)."""
     from ecp_rt.stop import StopFlag, install_signal_handlers
 
     flag = StopFlag()
-    install_signal_handlers(flag)  # before the heavy imports: a signal while starting is a clean stop too
+    # before the heavy imports: a signal while starting is a clean stop too
+    install_signal_handlers(flag)
     from ecp_rt.daemon import RunOptions, run_daemon
 
     mode = "fast" if args.fast else "realtime" if args.realtime else "normal"
     opts = RunOptions(
-        backend=args.backend, config=args.config, duration_s=args.duration, rate_hz=args.rate, log_path=args.log,
-        mode=mode, controller=args.controller, scenario=args.scenario, port=args.port, command_line=list(sys.argv),
-    )  # fmt: skip
+        backend=args.backend,
+        config=args.config,
+        duration_s=args.duration,
+        rate_hz=args.rate,
+        log_path=args.log,
+        mode=mode,
+        controller=args.controller,
+        scenario=args.scenario,
+        port=args.port,
+        command_line=list(sys.argv),
+    )
     status = sys.stderr if (sys.stdout.isatty() and not args.json) else None
     summary = run_daemon(opts, status_stream=status, stop_flag=flag)
     d = summary.data
@@ -66,16 +79,31 @@ def cmd_run(args: argparse.Namespace) -> int:
         _print_json(d)
     elif d["error"] is None:  # (a run that never started has only its error line, on stderr)
         print(f"stop       {d['stop_reason']}")
-        print(f"samples    {d['samples']} ({d['control_ticks']} control ticks, {d['board_time_s']:.3f} s of board time, "
-              f"{d['loop_wall_s']:.3f} s wall)")  # fmt: skip
+        print(
+            f"samples    {d['samples']} ({d['control_ticks']} control ticks, "
+            f"{d['board_time_s']:.3f} s of board time, "
+            f"{d['loop_wall_s']:.3f} s wall)"
+        )
         lat, cmp_ = d["lateness_us"], d["compute_us"]
-        print(f"lateness   p50 {_us(lat['p50'])}, p99 {_us(lat['p99'])}, max {_us(lat['max'])}; overruns {d['overruns']}")
+        print(
+            f"lateness   p50 {_us(lat['p50'])}, p99 {_us(lat['p99'])}, max {_us(lat['max'])}; "
+            f"overruns {d['overruns']}"
+        )
         print(f"compute    p50 {_us(cmp_['p50'])}, p99 {_us(cmp_['p99'])}, max {_us(cmp_['max'])}")
         fe = d["final_error_m"]
         print(f"final |x4| {'-' if fe is None else f'{fe * 1e3:.3f} mm'}")
         if d["log_path"] is not None:
-            print(f"log        {d['log_path']}: {d['log_written']} samples, {d['log_dropped']} dropped")
-        print(f"board      {'disabled, zero force (confirmed by its last sample)' if d['board_disabled'] else 'NOT confirmed disabled'}")
+            print(
+                f"log        {d['log_path']}: {d['log_written']} samples, {d['log_dropped']} "
+                "dropped"
+            )
+        confirmed = d["board_disabled"]
+        state = (
+            "disabled, zero force (confirmed by its last sample)"
+            if confirmed
+            else "NOT confirmed disabled"
+        )
+        print(f"board      {state}")
     if summary.exit_code not in (0, 130, 143):
         what = d["error"] or d["log_error"] or d["stop_reason"]
         print(f"ecp-rt: {'run stopped: ' if d['error'] is None else ''}{what}", file=sys.stderr)
@@ -86,6 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    """``ecp-rt replay``: re-run the controller on a log and compare the forces."""
     from ecp_rt.replay import replay
 
     res = replay(args.log, args.config, args.controller, keep_signals=args.plot is not None)
@@ -95,11 +124,31 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(out)
         return 0
-    print(f"replayed   {res.samples} samples of {res.log_path} with {res.controller} ({res.config_source}; design: {res.design_source})")
-    print(f"force diff max {res.max_abs_force_diff_n:.6g} N, mean {res.mean_abs_force_diff_n:.6g} N, rms {res.rms_force_diff_n:.6g} N"
-          + (f" (largest at t = {res.max_diff_t_board_s:.3f} s)" if res.max_abs_force_diff_n > 0 else ""))  # fmt: skip
-    print(f"peak force logged {res.logged_peak_force_n:.4g} N, replayed {res.replayed_peak_force_n:.4g} N")
-    print("result     " + ("bit-exact: the replayed forces equal the logged ones" if res.exact else "the replayed forces differ"))
+    print(
+        f"replayed   {res.samples} samples of {res.log_path} with {res.controller} "
+        f"({res.config_source}; design: {res.design_source})"
+    )
+    print(
+        f"force diff max {res.max_abs_force_diff_n:.6g} N, mean {res.mean_abs_force_diff_n:.6g} N, "
+        f"rms {res.rms_force_diff_n:.6g} N"
+        + (
+            f" (largest at t = {res.max_diff_t_board_s:.3f} s)"
+            if res.max_abs_force_diff_n > 0
+            else ""
+        )
+    )
+    print(
+        f"peak force logged {res.logged_peak_force_n:.4g} N, replayed "
+        f"{res.replayed_peak_force_n:.4g} N"
+    )
+    print(
+        "result     "
+        + (
+            "bit-exact: the replayed forces equal the logged ones"
+            if res.exact
+            else "the replayed forces differ"
+        )
+    )
     for note in res.notes:
         print(f"note       {note}")
     for p in out.get("plots", []):
@@ -108,16 +157,24 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _plot_replay(res: Any, out_dir: str) -> list[Path]:
+    from ecp_rt.logread import open_log
     from ecp_rt.plots import RunSignals, plot_runs
     from ecp_rt.runlog import logged_config
-    from ecp_rt.logread import open_log
 
     cfg = logged_config(open_log(res.log_path))
     t = res.t - res.t[0]
     x1, x4 = res.q[:, 0] - cfg.qdi, res.q[:, 1] - cfg.qdo
     runs = [
         RunSignals("logged", t, x1, x4, res.xi_logged[:, 1], res.xi_logged[:, 4], res.tau_logged),
-        RunSignals(f"replayed ({res.controller})", t, x1, x4, res.xi_replayed[:, 1], res.xi_replayed[:, 4], res.tau_replayed),
+        RunSignals(
+            f"replayed ({res.controller})",
+            t,
+            x1,
+            x4,
+            res.xi_replayed[:, 1],
+            res.xi_replayed[:, 4],
+            res.tau_replayed,
+        ),
     ]
     return plot_runs(runs, out_dir, f"{Path(res.log_path).stem}_replay")
 
@@ -126,6 +183,7 @@ def _plot_replay(res: Any, out_dir: str) -> list[Path]:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
+    """``ecp-rt plot``: paper-style figures of a run log."""
     import numpy as np
 
     from ecp_rt.config import load_config
@@ -145,16 +203,23 @@ def cmd_plot(args: argparse.Namespace) -> int:
         raise EcpRtError(f"{reader.path} holds no samples to plot")
     a = np.array(rows, dtype=float)
     label = reader.metadata().get("run", {}).get("controller") or Path(args.log).stem
-    sig = RunSignals(label, a[:, 0] - a[0, 0], a[:, 1] - cfg.qdi, a[:, 2] - cfg.qdo, a[:, 3], a[:, 4], a[:, 5])
+    sig = RunSignals(
+        label, a[:, 0] - a[0, 0], a[:, 1] - cfg.qdi, a[:, 2] - cfg.qdo, a[:, 3], a[:, 4], a[:, 5]
+    )
     files = plot_runs([sig], args.out, Path(args.log).stem)
     if reader.truncated:
-        print(f"ecp-rt: note: {reader.path} was cut short ({reader.summary.problem}); plotted what it holds", file=sys.stderr)
+        print(
+            f"ecp-rt: note: {reader.path} was cut short ({reader.summary.problem}); plotted what "
+            "it holds",
+            file=sys.stderr,
+        )
     for f in files:
         print(f)
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    """``ecp-rt export``: a run log's samples as CSV."""
     from ecp_rt.logread import open_log, to_csv
 
     reader = open_log(args.log)
@@ -171,6 +236,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    """``ecp-rt status``: what the board is and reads, the amplifier disabled."""
     import json
 
     from ecp_rt.boardtools import BoardReport, board_status
@@ -186,23 +252,32 @@ def cmd_status(args: argparse.Namespace) -> int:
         if header:
             header = False
             print(f"board      {r.board}")
-            print(f"versions   protocol {r.protocol_version}, firmware {r.firmware_version}; sampling at {r.sample_rate_hz:g} Hz")
+            print(
+                f"versions   protocol {r.protocol_version}, firmware {r.firmware_version}; "
+                f"sampling at {r.sample_rate_hz:g} Hz"
+            )
         q1, q2 = r.positions_m
-        print(f"t {r.t_board_s:9.3f} s  cart 1 {q1 * 1e3:8.3f} mm  cart 2 {q2 * 1e3:8.3f} mm  counts {r.counts[0]:7d} {r.counts[1]:7d}"
-              f"  force {r.applied_force_n:6.3f} N  status {' '.join(r.status) or '-'}", flush=True)  # fmt: skip
+        print(
+            f"t {r.t_board_s:9.3f} s  cart 1 {q1 * 1e3:8.3f} mm  cart 2 {q2 * 1e3:8.3f} mm  counts "
+            f"{r.counts[0]:7d} {r.counts[1]:7d}"
+            f"  force {r.applied_force_n:6.3f} N  status {' '.join(r.status) or '-'}",
+            flush=True,
+        )
 
     def terminate(signum: int, frame: object) -> None:
         raise KeyboardInterrupt  # SIGTERM ends a --watch like Ctrl-C: the board is closed properly
 
     signal.signal(signal.SIGTERM, terminate)
-    board_status(load_config(args.config), args.backend, args.port, watch_s=args.watch, on_report=show)
+    board_status(
+        load_config(args.config), args.backend, args.port, watch_s=args.watch, on_report=show
+    )
     return 0
 
 
-
 def cmd_zero(args: argparse.Namespace) -> int:
-    from ecp_rt.config import load_config
+    """``ecp-rt zero``: the carts' present positions become the encoder origin."""
     from ecp_rt.boardtools import zero_encoders
+    from ecp_rt.config import load_config
 
     res = zero_encoders(load_config(args.config), args.backend, args.port, args.carts)
     if args.json:
@@ -219,97 +294,208 @@ def cmd_zero(args: argparse.Namespace) -> int:
 
 
 def _board_options(p: argparse.ArgumentParser, *, sim: bool = True) -> None:
-    """``--backend``, ``--config`` and ``--port``, the way every command that opens a board takes them."""
+    """``--backend``, ``--config`` and ``--port``, the way every command that opens a board takes
+    them."""
     if sim:
-        p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="interface board backend (default: sim)")
+        p.add_argument(
+            "--backend",
+            choices=sorted(BACKENDS),
+            default="sim",
+            help="interface board backend (default: sim)",
+        )
     else:
-        p.add_argument("--backend", choices=sorted(b for b in BACKENDS if b != "sim"), required=True,
-                       help="interface board backend (the sim board starts every run at the scenario's initial state)")  # fmt: skip
+        p.add_argument(
+            "--backend",
+            choices=sorted(b for b in BACKENDS if b != "sim"),
+            required=True,
+            help="interface board backend (the sim board starts every run at the scenario's "
+            "initial state)",
+        )
     p.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults")
-    p.add_argument("--port", metavar="P", help="serial device/URL or CAN channel (overrides the config" + ("; not for sim)" if sim else ")"))
+    p.add_argument(
+        "--port",
+        metavar="P",
+        help="serial device/URL or CAN channel (overrides the config"
+        + ("; not for sim)" if sim else ")"),
+    )
 
 
-def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add the ``run``, ``status``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to ``ecp-rt``."""
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``run``, ``status``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to
+    ``ecp-rt``."""
     fmt = argparse.RawDescriptionHelpFormatter
 
     p = subparsers.add_parser(
-        "run", help="run the controller daemon against a board (sim, serial or CAN)", epilog=_run_epilog(),
+        "run",
+        help="run the controller daemon against a board (sim, serial or CAN)",
+        epilog=_run_epilog(),
         formatter_class=fmt,
-        description="Regulate the ECP-210 two-cart plant: read each board sample, check it, step the "
-        "controller, write the force, log the sample to MCAP. Runs until --duration or SIGINT/SIGTERM.",
-    )  # fmt: skip
+        description="Regulate the ECP-210 two-cart plant: read each board sample, check it, step "
+        "the "
+        "controller, write the force, log the sample to MCAP. Runs until --duration or "
+        "SIGINT/SIGTERM.",
+    )
     _board_options(p)
-    p.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds of board time (default: run until stopped)")
-    p.add_argument("--rate", type=_positive_float, metavar="HZ", help="control and sample rate, overrides loop.rate_hz")
-    p.add_argument("--log", metavar="F.mcap", help="write every sample, the events and the metadata to this MCAP file")
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        metavar="S",
+        help="stop after S seconds of board time (default: run until stopped)",
+    )
+    p.add_argument(
+        "--rate",
+        type=_positive_float,
+        metavar="HZ",
+        help="control and sample rate, overrides loop.rate_hz",
+    )
+    p.add_argument(
+        "--log",
+        metavar="F.mcap",
+        help="write every sample, the events and the metadata to this MCAP file",
+    )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--realtime", action="store_true", help="real time with SCHED_FIFO/mlockall/CPU pinning from [loop]")
-    g.add_argument("--fast", action="store_true", help="sim only: virtual clock, faster than real time (needs --duration)")
-    p.add_argument("--controller", choices=CONTROLLERS, default="hinf",
-                   help="hinf (paper, friction/backlash in the filter), hinf-nominal (linear filter) or pi (default: hinf)")  # fmt: skip
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), help="sim only: external forces (default: unperturbed)")
-    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real time with SCHED_FIFO/mlockall/CPU pinning from [loop]",
+    )
+    g.add_argument(
+        "--fast",
+        action="store_true",
+        help="sim only: virtual clock, faster than real time (needs --duration)",
+    )
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="hinf",
+        help="hinf (paper, friction/backlash in the filter), hinf-nominal (linear filter) or pi "
+        "(default: hinf)",
+    )
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        help="sim only: external forces (default: unperturbed)",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print the run summary as one JSON object on stdout"
+    )
     p.set_defaults(func=cmd_run)
 
     p = subparsers.add_parser(
-        "status", help="what the board is and reads: versions, counts, positions, status bits", formatter_class=fmt,
-        description="Open the board with the amplifier disabled and report its versions, sample rate, encoder "
-        "counts, positions and status bits; with --watch keep reporting (10 per second), e.g. to check that "
-        "each encoder counts up when its cart is pushed by hand toward +, and that the limit switches show.",
-        epilog="exit codes: 0 reported (also after Ctrl-C with --watch), 2 bad config or arguments, 5 board unreachable.\n"
-        + _EPILOG_UNITS,
-    )  # fmt: skip
+        "status",
+        help="what the board is and reads: versions, counts, positions, status bits",
+        formatter_class=fmt,
+        description="Open the board with the amplifier disabled and report its versions, sample "
+        "rate, encoder "
+        "counts, positions and status bits; with --watch keep reporting (10 per second), e.g. to "
+        "check that "
+        "each encoder counts up when its cart is pushed by hand toward +, and that the limit "
+        "switches show.",
+        epilog="exit codes: 0 reported (also after Ctrl-C with --watch), 2 bad config or "
+        "arguments, 5 board unreachable.\n" + _EPILOG_UNITS,
+    )
     _board_options(p)
-    p.add_argument("--watch", type=_positive_float, nargs="?", const=math.inf, default=0.0, metavar="S",
-                   help="keep reporting for S seconds (no S: until Ctrl-C)")  # fmt: skip
+    p.add_argument(
+        "--watch",
+        type=_positive_float,
+        nargs="?",
+        const=math.inf,
+        default=0.0,
+        metavar="S",
+        help="keep reporting for S seconds (no S: until Ctrl-C)",
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per report, one per line")
     p.set_defaults(func=cmd_status)
 
     p = subparsers.add_parser(
-        "zero", help="make the carts' present positions the board's encoder origin", formatter_class=fmt,
-        description="Set the interface board's encoder counts to zero where the carts are now. Travel limits "
-        "and set points are positions from this origin. Put the carts at their reference positions by hand "
-        "first; the amplifier stays disabled throughout. The board keeps the origin until reset or power-down.",
-        epilog="exit codes: 0 zeroed, 2 bad config or arguments, 5 board unreachable, refused, or carts moving.",
-    )  # fmt: skip
+        "zero",
+        help="make the carts' present positions the board's encoder origin",
+        formatter_class=fmt,
+        description="Set the interface board's encoder counts to zero where the carts are now. "
+        "Travel limits "
+        "and set points are positions from this origin. Put the carts at their reference positions "
+        "by hand "
+        "first; the amplifier stays disabled throughout. The board keeps the origin until reset or "
+        "power-down.",
+        epilog="exit codes: 0 zeroed, 2 bad config or arguments, 5 board unreachable, refused, or "
+        "carts moving.",
+    )
     _board_options(p, sim=False)
-    p.add_argument("--carts", choices=("1", "2", "both"), default="both", help="which encoders to zero (default: both)")
+    p.add_argument(
+        "--carts",
+        choices=("1", "2", "both"),
+        default="both",
+        help="which encoders to zero (default: both)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=cmd_zero)
 
     p = subparsers.add_parser(
-        "replay", help="re-run the controller on a log's measurements and compare the forces", formatter_class=fmt,
-        description="Re-run the filter and controller on the encoder counts of a run log. With the logged "
-        "configuration the controller is rebuilt from the logged design and reproduces the logged force "
-        "exactly (max_abs_force_diff_n = 0.0); with --config/--controller it shows what another controller "
+        "replay",
+        help="re-run the controller on a log's measurements and compare the forces",
+        formatter_class=fmt,
+        description="Re-run the filter and controller on the encoder counts of a run log. With the "
+        "logged "
+        "configuration the controller is rebuilt from the logged design and reproduces the logged "
+        "force "
+        "exactly (max_abs_force_diff_n = 0.0); with --config/--controller it shows what another "
+        "controller "
         "would have commanded on the same measurements.",
-        epilog="exit codes: 0 replayed (whatever the difference), 2 bad config, 3 design failed, 4 log unreadable.\n"
-        + _EPILOG_UNITS,
-    )  # fmt: skip
+        epilog="exit codes: 0 replayed (whatever the difference), 2 bad config, 3 design failed, 4 "
+        "log unreadable.\n" + _EPILOG_UNITS,
+    )
     p.add_argument("log", metavar="F.mcap", help="run log written by ecp-rt run --log")
-    p.add_argument("--config", metavar="G", help="replay with this configuration instead of the logged one")
-    p.add_argument("--controller", choices=CONTROLLERS, help="replay with this controller (default: the logged one)")
-    p.add_argument("--plot", metavar="DIR", help="also write figures of the logged against the replayed run into DIR")
+    p.add_argument(
+        "--config", metavar="G", help="replay with this configuration instead of the logged one"
+    )
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        help="replay with this controller (default: the logged one)",
+    )
+    p.add_argument(
+        "--plot",
+        metavar="DIR",
+        help="also write figures of the logged against the replayed run into DIR",
+    )
     p.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
     p.set_defaults(func=cmd_replay)
 
     p = subparsers.add_parser(
-        "plot", help="paper-style figures (errors, velocity estimates, force) of a run log", formatter_class=fmt,
-        description="Write the paper-style PNG figures (position errors x1, x4; estimated velocities; "
+        "plot",
+        help="paper-style figures (errors, velocity estimates, force) of a run log",
+        formatter_class=fmt,
+        description="Write the paper-style PNG figures (position errors x1, x4; estimated "
+        "velocities; "
         "control force) of any run log, also one cut short.",
-        epilog="exit codes: 0 written, 1 nothing to plot or directory not writable, 4 log unreadable.",
-    )  # fmt: skip
+        epilog="exit codes: 0 written, 1 nothing to plot or directory not writable, 4 log "
+        "unreadable.",
+    )
     p.add_argument("log", metavar="F.mcap", help="run log")
-    p.add_argument("-o", "--out", metavar="DIR", required=True, help="directory for the PNG files (created if needed)")
+    p.add_argument(
+        "-o",
+        "--out",
+        metavar="DIR",
+        required=True,
+        help="directory for the PNG files (created if needed)",
+    )
     p.set_defaults(func=cmd_plot)
 
     p = subparsers.add_parser(
-        "export", help="export a run log's samples (CSV for spreadsheets)", formatter_class=fmt,
+        "export",
+        help="export a run log's samples (CSV for spreadsheets)",
+        formatter_class=fmt,
         description="One CSV row per logged sample, a header with units, floats at full precision.",
         epilog="exit codes: 0 written, 4 log unreadable or output not writable.",
-    )  # fmt: skip
+    )
     p.add_argument("log", metavar="F.mcap", help="run log")
-    p.add_argument("--csv", action="store_true", required=True, help="CSV output (the one format for now)")
-    p.add_argument("-o", "--out", metavar="OUT", help="output file, '-' for stdout (default: the log's name with .csv)")
+    p.add_argument(
+        "--csv", action="store_true", required=True, help="CSV output (the one format for now)"
+    )
+    p.add_argument(
+        "-o",
+        "--out",
+        metavar="OUT",
+        help="output file, '-' for stdout (default: the log's name with .csv)",
+    )
     p.set_defaults(func=cmd_export)

@@ -8,7 +8,10 @@ import math
 import sys
 from typing import Any
 
-EPILOG_UNITS = "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints every key with its unit."
+EPILOG_UNITS = (
+    "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints "
+    "every key with its unit."
+)
 
 
 def _number(text: str) -> float:

@@ -37,7 +37,8 @@ class MonotonicClock:
 
 
 class VirtualClock:
-    """A simulated clock: waiting on it jumps to the deadline at once (faster-than-real-time runs)."""
+    """A simulated clock: waiting on it jumps to the deadline at once (faster-than-real-time
+    runs)."""
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)

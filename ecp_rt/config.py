@@ -10,10 +10,11 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from ecp_rt.errors import ConfigError
 
@@ -56,14 +57,15 @@ def _positive_list(v: Any) -> str | None:
 
 @dataclass(frozen=True)
 class Key:
-    """Schema entry of one configuration key: accepted kinds, checks, and whether it may be absent."""
+    """Schema entry of one configuration key: accepted kinds, checks, and whether it may be
+    absent."""
 
     kind: str  # "float", "int", "str", "bool", "floats", "float|str"
     checks: tuple[Check, ...] = ()
     optional: bool = False
 
 
-F, I, S = "float", "int", "str"
+F, INT, S = "float", "int", "str"
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "plant": {
@@ -82,8 +84,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "friction_model": Key(S, (_one_of("coulomb", "dahl"),)),
         "dahl_sigma1": Key("floats", (_length(2), _positive_list)),
         "noise_std_m": Key(F, (_nonnegative,)),
-        "noise_seed": Key(I, (_nonnegative,)),
-        "substeps": Key(I, (_positive,)),
+        "noise_seed": Key(INT, (_nonnegative,)),
+        "substeps": Key(INT, (_positive,)),
     },
     "encoder": {"counts_per_m": Key(F, (_positive,))},
     "actuator": {"force_limit_n": Key(F, (_positive,))},
@@ -96,7 +98,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "noise_level_m": Key(F, (_positive,)),
         "disturbance_level_n": Key(F, (_positive,)),
         "epsilon": Key(F, (_nonnegative,)),
-        "gamma_factor": Key(F, (lambda v: None if v > 1 else "must be > 1 (a factor of gamma_min)",)),
+        "gamma_factor": Key(
+            F, (lambda v: None if v > 1 else "must be > 1 (a factor of gamma_min)",)
+        ),
         "gamma": Key(F, (_positive,), optional=True),
         "bisection_rel_tol": Key(F, (lambda v: None if 0 < v < 0.1 else "must be in (0, 0.1)",)),
     },
@@ -111,13 +115,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "pi": {"kp": Key(F), "ki": Key(F)},
     "loop": {
         "rate_hz": Key(F, (_positive,)),
-        "max_consecutive_overruns": Key(I, (_positive,)),
-        "sched_fifo_priority": Key(I, (lambda v: None if 0 <= v <= 99 else "must be in 0..99",)),
-        "cpu_affinity": Key(I, (lambda v: None if v >= -1 else "must be a CPU index or -1",)),
+        "max_consecutive_overruns": Key(INT, (_positive,)),
+        "sched_fifo_priority": Key(INT, (lambda v: None if 0 <= v <= 99 else "must be in 0..99",)),
+        "cpu_affinity": Key(INT, (lambda v: None if v >= -1 else "must be a CPU index or -1",)),
         "lock_memory": Key("bool"),
-        "cpu_dma_latency_us": Key(I, (lambda v: None if v >= -1 else "must be >= 0 us, or -1 to leave it",)),
+        "cpu_dma_latency_us": Key(
+            INT, (lambda v: None if v >= -1 else "must be >= 0 us, or -1 to leave it",)
+        ),
         "enable_grace_s": Key(F, (_positive,)),
-        "gil_switch_interval_us": Key(F, (lambda v: None if 0 <= v <= 5000 else "must be in 0..5000 us",)),
+        "gil_switch_interval_us": Key(
+            F, (lambda v: None if 0 <= v <= 5000 else "must be in 0..5000 us",)
+        ),
     },
     "safety": {
         "travel_min_m": Key(F),
@@ -126,10 +134,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "board": {
         "serial_port": Key(S),
-        "serial_baudrate": Key(I, (_positive,)),
+        "serial_baudrate": Key(INT, (_positive,)),
         "can_interface": Key(S),
         "can_channel": Key(S),
-        "can_bitrate": Key(I, (_positive,)),
+        "can_bitrate": Key(INT, (_positive,)),
         "slcan_sleep_after_open_s": Key(F, (_nonnegative,)),
         "watchdog_timeout_s": Key(F, (_positive,)),
         "link_timeout_s": Key(F, (_positive,)),
@@ -243,7 +251,8 @@ class LoopSection:
 
 @dataclass(frozen=True)
 class SafetySection:
-    """``[safety]``: travel limits and the encoder-jump limit (the daemon's and, configured, the board's)."""
+    """``[safety]``: travel limits and the encoder-jump limit (the daemon's and, configured, the
+    board's)."""
 
     travel_min_m: float
     travel_max_m: float
@@ -264,12 +273,22 @@ class BoardSection:
     link_timeout_s: float
 
 
-#: The typed view of each section (their fields are the section's keys; tests/test_config.py checks it).
+# : The typed view of each section (their fields are the section's keys; tests/test_config.py
+# checks it).
 SECTION_TYPES: dict[str, type] = {
-    "plant": PlantParams, "simulation": SimulationSection, "encoder": EncoderSection, "actuator": ActuatorSection,
-    "setpoint": SetpointSection, "initial": InitialSection, "design": DesignSection, "controller": ControllerSection,
-    "pi": PiSection, "loop": LoopSection, "safety": SafetySection, "board": BoardSection,
-}  # fmt: skip
+    "plant": PlantParams,
+    "simulation": SimulationSection,
+    "encoder": EncoderSection,
+    "actuator": ActuatorSection,
+    "setpoint": SetpointSection,
+    "initial": InitialSection,
+    "design": DesignSection,
+    "controller": ControllerSection,
+    "pi": PiSection,
+    "loop": LoopSection,
+    "safety": SafetySection,
+    "board": BoardSection,
+}
 
 
 @dataclass(frozen=True)
@@ -317,7 +336,9 @@ class RigConfig:
         """``actuator.force_limit_n`` (N)."""
         return self.actuator.force_limit_n
 
-    def with_overrides(self, overrides: dict[str, dict[str, Any]], source: str = "override") -> RigConfig:
+    def with_overrides(
+        self, overrides: dict[str, dict[str, Any]], source: str = "override"
+    ) -> RigConfig:
         """A new validated config with some keys replaced, e.g. ``{"loop": {"rate_hz": 500.0}}``."""
         merged = copy.deepcopy(self.data)
         _merge_checked(merged, overrides, source)
@@ -335,7 +356,9 @@ def _kind_ok(kind: str, v: Any) -> bool:
     if kind == "bool":
         return isinstance(v, bool)
     if kind == "floats":
-        return isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        return isinstance(v, list) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+        )
     if kind == "float|str":
         return number or isinstance(v, str)
     raise AssertionError(kind)
@@ -344,13 +367,17 @@ def _kind_ok(kind: str, v: Any) -> bool:
 def _merge_checked(base: dict[str, dict[str, Any]], update: dict[str, Any], source: str) -> None:
     for table, values in update.items():
         if table not in SCHEMA:
-            raise ConfigError(f"unknown section [{table}]; known: {', '.join(SCHEMA)}", key=table, source=source)
+            raise ConfigError(
+                f"unknown section [{table}]; known: {', '.join(SCHEMA)}", key=table, source=source
+            )
         if not isinstance(values, dict):
             raise ConfigError("must be a table", key=table, source=source)
         for name, value in values.items():
             if name not in SCHEMA[table]:
                 known = ", ".join(SCHEMA[table])
-                raise ConfigError(f"unknown key; [{table}] knows: {known}", key=f"{table}.{name}", source=source)
+                raise ConfigError(
+                    f"unknown key; [{table}] knows: {known}", key=f"{table}.{name}", source=source
+                )
             base.setdefault(table, {})[name] = value
 
 
@@ -365,11 +392,15 @@ def _validated(data: dict[str, dict[str, Any]], source: str) -> RigConfig:
                 raise ConfigError("missing", key=dotted, source=source)
             v = values[name]
             if not _kind_ok(key.kind, v):
-                raise ConfigError(f"has the wrong type ({type(v).__name__}); expected {key.kind}", key=dotted, source=source)
+                raise ConfigError(
+                    f"has the wrong type ({type(v).__name__}); expected {key.kind}",
+                    key=dotted,
+                    source=source,
+                )
             numbers = v if isinstance(v, list) else [v] if not isinstance(v, str) else []
             if any(not math.isfinite(x) for x in numbers):
                 raise ConfigError("must be finite", key=dotted, source=source)
-            if key.kind == "float" or key.kind == "float|str" and not isinstance(v, str):
+            if key.kind == "float" or (key.kind == "float|str" and not isinstance(v, str)):
                 values[name] = float(v)
             elif key.kind == "floats":
                 values[name] = [float(x) for x in v]

@@ -1,4 +1,5 @@
-"""Controllers stepping at the loop rate: the paper's H-infinity output feedback and the PI baseline.
+"""Controllers stepping at the loop rate: the paper's H-infinity output feedback and the PI
+baseline.
 
 ``HinfController`` is the filter (eq 26) + regulator (eq 36) + attenuator (eq 25) as one object,
 ``tau = tau_d(xi) + u(xi)`` (eq 44). The filter is split into its linear part, the central
@@ -30,8 +31,9 @@ The hot path is plain Python on tuples (numpy's per-call overhead would dominate
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import scipy.linalg as sla
@@ -49,7 +51,9 @@ class ControlOutput(NamedTuple):
     tau: float  # N, saturated to the force limit: what goes to the amplifier
     tau_d: float  # N, regulator (eq 36)
     u: float  # N, attenuator (eq 25)
-    xi: tuple[float, float, float, float, float]  # state estimate the control law used (error coordinates);
+    xi: tuple[
+        float, float, float, float, float
+    ]  # state estimate the control law used (error coordinates);
     # x3 is the measured integral of x4 when controller.integral = "measured", else the filter's xi3
 
 
@@ -63,7 +67,8 @@ class Controller(Protocol):
         """Return to the initial state (xi = 0, integrators empty)."""
 
     def step(self, y1: float, y2: float) -> ControlOutput:
-        """Consume one sample of measured positions (m) and return the force for the coming period."""
+        """Consume one sample of measured positions (m) and return the force for the coming
+        period."""
 
 
 def _clip(v: float, limit: float) -> float:
@@ -71,7 +76,8 @@ def _clip(v: float, limit: float) -> float:
 
 
 def zoh_discretize(F: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """``Phi = e^(F dt)`` and ``Gamma = int_0^dt e^(F s) ds`` from one augmented matrix exponential."""
+    """``Phi = e^(F dt)`` and ``Gamma = int_0^dt e^(F s) ds`` from one augmented matrix
+    exponential."""
     n = F.shape[0]
     M = np.zeros((2 * n, 2 * n))
     M[:n, :n] = F
@@ -110,28 +116,36 @@ class FilterCoefficients:
         return float(np.max(np.abs(np.linalg.eigvals(self.Phi))))
 
     def check(self, where: str) -> None:
-        """Raise :class:`DesignError` unless the shapes are right, all entries finite and Phi stable."""
+        """Raise :class:`DesignError` unless the shapes are right, all entries finite and Phi
+        stable."""
         for name, shape in _SHAPES.items():
             a = getattr(self, name)
             if a.shape != shape or not np.all(np.isfinite(a)):
-                raise DesignError(f"{where}: filter coefficient {name} must be a finite {shape[0]}x{shape[1]} matrix, got {a.shape}")
+                raise DesignError(
+                    f"{where}: filter coefficient {name} must be a finite {shape[0]}x{shape[1]} "
+                    f"matrix, got {a.shape}"
+                )
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise DesignError(f"{where}: filter rate {self.rate_hz!r} Hz is not a positive number")
         if self.spectral_radius >= 1.0:
             raise DesignError(
-                f"{where}: the discretized filter at {self.rate_hz:g} Hz is not stable (spectral radius of "
-                f"e^(F dt) = {self.spectral_radius:.6g}). The central controller is unstable for this design; "
+                f"{where}: the discretized filter at {self.rate_hz:g} Hz is not stable (spectral "
+                "radius of "
+                f"e^(F dt) = {self.spectral_radius:.6g}). The central controller is unstable for "
+                "this design; "
                 "raise gamma (--gamma-factor) or change the weights."
             )
 
 
 def regulator_gains(ctl: ControllerSection) -> tuple[float, float, float, float, float]:
-    """The regulator's gains on xi (eq 36, ``tau_d = -lambda . xi``) from the ``[controller]`` section."""
+    """The regulator's gains on xi (eq 36, ``tau_d = -lambda . xi``) from the ``[controller]``
+    section."""
     return (0.0, 0.0, ctl.lambda1, ctl.lambda2, ctl.lambda3)
 
 
 def filter_coefficients(design: HinfDesign, cfg: RigConfig, rate_hz: float) -> FilterCoefficients:
-    """The filter and gains of ``design`` discretized at ``rate_hz``; :class:`DesignError` if unstable."""
+    """The filter and gains of ``design`` discretized at ``rate_hz``; :class:`DesignError` if
+    unstable."""
     m = design.model
     gain_lambda = np.array([regulator_gains(cfg.controller)])
     C = m.C2 * m.noise_level_m  # unnormalized: picks x1, x4
@@ -168,7 +182,10 @@ class HinfController:
         if coefficients is None:
             coefficients = filter_coefficients(design, cfg, self.rate_hz)
         elif coefficients.rate_hz != self.rate_hz:
-            raise DesignError(f"filter coefficients for {coefficients.rate_hz:g} Hz given to a controller at {self.rate_hz:g} Hz")
+            raise DesignError(
+                f"filter coefficients for {coefficients.rate_hz:g} Hz given to a controller at "
+                f"{self.rate_hz:g} Hz"
+            )
         self.coefficients = coefficients
         Phi, Gam = coefficients.Phi, coefficients.Gamma
         self.qdi, self.qdo = cfg.qdi, cfg.qdo
@@ -187,7 +204,10 @@ class HinfController:
         if ctl.filter_backlash == "deadzone":
             self._backlash, self._bl_param = deadzone_force, plant.c
         else:
-            self._backlash, self._bl_param = smooth_force, smooth_eta_scale(plant.c, cfg.design.smooth_backlash)
+            self._backlash, self._bl_param = (
+                smooth_force,
+                smooth_eta_scale(plant.c, cfg.design.smooth_backlash),
+            )
         self._fc1, self._fc2 = plant.fc1, plant.fc2
         self._measured_integral = ctl.integral == "measured"
         self._init_from_measurement = ctl.filter_init == "measurement"
@@ -195,7 +215,8 @@ class HinfController:
         self.reset()
 
     def reset(self) -> None:
-        """Filter state back to xi(0) = 0 (or to the first measurement, see controller.filter_init), integral emptied."""
+        """Filter state back to xi(0) = 0 (or to the first measurement, see controller.filter_init),
+        integral emptied."""
         self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._integral = 0.0
         self._init_pending = True
@@ -206,7 +227,8 @@ class HinfController:
         return tuple(self._xi)
 
     def step(self, y1: float, y2: float) -> ControlOutput:
-        """Force for the coming period from the positions measured now; then advance the filter one period."""
+        """Force for the coming period from the positions measured now; then advance the filter one
+        period."""
         e1 = y1 - self.qdi
         e4 = y2 - self.qdo
         if self._init_pending:
@@ -222,13 +244,15 @@ class HinfController:
         tau_d = -(kl[2] * x3u + kl[3] * x4 + kl[4] * x5)
         tau = _clip(tau_cmd, self.force_limit)
         if self._measured_integral and (tau == tau_cmd or (tau_cmd > 0) != (e4 < 0)):
-            self._integral = x3u + e4 * self._dt  # rectangle rule; frozen while saturated and winding up
+            # rectangle rule; frozen while saturated and winding up
+            self._integral = x3u + e4 * self._dt
         # Nonlinear residual accelerations on x2 and x5 over the coming period (zero-order hold).
         a2 = (tau - tau_model) / self._m1
         a5 = 0.0
         if self.nonlinear_terms:
             d = x1 - x4
-            backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * d  # T(d) - kc d
+            # T(d) - kc d
+            backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * d
             a2 -= backlash / self._m1
             a5 = backlash / self._m2
         nxt = [
@@ -236,8 +260,10 @@ class HinfController:
             for p1, p2, p3, p4, p5, l1, l4, b2, b5 in self._update
         ]
         if self.nonlinear_terms:
-            # Coulomb friction, implicit and set-valued (Filippov): over the period each cart's friction
-            # acceleration f_j in [-Fc_j/m_j, Fc_j/m_j] is chosen so that its next velocity is zero when
+            # Coulomb friction, implicit and set-valued (Filippov): over the period
+            # each cart's friction
+            # acceleration f_j in [-Fc_j/m_j, Fc_j/m_j] is chosen so that its next
+            # velocity is zero when
             # the friction can hold it, else friction is full and opposes the predicted velocity.
             f2m, f5m = self._fc1 / self._m1, self._fc2 / self._m2
             g2, g5 = self._g2, self._g5
@@ -254,7 +280,8 @@ class HinfController:
 
 
 class PIController:
-    """The paper's PI baseline (section 4.4): ``tau = -kp x4 - ki int x4``, positions only, no filter."""
+    """The paper's PI baseline (section 4.4): ``tau = -kp x4 - ki int x4``, positions only, no
+    filter."""
 
     def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
         self.name = "pi"
@@ -270,11 +297,13 @@ class PIController:
         self._integral = 0.0
 
     def step(self, y1: float, y2: float) -> ControlOutput:
-        """Force from the measured cart-2 error; the integrator is advanced after use (rectangle rule)."""
+        """Force from the measured cart-2 error; the integrator is advanced after use (rectangle
+        rule)."""
         e4 = y2 - self.qdo
         integral = self._integral
         tau_cmd = -self.kp * e4 - self.ki * integral
         tau = _clip(tau_cmd, self.force_limit)
-        if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):  # integrate unless saturated and winding further
+        # integrate unless saturated and winding further
+        if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
             self._integral = integral + e4 * self._dt
         return ControlOutput(tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0))

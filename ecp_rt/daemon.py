@@ -1,4 +1,5 @@
-"""The controller daemon: configuration -> design -> controller -> board -> loop -> log, and back safely.
+"""The controller daemon: configuration -> design -> controller -> board -> loop -> log, and back
+safely.
 
 :func:`run_daemon` is what ``ecp-rt run`` does. Order matters for safety: the configuration,
 design and controller are built and the log file is created *before* the board is opened, so a
@@ -18,7 +19,7 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import IO, Any
 
 from ecp_rt import __version__
@@ -41,8 +42,10 @@ EXIT_CODES: dict[int, str] = {
     2: "bad configuration or arguments",
     3: "infeasible or failed H-infinity design",
     4: "the log cannot be written (or writing it failed during the run)",
-    5: "the board cannot be opened, refused or sent an implausible HELLO reply, or the link to it failed",
-    EXIT_SAFETY_STOP: "safety stop: board fault, a board state the daemon cannot interpret (fail closed), travel "
+    5: "the board cannot be opened, refused or sent an implausible HELLO reply, or the link to it "
+    "failed",
+    EXIT_SAFETY_STOP: "safety stop: board fault, a board state the daemon cannot interpret (fail "
+    "closed), travel "
     "limit, implausible encoder jump, non-finite force, overruns",
     130: "stopped by SIGINT (Ctrl-C), cleanly",
     143: "stopped by SIGTERM, cleanly",
@@ -58,7 +61,8 @@ class RunOptions:
     duration_s: float | None = None
     rate_hz: float | None = None
     log_path: str | None = None
-    mode: str = "normal"  # "normal" (real time), "realtime" (real time + scheduler/memory settings), "fast"
+    # "normal" (real time), "realtime" (real time + scheduler/memory settings), "fast"
+    mode: str = "normal"
     controller: str = "hinf"
     scenario: str | None = None  # sim only; default "unperturbed"
     port: str | None = None
@@ -94,13 +98,17 @@ def _check_options(opts: RunOptions) -> None:
         raise UsageError(f"unknown mode {opts.mode!r}; one of {', '.join(MODES)}")
     sim = opts.backend == "sim"
     if opts.mode == "fast" and not sim:
-        raise UsageError("--fast needs --backend sim: a real board runs on its own clock, in real time")
+        raise UsageError(
+            "--fast needs --backend sim: a real board runs on its own clock, in real time"
+        )
     if opts.mode == "fast" and opts.duration_s is None:
         raise UsageError("--fast needs --duration: a virtual-clock run would otherwise never end")
     if opts.scenario is not None and not sim:
         raise UsageError("--scenario is for --backend sim (external forces on the simulated carts)")
     if opts.scenario is not None and opts.scenario not in SCENARIOS:
-        raise UsageError(f"unknown scenario {opts.scenario!r}; one of {', '.join(sorted(SCENARIOS))}")
+        raise UsageError(
+            f"unknown scenario {opts.scenario!r}; one of {', '.join(sorted(SCENARIOS))}"
+        )
     if sim and opts.port is not None:
         raise UsageError("--port is for the serial and can backends; the sim backend has no port")
     if opts.duration_s is not None and not opts.duration_s > 0:
@@ -114,7 +122,9 @@ def _open_board(opts: RunOptions, cfg: RigConfig, clock: Clock) -> Board:
     return make_board(opts.backend, cfg, opts.port)
 
 
-def _run_metadata(opts: RunOptions, cfg: RigConfig, info: Any, rt: RealtimeSetup | None) -> dict[str, str]:
+def _run_metadata(
+    opts: RunOptions, cfg: RigConfig, info: Any, rt: RealtimeSetup | None
+) -> dict[str, str]:
     return {
         "backend": opts.backend,
         "controller": opts.controller,
@@ -124,12 +134,18 @@ def _run_metadata(opts: RunOptions, cfg: RigConfig, info: Any, rt: RealtimeSetup
         "duration_s": "" if opts.duration_s is None else repr(opts.duration_s),
         "command_line": json.dumps(opts.command_line),
         "config_source": cfg.source,
-        "board": json.dumps({"name": info.name, "protocol_version": info.protocol_version,
-                             "firmware_version": info.firmware_version, "sample_rate_hz": info.sample_rate_hz}),
+        "board": json.dumps(
+            {
+                "name": info.name,
+                "protocol_version": info.protocol_version,
+                "firmware_version": info.firmware_version,
+                "sample_rate_hz": info.sample_rate_hz,
+            }
+        ),
         "realtime": json.dumps(rt.as_dict() if rt is not None else None),
         "ecp_rt_version": __version__,
-        "started_utc": datetime.now(timezone.utc).isoformat(),
-    }  # fmt: skip
+        "started_utc": datetime.now(UTC).isoformat(),
+    }
 
 
 class StatusLine:
@@ -141,7 +157,10 @@ class StatusLine:
         self._next = 0.0
         self.printed = False
 
-    def __call__(self, ticks: int, t_board: float, x4: float, tau: float, late_us: float, overruns: int) -> None:
+    def __call__(
+        self, ticks: int, t_board: float, x4: float, tau: float, late_us: float, overruns: int
+    ) -> None:
+        """One status update (:data:`ecp_rt.loop.StatusCallback`), shown at most every interval."""
         now = time.monotonic()
         if now < self._next:
             return
@@ -167,7 +186,8 @@ def run_daemon(
     warn_stream: IO[str] | None = None,
     stop_flag: StopFlag | None = None,
 ) -> RunSummary:
-    """Run the controller against a board (see the module docstring); returns the exit code and summary.
+    """Run the controller against a board (see the module docstring); returns the exit code and
+    summary.
 
     Every way out returns a summary, also a run that never reached the loop (bad configuration,
     failed design, unwritable log, board not reachable, a signal during start-up): its
@@ -191,21 +211,42 @@ def run_daemon(
             signal.signal(old, handler)
 
 
-_STAGE_OF_ERROR = ((UsageError, "config"), (ConfigError, "config"), (DesignError, "design"), (LogError, "log"), (BoardError, "link"))
+_STAGE_OF_ERROR = (
+    (UsageError, "config"),
+    (ConfigError, "config"),
+    (DesignError, "design"),
+    (LogError, "log"),
+    (BoardError, "link"),
+)
 
 
 def _not_started(opts: RunOptions, flag: StopFlag, error: EcpRtError) -> RunSummary:
-    """The summary of a run that failed before its loop: the error's exit code, or the signal's if one came first."""
+    """The summary of a run that failed before its loop: the error's exit code, or the signal's if
+    one came first."""
     signalled = flag.reason()
     if signalled is not None and signalled.kind is StopKind.SIGNAL:
-        return _summary(opts, LoopResult.never_ran(signalled), rate_hz=None, board_opened=False, error=str(error))
+        return _summary(
+            opts,
+            LoopResult.never_ran(signalled),
+            rate_hz=None,
+            board_opened=False,
+            error=str(error),
+        )
     stage = next((name for cls, name in _STAGE_OF_ERROR if isinstance(error, cls)), "error")
     stop = StopReason(StopKind.ERROR, str(error))
-    return _summary(opts, LoopResult.never_ran(stop), rate_hz=None, board_opened=False, error=str(error),
-                    stage=(stage, error.exit_code))  # fmt: skip
+    return _summary(
+        opts,
+        LoopResult.never_ran(stop),
+        rate_hz=None,
+        board_opened=False,
+        error=str(error),
+        stage=(stage, error.exit_code),
+    )
 
 
-def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: IO[str]) -> RunSummary:
+def _run(
+    opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: IO[str]
+) -> RunSummary:
     _check_options(opts)
     cfg = load_config(opts.config)
     if opts.rate_hz is not None:
@@ -213,7 +254,9 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
     controller, design = build_controller(opts.controller, cfg)
     signalled = flag.reason()
     if signalled is not None:  # stopped while starting: the board is never touched
-        return _summary(opts, LoopResult.never_ran(signalled), rate_hz=cfg.rate_hz, board_opened=False)
+        return _summary(
+            opts, LoopResult.never_ran(signalled), rate_hz=cfg.rate_hz, board_opened=False
+        )
     clock: Clock = VirtualClock() if opts.mode == "fast" else MonotonicClock()
     logger: McapLogger | None = None
     if opts.log_path is not None:
@@ -231,7 +274,8 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
         info = board.open()
         if abs(info.sample_rate_hz - cfg.rate_hz) > 1e-9 * cfg.rate_hz:
             raise BoardError(
-                f"the board samples at {info.sample_rate_hz:g} Hz but loop.rate_hz is {cfg.rate_hz:g} Hz: "
+                f"the board samples at {info.sample_rate_hz:g} Hz but loop.rate_hz is "
+                f"{cfg.rate_hz:g} Hz: "
                 "the controller is discretized at the loop rate; make them equal (--rate)"
             )
         if logger is not None:
@@ -244,9 +288,15 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
         if logger is not None:
             logger.write_metadata("run", _run_metadata(opts, cfg, info, rt))
         loop = ControlLoop(
-            board, controller, LoopSettings.from_config(cfg, opts.duration_s), clock=clock, logger=logger,
-            stop_flag=flag, on_status=status, wait_for_log=opts.mode == "fast",
-        )  # fmt: skip
+            board,
+            controller,
+            LoopSettings.from_config(cfg, opts.duration_s),
+            clock=clock,
+            logger=logger,
+            stop_flag=flag,
+            on_status=status,
+            wait_for_log=opts.mode == "fast",
+        )
         try:
             result = loop.run()
         except Exception:  # a bug in the loop: it shut down safely; report it with the summary
@@ -264,8 +314,15 @@ def _run(opts: RunOptions, flag: StopFlag, status_stream: IO[str] | None, warn: 
                 log_stats = logger.close()
             except LogError as e:
                 log_error = str(e)
-    return _summary(opts, result, rate_hz=cfg.rate_hz, log_stats=log_stats, log_error=log_error, rt=rt,
-                    wall=time.perf_counter() - wall0)  # fmt: skip
+    return _summary(
+        opts,
+        result,
+        rate_hz=cfg.rate_hz,
+        log_stats=log_stats,
+        log_error=log_error,
+        rt=rt,
+        wall=time.perf_counter() - wall0,
+    )
 
 
 def _summary(
@@ -284,7 +341,8 @@ def _summary(
     """The exit code and the JSON summary of a run, one shape for every way out.
 
     ``stage``: (stop kind, exit code) of a run that failed before its loop (``config``, ``design``,
-    ``log``, ``link``); ``error`` its message. ``board_disabled`` is None when the board was never opened.
+    ``log``, ``link``); ``error`` its message. ``board_disabled`` is None when the board was never
+    opened.
     """
     code = stage[1] if stage is not None else exit_code_for(r)
     if log_error is not None and code == 0:

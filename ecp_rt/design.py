@@ -1,12 +1,15 @@
-"""H-infinity design of the paper (eq 16-24): design model, assumptions A1-A4, Riccati solutions, gamma_min.
+"""H-infinity design of the paper (eq 16-24): design model, assumptions A1-A4, Riccati solutions,
+gamma_min.
 
 Pure functions, no I/O. The design model is the linearization of f1 (eq 38) at the origin with an
 explicit coupling stiffness and physically scaled weights (docs/design.md section 3):
 
-* disturbances ``w = [w01/n0, w02/n0, w11/d0, w12/d0]`` normalized by the expected noise level ``n0`` (m)
-  and force-disturbance level ``d0`` (N), so that ``B1 = g1(0) diag(n0, n0, d0, d0)``;
-* measurements normalized by ``n0``: ``C2 = [e1'; e4'] / n0`` and ``D21 = [I 0]`` (A4 holds exactly);
-* penalty ``z = [u; rho x4]`` in newtons: ``C1 = [0; rho e4']``, ``D12 = [1; 0]`` (A3 holds exactly).
+* disturbances ``w = [w01/n0, w02/n0, w11/d0, w12/d0]`` normalized by the expected noise level
+  ``n0`` (m) and force-disturbance level ``d0`` (N), so that ``B1 = g1(0) diag(n0, n0, d0, d0)``;
+* measurements normalized by ``n0``: ``C2 = [e1'; e4'] / n0`` and ``D21 = [I 0]`` (A4 holds
+  exactly);
+* penalty ``z = [u; rho x4]`` in newtons: ``C1 = [0; rho e4']``, ``D12 = [1; 0]`` (A3 holds
+  exactly).
 """
 
 from __future__ import annotations
@@ -54,23 +57,30 @@ class HinfDesign:
     Z: np.ndarray
     residual_P: float
     residual_Z: float
-    gamma_min_unperturbed: float  # gamma_min of the textbook problem (epsilon = 0), for cross-checks
+    # gamma_min of the textbook problem (epsilon = 0), for cross-checks
+    gamma_min_unperturbed: float
     checks: dict[str, bool] = field(default_factory=dict)
 
     @property
     def K(self) -> np.ndarray:
-        """State-feedback gain of the attenuator, ``u = -K xi`` with ``K = B2' P`` (eq 25), 1 x 5 in N per state unit."""
-        return self.model.B2.T @ self.P
+        """State-feedback gain of the attenuator, ``u = -K xi`` with ``K = B2' P`` (eq 25), 1 x 5 in
+        N per state unit."""
+        K: np.ndarray = self.model.B2.T @ self.P
+        return K
 
     @property
     def L(self) -> np.ndarray:
-        """Filter gain on the raw measurement error in metres: ``Z C2' / n0`` (5 x 2, eq 26 de-normalized)."""
-        return self.Z @ self.model.C2.T / self.model.noise_level_m
+        """Filter gain on the raw measurement error in metres: ``Z C2' / n0`` (5 x 2, eq 26
+        de-normalized)."""
+        L: np.ndarray = self.Z @ self.model.C2.T / self.model.noise_level_m
+        return L
 
     def to_dict(self) -> dict:
         """JSON-ready dictionary of the design (matrices as nested lists)."""
         m = self.model
-        mats = {name: getattr(m, name).tolist() for name in ("A", "B1", "B2", "C1", "C2", "D12", "D21")}
+        mats = {
+            name: getattr(m, name).tolist() for name in ("A", "B1", "B2", "C1", "C2", "D12", "D21")
+        }
         return {
             "gamma": self.gamma,
             "gamma_min": self.gamma_min,
@@ -78,7 +88,11 @@ class HinfDesign:
             "feasible": True,
             "epsilon": self.epsilon,
             "coupling": {"choice": m.coupling_choice, "stiffness_n_per_m": m.coupling_stiffness},
-            "weights": {"rho_n_per_m": m.rho, "noise_level_m": m.noise_level_m, "disturbance_level_n": m.disturbance_level_n},
+            "weights": {
+                "rho_n_per_m": m.rho,
+                "noise_level_m": m.noise_level_m,
+                "disturbance_level_n": m.disturbance_level_n,
+            },
             "matrices": mats,
             "P": self.P.tolist(),
             "Z": self.Z.tolist(),
@@ -90,7 +104,9 @@ class HinfDesign:
         }
 
 
-def coupling_stiffness(plant: PlantParams, choice: str | float, smooth_shape: str) -> tuple[float, str]:
+def coupling_stiffness(
+    plant: PlantParams, choice: str | float, smooth_shape: str
+) -> tuple[float, str]:
     """The coupling stiffness of the design model for a config choice, with a name for reports."""
     if not isinstance(choice, str):
         return float(choice), f"{float(choice):g} N/m (given)"
@@ -98,20 +114,29 @@ def coupling_stiffness(plant: PlantParams, choice: str | float, smooth_shape: st
     if choice == "engaged":
         return plant.k, "engaged spring k"
     if choice == "contact":
-        return smooth_force_slope(0.5 * plant.c, plant.k, h), f"slope of the {smooth_shape} smooth model at d = c/2"
+        return smooth_force_slope(
+            0.5 * plant.c, plant.k, h
+        ), f"slope of the {smooth_shape} smooth model at d = c/2"
     if choice == "tangent":
         slope = smooth_force_slope(0.0, plant.k, h)
         raise DesignError(
-            f"design.coupling = 'tangent': the tangent of the smooth backlash at the centre of the gap is "
-            f"dT/dd = k(1 - sech^2(0)) = {slope:g} N/m, which cuts cart 2 off from the motor in the linear design "
-            "model: (A, B2) is not stabilizable and eq 23 has no stabilizing solution for any gamma. "
-            "Use coupling = 'engaged' (the contact spring k), 'contact' (the slope at d = c/2) or a stiffness in N/m."
+            "design.coupling = 'tangent': the tangent of the smooth backlash at the centre of the "
+            "gap is "
+            f"dT/dd = k(1 - sech^2(0)) = {slope:g} N/m, which cuts cart 2 off from the motor in "
+            "the linear design "
+            "model: (A, B2) is not stabilizable and eq 23 has no stabilizing solution for any "
+            "gamma. "
+            "Use coupling = 'engaged' (the contact spring k), 'contact' (the slope at d = c/2) or "
+            "a stiffness in N/m."
         )
     raise DesignError(f"unknown design.coupling {choice!r}")
 
 
-def design_model(plant: PlantParams, design: DesignSection, controller: ControllerSection) -> DesignModel:
-    """Linearization of f1 (eq 38) at x = 0 with the configured coupling stiffness and weights (eq 22)."""
+def design_model(
+    plant: PlantParams, design: DesignSection, controller: ControllerSection
+) -> DesignModel:
+    """Linearization of f1 (eq 38) at x = 0 with the configured coupling stiffness and weights (eq
+    22)."""
     kc, kc_name = coupling_stiffness(plant, design.coupling, design.smooth_backlash)
     m1, m2 = plant.m1, plant.m2
     l1, l2, l3 = controller.lambda1, controller.lambda2, controller.lambda3
@@ -139,7 +164,8 @@ def design_model(plant: PlantParams, design: DesignSection, controller: Controll
 
 
 def _uncontrollable_modes(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> list[complex]:
-    """Eigenvalues ``s`` of A where ``[A - sI, B]`` loses rank (PBH test): the uncontrollable modes."""
+    """Eigenvalues ``s`` of A where ``[A - sI, B]`` loses rank (PBH test): the uncontrollable
+    modes."""
     n = A.shape[0]
     bad = []
     for s in np.linalg.eigvals(A):
@@ -150,7 +176,8 @@ def _uncontrollable_modes(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> li
 
 
 def check_assumptions(m: DesignModel) -> dict[str, bool]:
-    """Check A1-A4 (stabilizability/detectability by PBH, orthogonality and normalization); raise if one fails."""
+    """Check A1-A4 (stabilizability/detectability by PBH, orthogonality and normalization); raise if
+    one fails."""
     problems = []
     checks: dict[str, bool] = {}
     pairs = {
@@ -165,8 +192,12 @@ def check_assumptions(m: DesignModel) -> dict[str, bool]:
         if unstable:
             modes = ", ".join(f"{s.real:.3g}{s.imag:+.3g}j" for s in unstable)
             problems.append(f"{label} fails: mode(s) {modes} cannot be reached")
-    a3 = bool(np.allclose(m.D12.T @ m.C1, 0) and np.allclose(m.D12.T @ m.D12, np.eye(m.D12.shape[1])))
-    a4 = bool(np.allclose(m.B1 @ m.D21.T, 0) and np.allclose(m.D21 @ m.D21.T, np.eye(m.D21.shape[0])))
+    a3 = bool(
+        np.allclose(m.D12.T @ m.C1, 0) and np.allclose(m.D12.T @ m.D12, np.eye(m.D12.shape[1]))
+    )
+    a4 = bool(
+        np.allclose(m.B1 @ m.D21.T, 0) and np.allclose(m.D21 @ m.D21.T, np.eye(m.D21.shape[0]))
+    )
     checks["A3 D12'C1 = 0, D12'D12 = I"] = a3
     checks["A4 B1 D21' = 0, D21 D21' = I"] = a4
     if not a3:
@@ -175,14 +206,18 @@ def check_assumptions(m: DesignModel) -> dict[str, bool]:
         problems.append("A4 fails: B1 D21' != 0 or D21 D21' != I")
     if problems:
         raise DesignError(
-            "design model violates the paper's assumptions: " + "; ".join(problems)
+            "design model violates the paper's assumptions: "
+            + "; ".join(problems)
             + ". Check the coupling stiffness (design.coupling) and the weights."
         )
     return checks
 
 
-def solve_riccatis(m: DesignModel, gamma: float, epsilon: float) -> tuple[RiccatiSolution, RiccatiSolution]:
-    """Solve eq 23 for P and eq 24 for Z at ``gamma``; raise RiccatiError (with a reason) if infeasible."""
+def solve_riccatis(
+    m: DesignModel, gamma: float, epsilon: float
+) -> tuple[RiccatiSolution, RiccatiSolution]:
+    """Solve eq 23 for P and eq 24 for Z at ``gamma``; raise RiccatiError (with a reason) if
+    infeasible."""
     n = m.A.shape[0]
     eye = np.eye(n)
     g2 = gamma * gamma
@@ -191,19 +226,24 @@ def solve_riccatis(m: DesignModel, gamma: float, epsilon: float) -> tuple[Riccat
     sol_p = solve_stabilizing_care(m.A, R_p, Q_p, name="eq 23 (P)", tol=RESIDUAL_TOL)
     P = sol_p.X
     if sol_p.min_eig <= 0.0:
-        raise RiccatiError(f"eq 23: P is not positive definite (min eig {sol_p.min_eig:.3g})", "not_definite")
+        raise RiccatiError(
+            f"eq 23: P is not positive definite (min eig {sol_p.min_eig:.3g})", "not_definite"
+        )
     A_eps = m.A + (m.B1 @ m.B1.T) @ P / g2
     R_z = m.C2.T @ m.C2 - (P @ m.B2 @ m.B2.T @ P) / g2
     Q_z = m.B1 @ m.B1.T + epsilon * eye
     # eq 24 is the dual: A_eps Z + Z A_eps' - Z R_z Z + Q_z = 0
     sol_z = solve_stabilizing_care(A_eps.T, R_z, Q_z, name="eq 24 (Z)", tol=RESIDUAL_TOL)
     if sol_z.min_eig <= 0.0:
-        raise RiccatiError(f"eq 24: Z is not positive definite (min eig {sol_z.min_eig:.3g})", "not_definite")
+        raise RiccatiError(
+            f"eq 24: Z is not positive definite (min eig {sol_z.min_eig:.3g})", "not_definite"
+        )
     return sol_p, sol_z
 
 
 def is_feasible(m: DesignModel, gamma: float, epsilon: float) -> bool:
-    """True when both perturbed Riccati equations have verified positive-definite stabilizing solutions."""
+    """True when both perturbed Riccati equations have verified positive-definite stabilizing
+    solutions."""
     try:
         solve_riccatis(m, gamma, epsilon)
     except RiccatiError:
@@ -218,7 +258,8 @@ def gamma_min(m: DesignModel, epsilon: float, rel_tol: float = 1e-4) -> float:
         hi *= 2.0
         if hi > 1e8:
             raise DesignError(
-                "no feasible gamma up to 1e8: the design model is degenerate; check design.coupling and the weights"
+                "no feasible gamma up to 1e8: the design model is degenerate; check "
+                "design.coupling and the weights"
             )
     lo = hi / 2.0
     while lo > 1e-8 and is_feasible(m, lo, epsilon):
@@ -232,8 +273,11 @@ def gamma_min(m: DesignModel, epsilon: float, rel_tol: float = 1e-4) -> float:
     return hi
 
 
-def design_from_config(cfg: RigConfig, *, gamma: float | None = None, gamma_factor: float | None = None) -> HinfDesign:
-    """Full design from a config: model, assumptions, gamma_min, the chosen gamma and its Riccati solutions.
+def design_from_config(
+    cfg: RigConfig, *, gamma: float | None = None, gamma_factor: float | None = None
+) -> HinfDesign:
+    """Full design from a config: model, assumptions, gamma_min, the chosen gamma and its Riccati
+    solutions.
 
     ``gamma`` (absolute) overrides ``gamma_factor``; both default to the config's design section
     (``design.gamma`` if present, else ``design.gamma_factor`` times gamma_min).
@@ -249,7 +293,9 @@ def design_from_config(cfg: RigConfig, *, gamma: float | None = None, gamma_fact
     if gamma is None:
         assert gamma_factor is not None
         if not gamma_factor > 1.0:
-            raise DesignError(f"gamma factor {gamma_factor:g} must be > 1 (a multiple of gamma_min = {gmin:.6g})")
+            raise DesignError(
+                f"gamma factor {gamma_factor:g} must be > 1 (a multiple of gamma_min = {gmin:.6g})"
+            )
         gamma = gamma_factor * gmin
     if not math.isfinite(gamma) or gamma <= 0:
         raise DesignError(f"gamma = {gamma!r} must be a positive number")
@@ -258,17 +304,22 @@ def design_from_config(cfg: RigConfig, *, gamma: float | None = None, gamma_fact
     except RiccatiError as exc:
         raise InfeasibleGamma(gamma, gmin, str(exc)) from None
     gmin0 = gamma_min(m, 0.0, d.bisection_rel_tol) if eps > 0 else gmin
-    return HinfDesign(m, gamma, gmin, eps, sol_p.X, sol_z.X, sol_p.residual, sol_z.residual, gmin0, checks)
+    return HinfDesign(
+        m, gamma, gmin, eps, sol_p.X, sol_z.X, sol_p.residual, sol_z.residual, gmin0, checks
+    )
 
 
 class InfeasibleGamma(DesignError):
-    """The requested gamma is below gamma_min (the Riccati equations have no admissible solution)."""
+    """The requested gamma is below gamma_min (the Riccati equations have no admissible
+    solution)."""
 
     def __init__(self, gamma: float, gmin: float, why: str) -> None:
         self.gamma = gamma
         self.gamma_min = gmin
         super().__init__(
-            f"gamma = {gamma:.6g} is infeasible: gamma_min = {gmin:.6g} for this design model ({why}). "
-            f"Choose gamma > {gmin:.6g}, e.g. --gamma-factor 1.5, or relax the weights (design.rho, "
+            f"gamma = {gamma:.6g} is infeasible: gamma_min = {gmin:.6g} for this design model "
+            f"({why}). "
+            f"Choose gamma > {gmin:.6g}, e.g. --gamma-factor 1.5, or relax the weights "
+            "(design.rho, "
             "design.noise_level_m, design.disturbance_level_n)."
         )

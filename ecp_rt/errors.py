@@ -4,7 +4,8 @@ from __future__ import annotations
 
 
 class EcpRtError(Exception):
-    """Base of user-facing errors: the CLI prints the message (no traceback) and exits with `exit_code`."""
+    """Base of user-facing errors: the CLI prints the message (no traceback) and exits with
+    `exit_code`."""
 
     exit_code = 1
 
@@ -22,7 +23,8 @@ class ConfigError(EcpRtError):
 
 
 class DesignError(EcpRtError):
-    """The H-infinity design cannot be computed as requested (infeasible gamma, failed assumption, ...)."""
+    """The H-infinity design cannot be computed as requested (infeasible gamma, failed assumption,
+    ...)."""
 
     exit_code = 3
 

@@ -37,12 +37,20 @@ class Status(enum.IntFlag):
     ENCODER_FAULT = 1 << 6  # encoder error (e.g. quadrature error)
     BOARD_FAULT = 1 << 7  # any other board fault (latched)
     LINK_FAULT = 1 << 8  # set by the host driver: bad frames, sequence gaps or a stalled link
-    PROTOCOL_FAULT = 1 << 9  # set by the host driver: the board reported a state the host cannot interpret
+    # set by the host driver: the board reported a state the host cannot interpret
+    PROTOCOL_FAULT = 1 << 9
 
     @classmethod
     def faults(cls) -> Status:
         """Bits that forbid applying force: the loop must stop safely when one is set."""
-        return cls.WATCHDOG_TRIPPED | cls.ESTOP | cls.ENCODER_FAULT | cls.BOARD_FAULT | cls.LINK_FAULT | cls.PROTOCOL_FAULT
+        return (
+            cls.WATCHDOG_TRIPPED
+            | cls.ESTOP
+            | cls.ENCODER_FAULT
+            | cls.BOARD_FAULT
+            | cls.LINK_FAULT
+            | cls.PROTOCOL_FAULT
+        )
 
 
 class BoardSample(NamedTuple):
@@ -91,7 +99,7 @@ class Units:
     @staticmethod
     def newton_to_millinewton(force_n: float) -> int:
         """Force command on the wire: integer millinewtons."""
-        return int(round(force_n * 1000.0))
+        return round(force_n * 1000.0)
 
     @staticmethod
     def millinewton_to_newton(force_mn: int) -> float:
@@ -124,7 +132,8 @@ class Board(abc.ABC):
 
     @abc.abstractmethod
     def enable(self) -> None:
-        """Clear latched faults and enable the amplifier (explicit re-enable after a watchdog trip)."""
+        """Clear latched faults and enable the amplifier (explicit re-enable after a watchdog
+        trip)."""
 
     @abc.abstractmethod
     def disable(self) -> None:
@@ -136,7 +145,8 @@ class Board(abc.ABC):
 
     @abc.abstractmethod
     def write_force(self, force_n: float) -> None:
-        """Command a force (N) for the coming period; the backend clamps it with :meth:`Units.safe_force`."""
+        """Command a force (N) for the coming period; the backend clamps it with
+        :meth:`Units.safe_force`."""
 
     @abc.abstractmethod
     def estop(self) -> None:
@@ -144,14 +154,16 @@ class Board(abc.ABC):
 
     @abc.abstractmethod
     def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
-        """Make the present positions of the selected carts (``ZERO_CART1 | ZERO_CART2``) the encoder zero.
+        """Make the present positions of the selected carts (``ZERO_CART1 | ZERO_CART2``) the
+        encoder zero.
 
         Travel limits and set points are positions relative to this origin. Only while disabled;
         raises BoardError otherwise or if the board refuses.
         """
 
     def fault_detail(self) -> dict[str, Any]:
-        """What lies behind the fault bits of the newest sample read, for the run log's ``fault`` event.
+        """What lies behind the fault bits of the newest sample read, for the run log's ``fault``
+        event.
 
         The board's own raw words and their names, and the driver's reason for LINK_FAULT or
         PROTOCOL_FAULT (``link``, ``protocol``). Empty when the backend has nothing to add.
@@ -159,7 +171,8 @@ class Board(abc.ABC):
         return {}
 
     def link_stats(self) -> dict[str, Any]:
-        """Counters of the link (bad frames, sequence gaps, duplicates, silences, ...) for the run log.
+        """Counters of the link (bad frames, sequence gaps, duplicates, silences, ...) for the run
+        log.
 
         Empty for a board without a link (the simulation); the daemon logs them as a
         ``link_stats`` event at shutdown.
@@ -174,9 +187,9 @@ class Board(abc.ABC):
         self.close()
 
 
-# Backends by name: module path of each, imported on demand (so python-can is not imported for `sim`).
-# Each module provides ``create_board(cfg: RigConfig, port: str | None, **options) -> Board``; the
-# options are the backend's own (the sim's clock and disturbance), refused by the others.
+# Backends by name: module path of each, imported on demand (so python-can is not imported for
+# `sim`). Each module provides ``create_board(cfg, port, **options) -> Board``; the options are the
+# backend's own (the sim's clock and disturbance), refused by the others.
 BACKENDS: dict[str, str] = {
     "sim": "ecp_rt.backends.sim",
     "serial": "ecp_rt.backends.serial",
@@ -185,7 +198,8 @@ BACKENDS: dict[str, str] = {
 
 
 def make_board(name: str, cfg: RigConfig, port: str | None = None, **options: Any) -> Board:
-    """A board of the named backend configured from ``cfg``; ``port`` overrides the configured device/channel.
+    """A board of the named backend configured from ``cfg``; ``port`` overrides the configured
+    device/channel.
 
     ``options`` go to the backend: the ``sim`` backend takes ``clock`` and ``disturbance``.
     """
@@ -194,7 +208,9 @@ def make_board(name: str, cfg: RigConfig, port: str | None = None, **options: An
     try:
         module = importlib.import_module(BACKENDS[name])
     except ModuleNotFoundError as exc:
-        raise EcpRtError(f"backend {name!r} is not available in this installation ({exc})") from None
+        raise EcpRtError(
+            f"backend {name!r} is not available in this installation ({exc})"
+        ) from None
     try:
         return module.create_board(cfg, port, **options)  # type: ignore[no-any-return]
     except TypeError as e:

@@ -12,10 +12,11 @@ import csv
 import json
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Iterator, NamedTuple
+from typing import IO, Any, NamedTuple
 
 from mcap.exceptions import UnsupportedCompressionError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
@@ -30,7 +31,8 @@ _RECORD_SIZE_LIMIT = 1 << 30  # a damaged length field must not make the reader 
 
 
 class Event(NamedTuple):
-    """One run event: host monotonic time [s], kind (``enable``, ``fault``, ``drop``, ...), detail."""
+    """One run event: host monotonic time [s], kind (``enable``, ``fault``, ``drop``, ...),
+    detail."""
 
     t_host_s: float
     kind: str
@@ -50,7 +52,8 @@ class LogSummary:
     dropped: int
     """Samples the logger reported as dropped (from its ``drop`` events)."""
     truncated: bool
-    """The file has no proper end (writer killed): everything up to the last complete chunk was read."""
+    """The file has no proper end (writer killed): everything up to the last complete chunk was
+    read."""
     problem: str | None
     """Why reading stopped before a proper end of file, if it did."""
     bytes: int
@@ -58,7 +61,9 @@ class LogSummary:
     @property
     def duration_s(self) -> float:
         """Time from the first to the last sample [s] (0 without samples)."""
-        return 0.0 if self.t_start_s is None or self.t_end_s is None else self.t_end_s - self.t_start_s
+        return (
+            0.0 if self.t_start_s is None or self.t_end_s is None else self.t_end_s - self.t_start_s
+        )
 
 
 class LogReader:
@@ -99,7 +104,10 @@ class LogReader:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         return None  # every pass opens and closes the file itself
 
@@ -107,16 +115,22 @@ class LogReader:
         """All records, chunk contents expanded; stops quietly at a damaged or missing tail."""
         self._problem, self._complete = None, False
         with open(self.path, "rb") as f:
-            records = StreamReader(f, validate_crcs=True, record_size_limit=_RECORD_SIZE_LIMIT).records
+            records = StreamReader(
+                f, validate_crcs=True, record_size_limit=_RECORD_SIZE_LIMIT
+            ).records
             while True:
                 try:
                     rec = next(records)
                 except StopIteration:
                     return
                 except UnsupportedCompressionError as e:
-                    raise LogError(f"cannot read {self.path}: {e} (install the Python package for it)") from None
-                except Exception as e:  # noqa: BLE001 - any parse failure here means a damaged tail
-                    self._problem = f"unreadable after byte {f.tell()}: {type(e).__name__}: {e}".rstrip(": ")
+                    raise LogError(
+                        f"cannot read {self.path}: {e} (install the Python package for it)"
+                    ) from None
+                except Exception as e:
+                    self._problem = (
+                        f"unreadable after byte {f.tell()}: {type(e).__name__}: {e}".rstrip(": ")
+                    )
                     return
                 if isinstance(rec, Footer):
                     self._complete = True
@@ -142,7 +156,11 @@ class LogReader:
                 schemas[rec.id] = rec
             elif isinstance(rec, Channel):
                 schema = schemas.get(rec.schema_id)
-                if rec.topic == SAMPLE_TOPIC and rec.message_encoding == "cdr" and schema is not None:
+                if (
+                    rec.topic == SAMPLE_TOPIC
+                    and rec.message_encoding == "cdr"
+                    and schema is not None
+                ):
                     if schema.name == SAMPLE_SCHEMA_NAME:
                         self._sample_channels.add(rec.id)
                 elif rec.topic == EVENT_TOPIC and rec.message_encoding == "json":
@@ -187,16 +205,36 @@ def _check_mcap(path: Path) -> None:
 def _decode_event(data: bytes) -> Event:
     msg = json.loads(data)
     detail = msg.get("detail", "{}")
-    return Event(float(msg["t_host_s"]), str(msg["kind"]), json.loads(detail) if isinstance(detail, str) else detail)
+    return Event(
+        float(msg["t_host_s"]),
+        str(msg["kind"]),
+        json.loads(detail) if isinstance(detail, str) else detail,
+    )
 
 
 # ---- CSV export -------------------------------------------------------------------------------
 
 CSV_COLUMNS = (
-    "t_host [s]", "t_board [s]", "seq", "counts_1 [count]", "counts_2 [count]",
-    "q_m_1 [m]", "q_m_2 [m]", "xi_1 [m]", "xi_2 [m/s]", "xi_3 [m s]", "xi_4 [m]", "xi_5 [m/s]",
-    "tau_d [N]", "u [N]", "tau_cmd [N]", "tau [N]", "lateness [us]", "compute [us]", "status",
-)  # fmt: skip
+    "t_host [s]",
+    "t_board [s]",
+    "seq",
+    "counts_1 [count]",
+    "counts_2 [count]",
+    "q_m_1 [m]",
+    "q_m_2 [m]",
+    "xi_1 [m]",
+    "xi_2 [m/s]",
+    "xi_3 [m s]",
+    "xi_4 [m]",
+    "xi_5 [m/s]",
+    "tau_d [N]",
+    "u [N]",
+    "tau_cmd [N]",
+    "tau [N]",
+    "lateness [us]",
+    "compute [us]",
+    "status",
+)
 
 
 def _num(x: float) -> str:
@@ -221,11 +259,17 @@ def to_csv(reader: LogReader, out: str | os.PathLike[str] | IO[str]) -> int:
     for s in reader.samples():
         w.writerow(
             (
-                _num(s.t_host_s), _num(s.t_board_s), s.seq, s.counts[0], s.counts[1],
+                _num(s.t_host_s),
+                _num(s.t_board_s),
+                s.seq,
+                s.counts[0],
+                s.counts[1],
                 *(_num(v) for v in (*s.q_m, *s.xi, s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n)),
-                _num(s.lateness_us), _num(s.compute_us), s.status,
+                _num(s.lateness_us),
+                _num(s.compute_us),
+                s.status,
             )
-        )  # fmt: skip
+        )
         n += 1
     return n
 

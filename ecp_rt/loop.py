@@ -2,12 +2,11 @@
 
 Per tick::
 
-    sample = board.read_sample()      # blocks until the board's next sample: the board's clock paces the loop
-    safety checks                     # fault bits, amplifier dropped, non-finite or implausible positions, travel
-    out = controller.step(y1, y2)
-    NaN guard                         # a non-finite force never reaches the board
-    board.write_force(out.tau)
-    log the sample                    # one /sample message per tick, off the hot path (McapLogger)
+    sample = board.read_sample()  # blocks until the board's next sample: its clock paces the loop
+    safety checks                 # fault bits, amplifier dropped, bad positions, travel out =
+    controller.step(y1, y2) NaN guard                     # a non-finite force never reaches the
+    board board.write_force(out.tau) log the sample                # one /sample message per tick,
+    off the hot path (McapLogger)
 
 Timing. Tick ``k`` (the ``k``-th board sample since the first, by sequence number) is due at the
 absolute deadline ``t0 + k * period``; nothing ever sleeps "one period", so waits and compute
@@ -37,14 +36,15 @@ import gc
 import math
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 from ecp_rt.clock import Clock
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import Board, BoardError, BoardSample, Status
-from ecp_rt.sample import Sample
 from ecp_rt.realtime import LatencyHistogram
+from ecp_rt.sample import Sample
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 
 if TYPE_CHECKING:
@@ -54,12 +54,14 @@ if TYPE_CHECKING:
 _U32 = 0xFFFFFFFF
 _NAN = math.nan
 _NAN5 = (_NAN, _NAN, _NAN, _NAN, _NAN)
-_HIST_BINS = 100_000  # 1 us bins up to 100 ms; longer values land in the last bin (the maximum is exact)
+# 1 us bins up to 100 ms; longer values land in the last bin (the maximum is exact)
+_HIST_BINS = 100_000
 _LOG_BACKLOG_HIGH = 2000  # --fast: wait for the log writer above this many queued samples ...
 _LOG_BACKLOG_LOW = 200  # ... until it is down to this many
 _DRIFT_WINDOW_S = 0.25  # the deadline grid follows a slower board clock, window by window ...
 _DRIFT_MAX = 200e-6  # ... by at most this fraction of the elapsed time (crystals: tens of ppm)
-_FINAL_READS_MAX = 10_000  # samples read back at shutdown, at most, until the board reports disabled
+# samples read back at shutdown, at most, until the board reports disabled
+_FINAL_READS_MAX = 10_000
 
 
 # ---- settings and results ---------------------------------------------------------------------
@@ -121,7 +123,8 @@ class LoopResult:
 
 
 StatusCallback = Callable[[int, float, float, float, float, int], None]
-"""Called every few ticks: (control ticks, board time s, q2 - qdo m, force N, max lateness since last call us, overruns)."""
+"""Called every few ticks: (control ticks, board time s, q2 - qdo m, force N, max lateness since
+last call us, overruns)."""
 
 
 # ---- the loop ---------------------------------------------------------------------------------
@@ -133,15 +136,15 @@ def guard_force(tau: float) -> float:
 
 
 class ControlLoop:
-    """Runs ``controller`` against an open ``board`` until a stop condition (see the module docstring).
+    """Runs ``controller`` against an open ``board`` until a stop condition (module docstring).
 
     Args:
-        board: an opened board (the loop enables it and leaves it disabled; closing is the caller's).
+        board: an opened board (the loop enables it and leaves it disabled; the caller closes it).
         controller: ``step(y1, y2) -> ControlOutput`` at the board's sample rate.
         settings: rates, limits and timeouts (:meth:`LoopSettings.from_config`).
         clock: the time base (the one the board's sample clock runs on for a simulated board).
         logger: where every sample and event goes (None: no log).
-        stop_flag: polled once per tick; install ``stop_flag.on_signal`` as the SIGINT/SIGTERM handler.
+        stop_flag: polled once per tick; install ``stop_flag.on_signal`` as the signal handler.
         on_status: called about every 50th of a second of loop time (see :data:`StatusCallback`).
         wait_for_log: never drop log samples: wait (wall time) when the writer falls behind. For
             virtual-clock runs, where waiting costs nothing; a real-time run never waits on the log.
@@ -204,7 +207,9 @@ class ControlLoop:
             if reason is None:
                 reason = self._cycle()
         except KeyboardInterrupt:
-            reason = StopReason(StopKind.SIGNAL, "SIGINT received (KeyboardInterrupt)", signum=int(signal.SIGINT))
+            reason = StopReason(
+                StopKind.SIGNAL, "SIGINT received (KeyboardInterrupt)", signum=int(signal.SIGINT)
+            )
         except BoardError as e:  # the link failed: a stop like any other, with its summary
             reason = StopReason(StopKind.LINK, str(e))
         except BaseException as e:
@@ -216,11 +221,19 @@ class ControlLoop:
             disabled = self._shutdown(reason)
             gc.unfreeze()
             self.result = LoopResult(
-                stop=reason, samples=self.samples, control_ticks=self.control_ticks, overruns=self.overruns,
-                seq_gaps=self.seq_gaps, lateness_us=self.lateness.summary(), compute_us=self.compute.summary(),
-                final_error_m=self.last_error_m, board_disabled=disabled, board_time_s=self.board_time_s,
-                wall_s=wall, log_waits=self.log_waits,
-            )  # fmt: skip
+                stop=reason,
+                samples=self.samples,
+                control_ticks=self.control_ticks,
+                overruns=self.overruns,
+                seq_gaps=self.seq_gaps,
+                lateness_us=self.lateness.summary(),
+                compute_us=self.compute.summary(),
+                final_error_m=self.last_error_m,
+                board_disabled=disabled,
+                board_time_s=self.board_time_s,
+                wall_s=wall,
+                log_waits=self.log_waits,
+            )
         return self.result
 
     # ---- start and stop ------------------------------------------------------------------------
@@ -248,15 +261,18 @@ class ControlLoop:
         for name, action in steps:
             try:
                 action()
-            except Exception as e:  # noqa: BLE001 - keep going: the next step may still work
+            except Exception as e:
                 problems.append(f"{name}: {type(e).__name__}: {e}")
         if problems:
             try:
                 board.estop()
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:
                 problems.append(f"estop: {type(e).__name__}: {e}")
         if reason.kind in SAFETY_STOPS or reason.kind in (StopKind.LINK, StopKind.ERROR):
-            self._event("fault", {"kind": reason.kind.value, "message": reason.message, **self._fault_detail})
+            self._event(
+                "fault",
+                {"kind": reason.kind.value, "message": reason.message, **self._fault_detail},
+            )
         self._event("disable", {"problems": problems})
         # Read back until the board reports the disabled state: samples queued before the disable
         # (a loop that fell behind) come first; each is logged, so seq stays contiguous.
@@ -267,7 +283,7 @@ class ControlLoop:
         for _ in range(_FINAL_READS_MAX):
             try:
                 s = board.read_sample(max(0.0, give_up - clock.now()))
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:
                 problems.append(f"read_sample: {type(e).__name__}: {e}")
                 break
             if s is None:
@@ -279,10 +295,12 @@ class ControlLoop:
                 disabled = True
                 break
         if final is None:
-            problems.append("no sample from the board after disabling: disabled state not confirmed")
+            problems.append(
+                "no sample from the board after disabling: disabled state not confirmed"
+            )
         try:
             stats = board.link_stats()
-        except Exception as e:  # noqa: BLE001 - counters are diagnostics; the shutdown goes on
+        except Exception as e:
             problems.append(f"link_stats: {type(e).__name__}: {e}")
             stats = {}
         if stats:
@@ -290,14 +308,19 @@ class ControlLoop:
         self._event(
             "shutdown",
             {
-                "reason": str(reason), "kind": reason.kind.value, "message": reason.message,
-                "signal": reason.signum, "control_ticks": self.control_ticks, "samples": self.samples,
-                "overruns": self.overruns, "board_disabled": disabled,
+                "reason": str(reason),
+                "kind": reason.kind.value,
+                "message": reason.message,
+                "signal": reason.signum,
+                "control_ticks": self.control_ticks,
+                "samples": self.samples,
+                "overruns": self.overruns,
+                "board_disabled": disabled,
                 "final_status": None if final is None else final.status,
                 "final_status_bits": None if final is None else _bit_names(final.status),
                 "problems": problems,
             },
-        )  # fmt: skip
+        )
         return disabled
 
     # ---- the cycle -----------------------------------------------------------------------------
@@ -312,7 +335,11 @@ class ControlLoop:
         flag = self.stop_flag
         period, timeout = self.period, st.link_timeout_s
         fault_mask, enabled_bit = int(Status.faults()), int(Status.ENABLED)
-        link_bit, switch_bit, travel_bit = int(Status.LINK_FAULT), int(Status.LIMIT_SWITCH), int(Status.TRAVEL_LIMIT)
+        link_bit, switch_bit, travel_bit = (
+            int(Status.LINK_FAULT),
+            int(Status.LIMIT_SWITCH),
+            int(Status.TRAVEL_LIMIT),
+        )
         enable_grace = max(1, round(st.enable_grace_s * st.rate_hz))
         tmin, tmax, max_step, qdo = st.travel_min_m, st.travel_max_m, st.max_step_m, st.qdo
         max_consec = st.max_consecutive_overruns
@@ -326,18 +353,25 @@ class ControlLoop:
         seen_enabled = False
         prev1 = prev2 = _NAN
         q2 = tau = t = late = 0.0
-        pending: BoardSample | None = None  # the sample in hand until it is logged (an exception logs it)
+        # the sample in hand until it is logged (an exception logs it)
+        pending: BoardSample | None = None
         try:
             while True:
                 if flag.value is not None:
                     return flag.reason()  # type: ignore[return-value]
                 if ticks == n_max:
-                    return StopReason(StopKind.DURATION, f"duration of {st.duration_s:g} s reached ({ticks} ticks)")
+                    return StopReason(
+                        StopKind.DURATION,
+                        f"duration of {st.duration_s:g} s reached ({ticks} ticks)",
+                    )
                 s = read(timeout)
                 t = now()
                 p0 = perf()
                 if s is None:
-                    return StopReason(StopKind.LINK, f"no sample from the board for {timeout * 1e3:g} ms (link lost)")
+                    return StopReason(
+                        StopKind.LINK,
+                        f"no sample from the board for {timeout * 1e3:g} ms (link lost)",
+                    )
                 pending = s
                 late = self._lateness_of(s, t)
                 status = s.status
@@ -347,33 +381,47 @@ class ControlLoop:
                 if status & fault_mask:
                     problem = self._fault_stop(status & fault_mask, link_bit)
                 elif status & switch_bit:
-                    problem = StopReason(StopKind.TRAVEL, f"a limit switch is active (status 0x{status:x}): a cart is at an end of travel")
+                    problem = StopReason(
+                        StopKind.TRAVEL,
+                        f"a limit switch is active (status 0x{status:x}): a cart is at an end of "
+                        "travel",
+                    )
                 elif status & enabled_bit:
                     seen_enabled = True
                 elif seen_enabled:
-                    problem = StopReason(StopKind.FAULT, f"the board disabled the amplifier (status 0x{status:x})")
+                    problem = StopReason(
+                        StopKind.FAULT, f"the board disabled the amplifier (status 0x{status:x})"
+                    )
                 elif ticks >= enable_grace:
                     problem = StopReason(
-                        StopKind.FAULT, f"the board did not report the amplifier enabled within {st.enable_grace_s:g} s (loop.enable_grace_s; status 0x{status:x})"
+                        StopKind.FAULT,
+                        "the board did not report the amplifier enabled within "
+                        f"{st.enable_grace_s:g} s (loop.enable_grace_s; status 0x{status:x})",
                     )
                 if problem is None:
                     if not (q1 - q1 == 0.0 and q2 - q2 == 0.0):
-                        problem = StopReason(StopKind.JUMP, f"non-finite position {q1!r}, {q2!r} m (counts {s.counts})")
+                        problem = StopReason(
+                            StopKind.JUMP,
+                            f"non-finite position {q1!r}, {q2!r} m (counts {s.counts})",
+                        )
                     elif abs(q1 - prev1) > max_step or abs(q2 - prev2) > max_step:
                         problem = StopReason(
                             StopKind.JUMP,
-                            f"implausible encoder jump: cart 1 {prev1:+.6f} -> {q1:+.6f} m, cart 2 {prev2:+.6f} -> {q2:+.6f} m "
+                            f"implausible encoder jump: cart 1 {prev1:+.6f} -> {q1:+.6f} m, cart 2 "
+                            f"{prev2:+.6f} -> {q2:+.6f} m "
                             f"in one sample (safety.max_step_m = {max_step:g} m)",
                         )
                     elif not (tmin <= q1 <= tmax and tmin <= q2 <= tmax):
                         problem = StopReason(
                             StopKind.TRAVEL,
-                            f"cart position outside the travel [{tmin:g}, {tmax:g}] m: cart 1 {q1:+.6f} m, cart 2 {q2:+.6f} m",
+                            f"cart position outside the travel [{tmin:g}, {tmax:g}] m: cart 1 "
+                            f"{q1:+.6f} m, cart 2 {q2:+.6f} m",
                         )
                     elif status & travel_bit:
                         problem = StopReason(
                             StopKind.TRAVEL,
-                            f"the board reports a cart at or past a travel limit (status 0x{status:x}): cart 1 {q1:+.6f} m, cart 2 {q2:+.6f} m",
+                            "the board reports a cart at or past a travel limit (status "
+                            f"0x{status:x}): cart 1 {q1:+.6f} m, cart 2 {q2:+.6f} m",
                         )
                 if problem is not None:
                     pending = None
@@ -387,17 +435,51 @@ class ControlLoop:
                     pending = None
                     write(0.0)
                     if log is not None:
-                        log(Sample(t, s.t_board_s, s.seq, s.counts, (q1, q2), out.xi, out.tau_d, out.u, out.tau_cmd,
-                                   0.0, late * 1e6, (perf() - p0) * 1e6, status))  # fmt: skip
+                        log(
+                            Sample(
+                                t,
+                                s.t_board_s,
+                                s.seq,
+                                s.counts,
+                                (q1, q2),
+                                out.xi,
+                                out.tau_d,
+                                out.u,
+                                out.tau_cmd,
+                                0.0,
+                                late * 1e6,
+                                (perf() - p0) * 1e6,
+                                status,
+                            )
+                        )
                     ticks += 1
-                    return StopReason(StopKind.NAN, f"the controller returned a non-finite force {tau!r} N (tau_cmd {out.tau_cmd!r})")
+                    return StopReason(
+                        StopKind.NAN,
+                        f"the controller returned a non-finite force {tau!r} N (tau_cmd "
+                        f"{out.tau_cmd!r})",
+                    )
                 write(tau)
                 done = now()
                 cmp_us = (perf() - p0) * 1e6
                 late_us = late * 1e6
                 if log is not None:
-                    log(Sample(t, s.t_board_s, s.seq, s.counts, (q1, q2), out.xi, out.tau_d, out.u, out.tau_cmd,
-                               tau, late_us, cmp_us, status))  # fmt: skip
+                    log(
+                        Sample(
+                            t,
+                            s.t_board_s,
+                            s.seq,
+                            s.counts,
+                            (q1, q2),
+                            out.xi,
+                            out.tau_d,
+                            out.u,
+                            out.tau_cmd,
+                            tau,
+                            late_us,
+                            cmp_us,
+                            status,
+                        )
+                    )
                 pending = None
                 ticks += 1
                 prev1, prev2 = q1, q2
@@ -415,13 +497,24 @@ class ControlLoop:
                 if done - (t - late) > period:
                     overruns += 1
                     consec += 1
-                    self._event("overrun", {"seq": s.seq, "lateness_us": late_us, "compute_us": cmp_us,
-                                            "consecutive": consec, "period_us": period * 1e6}, t_host_s=done)  # fmt: skip
+                    self._event(
+                        "overrun",
+                        {
+                            "seq": s.seq,
+                            "lateness_us": late_us,
+                            "compute_us": cmp_us,
+                            "consecutive": consec,
+                            "period_us": period * 1e6,
+                        },
+                        t_host_s=done,
+                    )
                     if consec >= max_consec:
                         return StopReason(
                             StopKind.OVERRUN,
-                            f"{consec} consecutive deadline misses (loop.max_consecutive_overruns = {max_consec}; "
-                            f"last: lateness {late_us:.0f} us + compute {cmp_us:.0f} us > period {period * 1e6:.0f} us)",
+                            f"{consec} consecutive deadline misses (loop.max_consecutive_overruns "
+                            f"= {max_consec}; "
+                            f"last: lateness {late_us:.0f} us + compute {cmp_us:.0f} us > period "
+                            f"{period * 1e6:.0f} us)",
                         )
                 else:
                     consec = 0
@@ -431,7 +524,9 @@ class ControlLoop:
                     if logger is not None:
                         self._logged = self.samples + ticks
                         if logger.error is not None:
-                            return StopReason(StopKind.LOG, f"writing the log failed: {logger.error}")
+                            return StopReason(
+                                StopKind.LOG, f"writing the log failed: {logger.error}"
+                            )
                         if self.wait_for_log and self._logged - logger.written > _LOG_BACKLOG_HIGH:
                             self._wait_for_writer()
                     if self.on_status is not None:
@@ -451,30 +546,36 @@ class ControlLoop:
             h.n, h.max = sum(cmp_bins), cmp_max
 
     def _fault_stop(self, bits: int, link_bit: int) -> StopReason:
-        """The stop for a sample with fault bits: a link problem (LINK_FAULT) is a ``link`` stop, as a
-        lost link is; anything else a ``fault`` stop. The driver's reasons come with the message."""
+        """The stop for a sample with fault bits: a link problem (LINK_FAULT) is a ``link`` stop, as
+        a lost link is; anything else a ``fault`` stop. The driver's reasons come with the
+        message."""
         try:
             detail = self.board.fault_detail()
-        except Exception as e:  # noqa: BLE001 - diagnostics only: the stop must happen regardless
+        except Exception as e:
             detail = {"detail_error": f"{type(e).__name__}: {e}"}
         self._fault_detail = detail
         if bits & link_bit:
-            return StopReason(StopKind.LINK, str(detail.get("link", "the driver latched a link fault")))
+            return StopReason(
+                StopKind.LINK, str(detail.get("link", "the driver latched a link fault"))
+            )
         reason = f"board fault {_bit_names(bits)}"
         board = detail.get("board")
         if isinstance(board, dict):
             reason += f" (status {board['status_bits']}, faults {board['fault_bits']}"
             reason += f", inputs {board['input_bits']})" if board.get("inputs") is not None else ")"
         if "protocol" in detail:
-            reason += f": the board reported a state the host cannot interpret: {detail['protocol']}"
+            reason += (
+                f": the board reported a state the host cannot interpret: {detail['protocol']}"
+            )
         return StopReason(StopKind.FAULT, reason)
 
     def _lateness_of(self, s: BoardSample, t: float) -> float:
-        """Lateness (s) of sample ``s`` processed at host time ``t``; keeps the deadline grid and seq gaps.
+        """Lateness (s) of sample ``s`` processed at host time ``t``; keeps the deadline grid and
+        seq gaps.
 
-        Sample ``seq0 + j`` is due at ``t0 + (seq0 + j) * period`` (``j`` modulo 2**32 from the first
-        sample's ``seq0``): the same form as a board's ``epoch + n * period``, so with a virtual clock
-        the deadlines are exact to the bit.
+        Sample ``seq0 + j`` is due at ``t0 + (seq0 + j) * period`` (``j`` modulo 2**32 from the
+        first sample's ``seq0``): the same form as a board's ``epoch + n * period``, so with a
+        virtual clock the deadlines are exact to the bit.
         """
         period = self.period
         if self._t0 is None:
@@ -483,7 +584,11 @@ class ControlLoop:
         j = (s.seq - self._seq0) & _U32
         if j != self._last_k + 1:
             self.seq_gaps += 1
-            self._event("seq_gap", {"expected": (self._seq0 + self._last_k + 1) & _U32, "got": s.seq}, t_host_s=t)
+            self._event(
+                "seq_gap",
+                {"expected": (self._seq0 + self._last_k + 1) & _U32, "got": s.seq},
+                t_host_s=t,
+            )
         self._last_k = j
         k = self._seq0 + j
         late = t - (self._t0 + k * period)
@@ -500,16 +605,33 @@ class ControlLoop:
         return late
 
     def _log_idle(self, s: BoardSample, t: float, late: float, q: tuple[float, float]) -> None:
-        """Log a sample on which the controller did not run (its fields NaN; the force written was 0)."""
+        """Log a sample on which the controller did not run (its fields NaN; the force written was
+        0)."""
         self.samples += 1
         if self.logger is not None:
             self.logger.log_sample(
-                Sample(t, s.t_board_s, s.seq, s.counts, q, _NAN5, _NAN, _NAN, _NAN, 0.0, late * 1e6, 0.0, s.status)
+                Sample(
+                    t,
+                    s.t_board_s,
+                    s.seq,
+                    s.counts,
+                    q,
+                    _NAN5,
+                    _NAN,
+                    _NAN,
+                    _NAN,
+                    0.0,
+                    late * 1e6,
+                    0.0,
+                    s.status,
+                )
             )
 
     def _event(self, kind: str, detail: dict[str, Any], t_host_s: float | None = None) -> None:
         if self.logger is not None:
-            self.logger.log_event(kind, detail, t_host_s=self.clock.now() if t_host_s is None else t_host_s)
+            self.logger.log_event(
+                kind, detail, t_host_s=self.clock.now() if t_host_s is None else t_host_s
+            )
 
     def _wait_for_writer(self) -> None:
         """Let the log writer catch up (virtual-clock runs only: costs wall time, never samples)."""

@@ -32,11 +32,12 @@ import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Callable, Mapping, NamedTuple
+from typing import IO, Any, NamedTuple
 
 from mcap.writer import CompressionType, Writer
 
@@ -116,7 +117,11 @@ class _Metadata(NamedTuple):
     data: dict[str, str]
 
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 _COMPRESSION_MODULE = {"zstd": "zstandard", "lz4": "lz4.frame"}
 
 
@@ -184,13 +189,17 @@ class McapLogger:
                     f"Python package {module.split('.')[0]!r} is not installed"
                 ) from None
         try:
-            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
+            self._file: IO[bytes] = open(self.path, "wb")
         except OSError as e:
             raise LogError(f"cannot open log file {self.path}: {e.strerror or e}") from None
         try:
-            self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=_COMPRESSION[compression])
+            self._writer = Writer(
+                self._file, chunk_size=self.chunk_size, compression=_COMPRESSION[compression]
+            )
             self._writer.start(profile="", library=f"ecp-rt/{__version__}")
-            sid = self._writer.register_schema(SAMPLE_SCHEMA_NAME, "ros2msg", SAMPLE_MSGDEF.encode())
+            sid = self._writer.register_schema(
+                SAMPLE_SCHEMA_NAME, "ros2msg", SAMPLE_MSGDEF.encode()
+            )
             self._sample_ch = self._writer.register_channel(SAMPLE_TOPIC, "cdr", sid)
             eid = self._writer.register_schema(
                 EVENT_SCHEMA_NAME, "jsonschema", json.dumps(EVENT_JSON_SCHEMA).encode()
@@ -205,7 +214,7 @@ class McapLogger:
             "recording",
             {
                 "log_time": "t_host_s of the message [ns]",
-                "opened_utc": datetime.now(timezone.utc).isoformat(),
+                "opened_utc": datetime.now(UTC).isoformat(),
                 "t_host_s_at_open": repr(clock()),
                 "rate_hz": repr(float(rate_hz)),
                 "chunk_size_bytes": str(self.chunk_size),
@@ -225,7 +234,9 @@ class McapLogger:
         else:
             self._dropped += 1
 
-    def log_event(self, kind: str, detail: Mapping[str, Any] | None = None, t_host_s: float | None = None) -> None:
+    def log_event(
+        self, kind: str, detail: Mapping[str, Any] | None = None, t_host_s: float | None = None
+    ) -> None:
         """Queue an event (``enable``, ``disable``, ``fault``, ``overrun``, ``shutdown``, ...).
 
         ``detail`` is stored as JSON (values that JSON cannot hold are stored as their ``str``);
@@ -241,7 +252,8 @@ class McapLogger:
             self._events_dropped += 1
 
     def write_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        """Queue a metadata record ``name`` of string keys and values (``config``, ``design``, ...)."""
+        """Queue a metadata record ``name`` of string keys and values (``config``, ``design``,
+        ...)."""
         bad = [k for k, v in data.items() if not (isinstance(k, str) and isinstance(v, str))]
         if bad:
             raise TypeError(f"metadata {name!r}: keys and values must be str (not for {bad[:3]})")
@@ -275,9 +287,14 @@ class McapLogger:
             self._thread.join()
             size = self.path.stat().st_size if self.path.exists() else 0
             self._stats = LogStats(
-                self.path, self._written, self._dropped, self._events_written,
-                self._events_dropped, self._rejected, size,
-            )  # fmt: skip
+                self.path,
+                self._written,
+                self._dropped,
+                self._events_written,
+                self._events_dropped,
+                self._rejected,
+                size,
+            )
         if self._error is not None:
             raise LogError(f"writing log {self.path} failed: {self._error}") from self._error
         return self._stats
@@ -286,7 +303,10 @@ class McapLogger:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         try:
             self.close()
@@ -310,9 +330,13 @@ class McapLogger:
             try:
                 os.fsync(self._file.fileno())
             except OSError as e:
-                if e.errno not in (errno.EINVAL, errno.ENOTSUP):  # not a file that syncs (a pipe, ...)
+                # not a file that syncs (a pipe, ...)
+                if e.errno not in (
+                    errno.EINVAL,
+                    errno.ENOTSUP,
+                ):
                     raise
-        except BaseException as e:  # noqa: BLE001 - kept and raised by close()
+        except BaseException as e:
             self._error = e
             self._accepting = False
         finally:
@@ -322,13 +346,15 @@ class McapLogger:
                 self._error = self._error or e
 
     def _drain(self) -> None:
-        """Write what is queued now (not what arrives meanwhile: flushes and reports stay timely)."""
+        """Write what is queued now (not what arrives meanwhile: flushes and reports stay
+        timely)."""
         queue, writer, sample_ch = self._queue, self._writer, self._sample_ch
         clock = time.perf_counter
         release_at = clock() + _GIL_HOLD_S
         for n in range(1, len(queue) + 1):
             if n % 16 == 0 and clock() > release_at:
-                time.sleep(0)  # let the loop thread have the GIL: it never waits behind a long drain
+                # let the loop thread have the GIL: it never waits behind a long drain
+                time.sleep(0)
                 release_at = clock() + _GIL_HOLD_S
             item = queue.popleft()
             if isinstance(item, Sample):
@@ -362,13 +388,25 @@ class McapLogger:
         new = [a - b for a, b in zip(now, self._reported)]
         self._reported = now
         detail: dict[str, Any] = {
-            "samples": new[0], "events": new[1], "rejected": new[2],
-            "total_samples": now[0], "total_events": now[1], "total_rejected": now[2],
-            "queue_size": self._queue_size, "final": final,
-        }  # fmt: skip
+            "samples": new[0],
+            "events": new[1],
+            "rejected": new[2],
+            "total_samples": now[0],
+            "total_events": now[1],
+            "total_rejected": now[2],
+            "queue_size": self._queue_size,
+            "final": final,
+        }
         if now[2]:
             detail["first_reject"] = self._first_reject
         self._write_event(_Event(self._clock(), "drop", json.dumps(detail, sort_keys=True)))
 
 
-__all__ = ["EVENT_TOPIC", "SAMPLE_TOPIC", "LogStats", "McapLogger", "encode_array", "versions_metadata"]
+__all__ = [
+    "EVENT_TOPIC",
+    "SAMPLE_TOPIC",
+    "LogStats",
+    "McapLogger",
+    "encode_array",
+    "versions_metadata",
+]

@@ -1,6 +1,7 @@
 """Simulated ECP-210 two-cart plant (eq 28) with backlash and friction, for CI and offline runs.
 
-The plant, in physical coordinates (cart 1 ``qi`` is driven, cart 2 ``qo`` is pushed through the gap)::
+The plant, in physical coordinates (cart 1 ``qi`` is driven, cart 2 ``qo`` is pushed through the
+gap)::
 
     m1 qi'' + F1(qi') + T(d) = tau + w11        d = qi - qo + (a + b) + c/2
     m2 qo'' + F2(qo')        = T(d) + w12
@@ -55,12 +56,12 @@ Dahl friction
 Eq 10 is rate-independent: along a motion of constant direction ``s`` it integrates in closed form
 over the travelled distance, ``Fd(q) = Fc s + (Fd0 - Fc s) exp(-sigma1 s (q - q0) / Fc)``. The
 simulator uses this exact expression as a position-dependent force inside the RK4 stages, with a
-velocity reversal as an event that re-anchors ``(q0, Fd0)``. The fast relaxation rate
-``sigma1 |v| / Fc`` therefore never limits the step; only the pre-sliding spring ``sqrt(2 sigma1/m)``
-does (keep ``sqrt(2 sigma1/m) h`` well below 1). Note that eq 10 as written lets a cart under a
-constant force below ``Fc`` creep by micrometres through its own pre-sliding oscillation (each
-velocity reversal restarts the hysteresis): a property of the Dahl model, not of the integrator
-(the tests check it against a stiff ODE solver).
+velocity reversal as an event that re-anchors ``(q0, Fd0)``. The fast relaxation rate ``sigma1 |v| /
+Fc`` therefore never limits the step; only the pre-sliding spring ``sqrt(2 sigma1/m)`` does (keep
+``sqrt(2 sigma1/m) h`` well below 1). Note that eq 10 as written lets a cart under a constant force
+below ``Fc`` creep by micrometres through its own pre-sliding oscillation (each velocity reversal
+restarts the hysteresis): a property of the Dahl model, not of the integrator (the tests check it
+against a stiff ODE solver).
 
 Encoder
 -------
@@ -75,7 +76,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -107,13 +109,22 @@ class PlantEvent(NamedTuple):
 
 
 def _smooth_potential_shape(x: float) -> float:
-    """``x^2/2 - log cosh x``: the smooth backlash energy over ``k h^2``, without cancellation near 0."""
+    """``x^2/2 - log cosh x``: the smooth backlash energy over ``k h^2``, without cancellation near
+    0."""
     ax = abs(x)
     x2 = x * x
     if ax < 0.05:  # Taylor series to x^12; the next term, 2.6e-4 x^14, is below 1e-16 relative here
-        return x2 * x2 * (
-            1.0 / 12.0
-            - x2 * (1.0 / 45.0 - x2 * (17.0 / 2520.0 - x2 * (31.0 / 14175.0 - x2 * (691.0 / 935550.0))))
+        return (
+            x2
+            * x2
+            * (
+                1.0 / 12.0
+                - x2
+                * (
+                    1.0 / 45.0
+                    - x2 * (17.0 / 2520.0 - x2 * (31.0 / 14175.0 - x2 * (691.0 / 935550.0)))
+                )
+            )
         )
     if ax < 20.0:
         sh = math.sinh(0.5 * ax)
@@ -133,14 +144,13 @@ class SimulatedPlant:
         rate_hz: control rate; the period ``dt = 1 / rate_hz``. Default ``cfg.rate_hz``.
 
     Attributes:
-        t: plant time (s), ``n_steps * dt``.
-        dt: control period (s). ``substeps``: sub-steps per period.
-        applied_force_n: the saturated force held over the last period (N).
+        t: plant time (s), ``n_steps * dt``. dt: control period (s). ``substeps``: sub-steps per
+        period. applied_force_n: the saturated force held over the last period (N).
         transmitted_force_n: the backlash force ``T`` at the end of the last step (N).
-        nonfinite_forces: how many commanded forces were not finite (and replaced by 0).
-        events: the most recent located :class:`PlantEvent` (bounded deque, oldest dropped).
-        event_count: total number of located events.
-        event_overflows: sub-steps that hit the per-sub-step event cap (should stay 0).
+        nonfinite_forces: how many commanded forces were not finite (and replaced by 0). events: the
+        most recent located :class:`PlantEvent` (bounded deque, oldest dropped). event_count: total
+        number of located events. event_overflows: sub-steps that hit the per-sub-step event cap
+        (should stay 0).
     """
 
     def __init__(
@@ -219,7 +229,8 @@ class SimulatedPlant:
 
     @property
     def sticking(self) -> tuple[bool, bool]:
-        """Whether each cart sticks now (Coulomb model: ``v == 0`` and ``|F_net| <= Fc`` under the last forces)."""
+        """Whether each cart sticks now (Coulomb model: ``v == 0`` and ``|F_net| <= Fc`` under the
+        last forces)."""
         if self._dahl:
             return (False, False)
         tr = self._transmitted(self._qi - self._qo + self._off)
@@ -258,19 +269,21 @@ class SimulatedPlant:
     def encoder_counts(self) -> tuple[int, int]:
         """Encoder counts ``(qi, qo)`` latched at the end of the last step (at ``sample_time``).
 
-        ``counts = round((q + noise) * counts_per_m)`` with white noise ``N(0, noise_std_m)``, one draw
-        per latch. Reading does not draw noise: repeated calls return the same sample.
+        ``counts = round((q + noise) * counts_per_m)`` with white noise ``N(0, noise_std_m)``, one
+        draw per latch. Reading does not draw noise: repeated calls return the same sample.
         """
         return self._counts
 
     def measure(self) -> tuple[float, float]:
-        """Encoder positions ``(qi, qo)`` in m of the latched sample: exactly ``encoder_counts() / cpm``."""
+        """Encoder positions ``(qi, qo)`` in m of the latched sample: exactly ``encoder_counts() /
+        cpm``."""
         c1, c2 = self._counts
         cpm = self._cpm
         return (c1 / cpm, c2 / cpm)
 
     def step(self, force_n: float) -> None:
-        """Advance one control period ``dt`` with ``force_n`` held constant, then latch the encoders.
+        """Advance one control period ``dt`` with ``force_n`` held constant, then latch the
+        encoders.
 
         The force is saturated to ``+-force_limit_n``; a non-finite force is replaced by 0 and
         counted in :attr:`nonfinite_forces`. The disturbance, if any, must return finite values
@@ -351,7 +364,8 @@ class SimulatedPlant:
 
     def _advance_fast(self, f: float) -> None:
         """One control period, dead zone + Coulomb: :meth:`_advance` with the linear RK4 and the
-        event test inlined (the hot path of closed-loop runs). Located events use the shared code."""
+        event test inlined (the hot path of closed-loop runs). Located events use the shared
+        code."""
         qi, vi, qo, vo = self._qi, self._vi, self._qo, self._vo
         h = self._h
         t0 = self.t
@@ -452,7 +466,7 @@ class SimulatedPlant:
                     select = True
                     break
                 if stale:
-                    self._mode = (c1, c2) + self._mode[2:]
+                    self._mode = (c1, c2, *self._mode[2:])
                     self._evmode = (ev1, s1, ev2, s2, r, f1, w12)
                     stale = False
                 tau, y = self._locate(qi, vi, qo, vo, rem, y)
@@ -488,11 +502,14 @@ class SimulatedPlant:
         self._counts = (round(q1 * cpm), round(q2 * cpm))
         self.sample_time = self.t
 
-    def _select_mode(self, qi: float, vi: float, qo: float, vo: float, f1: float, f2: float, t: float) -> None:
+    def _select_mode(
+        self, qi: float, vi: float, qo: float, vo: float, f1: float, f2: float, t: float
+    ) -> None:
         """Freeze the mode at the current state: contact region, sliding directions, sticking.
 
-        A cart that was stuck in the previous mode and now slides off is logged as a breakaway at ``t``
-        (this covers both a located breakaway and one caused by a jump of the commanded force).
+        A cart that was stuck in the previous mode and now slides off is logged as a breakaway at
+        ``t`` (this covers both a located breakaway and one caused by a jump of the commanded
+        force).
         """
         d = qi - qo + self._off
         half = self._half
@@ -547,8 +564,11 @@ class SimulatedPlant:
         return (1.0 if fn > 0.0 else -1.0), _EV_VELOCITY, False
 
     @staticmethod
-    def _dahl_cart(v: float, fn: float, fd: float, fc: float, sig: float) -> tuple[float, float, float, int, float]:
-        """Frozen Dahl law ``Fd(q) = a + b exp(l (q - q0))`` of one cart: (a, b, l, event kind, s)."""
+    def _dahl_cart(
+        v: float, fn: float, fd: float, fc: float, sig: float
+    ) -> tuple[float, float, float, int, float]:
+        """Frozen Dahl law ``Fd(q) = a + b exp(l (q - q0))`` of one cart: (a, b, l, event kind,
+        s)."""
         if v > 0.0:
             s = 1.0
         elif v < 0.0:
@@ -567,9 +587,11 @@ class SimulatedPlant:
         self._fd1 = a1 + b1 * math.exp(l1 * (qi - q01)) if b1 != 0.0 else a1
         self._fd2 = a2 + b2 * math.exp(l2 * (qo - q02)) if b2 != 0.0 else a2
 
-    def _rk4(self, qi: float, vi: float, qo: float, vo: float, h: float) -> tuple[float, float, float, float]:
+    def _rk4(
+        self, qi: float, vi: float, qo: float, vo: float, h: float
+    ) -> tuple[float, float, float, float]:
         """One classical RK4 step of length ``h`` in the frozen mode."""
-        c1, c2, im1, im2, kk, kr, b1, l1, q01, b2, l2, q02 = self._mode
+        c1, c2, im1, im2, kk, kr, _b1, _l1, _q01, _b2, _l2, _q02 = self._mode
         g1, g2, off = self._sg1, self._sg2, self._off
         hh = 0.5 * h
         if not (self._smooth or self._dahl):
@@ -607,7 +629,9 @@ class SimulatedPlant:
             )
         return self._rk4_general(qi, vi, qo, vo, h)
 
-    def _rk4_general(self, qi: float, vi: float, qo: float, vo: float, h: float) -> tuple[float, float, float, float]:
+    def _rk4_general(
+        self, qi: float, vi: float, qo: float, vo: float, h: float
+    ) -> tuple[float, float, float, float]:
         """RK4 step of the general path (smooth backlash and/or Dahl friction), stages inlined."""
         c1, c2, im1, im2, kk, kr, b1, l1, q01, b2, l2, q02 = self._mode
         g1, g2, off, k, hs = self._sg1, self._sg2, self._off, self._k, self._hs
@@ -666,7 +690,8 @@ class SimulatedPlant:
         return m[4] * d - m[5]
 
     def _gmin(self, qi: float, vi: float, qo: float, vo: float) -> float:
-        """Smallest event function of the frozen mode at a state (negative: a mode change happened)."""
+        """Smallest event function of the frozen mode at a state (negative: a mode change
+        happened)."""
         ev1, s1, ev2, s2, r, f1, f2 = self._evmode
         g = _INF
         if ev1 == _EV_VELOCITY:
@@ -699,7 +724,13 @@ class SimulatedPlant:
         return g
 
     def _locate(
-        self, qi: float, vi: float, qo: float, vo: float, rem: float, yb: tuple[float, float, float, float]
+        self,
+        qi: float,
+        vi: float,
+        qo: float,
+        vo: float,
+        rem: float,
+        yb: tuple[float, float, float, float],
     ) -> tuple[float, tuple[float, float, float, float]]:
         """First event time ``tau`` in ``(0, rem]`` (Illinois method) and the state just past it."""
         rk4, gmin = self._rk4, self._gmin

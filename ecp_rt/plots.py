@@ -1,4 +1,5 @@
-"""Paper-style PNG figures (Fig. 5-8): position errors, estimated velocities, control force, transmitted force.
+"""Paper-style PNG figures (Fig. 5-8): position errors, estimated velocities, control force,
+transmitted force.
 
 Every function takes plain arrays so that a simulation trace and a logged run plot the same way.
 """
@@ -7,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +28,7 @@ class RunSignals:
     tau: np.ndarray  # N, applied force
 
 
-def _pyplot():
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -45,7 +47,8 @@ def _out_dir(out_dir: str | Path) -> Path:
 
 
 def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Path]:
-    """Three figures like the paper's Fig. 6-8, one curve per run: errors, velocity estimates, force."""
+    """Three figures like the paper's Fig. 6-8, one curve per run: errors, velocity estimates,
+    force."""
     plt = _pyplot()
     out = _out_dir(out_dir)
     files = []
@@ -55,7 +58,9 @@ def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Pa
         ("control_force", [("tau", "tau (N)")], 1.0),
     ]
     for name, signals, scale in panels:
-        fig, axes = plt.subplots(len(signals), 1, figsize=(7, 2.6 * len(signals)), sharex=True, squeeze=False)
+        fig, axes = plt.subplots(
+            len(signals), 1, figsize=(7, 2.6 * len(signals)), sharex=True, squeeze=False
+        )
         for ax, (attr, ylabel) in zip(axes[:, 0], signals):
             for run in runs:
                 ax.plot(run.t, getattr(run, attr) * scale, label=run.label, linewidth=1.0)
@@ -72,8 +77,11 @@ def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Pa
     return files
 
 
-def plot_transmitted_force(t: np.ndarray, deadzone: np.ndarray, smooth: np.ndarray, out_dir: str | Path, stem: str) -> Path:
-    """Fig. 5: transmitted force of the dead-zone model (the plant) against the smooth approximation."""
+def plot_transmitted_force(
+    t: np.ndarray, deadzone: np.ndarray, smooth: np.ndarray, out_dir: str | Path, stem: str
+) -> Path:
+    """Fig. 5: transmitted force of the dead-zone model (the plant) against the smooth
+    approximation."""
     plt = _pyplot()
     out = _out_dir(out_dir)
     fig, ax = plt.subplots(figsize=(7, 3))

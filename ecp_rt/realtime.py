@@ -1,11 +1,11 @@
-"""Real-time settings of a thread, and the latency histogram: shared by the control loop, the virtual
-rig and the benchmarks.
+"""Real-time settings of a thread, and the latency histogram: shared by the control loop, the
+virtual rig and the benchmarks.
 
 :func:`apply_realtime` is what ``ecp-rt run`` does to its loop thread (from the configuration's
 ``[loop]`` section); :func:`set_timer_slack` and :func:`set_sched_fifo` are its parts that a process
 without a configuration (the virtual rig) uses on its own. Every setting falls back with a warning
-when the system refuses it; none is required. :class:`LatencyHistogram` counts latencies in 1 us bins
-with bounded memory for runs of any length.
+when the system refuses it; none is required. :class:`LatencyHistogram` counts latencies in 1 us
+bins with bounded memory for runs of any length.
 """
 
 from __future__ import annotations
@@ -16,13 +16,18 @@ import errno
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from ecp_rt.config import RigConfig
 
 __all__ = [
-    "CPU_DMA_LATENCY", "LatencyHistogram", "RealtimeSetup", "apply_realtime", "set_sched_fifo", "set_timer_slack",
+    "CPU_DMA_LATENCY",
+    "LatencyHistogram",
+    "RealtimeSetup",
+    "apply_realtime",
+    "set_sched_fifo",
+    "set_timer_slack",
 ]
 
 
@@ -48,7 +53,8 @@ class LatencyHistogram:
             self.max = us
 
     def percentile(self, q: float) -> float:
-        """The ``q``-quantile (0..1) to 1 us: the lower edge of the bin that holds it (NaN without values)."""
+        """The ``q``-quantile (0..1) to 1 us: the lower edge of the bin that holds it (NaN without
+        values)."""
         if self.n == 0:
             return math.nan
         rank = max(1, math.ceil(q * self.n))
@@ -61,19 +67,25 @@ class LatencyHistogram:
 
     def summary(self) -> dict[str, float]:
         """``p50``, ``p99``, ``max`` in us (NaN without values)."""
-        return {"p50": self.percentile(0.5), "p99": self.percentile(0.99), "max": self.max if self.n else math.nan}
+        return {
+            "p50": self.percentile(0.5),
+            "p99": self.percentile(0.99),
+            "max": self.max if self.n else math.nan,
+        }
 
 
 @dataclass
 class RealtimeSetup:
-    """What :func:`apply_realtime` did (``applied``) and could not do (``warnings``); :meth:`restore` undoes it."""
+    """What :func:`apply_realtime` did (``applied``) and could not do (``warnings``);
+    :meth:`restore` undoes it."""
 
     applied: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     _undo: list[Callable[[], object]] = field(default_factory=list, repr=False)
 
     def restore(self) -> None:
-        """Undo the settings of the calling thread, newest first (for in-process runs; idempotent)."""
+        """Undo the settings of the calling thread, newest first (for in-process runs;
+        idempotent)."""
         while self._undo:
             try:
                 self._undo.pop()()
@@ -101,26 +113,33 @@ CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
 
 def _hold_cpu_dma_latency(us: int, rt: RealtimeSetup, path: str = CPU_DMA_LATENCY) -> None:
-    """Ask the kernel's PM QoS to keep every CPU out of idle states slower to leave than ``us``
-    (0: no deep C-states) for as long as the file stays open; :meth:`RealtimeSetup.restore` closes it."""
+    """Ask the kernel's PM QoS to keep every CPU out of idle states slower to leave than ``us`` (0:
+    no deep C-states) for as long as the file stays open; :meth:`RealtimeSetup.restore` closes
+    it."""
     try:
         fd = os.open(path, os.O_WRONLY)
     except OSError as e:
-        rt.warnings.append(f"cannot open {path} ({e.strerror}: needs root); deep CPU idle states may delay wake-ups")
+        rt.warnings.append(
+            f"cannot open {path} ({e.strerror}: needs root); deep CPU idle states may delay "
+            "wake-ups"
+        )
         return
     try:
         os.write(fd, int(us).to_bytes(4, sys.byteorder, signed=True))
     except OSError as e:
         os.close(fd)
-        rt.warnings.append(f"cannot set {path} to {us} us ({e.strerror}); deep CPU idle states may delay wake-ups")
+        rt.warnings.append(
+            f"cannot set {path} to {us} us ({e.strerror}); deep CPU idle states may delay wake-ups"
+        )
         return
     rt.applied.append(f"CPU wake-up latency held at {us} us ({path})")
     rt._undo.append(lambda: os.close(fd))
 
 
 def set_timer_slack(ns: int) -> int | None:
-    """``prctl(PR_SET_TIMERSLACK, ns)`` for the calling thread (no privilege needed): the previous slack
-    in ns, or None if it cannot be set. The kernel's default of 50 us lets a sleep end that late."""
+    """``prctl(PR_SET_TIMERSLACK, ns)`` for the calling thread (no privilege needed): the previous
+    slack in ns, or None if it cannot be set. The kernel's default of 50 us lets a sleep end that
+    late."""
     libc = _libc()
     if libc is None:
         return None
@@ -131,17 +150,22 @@ def set_timer_slack(ns: int) -> int | None:
 
 
 def set_sched_fifo(priority: int) -> str | None:
-    """SCHED_FIFO at ``priority`` for the calling thread: None, or why it was refused (then nothing changed)."""
+    """SCHED_FIFO at ``priority`` for the calling thread: None, or why it was refused (then nothing
+    changed)."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError, ValueError) as e:
-        return (f"SCHED_FIFO priority {priority} not permitted ({e}: needs CAP_SYS_NICE or an rtprio limit); "
-                "running with the normal scheduler")  # fmt: skip
+        return (
+            f"SCHED_FIFO priority {priority} not permitted ({e}: needs CAP_SYS_NICE or an rtprio "
+            "limit); "
+            "running with the normal scheduler"
+        )
     return None
 
 
 def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
-    """Real-time settings of the calling (loop) thread from ``cfg.loop``, each falling back with a warning.
+    """Real-time settings of the calling (loop) thread from ``cfg.loop``, each falling back with a
+    warning.
 
     - ``gil_switch_interval_us`` > 0: ``sys.setswitchinterval``. A thread that wakes for its
       deadline while another (the log writer) holds the GIL waits until the holder is asked to let
@@ -184,8 +208,10 @@ def apply_realtime(cfg: RigConfig, *, scheduling: bool = True) -> RealtimeSetup:
         else:
             err = ctypes.get_errno() if libc is not None else 0
             rt.warnings.append(
-                f"mlockall failed ({errno.errorcode.get(err, err) if err else 'no libc'}: needs CAP_IPC_LOCK or a "
-                "larger RLIMIT_MEMLOCK, see ulimit -l); memory is not locked, page faults may delay ticks"
+                f"mlockall failed ({errno.errorcode.get(err, err) if err else 'no libc'}: needs "
+                "CAP_IPC_LOCK or a "
+                "larger RLIMIT_MEMLOCK, see ulimit -l); memory is not locked, page faults may "
+                "delay ticks"
             )
     prio = lp.sched_fifo_priority
     if prio > 0:

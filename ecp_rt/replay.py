@@ -42,7 +42,8 @@ class ReplayResult:
     log_path: str
     controller: str
     config_source: str
-    design_source: str  # "log" (rebuilt from the logged design), "recomputed" (from the config) or "none" (PI)
+    # "log" (rebuilt from the logged design), "recomputed" (from the config) or "none" (PI)
+    design_source: str
     samples: int  # samples replayed (control ticks)
     max_abs_force_diff_n: float
     mean_abs_force_diff_n: float
@@ -50,7 +51,8 @@ class ReplayResult:
     max_diff_t_board_s: float | None  # board time of the largest difference
     logged_peak_force_n: float
     replayed_peak_force_n: float
-    position_mismatches: int  # logged positions that differ from counts via Units (0 for an intact log)
+    # logged positions that differ from counts via Units (0 for an intact log)
+    position_mismatches: int
     truncated: bool
     notes: list[str] = field(default_factory=list)
     # per-sample signals, kept when asked for (plots)
@@ -69,10 +71,21 @@ class ReplayResult:
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (no per-sample arrays)."""
         keys = (
-            "log_path", "controller", "config_source", "design_source", "samples", "max_abs_force_diff_n",
-            "mean_abs_force_diff_n", "rms_force_diff_n", "max_diff_t_board_s", "logged_peak_force_n",
-            "replayed_peak_force_n", "position_mismatches", "truncated", "notes",
-        )  # fmt: skip
+            "log_path",
+            "controller",
+            "config_source",
+            "design_source",
+            "samples",
+            "max_abs_force_diff_n",
+            "mean_abs_force_diff_n",
+            "rms_force_diff_n",
+            "max_diff_t_board_s",
+            "logged_peak_force_n",
+            "replayed_peak_force_n",
+            "position_mismatches",
+            "truncated",
+            "notes",
+        )
         return {"exact": self.exact, **{k: getattr(self, k) for k in keys}}
 
 
@@ -103,7 +116,9 @@ def replay(
     run = meta.get("run", {})
     name = controller or run.get("controller")
     if not name:
-        raise LogError(f"{reader.path} has no 'run' metadata naming its controller; pass --controller")
+        raise LogError(
+            f"{reader.path} has no 'run' metadata naming its controller; pass --controller"
+        )
     notes: list[str] = []
     if reader.truncated:
         notes.append(f"the log was cut short ({reader.summary.problem}); replaying what it holds")
@@ -118,13 +133,19 @@ def replay(
                 design, design_source = design_from_log(logged_design, cfg, str(reader.path)), "log"
                 coefficients = coefficients_from_log(logged_design, str(reader.path))
                 if coefficients is None:
-                    notes.append("the log holds no discretized filter: recomputed, exact only on the numpy/scipy build that ran")
+                    notes.append(
+                        "the log holds no discretized filter: recomputed, exact only on the "
+                        "numpy/scipy build that ran"
+                    )
             else:
                 design_source = "recomputed"
     else:
         cfg = load_config(config)
         if cfg.rate_hz != cfg_log.rate_hz:
-            notes.append(f"loop.rate_hz {cfg.rate_hz:g} Hz of {cfg.source} replaced by the logged rate {cfg_log.rate_hz:g} Hz")
+            notes.append(
+                f"loop.rate_hz {cfg.rate_hz:g} Hz of {cfg.source} replaced by the logged rate "
+                f"{cfg_log.rate_hz:g} Hz"
+            )
             cfg = cfg.with_overrides({"loop": {"rate_hz": cfg_log.rate_hz}}, "logged rate")
         design_source = "recomputed" if name != "pi" else "none"
     ctl, _ = build_controller(name, cfg, design, coefficients)
@@ -161,11 +182,21 @@ def replay(
     if n == 0:
         raise LogError(f"{reader.path} holds no control samples to replay")
     res = ReplayResult(
-        log_path=str(reader.path), controller=name, config_source=cfg.source, design_source=design_source,
-        samples=n, max_abs_force_diff_n=max_diff, mean_abs_force_diff_n=sum_abs / n,
-        rms_force_diff_n=math.sqrt(sum_sq / n), max_diff_t_board_s=max_t, logged_peak_force_n=peak_log,
-        replayed_peak_force_n=peak_rep, position_mismatches=mismatches, truncated=reader.truncated, notes=notes,
-    )  # fmt: skip
+        log_path=str(reader.path),
+        controller=name,
+        config_source=cfg.source,
+        design_source=design_source,
+        samples=n,
+        max_abs_force_diff_n=max_diff,
+        mean_abs_force_diff_n=sum_abs / n,
+        rms_force_diff_n=math.sqrt(sum_sq / n),
+        max_diff_t_board_s=max_t,
+        logged_peak_force_n=peak_log,
+        replayed_peak_force_n=peak_rep,
+        position_mismatches=mismatches,
+        truncated=reader.truncated,
+        notes=notes,
+    )
     if keep_signals:
         a = np.array(rows, dtype=float).reshape(-1, 15)
         res.t, res.q, res.tau_logged, res.tau_replayed = a[:, 0], a[:, 1:3], a[:, 3], a[:, 4]

@@ -1,10 +1,10 @@
 """Algebraic Riccati equations with indefinite quadratic terms, solved via the Hamiltonian.
 
-``A' X + X A - X R X + Q = 0`` with symmetric ``R`` (possibly indefinite, as in H-infinity) and ``Q``.
-The stabilizing solution comes from the ordered real Schur form of the Hamiltonian
-``H = [[A, -R], [-Q, -A']]``: the basis ``[U1; U2]`` of its stable invariant subspace gives
-``X = U2 U1^-1``. Every result is verified (residual, symmetry, closed-loop stability) and every
-failure says which condition broke.
+``A' X + X A - X R X + Q = 0`` with symmetric ``R`` (possibly indefinite, as in H-infinity) and
+``Q``. The stabilizing solution comes from the ordered real Schur form of the Hamiltonian ``H = [[A,
+-R], [-Q, -A']]``: the basis ``[U1; U2]`` of its stable invariant subspace gives ``X = U2 U1^-1``.
+Every result is verified (residual, symmetry, closed-loop stability) and every failure says which
+condition broke.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ class RiccatiError(ValueError):
 
     def __init__(self, message: str, reason: str) -> None:
         super().__init__(message)
-        self.reason = reason  # machine-readable: "imaginary_axis", "singular_basis", "residual", ...
+        # machine-readable: "imaginary_axis", "singular_basis", "residual", ...
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -57,30 +58,46 @@ def solve_stabilizing_care(
     margin = float(np.min(np.abs(eigs.real)))
     if margin <= 1e-10 * scale:
         raise RiccatiError(
-            f"{name}: the Hamiltonian has an eigenvalue on the imaginary axis (|Re| = {margin:.3g}); "
-            "no stabilizing solution exists (an uncontrollable/unobservable mode on the axis, or gamma too small)",
+            f"{name}: the Hamiltonian has an eigenvalue on the imaginary axis (|Re| = "
+            f"{margin:.3g}); "
+            "no stabilizing solution exists (an uncontrollable/unobservable mode on the axis, or "
+            "gamma too small)",
             "imaginary_axis",
         )
-    T, Z, sdim = sla.schur(H, output="real", sort="lhp")
+    _T, Z, sdim = sla.schur(H, output="real", sort="lhp")
     if sdim != n:
-        raise RiccatiError(f"{name}: the Hamiltonian has {sdim} stable eigenvalues, expected {n}", "dichotomy")
+        raise RiccatiError(
+            f"{name}: the Hamiltonian has {sdim} stable eigenvalues, expected {n}", "dichotomy"
+        )
     U1, U2 = Z[:n, :n], Z[n:, :n]
     cond = np.linalg.cond(U1)
     if not np.isfinite(cond) or cond > 1e12:
         raise RiccatiError(
             f"{name}: the stable invariant subspace is not a graph (cond(U1) = {cond:.3g}); "
-            "the stabilizing solution does not exist or is unbounded (gamma at or below its infimum)",
+            "the stabilizing solution does not exist or is unbounded (gamma at or below its "
+            "infimum)",
             "singular_basis",
         )
     X = np.linalg.solve(U1.T, U2.T).T
     asym = float(np.linalg.norm(X - X.T)) / max(1.0, float(np.linalg.norm(X)))
     if asym > 1e-6:
-        raise RiccatiError(f"{name}: computed solution is not symmetric (relative asymmetry {asym:.3g})", "asymmetric")
+        raise RiccatiError(
+            f"{name}: computed solution is not symmetric (relative asymmetry {asym:.3g})",
+            "asymmetric",
+        )
     X = 0.5 * (X + X.T)
     res = _residual(A, R, Q, X)
     if res > tol:
-        raise RiccatiError(f"{name}: residual {res:.3g} exceeds {tol:.1g}; the problem is ill-conditioned", "residual")
+        raise RiccatiError(
+            f"{name}: residual {res:.3g} exceeds {tol:.1g}; the problem is ill-conditioned",
+            "residual",
+        )
     cl = float(np.max(np.linalg.eigvals(A - R @ X).real))
     if cl >= 0.0:
-        raise RiccatiError(f"{name}: solution is not stabilizing (max Re eig(A - R X) = {cl:.3g})", "not_stabilizing")
-    return RiccatiSolution(X=X, residual=res, closed_loop_max_real=cl, min_eig=float(np.min(np.linalg.eigvalsh(X))))
+        raise RiccatiError(
+            f"{name}: solution is not stabilizing (max Re eig(A - R X) = {cl:.3g})",
+            "not_stabilizing",
+        )
+    return RiccatiSolution(
+        X=X, residual=res, closed_loop_max_real=cl, min_eig=float(np.min(np.linalg.eigvalsh(X)))
+    )

@@ -1,8 +1,8 @@
 """What a run log holds of the run besides its samples, and building a controller from it.
 
-The daemon writes the merged configuration (:func:`config_metadata`) and everything needed to rebuild
-its controller exactly (:func:`design_metadata`: the H-infinity design and the discretized filter it
-stepped on) as MCAP metadata records; replay reads them back (:func:`logged_config`,
+The daemon writes the merged configuration (:func:`config_metadata`) and everything needed to
+rebuild its controller exactly (:func:`design_metadata`: the H-infinity design and the discretized
+filter it stepped on) as MCAP metadata records; replay reads them back (:func:`logged_config`,
 :func:`design_from_log`, :func:`coefficients_from_log`). :func:`build_controller` is the one place a
 controller is built, for the daemon and for replay alike, so the same inputs step bit-identically.
 """
@@ -22,25 +22,35 @@ from ecp_rt.mcaplog import encode_array
 from ecp_rt.scenarios import CONTROLLERS, make_controller
 
 __all__ = [
-    "build_controller", "coefficients_from_log", "config_metadata", "design_from_log", "design_metadata", "logged_config",
+    "build_controller",
+    "coefficients_from_log",
+    "config_metadata",
+    "design_from_log",
+    "design_metadata",
+    "logged_config",
 ]
 
 _MATRICES = ("A", "B1", "B2", "C1", "C2", "D12", "D21")
 
 
 def config_metadata(cfg: RigConfig) -> dict[str, str]:
-    """The ``config`` metadata record: the whole merged configuration (JSON) and where it came from."""
+    """The ``config`` metadata record: the whole merged configuration (JSON) and where it came
+    from."""
     return {"json": json.dumps(cfg.data, sort_keys=True), "source": cfg.source}
 
 
 def build_controller(
-    name: str, cfg: RigConfig, design: HinfDesign | None = None, coefficients: FilterCoefficients | None = None
+    name: str,
+    cfg: RigConfig,
+    design: HinfDesign | None = None,
+    coefficients: FilterCoefficients | None = None,
 ) -> tuple[Controller, HinfDesign | None]:
     """The controller ``name`` at ``cfg.rate_hz`` and the H-infinity design behind it (None for PI).
 
     The one place controllers are built, for the daemon and for replay: with the same ``cfg``,
     ``design`` and ``coefficients`` the result steps bit-identically. The design is computed from
-    ``cfg`` if not given, and the filter discretized from it unless ``coefficients`` (from a log) are.
+    ``cfg`` if not given, and the filter discretized from it unless ``coefficients`` (from a log)
+    are.
     """
     if name not in CONTROLLERS:
         raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
@@ -50,7 +60,9 @@ def build_controller(
     return controller, (design if name != "pi" else None)
 
 
-def design_metadata(controller: Controller, cfg: RigConfig, design: HinfDesign | None) -> dict[str, str]:
+def design_metadata(
+    controller: Controller, cfg: RigConfig, design: HinfDesign | None
+) -> dict[str, str]:
     """The ``design`` metadata record: everything replay needs to rebuild the controller exactly.
 
     For the H-infinity controllers this includes the discretized filter the run stepped on
@@ -95,7 +107,9 @@ def logged_config(reader: LogReader) -> RigConfig:
     """The merged configuration the run used (its ``config`` metadata record)."""
     meta = reader.metadata().get("config")
     if meta is None or "json" not in meta:
-        raise LogError(f"{reader.path} has no 'config' metadata record: it was not written by `ecp-rt run`")
+        raise LogError(
+            f"{reader.path} has no 'config' metadata record: it was not written by `ecp-rt run`"
+        )
     try:
         data = json.loads(meta["json"])
     except json.JSONDecodeError as e:
@@ -107,7 +121,8 @@ def design_from_log(meta: dict[str, str], cfg: RigConfig, where: str = "log") ->
     """The H-infinity design of a run, rebuilt from its ``design`` metadata and its config.
 
     The design model (A, B1, ...) is recomputed from ``cfg`` and must equal the logged matrices
-    exactly; P, Z, gamma come from the log. Raises :class:`LogError` if anything is missing or differs.
+    exactly; P, Z, gamma come from the log. Raises :class:`LogError` if anything is missing or
+    differs.
     """
     try:
         model = design_model(cfg.plant, cfg.design, cfg.controller)
@@ -116,7 +131,8 @@ def design_from_log(meta: dict[str, str], cfg: RigConfig, where: str = "log") ->
             mine = getattr(model, name)
             if logged.shape != mine.shape or not np.array_equal(logged, mine):
                 raise LogError(
-                    f"{where}: the design model recomputed from the logged config differs from the logged one "
+                    f"{where}: the design model recomputed from the logged config differs from the "
+                    "logged one "
                     f"(matrix {name}): the log was written by an incompatible version of ecp-rt"
                 )
         design = HinfDesign(

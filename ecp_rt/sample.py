@@ -2,19 +2,28 @@
 
 The loop builds a :class:`Sample` per tick; the run log (:mod:`ecp_rt.mcaplog`) writes it as one CDR
 message of the ROS 2 message type :data:`SAMPLE_MSGDEF` (which Foxglove decodes natively), and
-:mod:`ecp_rt.logread` reads it back with :func:`unpack_sample`. Times, positions, states and forces are
-float64, so a replay sees the exact logged values.
+:mod:`ecp_rt.logread` reads it back with :func:`unpack_sample`. Times, positions, states and forces
+are float64, so a replay sees the exact logged values.
 """
 
 from __future__ import annotations
 
 import struct
-from typing import TYPE_CHECKING, Any, NamedTuple, Sequence, Union
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Union
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
-__all__ = ["SAMPLE_SCHEMA_NAME", "SAMPLE_MSGDEF", "SAMPLE_STRUCT", "CDR_LE_HEADER", "Sample", "pack_sample", "unpack_sample"]
+__all__ = [
+    "CDR_LE_HEADER",
+    "SAMPLE_MSGDEF",
+    "SAMPLE_SCHEMA_NAME",
+    "SAMPLE_STRUCT",
+    "Sample",
+    "pack_sample",
+    "unpack_sample",
+]
 
 FloatVector = Union[Sequence[float], "NDArray[Any]"]
 IntVector = Union[Sequence[int], "NDArray[Any]"]
@@ -86,10 +95,27 @@ def pack_sample(s: Sample) -> bytes:
     """Encode a sample as one CDR (little-endian) message of the ``ecp_rt/msg/Sample`` schema."""
     c, q, x = s.counts, s.q_m, s.xi
     return SAMPLE_STRUCT.pack(
-        CDR_LE_HEADER, s.t_host_s, s.t_board_s, s.seq & _U32, c[0], c[1], q[0], q[1],
-        x[0], x[1], x[2], x[3], x[4], s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n,
-        s.lateness_us, s.compute_us, s.status & _U32,
-    )  # fmt: skip
+        CDR_LE_HEADER,
+        s.t_host_s,
+        s.t_board_s,
+        s.seq & _U32,
+        c[0],
+        c[1],
+        q[0],
+        q[1],
+        x[0],
+        x[1],
+        x[2],
+        x[3],
+        x[4],
+        s.tau_d_n,
+        s.u_n,
+        s.tau_cmd_n,
+        s.tau_n,
+        s.lateness_us,
+        s.compute_us,
+        s.status & _U32,
+    )
 
 
 def unpack_sample(data: bytes) -> Sample:

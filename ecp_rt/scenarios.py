@@ -1,10 +1,11 @@
-"""The paper's experiments in simulation: scenarios, controllers by name, closed-loop runs and metrics."""
+"""The paper's experiments in simulation: scenarios, controllers by name, closed-loop runs and
+metrics."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -40,7 +41,9 @@ class Scenario:
 
 SCENARIOS: dict[str, Scenario] = {
     "unperturbed": Scenario("unperturbed", "paper Fig. 6: no external force", _no_disturbance),
-    "perturbed": Scenario("perturbed", "paper Fig. 7/8: w11 = 0.2 sin(10 t) N (eq 45)", _paper_perturbation),
+    "perturbed": Scenario(
+        "perturbed", "paper Fig. 7/8: w11 = 0.2 sin(10 t) N (eq 45)", _paper_perturbation
+    ),
 }
 
 
@@ -57,7 +60,13 @@ def make_controller(
         return PIController(cfg, rate_hz=rate_hz)
     if name in ("hinf", "hinf-nominal"):
         design = design or design_from_config(cfg)
-        return HinfController(design, cfg, nonlinear_terms=(name == "hinf"), rate_hz=rate_hz, coefficients=coefficients)
+        return HinfController(
+            design,
+            cfg,
+            nonlinear_terms=(name == "hinf"),
+            rate_hz=rate_hz,
+            coefficients=coefficients,
+        )
     raise EcpRtError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 
@@ -77,13 +86,15 @@ class Trace:
     transmitted_smooth: np.ndarray  # N, the smooth model's T at the same deflection (paper Fig. 5)
 
 
-def run_closed_loop(cfg: RigConfig, controller: Controller, scenario: Scenario, duration_s: float) -> Trace:
+def run_closed_loop(
+    cfg: RigConfig, controller: Controller, scenario: Scenario, duration_s: float
+) -> Trace:
     """Simulate the plant under ``controller`` for ``duration_s`` at the controller's rate."""
     if not duration_s > 0:
         raise EcpRtError(f"duration must be > 0 s, got {duration_s}")
     plant = SimulatedPlant(cfg, disturbance=scenario.disturbance, rate_hz=controller.rate_hz)
     controller.reset()
-    n = int(round(duration_s * controller.rate_hz))
+    n = round(duration_s * controller.rate_hz)
     qdi, qdo = cfg.qdi, cfg.qdo
     rows = []
     out = []
@@ -99,15 +110,19 @@ def run_closed_loop(cfg: RigConfig, controller: Controller, scenario: Scenario, 
     r = np.array(rows).reshape(-1, 8)
     xi = np.array([o.xi for o in out]).reshape(-1, 5)
     f = np.array([(o.tau_cmd, o.tau, o.tau_d, o.u) for o in out]).reshape(-1, 4)
-    # the smooth law's force at the same deflection d = x1 - x4, for Fig. 5 (off the simulation loop)
+    # the smooth law's force at the same deflection d = x1 - x4, for Fig. 5 (off the
+    # simulation loop)
     p = cfg.plant
     h = smooth_eta_scale(p.c, cfg.design.smooth_backlash)
     smooth = np.array([smooth_force(d, p.k, h) for d in r[:, 1] - r[:, 3]])
-    return Trace(r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], smooth)
+    return Trace(
+        r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], smooth
+    )
 
 
 def settling_time(t: np.ndarray, err: np.ndarray, band: float = SETTLING_BAND_M) -> float | None:
-    """First time after which ``|err|`` stays within ``band`` to the end; None if it never settles."""
+    """First time after which ``|err|`` stays within ``band`` to the end; None if it never
+    settles."""
     outside = np.nonzero(np.abs(err) > band)[0]
     if outside.size == 0:
         return float(t[0])

@@ -30,7 +30,9 @@ class StopKind(enum.Enum):
     ERROR = "error"  # an exception in the loop (a bug)
 
 
-SAFETY_STOPS = frozenset({StopKind.FAULT, StopKind.TRAVEL, StopKind.JUMP, StopKind.NAN, StopKind.OVERRUN})
+SAFETY_STOPS = frozenset(
+    {StopKind.FAULT, StopKind.TRAVEL, StopKind.JUMP, StopKind.NAN, StopKind.OVERRUN}
+)
 
 
 @dataclass(frozen=True)
@@ -72,5 +74,6 @@ class StopFlag:
 
 
 def install_signal_handlers(flag: StopFlag) -> dict[int, object]:
-    """Make SIGINT and SIGTERM set ``flag`` (main thread only); returns the previous handlers by signal."""
+    """Make SIGINT and SIGTERM set ``flag`` (main thread only); returns the previous handlers by
+    signal."""
     return {int(sig): signal.signal(sig, flag.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -1,7 +1,7 @@
 """``ecp-hil``: the virtual rig on a pseudo-terminal (``ecp-hil serve --transport serial|slcan``).
 
-The first line on stdout is the device path to give the driver (``ecp-rt run --backend serial
---port PATH``, or ``--backend can`` with ``board.can_interface = "slcan"`` and ``--port PATH``); every
+The first line on stdout is the device path to give the driver (``ecp-rt run --backend serial --port
+PATH``, or ``--backend can`` with ``board.can_interface = "slcan"`` and ``--port PATH``); every
 further line is one JSON object, a board or rig event (:mod:`hil.rig`). The rig runs until SIGTERM
 or SIGINT (clean exit, status 0, after a final ``stats`` event).
 """
@@ -13,7 +13,8 @@ import json
 import signal
 import sys
 import threading
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from ecp_rt.cliargs import jsonable as _jsonable
 from ecp_rt.cliargs import nonnegative_float as _nonnegative
@@ -29,14 +30,17 @@ control (one command per line on stdin):
   delay MS [P]                        hold frames MS ms with probability P (default 1), in order
   direction to-host|to-board|both     which way the frame faults act
   faults off                          all frame faults off
-  stall MS                            the board sends nothing for MS ms (its tick and watchdog go on)
+  stall MS                            the board sends nothing for MS ms (its tick and watchdog go
+  on)
   disconnect                          close the pseudo-terminal (the board runs on, unconnected)
   estop                               press the board's e-stop
-  noise HEX                           raw bytes on the line to the host, between frames (serial, slcan)
+  noise HEX                           raw bytes on the line to the host, between frames (serial,
+  slcan)
   stats                               print a stats event
 
 events (JSON lines): ready, hello, config, enable, disable, watchdog_trip, fault, limit_hit, clear,
-estop, zero, stall, stall_end, disconnect, rig_late, control, stats; each with t_board_s and sample."""
+estop, zero, stall, stall_end, disconnect, rig_late, control, stats; each with t_board_s and
+sample."""
 
 
 def _probability(text: str) -> float:
@@ -55,7 +59,8 @@ def _emit(event: dict[str, Any]) -> None:
 
 
 def _realtime(priority: int) -> dict[str, Any]:
-    """SCHED_FIFO for this process (the tick loop's thread), falling back to the normal scheduler."""
+    """SCHED_FIFO for this process (the tick loop's thread), falling back to the normal
+    scheduler."""
     problem = set_sched_fifo(priority)
     if problem is not None:
         return {"applied": False, "warning": problem}
@@ -68,15 +73,31 @@ def _read_control(rig: VirtualRig) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    """``ecp-hil serve``: the virtual rig on a pseudo-terminal until SIGINT/SIGTERM."""
     cfg = load_config(args.config)
-    faults = FaultSettings(args.drop, args.corrupt, args.duplicate, args.delay_prob, args.delay_ms, args.fault_direction)
+    faults = FaultSettings(
+        args.drop,
+        args.corrupt,
+        args.duplicate,
+        args.delay_prob,
+        args.delay_ms,
+        args.fault_direction,
+    )
     link = SerialPtyLink() if args.transport == "serial" else SlcanPtyLink(cfg.board.can_bitrate)
     try:
         rig = VirtualRig(
-            cfg, link, _emit, faults=faults, seed=args.seed, board_counts_per_m=args.counts_per_m,
-            switches_m=tuple(args.switches_m) if args.switches_m else None, stall_at_s=args.stall_at,
-            stall_ms=args.stall_ms, disconnect_at_s=args.disconnect_at, spin_s=args.spin_us / 1e6,
-        )  # fmt: skip
+            cfg,
+            link,
+            _emit,
+            faults=faults,
+            seed=args.seed,
+            board_counts_per_m=args.counts_per_m,
+            switches_m=tuple(args.switches_m) if args.switches_m else None,
+            stall_at_s=args.stall_at,
+            stall_ms=args.stall_ms,
+            disconnect_at_s=args.disconnect_at,
+            spin_s=args.spin_us / 1e6,
+        )
     except ValueError as e:
         link.close()
         raise EcpRtError(str(e)) from None
@@ -89,11 +110,29 @@ def cmd_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     sys.stdout.write(link.path + "\n")
     sys.stdout.flush()
-    _emit({"event": "ready", "transport": args.transport, "device": link.path, "rate_hz": 1.0 / rig.period_s,
-           "counts": list(rig.core.counts), "counts_per_m": list(rig.board.counts_per_m), "switches_m": list(rig.switches_m),
-           "faults": faults.as_dict(), "t_board_s": rig.t_board_s, "sample": rig.sample - 1})  # fmt: skip
+    _emit(
+        {
+            "event": "ready",
+            "transport": args.transport,
+            "device": link.path,
+            "rate_hz": 1.0 / rig.period_s,
+            "counts": list(rig.core.counts),
+            "counts_per_m": list(rig.board.counts_per_m),
+            "switches_m": list(rig.switches_m),
+            "faults": faults.as_dict(),
+            "t_board_s": rig.t_board_s,
+            "sample": rig.sample - 1,
+        }
+    )
     if args.realtime is not None:
-        _emit({"event": "realtime", **_realtime(args.realtime), "t_board_s": rig.t_board_s, "sample": rig.sample - 1})
+        _emit(
+            {
+                "event": "realtime",
+                **_realtime(args.realtime),
+                "t_board_s": rig.t_board_s,
+                "sample": rig.sample - 1,
+            }
+        )
     threading.Thread(target=_read_control, args=(rig,), name="ecp-hil-control", daemon=True).start()
     try:
         rig.run(stop)
@@ -103,43 +142,135 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ecp-hil", description="Hardware-in-the-loop tools for ecp-rt.")
+    """The ``ecp-hil`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="ecp-hil", description="Hardware-in-the-loop tools for ecp-rt."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     s = sub.add_parser(
-        "serve", help="run the virtual rig (simulated plant + real firmware core) on a pseudo-terminal",
-        description="The simulated ECP-210 plant behind the interface board's firmware core (firmware_bridge, "
-        "through libecpfw.so), ticking at the board's sample rate on the wall clock, reachable on a "
-        "pseudo-terminal: serial framing (--transport serial) or an SLCAN CAN adapter (--transport slcan). "
+        "serve",
+        help="run the virtual rig (simulated plant + real firmware core) on a pseudo-terminal",
+        description="The simulated ECP-210 plant behind the interface board's firmware core "
+        "(firmware_bridge, "
+        "through libecpfw.so), ticking at the board's sample rate on the wall clock, reachable on "
+        "a "
+        "pseudo-terminal: serial framing (--transport serial) or an SLCAN CAN adapter (--transport "
+        "slcan). "
         "Prints the device path, then one JSON event per line; runs until SIGTERM/SIGINT.",
-        epilog=CONTROL_HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
-    )  # fmt: skip
-    s.add_argument("--transport", choices=("serial", "slcan"), required=True, help="what the pseudo-terminal speaks")
-    s.add_argument("--config", metavar="F", help="rig configuration TOML merged over the defaults (plant, rate, encoder)")
+        epilog=CONTROL_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    s.add_argument(
+        "--transport",
+        choices=("serial", "slcan"),
+        required=True,
+        help="what the pseudo-terminal speaks",
+    )
+    s.add_argument(
+        "--config",
+        metavar="F",
+        help="rig configuration TOML merged over the defaults (plant, rate, encoder)",
+    )
     g = s.add_argument_group("frame faults")
-    g.add_argument("--drop", type=_probability, default=0.0, metavar="P", help="drop each frame with probability P")
-    g.add_argument("--corrupt", type=_probability, default=0.0, metavar="P", help="corrupt each frame with probability P")
-    g.add_argument("--duplicate", type=_probability, default=0.0, metavar="P", help="send each frame twice with probability P")
-    g.add_argument("--delay-ms", type=_nonnegative, default=0.0, metavar="MS", help="delay of a delayed frame (FIFO)")
-    g.add_argument("--delay-prob", type=_probability, default=0.0, metavar="P", help="delay each frame with probability P")
-    g.add_argument("--fault-direction", choices=DIRECTIONS, default="to-host", help="direction the frame faults act on (default to-host)")
+    g.add_argument(
+        "--drop",
+        type=_probability,
+        default=0.0,
+        metavar="P",
+        help="drop each frame with probability P",
+    )
+    g.add_argument(
+        "--corrupt",
+        type=_probability,
+        default=0.0,
+        metavar="P",
+        help="corrupt each frame with probability P",
+    )
+    g.add_argument(
+        "--duplicate",
+        type=_probability,
+        default=0.0,
+        metavar="P",
+        help="send each frame twice with probability P",
+    )
+    g.add_argument(
+        "--delay-ms",
+        type=_nonnegative,
+        default=0.0,
+        metavar="MS",
+        help="delay of a delayed frame (FIFO)",
+    )
+    g.add_argument(
+        "--delay-prob",
+        type=_probability,
+        default=0.0,
+        metavar="P",
+        help="delay each frame with probability P",
+    )
+    g.add_argument(
+        "--fault-direction",
+        choices=DIRECTIONS,
+        default="to-host",
+        help="direction the frame faults act on (default to-host)",
+    )
     g.add_argument("--seed", type=int, default=0, help="seed of the fault injector (default 0)")
     g = s.add_argument_group("board faults (times from the first enable)")
-    g.add_argument("--stall-at", type=_nonnegative, metavar="S", help="stall the board's output S seconds after the first enable")
-    g.add_argument("--stall-ms", type=_nonnegative, default=200.0, metavar="MS", help="length of the stall (default 200 ms)")
-    g.add_argument("--disconnect-at", type=_nonnegative, metavar="S", help="close the pseudo-terminal S seconds after the first enable")
+    g.add_argument(
+        "--stall-at",
+        type=_nonnegative,
+        metavar="S",
+        help="stall the board's output S seconds after the first enable",
+    )
+    g.add_argument(
+        "--stall-ms",
+        type=_nonnegative,
+        default=200.0,
+        metavar="MS",
+        help="length of the stall (default 200 ms)",
+    )
+    g.add_argument(
+        "--disconnect-at",
+        type=_nonnegative,
+        metavar="S",
+        help="close the pseudo-terminal S seconds after the first enable",
+    )
     g = s.add_argument_group("board and rig")
-    g.add_argument("--counts-per-m", type=float, metavar="X", help="the board's encoder resolution (default: the configuration's)")
-    g.add_argument("--switches-m", type=float, nargs=2, metavar=("LO", "HI"),
-                   help="limit switch positions (m); default 1 cm beyond safety.travel_min_m/travel_max_m")  # fmt: skip
-    g.add_argument("--realtime", type=int, nargs="?", const=10, default=None, metavar="PRIO",
-                   help="run the tick loop with SCHED_FIFO priority PRIO (default 10; an event says if not permitted)")  # fmt: skip
-    g.add_argument("--spin-us", type=_nonnegative, default=0.0, metavar="US",
-                   help="busy-wait the last US microseconds before each tick (precision for CPU; default 0)")  # fmt: skip
+    g.add_argument(
+        "--counts-per-m",
+        type=float,
+        metavar="X",
+        help="the board's encoder resolution (default: the configuration's)",
+    )
+    g.add_argument(
+        "--switches-m",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="limit switch positions (m); default 1 cm beyond safety.travel_min_m/travel_max_m",
+    )
+    g.add_argument(
+        "--realtime",
+        type=int,
+        nargs="?",
+        const=10,
+        default=None,
+        metavar="PRIO",
+        help="run the tick loop with SCHED_FIFO priority PRIO (default 10; an event says if not "
+        "permitted)",
+    )
+    g.add_argument(
+        "--spin-us",
+        type=_nonnegative,
+        default=0.0,
+        metavar="US",
+        help="busy-wait the last US microseconds before each tick (precision for CPU; default 0)",
+    )
     s.set_defaults(func=cmd_serve)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ecp-hil`` console script."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))

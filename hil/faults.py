@@ -20,19 +20,28 @@ from __future__ import annotations
 
 import random
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
 
 DIRECTIONS = ("to-host", "to-board", "both")
 
-__all__ = ["DIRECTIONS", "FaultSettings", "FrameFaults", "flip_bit", "garble_slcan_line", "truncate_can"]
+__all__ = [
+    "DIRECTIONS",
+    "FaultSettings",
+    "FrameFaults",
+    "flip_bit",
+    "garble_slcan_line",
+    "truncate_can",
+]
 
 
 @dataclass
 class FaultSettings:
-    """Probabilities (0..1) per frame and the delay; ``direction`` selects the link directions affected."""
+    """Probabilities (0..1) per frame and the delay; ``direction`` selects the link directions
+    affected."""
 
     drop: float = 0.0
     corrupt: float = 0.0
@@ -45,7 +54,8 @@ class FaultSettings:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ValueError for a probability outside 0..1, a negative delay or an unknown direction."""
+        """Raise ValueError for a probability outside 0..1, a negative delay or an unknown
+        direction."""
         for name in ("drop", "corrupt", "duplicate", "delay_prob"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -53,7 +63,9 @@ class FaultSettings:
         if not self.delay_ms >= 0.0:
             raise ValueError(f"delay_ms must be >= 0, got {self.delay_ms}")
         if self.direction not in DIRECTIONS:
-            raise ValueError(f"direction must be one of {', '.join(DIRECTIONS)}, got {self.direction!r}")
+            raise ValueError(
+                f"direction must be one of {', '.join(DIRECTIONS)}, got {self.direction!r}"
+            )
 
     def applies(self, direction: str) -> bool:
         """Whether frames going ``direction`` ("to-host" / "to-board") are affected."""
@@ -66,6 +78,7 @@ class FaultSettings:
             setattr(self, f.name, getattr(trial, f.name))
 
     def as_dict(self) -> dict[str, Any]:
+        """The settings as a dict (for events)."""
         return asdict(self)
 
 
@@ -75,8 +88,13 @@ class FrameFaults(Generic[T]):
     ``corrupt(frame, rng)`` makes the corrupted version of a frame for this link.
     """
 
-    def __init__(self, settings: FaultSettings, direction: str, corrupt: Callable[[T, random.Random], T],
-                 rng: random.Random) -> None:  # fmt: skip
+    def __init__(
+        self,
+        settings: FaultSettings,
+        direction: str,
+        corrupt: Callable[[T, random.Random], T],
+        rng: random.Random,
+    ) -> None:
         self.settings = settings
         self.direction = direction
         self._corrupt = corrupt
@@ -85,7 +103,8 @@ class FrameFaults(Generic[T]):
         self.counters = {"frames": 0, "dropped": 0, "corrupted": 0, "duplicated": 0, "delayed": 0}
 
     def push(self, frame: T, now: float) -> list[T]:
-        """Pass ``frame`` (sent at ``now``, s) through the faults; returns the frames to send now, in order."""
+        """Pass ``frame`` (sent at ``now``, s) through the faults; returns the frames to send now,
+        in order."""
         c = self.counters
         c["frames"] += 1
         s = self.settings
@@ -144,7 +163,8 @@ _GARBLE = b"GHIJKLMNOPQSUVWXYZghijklmnopqsuvwyz"  # neither hex digits nor SLCAN
 
 
 def garble_slcan_line(line: bytes, rng: random.Random) -> bytes:
-    """An SLCAN line (``tIIIL..\\r``) with one character after the command letter replaced by a non-hex letter."""
+    """An SLCAN line (``tIIIL..\\r``) with one character after the command letter replaced by a
+    non-hex letter."""
     if len(line) < 3:
         return line
     i = rng.randrange(1, len(line) - 1)

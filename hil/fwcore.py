@@ -6,9 +6,9 @@ exposes the core API (``ecpfw.h``) in Python types::
 
     core = FirmwareCore()                       # nominal ECP-210 board, see board_defaults()
     core.rx_bytes(serial_bytes_from_host)       # or core.rx_can(arbitration_id, data)
-    core.tick(now_us, (raw16_cart1, raw16_cart2), inputs=0)
-    core.force_output                           # N actually commanded, after limits/watchdog
-    core.tx()                                   # serial bytes to the host; core.tx_can() frames
+    core.tick(now_us, (raw16_cart1, raw16_cart2), inputs=0) core.force_output
+    # N actually commanded, after limits/watchdog core.tx()                                   #
+    serial bytes to the host; core.tx_can() frames
 
 The library is located by ``$ECPFW_LIB`` if set, else next to the sources; when it is missing or
 older than the sources it is built with ``make -C firmware_bridge lib``. A missing ``make`` or C
@@ -31,7 +31,14 @@ from typing import Any
 
 from ecp_rt.errors import EcpRtError
 
-__all__ = ["FirmwareBuildError", "BoardConfig", "FirmwareCore", "load_library", "board_defaults", "library_path"]
+__all__ = [
+    "BoardConfig",
+    "FirmwareBuildError",
+    "FirmwareCore",
+    "board_defaults",
+    "library_path",
+    "load_library",
+]
 
 _REPO = Path(__file__).resolve().parent.parent
 _FW_DIR = _REPO / "firmware_bridge"
@@ -74,10 +81,35 @@ class _CBoard(ctypes.Structure):
 
 
 _STAT_NAMES = (
-    "rx_frames", "rx_bad", "rx_bad_cobs", "rx_bad_short", "rx_bad_oversize", "rx_bad_crc", "rx_bad_header",
-    "rx_bad_type", "rx_bad_length", "can_rx_frames", "can_rx_bad", "can_rx_ignored", "rx_dup_cmd", "cmd_gaps",
-    "cmd_superseded", "tx_frames", "tx_dropped", "can_tx_frames", "can_tx_dropped", "ticks", "late_ticks",
-    "watchdog_trips", "estops", "enc_jumps", "clamps", "limit_blocks", "enable_refused", "configs", "nacks",
+    "rx_frames",
+    "rx_bad",
+    "rx_bad_cobs",
+    "rx_bad_short",
+    "rx_bad_oversize",
+    "rx_bad_crc",
+    "rx_bad_header",
+    "rx_bad_type",
+    "rx_bad_length",
+    "can_rx_frames",
+    "can_rx_bad",
+    "can_rx_ignored",
+    "rx_dup_cmd",
+    "cmd_gaps",
+    "cmd_superseded",
+    "tx_frames",
+    "tx_dropped",
+    "can_tx_frames",
+    "can_tx_dropped",
+    "ticks",
+    "late_ticks",
+    "watchdog_trips",
+    "estops",
+    "enc_jumps",
+    "clamps",
+    "limit_blocks",
+    "enable_refused",
+    "configs",
+    "nacks",
 )
 
 
@@ -92,7 +124,8 @@ _lib: ctypes.CDLL | None = None
 
 
 def library_path() -> Path:
-    """Where the shared library is expected: ``$ECPFW_LIB`` or ``firmware_bridge/build/libecpfw.so``."""
+    """Where the shared library is expected: ``$ECPFW_LIB`` or
+    ``firmware_bridge/build/libecpfw.so``."""
     env = os.environ.get("ECPFW_LIB")
     return Path(env) if env else _DEFAULT_LIB
 
@@ -103,22 +136,36 @@ def _stale(lib: Path) -> bool:
     core = _FW_DIR / "core"
     if not core.is_dir():
         return False  # an installed library without sources: use it as it is
-    newest = max((p.stat().st_mtime for p in core.iterdir() if p.suffix in (".c", ".h")), default=0.0)
+    newest = max(
+        (p.stat().st_mtime for p in core.iterdir() if p.suffix in (".c", ".h")), default=0.0
+    )
     return newest > lib.stat().st_mtime
 
 
 def _build() -> None:
     if not (_FW_DIR / "Makefile").exists():
-        raise FirmwareBuildError(f"cannot build the firmware core: {_FW_DIR / 'Makefile'} not found (set ECPFW_LIB to a built libecpfw.so)")
+        raise FirmwareBuildError(
+            f"cannot build the firmware core: {_FW_DIR / 'Makefile'} not found (set ECPFW_LIB to a "
+            "built libecpfw.so)"
+        )
     make = shutil.which("make")
     if make is None:
-        raise FirmwareBuildError("cannot build the firmware core: 'make' not found on PATH (install make and a C compiler, e.g. apt-get install build-essential)")
+        raise FirmwareBuildError(
+            "cannot build the firmware core: 'make' not found on PATH (install make and a C "
+            "compiler, e.g. apt-get install build-essential)"
+        )
     cc = os.environ.get("CC") or "gcc"
     if shutil.which(cc) is None and shutil.which("cc") is None:
-        raise FirmwareBuildError(f"cannot build the firmware core: no C compiler ('{cc}' or 'cc') on PATH (install gcc, e.g. apt-get install build-essential)")
+        raise FirmwareBuildError(
+            f"cannot build the firmware core: no C compiler ('{cc}' or 'cc') on PATH (install gcc, "
+            "e.g. apt-get install build-essential)"
+        )
     proc = subprocess.run([make, "-C", str(_FW_DIR), "lib"], capture_output=True, text=True)
     if proc.returncode != 0:
-        raise FirmwareBuildError(f"'make -C {_FW_DIR} lib' failed (exit {proc.returncode}):\n{proc.stdout[-2000:]}{proc.stderr[-2000:]}")
+        raise FirmwareBuildError(
+            f"'make -C {_FW_DIR} lib' failed (exit "
+            f"{proc.returncode}):\n{proc.stdout[-2000:]}{proc.stderr[-2000:]}"
+        )
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -156,13 +203,21 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, name)
         fn.restype = res
         fn.argtypes = args
-    for name, cls in (("ecpfw_board_size", _CBoard), ("ecpfw_stats_size", _CStats), ("ecpfw_config_size", _CConfig)):
+    for name, cls in (
+        ("ecpfw_board_size", _CBoard),
+        ("ecpfw_stats_size", _CStats),
+        ("ecpfw_config_size", _CConfig),
+    ):
         if getattr(lib, name)() != ctypes.sizeof(cls):
-            raise FirmwareBuildError(f"{name}() = {getattr(lib, name)()} but the Python mirror has {ctypes.sizeof(cls)}: hil/fwcore.py is out of date with core/ecpfw.h")
+            raise FirmwareBuildError(
+                f"{name}() = {getattr(lib, name)()} but the Python mirror has "
+                f"{ctypes.sizeof(cls)}: hil/fwcore.py is out of date with core/ecpfw.h"
+            )
 
 
 def load_library(path: str | Path | None = None, *, build: bool = True) -> ctypes.CDLL:
-    """Load (building it first if needed and ``build``) the firmware core library; cached per process."""
+    """Load (building it first if needed and ``build``) the firmware core library; cached per
+    process."""
     global _lib
     with _lib_lock:
         if _lib is not None and path is None:
@@ -171,7 +226,10 @@ def load_library(path: str | Path | None = None, *, build: bool = True) -> ctype
         if build and path is None and "ECPFW_LIB" not in os.environ and _stale(lib_path):
             _build()
         if not lib_path.exists():
-            raise FirmwareBuildError(f"firmware core library {lib_path} not found; build it with 'make -C firmware_bridge lib'")
+            raise FirmwareBuildError(
+                f"firmware core library {lib_path} not found; build it with 'make -C "
+                "firmware_bridge lib'"
+            )
         lib = ctypes.CDLL(str(lib_path))
         _declare(lib)
         if path is None:
@@ -184,7 +242,8 @@ def load_library(path: str | Path | None = None, *, build: bool = True) -> ctype
 
 @dataclass(frozen=True)
 class BoardConfig:
-    """Static board facts and the runtime defaults (``ecpfw_board_t``); units as in the field names."""
+    """Static board facts and the runtime defaults (``ecpfw_board_t``); units as in the field
+    names."""
 
     sample_period_us: int
     counts_per_m: tuple[float, float]
@@ -230,15 +289,27 @@ class BoardConfig:
     def _from_c(cls, b: _CBoard) -> BoardConfig:
         d = b.defaults
         return cls(
-            b.sample_period_us, (b.counts_per_m[0], b.counts_per_m[1]), b.force_limit_max_mn, b.dac_full_scale_mn,
-            b.watchdog_min_us, b.watchdog_max_us, b.caps, b.dac_bits, tuple(b.fw_version),  # type: ignore[arg-type]
-            d.watchdog_us, d.force_limit_mn, (d.travel_min[0], d.travel_min[1]), (d.travel_max[0], d.travel_max[1]),
-            bool(d.flags & 1), d.enc_jump_max,
+            b.sample_period_us,
+            (b.counts_per_m[0], b.counts_per_m[1]),
+            b.force_limit_max_mn,
+            b.dac_full_scale_mn,
+            b.watchdog_min_us,
+            b.watchdog_max_us,
+            b.caps,
+            b.dac_bits,
+            tuple(b.fw_version),
+            d.watchdog_us,
+            d.force_limit_mn,
+            (d.travel_min[0], d.travel_min[1]),
+            (d.travel_max[0], d.travel_max[1]),
+            bool(d.flags & 1),
+            d.enc_jump_max,
         )
 
 
 def board_defaults() -> BoardConfig:
-    """The nominal ECP-210 board of ``ecpfw_board_defaults`` (1 kHz, 226600 counts/m, 10 N limit, 20 ms watchdog)."""
+    """The nominal ECP-210 board of ``ecpfw_board_defaults`` (1 kHz, 226600 counts/m, 10 N limit, 20
+    ms watchdog)."""
     lib = load_library()
     b = _CBoard()
     lib.ecpfw_board_defaults(ctypes.byref(b))
@@ -324,26 +395,32 @@ class FirmwareCore:
 
     @property
     def force_output_mn(self) -> int:
+        """The force commanded after limits and watchdog (mN)."""
         return int(self._get("ecpfw_force_output_mn"))
 
     @property
     def dac_code(self) -> int:
+        """The amplifier DAC code (mid-scale = 0 N)."""
         return int(self._get("ecpfw_dac_code"))
 
     @property
     def amp_enabled(self) -> bool:
+        """Whether the amplifier enable line is driven."""
         return bool(self._get("ecpfw_amp_enabled"))
 
     @property
     def status(self) -> int:
+        """The status bits (docs/protocol.md section 4)."""
         return int(self._get("ecpfw_status"))
 
     @property
     def faults(self) -> int:
+        """The latched fault bits."""
         return int(self._get("ecpfw_faults"))
 
     @property
     def counts(self) -> tuple[int, int]:
+        """The extended encoder counts of cart 1 and cart 2."""
         return int(self._get("ecpfw_counts", 0)), int(self._get("ecpfw_counts", 1))
 
     def stats(self) -> dict[str, int]:
@@ -357,9 +434,12 @@ class FirmwareCore:
         with self._lock:
             c = self._lib.ecpfw_config(self._ctx).contents
             return {
-                "watchdog_us": c.watchdog_us, "force_limit_mn": c.force_limit_mn,
-                "travel_min": (c.travel_min[0], c.travel_min[1]), "travel_max": (c.travel_max[0], c.travel_max[1]),
-                "travel_limits": bool(c.flags & 1), "enc_jump_max": c.enc_jump_max,
+                "watchdog_us": c.watchdog_us,
+                "force_limit_mn": c.force_limit_mn,
+                "travel_min": (c.travel_min[0], c.travel_min[1]),
+                "travel_max": (c.travel_max[0], c.travel_max[1]),
+                "travel_limits": bool(c.flags & 1),
+                "enc_jump_max": c.enc_jump_max,
             }
 
     def take_events(self) -> int:
@@ -368,4 +448,6 @@ class FirmwareCore:
 
 
 # The event bits of ecpfw.h, for take_events().
-EV_ENABLED, EV_DISABLED, EV_FAULT, EV_CLEARED, EV_HELLO, EV_CONFIG, EV_ESTOP, EV_ZERO = (1 << i for i in range(8))
+EV_ENABLED, EV_DISABLED, EV_FAULT, EV_CLEARED, EV_HELLO, EV_CONFIG, EV_ESTOP, EV_ZERO = (
+    1 << i for i in range(8)
+)

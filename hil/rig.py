@@ -26,10 +26,10 @@ Links (:class:`Link`): :class:`SerialPtyLink` (the serial framing straight on a 
 :class:`SlcanPtyLink` (an SLCAN adapter on a pseudo-terminal, :mod:`hil.slcan`, to the core's CAN
 side), :class:`CanBusLink` (a python-can bus, e.g. ``virtual`` for in-process tests).
 
-Events (``emit``, one dict each; ``ecp-hil serve`` prints them as JSON lines): ``hello``, ``config``,
-``enable``, ``disable``, ``watchdog_trip``, ``fault``, ``limit_hit``, ``clear``, ``estop``,
-``zero``, and from the rig ``stall``, ``stall_end``, ``disconnect``, ``rig_late``, ``control``,
-``stats``. Every event carries ``t_board_s`` and ``sample``.
+Events (``emit``, one dict each; ``ecp-hil serve`` prints them as JSON lines): ``hello``,
+``config``, ``enable``, ``disable``, ``watchdog_trip``, ``fault``, ``limit_hit``, ``clear``,
+``estop``, ``zero``, and from the rig ``stall``, ``stall_end``, ``disconnect``, ``rig_late``,
+``control``, ``stats``. Every event carries ``t_board_s`` and ``sample``.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ import select
 import threading
 import time
 import tty
-from typing import Any, Callable, Generic, TypeVar
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
 
 import can
 
@@ -56,7 +57,7 @@ from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, 
 from hil.fwcore import FirmwareCore
 from hil.slcan import SlcanAdapter
 
-__all__ = ["Link", "SerialPtyLink", "SlcanPtyLink", "CanBusLink", "VirtualRig"]
+__all__ = ["CanBusLink", "Link", "SerialPtyLink", "SlcanPtyLink", "VirtualRig"]
 
 Emit = Callable[[dict[str, Any]], None]
 CanFrame = tuple[int, bytes]
@@ -117,24 +118,28 @@ class Link(abc.ABC, Generic[ToHost, ToBoard]):
 
     @abc.abstractmethod
     def force_command(self, frame: ToBoard) -> tuple[int, int] | None:
-        """``(seq, answers)`` if ``frame`` is a valid force command, else None (for the round trip)."""
+        """``(seq, answers)`` if ``frame`` is a valid force command, else None (for the round
+        trip)."""
 
     @abc.abstractmethod
     def close(self) -> None:
         """Disconnect (idempotent)."""
 
     def inject(self, data: bytes) -> None:
-        """Raw bytes on the line to the host, between frames (noise); only a byte-stream link has a line."""
+        """Raw bytes on the line to the host, between frames (noise); only a byte-stream link has a
+        line."""
         raise ValueError(f"the {self.name} link carries frames, not bytes: no line to put noise on")
 
 
 class _PtyLink(Link[ToHost, ToBoard]):
-    """A pseudo-terminal: the host opens :attr:`path`; the rig keeps both ends until :meth:`close`."""
+    """A pseudo-terminal: the host opens :attr:`path`; the rig keeps both ends until
+    :meth:`close`."""
 
     def __init__(self) -> None:
         super().__init__()
         self.master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo, no line editing or CR/LF translation before the host opens it
+        # no echo, no line editing or CR/LF translation before the host opens it
+        tty.setraw(self._slave)
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self._slave)
         self._out = bytearray()
@@ -221,7 +226,8 @@ class SerialPtyLink(_PtyLink[bytes, bytes]):
             blocks.append(bytes(buf[start : i + 1]))
             start = i + 1
         del buf[:start]
-        if len(buf) > 4 * p.MAX_WIRE:  # no delimiter for far too long: garbage, let the core count it
+        # no delimiter for far too long: garbage, let the core count it
+        if len(buf) > 4 * p.MAX_WIRE:
             blocks.append(bytes(buf))
             buf.clear()
         return blocks
@@ -264,7 +270,8 @@ def _can_force_command(frame: CanFrame) -> tuple[int, int] | None:
 
 
 class SlcanPtyLink(_PtyLink[bytes, CanFrame]):
-    """An SLCAN adapter (:class:`hil.slcan.SlcanAdapter`) on a pseudo-terminal, to the core's CAN side."""
+    """An SLCAN adapter (:class:`hil.slcan.SlcanAdapter`) on a pseudo-terminal, to the core's CAN
+    side."""
 
     name = "slcan"
     SEQ_MASK = 0xFF
@@ -274,7 +281,8 @@ class SlcanPtyLink(_PtyLink[bytes, CanFrame]):
         self.adapter = SlcanAdapter(bus_bitrate)
 
     def stats(self) -> dict[str, int]:
-        """The pty's counters and the adapter's (``slcan_*``: commands, errors answered with BEL, ...)."""
+        """The pty's counters and the adapter's (``slcan_*``: commands, errors answered with BEL,
+        ...)."""
         return {**self.counters, **{f"slcan_{k}": v for k, v in self.adapter.counters.items()}}
 
     def host_input(self) -> list[CanFrame]:
@@ -312,7 +320,8 @@ class SlcanPtyLink(_PtyLink[bytes, CanFrame]):
 
 
 class CanBusLink(Link[CanFrame, CanFrame]):
-    """The core's CAN side on a python-can bus (e.g. ``can.Bus(interface="virtual", channel=...)``)."""
+    """The core's CAN side on a python-can bus (e.g. ``can.Bus(interface="virtual",
+    channel=...)``)."""
 
     name = "can"
     SEQ_MASK = 0xFF
@@ -324,7 +333,9 @@ class CanBusLink(Link[CanFrame, CanFrame]):
         self.counters = {"frames_in": 0, "frames_out": 0, "send_errors": 0}
 
     def _take(self, msg: can.Message | None) -> None:
-        if msg is not None and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+        if msg is not None and not (
+            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame
+        ):
             self._stash.append((msg.arbitration_id, bytes(msg.data)))
             self.counters["frames_in"] += 1
 
@@ -384,15 +395,16 @@ class VirtualRig:
     """The simulated plant behind the firmware core on ``link`` (see the module docstring).
 
     Args:
-        cfg: rig configuration (plant, simulation, encoder, initial state, loop.rate_hz).
-        link: the host link.
-        emit: called with each event dict (from the rig's thread).
-        faults: fault-injection settings (changed at run time by :meth:`command`).
-        seed: seed of the fault injector's random numbers.
-        board_counts_per_m: the board's encoder resolution (default: the configuration's), to test a mismatch.
-        switches_m: positions (m) at or beyond which the negative / positive limit switches of each cart
-            are active; default 1 cm beyond ``safety.travel_min_m`` / ``travel_max_m``.
-        stall_at_s, stall_ms: stall the board's output for ``stall_ms`` ms, ``stall_at_s`` s after it is first enabled.
+        cfg: rig configuration (plant, simulation, encoder, initial state, loop.rate_hz). link: the
+        host link. emit: called with each event dict (from the rig's thread). faults:
+        fault-injection settings (changed at run time by :meth:`command`). seed: seed of the fault
+        injector's random numbers. board_counts_per_m: the board's encoder resolution (default: the
+        configuration's), to test
+            a mismatch.
+        switches_m: positions (m) at or beyond which the negative / positive limit switches of each
+            cart are active; default 1 cm beyond ``safety.travel_min_m`` / ``travel_max_m``.
+        stall_at_s, stall_ms: stall the board's output for ``stall_ms`` ms, ``stall_at_s`` s after
+            it is first enabled.
         disconnect_at_s: close the link this long after the board is first enabled.
         spin_s: busy-wait this long before each deadline (precision at the cost of CPU).
     """
@@ -417,13 +429,22 @@ class VirtualRig:
         self.emit = emit
         self.faults = faults if faults is not None else FaultSettings()
         rng = random.Random(seed)
-        self.to_host: FrameFaults[Any] = FrameFaults(self.faults, "to-host", link.corrupt_to_host, rng)
-        self.to_board: FrameFaults[Any] = FrameFaults(self.faults, "to-board", link.corrupt_to_board, rng)
+        self.to_host: FrameFaults[Any] = FrameFaults(
+            self.faults, "to-host", link.corrupt_to_host, rng
+        )
+        self.to_board: FrameFaults[Any] = FrameFaults(
+            self.faults, "to-board", link.corrupt_to_board, rng
+        )
         period_us = round(1e6 / cfg.rate_hz)
         if abs(period_us - 1e6 / cfg.rate_hz) > 1e-6:
-            raise ValueError(f"loop.rate_hz = {cfg.rate_hz:g} Hz is not a whole number of microseconds per sample")
+            raise ValueError(
+                f"loop.rate_hz = {cfg.rate_hz:g} Hz is not a whole number of microseconds per "
+                "sample"
+            )
         cpm = cfg.encoder.counts_per_m if board_counts_per_m is None else float(board_counts_per_m)
-        self.board = fwcore.board_defaults().with_(sample_period_us=period_us, counts_per_m=(cpm, cpm))
+        self.board = fwcore.board_defaults().with_(
+            sample_period_us=period_us, counts_per_m=(cpm, cpm)
+        )
         self.core = FirmwareCore(self.board)
         self.plant = SimulatedPlant(cfg)
         self.period_s = period_us / 1e6
@@ -445,9 +466,11 @@ class VirtualRig:
         self._seq_mask = link.SEQ_MASK
         self._last_cmd_seq: int | None = None
         self._last_cmd_sample = -1
-        self._fresh_answers: int | None = None  # the sample the newest command since the last tick answered
+        # the sample the newest command since the last tick answered
+        self._fresh_answers: int | None = None
         self.ticks_enabled = 0
-        self.commands_on_time = 0  # ticks (while enabled) whose fresh command answered the sample just before
+        # ticks (while enabled) whose fresh command answered the sample just before
+        self.commands_on_time = 0
         self._faults_prev = 0
         self._enabled_at: float | None = None  # wall time of the first enable
         self._stall_until: float | None = None
@@ -459,12 +482,14 @@ class VirtualRig:
     # ---- control --------------------------------------------------------------------------------
 
     def command(self, text: str) -> None:
-        """Queue a control command (thread-safe); carried out between ticks. See :meth:`_control`."""
+        """Queue a control command (thread-safe); carried out between ticks. See
+        :meth:`_control`."""
         self._commands.put(text.strip())
 
     def _control(self, text: str) -> None:
-        """``drop P``, ``corrupt P``, ``duplicate P``, ``delay MS [P]``, ``direction D``, ``faults off``,
-        ``stall MS``, ``disconnect``, ``estop``, ``noise HEX`` (raw bytes to the host), ``stats``."""
+        """``drop P``, ``corrupt P``, ``duplicate P``, ``delay MS [P]``, ``direction D``, ``faults
+        off``, ``stall MS``, ``disconnect``, ``estop``, ``noise HEX`` (raw bytes to the host),
+        ``stats``."""
         words = text.split()
         if not words:
             return
@@ -474,11 +499,15 @@ class VirtualRig:
             if cmd in ("drop", "corrupt", "duplicate") and len(args) == 1:
                 self.faults.update(**{cmd: float(args[0])})
             elif cmd == "delay" and len(args) in (1, 2):
-                self.faults.update(delay_ms=float(args[0]), delay_prob=float(args[1]) if len(args) == 2 else 1.0)
+                self.faults.update(
+                    delay_ms=float(args[0]), delay_prob=float(args[1]) if len(args) == 2 else 1.0
+                )
             elif cmd == "direction" and len(args) == 1:
                 self.faults.update(direction=args[0])
             elif cmd == "faults" and args == ["off"]:
-                self.faults.update(drop=0.0, corrupt=0.0, duplicate=0.0, delay_prob=0.0, delay_ms=0.0)
+                self.faults.update(
+                    drop=0.0, corrupt=0.0, duplicate=0.0, delay_prob=0.0, delay_ms=0.0
+                )
             elif cmd == "stall" and len(args) == 1:
                 self._start_stall(float(args[0]))
             elif cmd == "disconnect" and not args:
@@ -508,7 +537,7 @@ class VirtualRig:
             self.to_board.clear()
             self._event("disconnect", link=self.link.name)
 
-    # ---- events -----------------------------------------------------------------------------------
+    # ---- events ----------------------------------------------------------------------------------
 
     @property
     def t_board_s(self) -> float:
@@ -516,7 +545,14 @@ class VirtualRig:
         return max(0, self.sample - 1) * self.period_s
 
     def _event(self, name: str, **fields: Any) -> None:
-        self.emit({"event": name, "t_board_s": round(self.t_board_s, 6), "sample": self.sample - 1, **fields})
+        self.emit(
+            {
+                "event": name,
+                "t_board_s": round(self.t_board_s, 6),
+                "sample": self.sample - 1,
+                **fields,
+            }
+        )
 
     def _board_events(self) -> None:
         core = self.core
@@ -537,25 +573,48 @@ class VirtualRig:
             if ev & fwcore.EV_FAULT:
                 limits = int(p.Fault.LIMIT_HIT | p.Fault.TRAVEL_HIT)
                 if new & p.Fault.WATCHDOG:
-                    since = (self.sample - 1 - self._last_cmd_sample) * self._period_us / 1e3 if self._last_cmd_sample >= 0 else None
-                    self._event("watchdog_trip", force_n=core.force_output, amp_enabled=core.amp_enabled,
-                                watchdog_ms=core.config()["watchdog_us"] / 1e3, since_last_command_ms=since)  # fmt: skip
+                    since = (
+                        (self.sample - 1 - self._last_cmd_sample) * self._period_us / 1e3
+                        if self._last_cmd_sample >= 0
+                        else None
+                    )
+                    self._event(
+                        "watchdog_trip",
+                        force_n=core.force_output,
+                        amp_enabled=core.amp_enabled,
+                        watchdog_ms=core.config()["watchdog_us"] / 1e3,
+                        since_last_command_ms=since,
+                    )
                 if new & limits:
-                    self._event("limit_hit", kinds=_names(new & limits), counts=list(core.counts),
-                                force_n=core.force_output)  # fmt: skip
+                    self._event(
+                        "limit_hit",
+                        kinds=_names(new & limits),
+                        counts=list(core.counts),
+                        force_n=core.force_output,
+                    )
                 other = new & ~(limits | int(p.Fault.WATCHDOG))
                 if other or not new:
-                    self._event("fault", new=_names(other), faults=_names(faults), force_n=core.force_output,
-                                amp_enabled=core.amp_enabled)  # fmt: skip
+                    self._event(
+                        "fault",
+                        new=_names(other),
+                        faults=_names(faults),
+                        force_n=core.force_output,
+                        amp_enabled=core.amp_enabled,
+                    )
             if ev & fwcore.EV_ENABLED:
                 if self._enabled_at is None:
                     self._enabled_at = time.monotonic()
                 self._event("enable")
             if ev & fwcore.EV_DISABLED:
-                self._event("disable", force_n=core.force_output, amp_enabled=core.amp_enabled, faults=_names(faults))
+                self._event(
+                    "disable",
+                    force_n=core.force_output,
+                    amp_enabled=core.amp_enabled,
+                    faults=_names(faults),
+                )
         self._faults_prev = faults
 
-    # ---- board ------------------------------------------------------------------------------------
+    # ---- board -----------------------------------------------------------------------------------
 
     def _inputs(self) -> int:
         qi, _, qo, _ = self.plant.state
@@ -572,7 +631,8 @@ class VirtualRig:
         return int(bits)
 
     def _power_up(self) -> None:
-        """First ticks with the carts at the encoder zero, then the counters walked to the initial counts."""
+        """First ticks with the carts at the encoder zero, then the counters walked to the initial
+        counts."""
         target = self.plant.encoder_counts()
         n = max(1, math.ceil(max(abs(target[0]), abs(target[1])) / _POWER_UP_STEP))
         for i in range(n + 1):
@@ -586,13 +646,16 @@ class VirtualRig:
 
     def _tick(self) -> None:
         core, plant = self.core, self.plant
-        if core.amp_enabled:  # command coverage: did the command for the previous sample arrive in time?
+        # command coverage: did the command for the previous sample arrive in time?
+        if core.amp_enabled:
             self.ticks_enabled += 1
             if self._fresh_answers == (self.sample - 1) & self._seq_mask:
                 self.commands_on_time += 1
         self._fresh_answers = None
         c1, c2 = self.counts = plant.encoder_counts()
-        core.tick((self.sample * self._period_us) & 0xFFFFFFFF, (c1 & 0xFFFF, c2 & 0xFFFF), self._inputs())
+        core.tick(
+            (self.sample * self._period_us) & 0xFFFFFFFF, (c1 & 0xFFFF, c2 & 0xFFFF), self._inputs()
+        )
         seq = self.sample & self._seq_mask
         self.sample += 1
         self._flush_board(time.monotonic())
@@ -614,7 +677,8 @@ class VirtualRig:
         self.link.host_output(out)
 
     def _receive(self, now: float) -> None:
-        """Host input and due delayed host frames to the core (what arrived before a tick is consumed by it)."""
+        """Host input and due delayed host frames to the core (what arrived before a tick is
+        consumed by it)."""
         link, core = self.link, self.core
         for frame in link.host_input():
             cmd = link.force_command(frame)
@@ -632,7 +696,8 @@ class VirtualRig:
             link.to_board(core, f)
 
     def _service(self, now: float) -> None:
-        """Control commands, scheduled faults, host input, delayed frames; then what the board answered."""
+        """Control commands, scheduled faults, host input, delayed frames; then what the board
+        answered."""
         while True:
             try:
                 self._control(self._commands.get_nowait())
@@ -657,7 +722,8 @@ class VirtualRig:
         self._board_events()
 
     def _wait(self, deadline: float) -> None:
-        """Serve the link until ``deadline`` (absolute, monotonic), ending with a short spin if configured."""
+        """Serve the link until ``deadline`` (absolute, monotonic), ending with a short spin if
+        configured."""
         until = deadline - self.spin_s
         while True:
             now = time.monotonic()
@@ -694,7 +760,11 @@ class VirtualRig:
                     now = time.monotonic()
                     if now - self._last_late_event >= _LATE_EVENT_INTERVAL_S:
                         self._last_late_event = now
-                        self._event("rig_late", late_ms=round(self._late_max_since * 1e3, 3), late_ticks=self.late_ticks)
+                        self._event(
+                            "rig_late",
+                            late_ms=round(self._late_max_since * 1e3, 3),
+                            late_ticks=self.late_ticks,
+                        )
                         self._late_max_since = 0.0
                 self._receive(time.monotonic())
                 self._tick()
@@ -703,7 +773,8 @@ class VirtualRig:
             self._event("stats", **self.stats())
 
     def stats(self) -> dict[str, Any]:
-        """Tick timing, round trips (telemetry out -> the command answering it in), core and fault counters."""
+        """Tick timing, round trips (telemetry out -> the command answering it in), core and fault
+        counters."""
         return {
             "ticks": self.sample,
             "lateness_us": {"n": self.lateness.n, **self.lateness.summary()},

@@ -5,16 +5,14 @@ SLCAN tool) talks to the board's CAN side exactly as to a USB-CAN adapter. Comma
 the adapter answers ``\\r`` (OK) or BEL (``\\a``, error):
 
 =========================  =====================================================================
-``Sn``                      bit rate n = 0..8 (10k, 20k, 50k, 100k, 125k, 250k, 500k, 800k, 1M); closed only
-``sxxyy``                   BTR0/BTR1 bit timing (accepted as a custom rate); closed only
-``O`` / ``L`` / ``C``       open / open listen-only / close the channel
-``tiiiLdd..``               send a standard frame (id 3 hex, DLC 0..8, data); answered ``z\\r``
-``TiiiiiiiiLdd..``          send an extended frame; answered ``Z\\r``
-``riiiL`` / ``RiiiiiiiiL``  remote frames; answered ``z\\r`` / ``Z\\r``
-``V`` / ``v`` / ``N``       versions ``V1013``, ``v0113``, serial number ``NECP0``
-``F``                       status flags ``F00``
-``Zn``                      time stamps off/on (4 hex digits of ms, mod 60000, after each frame)
-``Mxxxxxxxx`` ``mxxxxxxxx`` acceptance code / mask (accepted, no filtering)
+``Sn``                      bit rate n = 0..8 (10k, 20k, 50k, 100k, 125k, 250k, 500k, 800k, 1M);
+closed only ``sxxyy``                   BTR0/BTR1 bit timing (accepted as a custom rate); closed
+only ``O`` / ``L`` / ``C``       open / open listen-only / close the channel ``tiiiLdd..``
+send a standard frame (id 3 hex, DLC 0..8, data); answered ``z\\r`` ``TiiiiiiiiLdd..``          send
+an extended frame; answered ``Z\\r`` ``riiiL`` / ``RiiiiiiiiL``  remote frames; answered ``z\\r`` /
+``Z\\r`` ``V`` / ``v`` / ``N``       versions ``V1013``, ``v0113``, serial number ``NECP0`` ``F``
+status flags ``F00`` ``Zn``                      time stamps off/on (4 hex digits of ms, mod 60000,
+after each frame) ``Mxxxxxxxx`` ``mxxxxxxxx`` acceptance code / mask (accepted, no filtering)
 =========================  =====================================================================
 
 Frames from the bus are delivered as ``tiiiLdd..\\r`` while the channel is open. A channel opened at
@@ -28,7 +26,17 @@ import time
 
 __all__ = ["BITRATES", "SlcanAdapter"]
 
-BITRATES = {0: 10_000, 1: 20_000, 2: 50_000, 3: 100_000, 4: 125_000, 5: 250_000, 6: 500_000, 7: 800_000, 8: 1_000_000}
+BITRATES = {
+    0: 10_000,
+    1: 20_000,
+    2: 50_000,
+    3: 100_000,
+    4: 125_000,
+    5: 250_000,
+    6: 500_000,
+    7: 800_000,
+    8: 1_000_000,
+}
 _OK = b"\r"
 _BEL = b"\a"
 _HEX = set(b"0123456789abcdefABCDEF")
@@ -40,7 +48,8 @@ def _is_hex(b: bytes) -> bool:
 
 
 class SlcanAdapter:
-    """The adapter's state machine. :meth:`feed` takes host bytes; :meth:`encode` formats a bus frame for the host.
+    """The adapter's state machine. :meth:`feed` takes host bytes; :meth:`encode` formats a bus
+    frame for the host.
 
     Args:
         bus_bitrate: the bus's bit rate; a channel opened at another rate exchanges no frames.
@@ -54,7 +63,13 @@ class SlcanAdapter:
         self.timestamps = False
         self._line = bytearray()
         self._t0 = time.monotonic()
-        self.counters = {"commands": 0, "errors": 0, "frames_sent": 0, "frames_delivered": 0, "not_delivered": 0}
+        self.counters = {
+            "commands": 0,
+            "errors": 0,
+            "frames_sent": 0,
+            "frames_delivered": 0,
+            "not_delivered": 0,
+        }
 
     @property
     def exchanging(self) -> bool:
@@ -62,7 +77,8 @@ class SlcanAdapter:
         return self.is_open and self.bitrate == self.bus_bitrate
 
     def feed(self, data: bytes) -> tuple[bytes, list[tuple[int, bytes]]]:
-        """Host bytes in; returns (the adapter's answers, standard frames to put on the bus as (id, data))."""
+        """Host bytes in; returns (the adapter's answers, standard frames to put on the bus as (id,
+        data))."""
         replies = bytearray()
         frames: list[tuple[int, bytes]] = []
         for byte in data:
@@ -110,7 +126,8 @@ class SlcanAdapter:
         if cmd == b"s":
             if self.is_open or len(arg) != 4 or not _is_hex(arg):
                 return self._error()
-            self.bitrate = -int(arg, 16)  # a custom timing: never the bus's rate as far as we model it
+            # a custom timing: never the bus's rate as far as we model it
+            self.bitrate = -int(arg, 16)
             return _OK
         if cmd in (b"O", b"L"):
             if self.is_open or arg or self.bitrate is None:

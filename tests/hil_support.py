@@ -1,4 +1,5 @@
-"""Helpers for the driver and virtual-rig tests: a port backed by the firmware core, the rig as a subprocess."""
+"""Helpers for the driver and virtual-rig tests: a port backed by the firmware core, the rig as a
+subprocess."""
 
 from __future__ import annotations
 
@@ -39,10 +40,12 @@ def write_config(tmp_path: Path, text: str = RELAXED, name: str = "rig.toml") ->
 
 
 class CorePort:
-    """A pyserial-like port whose far end is a :class:`FirmwareCore`: deterministic, no threads, no pty.
+    """A pyserial-like port whose far end is a :class:`FirmwareCore`: deterministic, no threads, no
+    pty.
 
-    Every read that finds nothing buffered runs one board tick (encoders at ``counts``, |counts| <= 2000) first, so board
-    time advances one period per poll. ``inject`` queues raw bytes for the host (garbage, mutated frames).
+    Every read that finds nothing buffered runs one board tick (encoders at ``counts``, |counts| <=
+    2000) first, so board time advances one period per poll. ``inject`` queues raw bytes for the
+    host (garbage, mutated frames).
     """
 
     def __init__(self, counts: tuple[int, int] = (0, 0)) -> None:
@@ -50,7 +53,8 @@ class CorePort:
         self.counts = counts
         self.now_us = 1000
         self.core.tick(0, (0, 0))  # powered up at the encoder zero ...
-        self.core.tick(self.now_us, counts)  # ... then at the counts (within the default jump check)
+        # ... then at the counts (within the default jump check)
+        self.core.tick(self.now_us, counts)
         self.timeout: float | None = 0.0
         self.write_timeout = 0.05
         self._buf = bytearray()
@@ -90,23 +94,33 @@ class CorePort:
 
 
 def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the parent dies (no orphaned rigs after a crashed run)."""
+    """In the child before exec: SIGTERM when the parent dies (no orphaned rigs after a crashed
+    run)."""
     libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
     libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
 
 
 class Rig:
-    """``ecp-hil serve`` in a subprocess: the device path, the JSON events as they come, control commands."""
+    """``ecp-hil serve`` in a subprocess: the device path, the JSON events as they come, control
+    commands."""
 
     def __init__(self, *args: str) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "serve", *args], cwd=REPO, stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_die_with_parent,
-        )  # fmt: skip
+            [sys.executable, "-m", "hil.cli", "serve", *args],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=_die_with_parent,
+        )
         assert self.proc.stdout is not None
         self.path = self.proc.stdout.readline().strip()
         if not self.path:
-            raise RuntimeError(f"ecp-hil serve printed no device path: {self.proc.stderr.read() if self.proc.stderr else ''}")
+            raise RuntimeError(
+                "ecp-hil serve printed no device path: "
+                f"{self.proc.stderr.read() if self.proc.stderr else ''}"
+            )
         self.events: list[dict[str, Any]] = []
         self._q: queue.Queue[dict[str, Any]] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
@@ -125,7 +139,9 @@ class Rig:
             try:
                 ev = self._q.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
-                raise AssertionError(f"no {name!r} event within {timeout} s; events: {self.events}") from None
+                raise AssertionError(
+                    f"no {name!r} event within {timeout} s; events: {self.events}"
+                ) from None
             if ev["event"] == name:
                 return ev
 
@@ -158,5 +174,10 @@ class Rig:
 
 def ecp_rt(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
     """``ecp-rt ARGS`` in a subprocess."""
-    return subprocess.run([sys.executable, "-m", "ecp_rt.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "ecp_rt.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )

@@ -1,22 +1,24 @@
-"""An interface board written from docs/protocol.md and firmware_bridge/ecp210.dbc, not from the firmware core.
+"""An interface board written from docs/protocol.md and firmware_bridge/ecp210.dbc, not from the
+firmware core.
 
-The fail-closed tests run the daemon against it instead of the project's own virtual rig, so that what they
-check is the daemon against the spec, not the daemon against the firmware it was written with. It speaks
-the protocol on one of three links, in a thread of the test process:
+The fail-closed tests run the daemon against it instead of the project's own virtual rig, so that
+what they check is the daemon against the spec, not the daemon against the firmware it was written
+with. It speaks the protocol on one of three links, in a thread of the test process:
 
 - ``serial``: the COBS frames on a pseudo-terminal (the daemon opens :attr:`SpecBoard.port`);
 - ``can``: python-can's ``virtual`` bus (in-process only: :attr:`port` is the channel);
 - ``slcan``: the CAN frames behind an SLCAN adapter on a pseudo-terminal (``hil.slcan``);
-- ``port``: the serial link without a thread or a pty, as a pyserial-like object (:class:`SpecPort`) whose
-  reads tick the board when nothing is buffered: deterministic and fast, for property tests.
+- ``port``: the serial link without a thread or a pty, as a pyserial-like object (:class:`SpecPort`)
+  whose reads tick the board when nothing is buffered: deterministic and fast, for property tests.
 
-It does what the spec says a board does (sessions, CONFIG, enable on a fresh command, one telemetry sample
-per 1 ms tick with the board time ``sample * 1000`` us, the force command applied at the next tick), with
-no plant: the encoder counts stay where they are. A :class:`Script` makes it misbehave from a chosen
-sample on: words the host must not accept (and the board keeps applying force meanwhile, as a broken board
-would), FAULT frames, lost or corrupted frames, a jump of its sample counter, silence, an absurd HELLO
-reply. Every force command it receives is recorded (:attr:`SpecBoard.commands`), so a test can say what the
-host commanded after it read a faulted sample.
+It does what the spec says a board does (sessions, CONFIG, enable on a fresh command, one telemetry
+sample per 1 ms tick with the board time ``sample * 1000`` us, the force command applied at the next
+tick), with no plant: the encoder counts stay where they are. A :class:`Script` makes it misbehave
+from a chosen sample on: words the host must not accept (and the board keeps applying force
+meanwhile, as a broken board would), FAULT frames, lost or corrupted frames, a jump of its sample
+counter, silence, an absurd HELLO reply. Every force command it receives is recorded
+(:attr:`SpecBoard.commands`), so a test can say what the host commanded after it read a faulted
+sample.
 """
 
 from __future__ import annotations
@@ -42,8 +44,8 @@ S, F = p.Status, p.Fault
 
 @dataclass
 class Script:
-    """What the board does wrong. ``after``: samples after the first enable at which it starts (that sample
-    is :attr:`SpecBoard.fault_sample`); everything else is off by default."""
+    """What the board does wrong. ``after``: samples after the first enable at which it starts (that
+    sample is :attr:`SpecBoard.fault_sample`); everything else is off by default."""
 
     after: int = 200
     status_or: int = 0  # bits added to the telemetry status
@@ -55,9 +57,11 @@ class Script:
     drop_telem_b: bool = False  # CAN: the fault sample's TELEM_B is lost
     silent: bool = False  # from the fault sample on: no more telemetry (the board still runs)
     disconnect: bool = False  # at the fault sample: the link goes away (pty closed)
-    corrupt_every: int = 0  # from the fault sample on, every n-th telemetry frame arrives with a bad CRC
+    # from the fault sample on, every n-th telemetry frame arrives with a bad CRC
+    corrupt_every: int = 0
     seq_jump: int = 0  # at the fault sample the sample counter jumps forward by this
-    malformed: bool = False  # at the fault sample: a CRC-valid TELEMETRY with its reserved field set (serial)
+    # at the fault sample: a CRC-valid TELEMETRY with its reserved field set (serial)
+    malformed: bool = False
     hello: dict[str, Any] = field(default_factory=dict)  # HELLO_REPLY fields to replace
 
 
@@ -74,24 +78,39 @@ class Command(NamedTuple):
 def hello_reply(**changes: Any) -> p.HelloReply:
     """A valid reply of a 1 kHz ECP-210 board with 226 600 counts/m; ``changes`` replace fields."""
     base: dict[str, Any] = dict(
-        proto_major=p.PROTO_MAJOR, proto_minor=p.PROTO_MINOR, fw_version=(9, 9, 9), dac_bits=12,
-        caps=int(p.Caps.SERIAL | p.Caps.CAN | p.Caps.LIMIT_SWITCHES), sample_period_us=1000,
-        counts_per_m=(226600.0, 226600.0), force_limit_max_mn=15000, force_limit_mn=10000, dac_full_scale_mn=20000,
-        watchdog_min_us=3000, watchdog_max_us=1_000_000, watchdog_us=20000,
-    )  # fmt: skip
+        proto_major=p.PROTO_MAJOR,
+        proto_minor=p.PROTO_MINOR,
+        fw_version=(9, 9, 9),
+        dac_bits=12,
+        caps=int(p.Caps.SERIAL | p.Caps.CAN | p.Caps.LIMIT_SWITCHES),
+        sample_period_us=1000,
+        counts_per_m=(226600.0, 226600.0),
+        force_limit_max_mn=15000,
+        force_limit_mn=10000,
+        dac_full_scale_mn=20000,
+        watchdog_min_us=3000,
+        watchdog_max_us=1_000_000,
+        watchdog_us=20000,
+    )
     base.update(changes)
     return p.HelloReply(**base)
 
 
 class SpecBoard:
-    """The board on ``link`` (``serial``, ``can``, ``slcan``), misbehaving as ``script`` says; a context manager."""
+    """The board on ``link`` (``serial``, ``can``, ``slcan``), misbehaving as ``script`` says; a
+    context manager."""
 
-    def __init__(self, link: str, script: Script | None = None, counts: tuple[int, int] = (-4532, -4532)) -> None:
+    def __init__(
+        self, link: str, script: Script | None = None, counts: tuple[int, int] = (-4532, -4532)
+    ) -> None:
         self.link = link
         self.script = script if script is not None else Script()
-        self.counts = counts  # -2 cm on both carts: inside the travel, near the paper's initial state
+        # -2 cm on both carts: inside the travel, near the paper's initial state
+        self.counts = counts
         self.commands: list[Command] = []
-        self.applied: list[tuple[int, bool, int]] = []  # (sample, enabled, force_mn) per tick with a session
+        self.applied: list[
+            tuple[int, bool, int]
+        ] = []  # (sample, enabled, force_mn) per tick with a session
         self.fault_sample: int | None = None
         self.first_enabled: int | None = None
         self.errors: list[str] = []
@@ -160,14 +179,18 @@ class SpecBoard:
         t0 = time.monotonic()
         try:
             while not self._stop.is_set():
-                deadline = t0 + (self.sample - self.script.seq_jump * (self.fault_sample is not None)) * PERIOD_S
+                deadline = (
+                    t0
+                    + (self.sample - self.script.seq_jump * (self.fault_sample is not None))
+                    * PERIOD_S
+                )
                 while True:
                     left = deadline - time.monotonic()
                     self._receive(max(0.0, left))
                     if left <= 0.0:
                         break
                 self._tick()
-        except Exception as e:  # noqa: BLE001 - reported by the tests that look at it
+        except Exception as e:
             self.errors.append(f"{type(e).__name__}: {e}")
 
     # ---- receiving -------------------------------------------------------------------------------
@@ -209,15 +232,21 @@ class SpecBoard:
             self._hello(m.proto_major)
             self._serial_out(self._reply(), self._next_event())
             if m.proto_major != p.PROTO_MAJOR:
-                self._serial_out(p.Nack(p.MsgType.HELLO, frame.seq, p.AckCode.VERSION), self._next_event())
+                self._serial_out(
+                    p.Nack(p.MsgType.HELLO, frame.seq, p.AckCode.VERSION), self._next_event()
+                )
         elif isinstance(m, p.ForceCommand):
             self._command(frame.seq, m.force_mn, m.answers, m.enable)
         elif isinstance(m, p.Config):
             self._configured = not self._enabled
             self._watchdog_ticks = m.watchdog_us // 1000
             code = p.AckCode.OK if self._configured else p.AckCode.BUSY
-            self._serial_out(p.Ack(p.MsgType.CONFIG, frame.seq, code) if code == 0 else p.Nack(p.MsgType.CONFIG, frame.seq, code),
-                             self._next_event())  # fmt: skip
+            self._serial_out(
+                p.Ack(p.MsgType.CONFIG, frame.seq, code)
+                if code == 0
+                else p.Nack(p.MsgType.CONFIG, frame.seq, code),
+                self._next_event(),
+            )
         elif isinstance(m, p.ClearFault):
             self._faults &= ~m.mask
             self._serial_out(p.Ack(p.MsgType.CLEAR_FAULT, frame.seq), self._next_event())
@@ -255,7 +284,7 @@ class SpecBoard:
                 self._staged[page] = value
             self._sporadic.append(_can(p.CanAck(p.MsgType.CONFIG, p.AckCode.OK, page)))
 
-    # ---- board behaviour (docs/protocol.md section 5) ---------------------------------------------
+    # ---- board behaviour (docs/protocol.md section 5) --------------------------------------------
 
     def _reply(self) -> p.HelloReply:
         return hello_reply(**self.script.hello)
@@ -278,7 +307,8 @@ class SpecBoard:
         self._enabled = False
 
     def tick(self) -> None:
-        """One board tick (the ``port`` link's reads call it; the other links tick in their thread)."""
+        """One board tick (the ``port`` link's reads call it; the other links tick in their
+        thread)."""
         self._tick()
 
     def _tick(self) -> None:
@@ -287,13 +317,19 @@ class SpecBoard:
             self._fresh = False
             self._last_cmd_tick = self.sample
             assert self._cmd is not None
-            self._enabled = self._cmd.enable and self._session and not self._faults & p.DISABLING_FAULTS
+            self._enabled = (
+                self._cmd.enable and self._session and not self._faults & p.DISABLING_FAULTS
+            )
             if self._enabled and self.first_enabled is None:
                 self.first_enabled = self.sample
         if self._enabled and self.sample - self._last_cmd_tick > self._watchdog_ticks:
             self._faults |= F.WATCHDOG
             self._enabled = False
-        force = max(-10000, min(10000, self._cmd.force_mn)) if self._enabled and self._cmd is not None else 0
+        force = (
+            max(-10000, min(10000, self._cmd.force_mn))
+            if self._enabled and self._cmd is not None
+            else 0
+        )
         faulted = self.first_enabled is not None and self.sample >= self.first_enabled + s.after
         if faulted and self.fault_sample is None:
             self.sample += s.seq_jump
@@ -307,7 +343,11 @@ class SpecBoard:
         self.sample += 1
 
     def _words(self, faulted: bool) -> tuple[int, int, int]:
-        st = S.SESSION | (S.CONFIGURED if self._configured else 0) | (S.ENABLED if self._enabled else 0)
+        st = (
+            S.SESSION
+            | (S.CONFIGURED if self._configured else 0)
+            | (S.ENABLED if self._enabled else 0)
+        )
         st |= S.FAULT if self._faults & p.DISABLING_FAULTS else 0
         st |= S.WARNING if self._faults & p.WARNING_FAULTS else 0
         faults, inputs = self._faults, 0
@@ -328,18 +368,44 @@ class SpecBoard:
             self._fault_frame(status, s.fault_frame)
         n = self.sample - (self.fault_sample or 0)
         corrupt = faulted and s.corrupt_every and n % s.corrupt_every == 0
-        lag = 255 if not self._cmd_valid or self._cmd is None else min(255, (self.sample - self._cmd.answers) & 0xFF)
+        lag = (
+            255
+            if not self._cmd_valid or self._cmd is None
+            else min(255, (self.sample - self._cmd.answers) & 0xFF)
+        )
         cmd_seq = self._cmd.seq if self._cmd is not None else 0
         if self.link in ("serial", "port"):
-            lag = 255 if not self._cmd_valid or self._cmd is None else min(255, (self.sample - self._cmd.answers) & 0xFFFF)
-            tel = p.Telemetry(self.sample * 1000 & 0xFFFFFFFF, self.counts, force, status, faults, cmd_seq, lag, inputs, 0)
+            lag = (
+                255
+                if not self._cmd_valid or self._cmd is None
+                else min(255, (self.sample - self._cmd.answers) & 0xFFFF)
+            )
+            tel = p.Telemetry(
+                self.sample * 1000 & 0xFFFFFFFF,
+                self.counts,
+                force,
+                status,
+                faults,
+                cmd_seq,
+                lag,
+                inputs,
+                0,
+            )
             wire = p.encode_frame(tel, self.sample & 0xFFFF, leading_delimiter=True)
             if first and s.malformed:
-                wire = _serial_frame(p.MsgType.TELEMETRY, self.sample & 0xFFFF, tel.pack()[:-2] + b"\x01\x00")
+                wire = _serial_frame(
+                    p.MsgType.TELEMETRY, self.sample & 0xFFFF, tel.pack()[:-2] + b"\x01\x00"
+                )
             self._write(_spoil(wire) if corrupt else wire)
         else:
             a = p.CanTelemetryA(*self.counts, cmd_seq & 0xFF, self.sample & 0xFF)
-            b = p.CanTelemetryB(self.sample * 1000 & 0xFFFFFF, status & 0xFF, faults & 0xFF, force, self.sample & 0xFF)
+            b = p.CanTelemetryB(
+                self.sample * 1000 & 0xFFFFFF,
+                status & 0xFF,
+                faults & 0xFF,
+                force,
+                self.sample & 0xFF,
+            )
             self._can_out(*_can(a), corrupt=bool(corrupt))
             if not (first and s.drop_telem_b):
                 self._can_out(*_can(b), corrupt=bool(corrupt))
@@ -348,12 +414,16 @@ class SpecBoard:
 
     def _fault_frame(self, status: int, faults: int) -> None:
         if self.link in ("serial", "port"):
-            self._serial_out(p.FaultReport(self.sample * 1000 & 0xFFFFFFFF, faults, faults, status, self.sample & 0xFFFF),
-                             self._next_event())  # fmt: skip
+            self._serial_out(
+                p.FaultReport(
+                    self.sample * 1000 & 0xFFFFFFFF, faults, faults, status, self.sample & 0xFFFF
+                ),
+                self._next_event(),
+            )
         else:
             self._can_out(*_can(p.CanFault(faults, faults, self.sample & 0xFF)))
 
-    # ---- sending -----------------------------------------------------------------------------------
+    # ---- sending ---------------------------------------------------------------------------------
 
     def _next_event(self) -> int:
         self._event_seq = (self._event_seq + 1) & 0xFFFF
@@ -391,11 +461,14 @@ class SpecBoard:
     # ---- what the host did -----------------------------------------------------------------------
 
     def enabled_force_after_fault(self, grace: int = 0) -> list[Command]:
-        """Commands with ENABLE and a nonzero force computed from the fault sample + ``grace`` or later."""
+        """Commands with ENABLE and a nonzero force computed from the fault sample + ``grace`` or
+        later."""
         assert self.fault_sample is not None
         out = []
         for c in self.commands:
-            answered = _unwrap(c.answers, c.board_sample, 8 if self.link in ("can", "slcan") else 16)
+            answered = _unwrap(
+                c.answers, c.board_sample, 8 if self.link in ("can", "slcan") else 16
+            )
             if answered >= self.fault_sample + grace and c.enable and c.force_mn != 0:
                 out.append(c)
         return out
@@ -419,17 +492,19 @@ def _serial_frame(mtype: int, seq: int, payload: bytes) -> bytes:
 
 
 def _spoil(wire: bytes) -> bytes:
-    """The frame with one bit flipped in its last byte before the delimiter (the CRC no longer matches)."""
+    """The frame with one bit flipped in its last byte before the delimiter (the CRC no longer
+    matches)."""
     body = bytearray(wire)
     body[-2] ^= 0x01 if body[-2] != 0x01 else 0x02
     return bytes(body)
 
 
 class SpecPort:
-    """A pyserial-like port whose far end is a :class:`SpecBoard` on the ``port`` link (no thread, no pty).
+    """A pyserial-like port whose far end is a :class:`SpecBoard` on the ``port`` link (no thread,
+    no pty).
 
-    A read that finds nothing buffered and may wait (``timeout`` > 0) runs one board tick: board time
-    advances as fast as the host reads, and a non-blocking read finds the line quiet.
+    A read that finds nothing buffered and may wait (``timeout`` > 0) runs one board tick: board
+    time advances as fast as the host reads, and a non-blocking read finds the line quiet.
     """
 
     def __init__(self, board: SpecBoard) -> None:

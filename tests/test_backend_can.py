@@ -1,5 +1,6 @@
-"""The CAN driver (ecp_rt.backends.can) on python-can's ``virtual`` bus in-process and over the virtual rig's
-SLCAN adapter (``slcan`` across processes), the SLCAN emulation itself, frame budget and bus load, fuzzing."""
+"""The CAN driver (ecp_rt.backends.can) on python-can's ``virtual`` bus in-process and over the
+virtual rig's SLCAN adapter (``slcan`` across processes), the SLCAN emulation itself, frame budget
+and bus load, fuzzing."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import time
 
 import can
 import pytest
+from hil_support import Rig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -19,7 +21,6 @@ from ecp_rt.config import RigConfig, load_config
 from ecp_rt.hal import BoardError, Status, make_board
 from hil.rig import CanBusLink, VirtualRig
 from hil.slcan import SlcanAdapter
-from hil_support import Rig
 
 CFG = load_config()
 _channels = itertools.count()
@@ -30,7 +31,8 @@ def _channel() -> str:
 
 
 def frame_bits(dlc: int) -> int:
-    """Worst-case bits of a classic 11-bit frame with ``dlc`` data bytes, interframe space included (protocol.md 7)."""
+    """Worst-case bits of a classic 11-bit frame with ``dlc`` data bytes, interframe space included
+    (protocol.md 7)."""
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
@@ -41,7 +43,11 @@ def test_slcan_adapter_commands() -> None:
     a = SlcanAdapter(1_000_000)
     assert a.feed(b"t1005C409070001\r") == (b"\a", [])  # not open yet
     assert a.feed(b"O\r") == (b"\a", [])  # no bit rate yet
-    assert a.feed(b"C\r\r") == (b"\a\r", [])  # C while closed: error; empty line: OK (python-can sends both)
+    # C while closed: error; empty line: OK (python-can sends both)
+    assert a.feed(b"C\r\r") == (
+        b"\a\r",
+        [],
+    )
     assert a.feed(b"S8\rO\r") == (b"\r\r", [])
     assert a.exchanging
     assert a.feed(b"S6\r") == (b"\a", [])  # no bit-rate change while open
@@ -70,14 +76,16 @@ def test_slcan_adapter_at_another_bit_rate_exchanges_nothing() -> None:
 
 
 class _BusRig:
-    """A VirtualRig on a virtual CAN channel, in a thread; plus a listening node that sees every frame."""
+    """A VirtualRig on a virtual CAN channel, in a thread; plus a listening node that sees every
+    frame."""
 
     def __init__(self, cfg: RigConfig = CFG, **kw: object) -> None:
         self.channel = _channel()
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self.monitor = can.Bus(interface="virtual", channel=self.channel)
         self.events: list[dict] = []
-        self.rig = VirtualRig(cfg, CanBusLink(self.bus), self.events.append, **kw)  # type: ignore[arg-type]
+        # type: ignore[arg-type]
+        self.rig = VirtualRig(cfg, CanBusLink(self.bus), self.events.append, **kw)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self.rig.run, args=(self._stop,), daemon=True)
         self._thread.start()
@@ -103,9 +111,18 @@ def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
     board = bus_rig.board()
     info = board.open()
     assert info.name.startswith(f"ECP-210 interface board on virtual:{bus_rig.channel} (CAN")
-    assert (info.protocol_version, info.sample_rate_hz) == (f"{p.PROTO_MAJOR}.{p.PROTO_MINOR}", 1000.0)
-    assert bus_rig.rig.core.config() == {"watchdog_us": 50_000, "force_limit_mn": 10_000, "travel_min": (-22660, -22660),
-                                         "travel_max": (22660, 22660), "travel_limits": True, "enc_jump_max": 1133}  # fmt: skip
+    assert (info.protocol_version, info.sample_rate_hz) == (
+        f"{p.PROTO_MAJOR}.{p.PROTO_MINOR}",
+        1000.0,
+    )
+    assert bus_rig.rig.core.config() == {
+        "watchdog_us": 50_000,
+        "force_limit_mn": 10_000,
+        "travel_min": (-22660, -22660),
+        "travel_max": (22660, 22660),
+        "travel_limits": True,
+        "enc_jump_max": 1133,
+    }
     board.enable()
     last = None
     for _ in range(300):
@@ -121,11 +138,16 @@ def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
     time.sleep(0.02)
     assert not bus_rig.rig.core.amp_enabled and bus_rig.rig.core.force_output == 0.0
     stats = board.link_stats()
-    assert stats["bad_frames"] == 0 and stats["telemetry_unpaired"] == 0 and stats["other_host_frames"] == 0
+    assert (
+        stats["bad_frames"] == 0
+        and stats["telemetry_unpaired"] == 0
+        and stats["other_host_frames"] == 0
+    )
 
 
 def test_zero_encoders_over_can() -> None:
-    at_rest = CFG.with_overrides({"initial": {"x0": [-0.02, 0.0, 0.0, -0.02, 0.0]}})  # carts still, mid-gap
+    # carts still, mid-gap
+    at_rest = CFG.with_overrides({"initial": {"x0": [-0.02, 0.0, 0.0, -0.02, 0.0]}})
     rig = _BusRig(at_rest)
     try:
         board = rig.board()
@@ -142,7 +164,8 @@ def test_zero_encoders_over_can() -> None:
 
 
 def test_frame_budget_and_bus_load(bus_rig: _BusRig) -> None:
-    """At most 4 frames per 1 ms sample and < 50 % of 1 Mbit/s, counted on the bus during a run with force."""
+    """At most 4 frames per 1 ms sample and < 50 % of 1 Mbit/s, counted on the bus during a run with
+    force."""
     board = bus_rig.board()
     board.open()
     board.enable()
@@ -161,20 +184,25 @@ def test_frame_budget_and_bus_load(bus_rig: _BusRig) -> None:
     samples = per_sample[2:-1]
     counts = sorted(len(v) for v in samples)
     bits = sorted(sum(frame_bits(d) for d in v) for v in samples)
-    # a telemetry window holds more frames only when the rig or the host ran late (a burst caught up)
+    # a telemetry window holds more frames only when the rig or the host ran late (a burst
+    # caught up)
     assert sum(counts) / len(counts) <= 4 and counts[int(0.95 * len(counts))] <= 4
     assert sum(bits) / len(bits) / 1000 < 0.5 and bits[int(0.95 * len(bits))] <= 480
 
 
 def test_fault_bits_above_the_low_byte() -> None:
-    """status.FAULT says a disabling fault is latched (ENC_RANGE, bit 8, only in FAULT frames): the driver
-    stops on it whatever the order of the frames and whether the FAULT frame arrives at all."""
+    """status.FAULT says a disabling fault is latched (ENC_RANGE, bit 8, only in FAULT frames): the
+    driver stops on it whatever the order of the frames and whether the FAULT frame arrives at
+    all."""
     board = cb.CanBoard(CFG, "virtual", _channel(), 1_000_000)
     board.monitor = LinkMonitor(8, 24, 1000, 0.02)
     ok = p.Status.SESSION | p.Status.ENABLED
 
     def sample(seq: int, status: int, faults: int) -> int:
-        for m in (p.CanTelemetryA(1, 2, 0, seq), p.CanTelemetryB(seq * 1000, status, faults, 0, seq)):
+        for m in (
+            p.CanTelemetryA(1, 2, 0, seq),
+            p.CanTelemetryB(seq * 1000, status, faults, 0, seq),
+        ):
             board._dispatch(can.Message(arbitration_id=m.ID, data=m.pack(), is_extended_id=False))
         return board._pending.pop().sample.status
 
@@ -184,12 +212,18 @@ def test_fault_bits_above_the_low_byte() -> None:
 
     assert sample(1, ok, 0) == Status.ENABLED
     assert sample(2, ok, p.Fault.LIMIT_HIT) == Status.ENABLED  # a warning only
-    assert sample(3, ok | p.Status.FAULT, 0) & Status.faults() == Status.PROTOCOL_FAULT  # its FAULT frame missed (yet)
+    # its FAULT frame missed (yet)
+    assert sample(3, ok | p.Status.FAULT, 0) & Status.faults() == Status.PROTOCOL_FAULT
     fault_frame(int(p.Fault.ENC_RANGE | p.Fault.LIMIT_HIT))
-    assert sample(4, ok | p.Status.FAULT, p.Fault.LIMIT_HIT) & Status.faults() == Status.ENCODER_FAULT
+    assert (
+        sample(4, ok | p.Status.FAULT, p.Fault.LIMIT_HIT) & Status.faults() == Status.ENCODER_FAULT
+    )
     assert board.link_stats()["protocol_fault"] is None
     fault_frame(0x1000)  # a bit the host does not know: latched, every later sample stops
-    assert board.link_stats()["protocol_fault"] is not None and "0x1000" in board.link_stats()["protocol_fault"]
+    assert (
+        board.link_stats()["protocol_fault"] is not None
+        and "0x1000" in board.link_stats()["protocol_fault"]
+    )
     assert sample(5, ok, 0) & Status.PROTOCOL_FAULT
     cmd = p.CanForceCommand(1000, 1)
     board._dispatch(can.Message(arbitration_id=cmd.ID, data=cmd.pack(), is_extended_id=False))
@@ -209,27 +243,42 @@ def test_fuzzed_frames_never_crash_the_driver(frames: list[tuple[int, bytes, boo
     stats = board.link_stats()
     assert stats["samples"] == len(board._pending)
     for queued in board._pending:
-        assert isinstance(queued.sample.counts[0], int) and -(2**23) <= queued.sample.counts[0] < 2**23
+        assert (
+            isinstance(queued.sample.counts[0], int) and -(2**23) <= queued.sample.counts[0] < 2**23
+        )
 
 
 def test_protocol_major_mismatch_refused() -> None:
-    """A board that acknowledges HELLO but answers with protocol 7.1 INFO pages (played by a test node)."""
+    """A board that acknowledges HELLO but answers with protocol 7.1 INFO pages (played by a test
+    node)."""
     channel = _channel()
     node = can.Bus(interface="virtual", channel=channel)
-    reply = p.HelloReply(7, 1, (7, 0, 0), 12, 3, 1000, (226600.0, 226600.0), 15000, 10000, 20000, 3000, 10**6, 20000)
+    reply = p.HelloReply(
+        7, 1, (7, 0, 0), 12, 3, 1000, (226600.0, 226600.0), 15000, 10000, 20000, 3000, 10**6, 20000
+    )
     stop = threading.Event()
 
     def fake_board() -> None:
         while not stop.is_set():
             m = node.recv(0.05)
             if m is not None and m.arbitration_id == p.CanId.CONTROL and m.data[0] == p.CanOp.HELLO:
-                for frame in (p.CanAck(p.MsgType.HELLO, p.AckCode.OK, m.data[1]), *p.info_pages(reply)):
-                    node.send(can.Message(arbitration_id=frame.ID, data=frame.pack(), is_extended_id=False))
+                for frame in (
+                    p.CanAck(p.MsgType.HELLO, p.AckCode.OK, m.data[1]),
+                    *p.info_pages(reply),
+                ):
+                    node.send(
+                        can.Message(
+                            arbitration_id=frame.ID, data=frame.pack(), is_extended_id=False
+                        )
+                    )
 
     thread = threading.Thread(target=fake_board, daemon=True)
     thread.start()
     try:
-        with pytest.raises(BoardError, match=f"speaks wire protocol 7.1, this driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}"):
+        with pytest.raises(
+            BoardError,
+            match=f"speaks wire protocol 7.1, this driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}",
+        ):
             cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
     finally:
         stop.set()
@@ -240,20 +289,29 @@ def test_protocol_major_mismatch_refused() -> None:
 def test_no_board_on_the_bus_and_bad_interface() -> None:
     node = can.Bus(interface="virtual", channel=(channel := _channel()))
     try:
-        with pytest.raises(BoardError, match=r"no INFO reply to HELLO on virtual:ecp-test-\d+ .* is the bit rate"):
+        with pytest.raises(
+            BoardError, match=r"no INFO reply to HELLO on virtual:ecp-test-\d+ .* is the bit rate"
+        ):
             cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
     finally:
         node.shutdown()
     with pytest.raises(BoardError, match="cannot open CAN interface 'no-such-interface'"):
         cb.CanBoard(CFG, "no-such-interface", "x", 1_000_000).open()
     board = make_board("can", CFG, "/dev/ttyUSB7")
-    assert isinstance(board, cb.CanBoard) and (board.interface, board.channel, board.bitrate) == ("slcan", "/dev/ttyUSB7", 1_000_000)
+    assert isinstance(board, cb.CanBoard) and (board.interface, board.channel, board.bitrate) == (
+        "slcan",
+        "/dev/ttyUSB7",
+        1_000_000,
+    )
 
 
 def test_encoder_resolution_mismatch_refused() -> None:
     r = _BusRig(board_counts_per_m=2266.0)
     try:
-        with pytest.raises(BoardError, match="encoder resolution mismatch on cart 1: the board reports 2266 counts/m"):
+        with pytest.raises(
+            BoardError,
+            match="encoder resolution mismatch on cart 1: the board reports 2266 counts/m",
+        ):
             r.board().open()
     finally:
         r.stop()
@@ -278,13 +336,20 @@ def test_slcan_across_processes_with_garbled_lines() -> None:
         stats = board.link_stats()
         board.close()
         rig.wait_for("disable", 5)
-    # a garbled line from the adapter makes python-can's slcan parser raise: counted, never a crash or a sample
+    # a garbled line from the adapter makes python-can's slcan parser raise: counted, never a
+    # crash or a sample
     assert stats["bad_adapter"] + stats["telemetry_unpaired"] > 0 and n == 400
-    assert [e["event"] for e in rig.events if e["event"] in ("hello", "config", "enable")] == ["hello", "config", "enable"]
+    assert [e["event"] for e in rig.events if e["event"] in ("hello", "config", "enable")] == [
+        "hello",
+        "config",
+        "enable",
+    ]
 
 
 def test_slcan_open_delay_comes_from_the_config() -> None:
-    board = cb.create_board(CFG.with_overrides({"board": {"slcan_sleep_after_open_s": 0.0}}), "/dev/null")
+    board = cb.create_board(
+        CFG.with_overrides({"board": {"slcan_sleep_after_open_s": 0.0}}), "/dev/null"
+    )
     assert board.bus_kwargs == {"sleep_after_open": 0.0}
     other = cb.create_board(CFG.with_overrides({"board": {"can_interface": "virtual"}}), "bus0")
     assert other.bus_kwargs == {}

@@ -1,4 +1,5 @@
-"""The sim backend: the HAL contract (lifecycle, samples, enable), watchdog, travel limits, e-stop, clocks."""
+"""The sim backend: the HAL contract (lifecycle, samples, enable), watchdog, travel limits, e-stop,
+clocks."""
 
 from __future__ import annotations
 
@@ -8,10 +9,10 @@ import pytest
 
 from ecp_rt.backends import sim
 from ecp_rt.backends.sim import SimBoard
+from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.config import load_config
 from ecp_rt.errors import EcpRtError
 from ecp_rt.hal import ZERO_CART2, Board, BoardError, Status, make_board
-from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.plant import SimulatedPlant
 
 CFG = load_config()
@@ -75,7 +76,11 @@ def test_enable_applies_the_clamped_force_and_enable_bit() -> None:
     board.enable()
     board.write_force(2.5)
     s = board.read_sample(1.0)
-    assert s.status & Status.ENABLED and s.applied_force_n == 2.5 and not s.status & Status.FORCE_CLAMPED
+    assert (
+        s.status & Status.ENABLED
+        and s.applied_force_n == 2.5
+        and not s.status & Status.FORCE_CLAMPED
+    )
     board.write_force(1e3)
     s = board.read_sample(1.0)
     assert s.applied_force_n == CFG.force_limit_n and s.status & Status.FORCE_CLAMPED
@@ -114,7 +119,7 @@ def test_watchdog_trips_in_board_time_and_latches_until_enable() -> None:
             break
         assert s.applied_force_n == 1.0 and s.status & Status.ENABLED
     # the first period ending more than watchdog_timeout_s after the last command
-    assert n_trip == int(round(WATCHDOG_S / DT)) + 1
+    assert n_trip == round(WATCHDOG_S / DT) + 1
     assert s.applied_force_n == 0.0 and not s.status & Status.ENABLED and board.watchdog_trips == 1
     board.write_force(1.0)  # does not re-enable
     s = board.read_sample(1.0)
@@ -137,14 +142,16 @@ def test_watchdog_covers_a_stalled_host() -> None:
         backlog.append(s)
     assert [s.seq for s in backlog] == list(range(1, 201))
     tripped = [s.seq for s in backlog if s.status & Status.WATCHDOG_TRIPPED]
-    assert tripped[0] == int(round(WATCHDOG_S / DT)) + 1 and tripped == list(range(tripped[0], 201))
+    assert tripped[0] == round(WATCHDOG_S / DT) + 1 and tripped == list(range(tripped[0], 201))
     board.write_force(1.0)  # a late command cannot undo the trip
     assert board.read_sample(1.0).applied_force_n == 0.0
 
 
 def test_travel_limit_refuses_force_into_it_only() -> None:
     # cart 1 starts at qi = -0.01 m, cart 2 at qo = +0.01 m; a limit at +0.012 m is reached soon
-    cfg = CFG.with_overrides({"safety": {"travel_max_m": 0.012}, "board": {"watchdog_timeout_s": 10.0}})
+    cfg = CFG.with_overrides(
+        {"safety": {"travel_max_m": 0.012}, "board": {"watchdog_timeout_s": 10.0}}
+    )
     board, _ = virtual_board(cfg)
     board.read_sample(0.0)
     board.enable()
@@ -198,11 +205,13 @@ def test_real_time_samples_become_available_at_their_due_times() -> None:
         delays.append(time.monotonic() - (epoch + s.seq * DT))
     board.close()
     assert min(delays) >= -1e-4  # never before its due time (epoch measured just after open)
-    assert sorted(delays)[100] < 5e-3  # median delivery close to the due time (loaded machines: loose)
+    # median delivery close to the due time (loaded machines: loose)
+    assert sorted(delays)[100] < 5e-3
 
 
 def test_zero_encoders_moves_the_origin_and_the_travel_limits_follow() -> None:
-    board, _ = virtual_board(CFG.with_overrides({"initial": {"x0": [-0.02, 0.0, 0.0, -0.02, 0.0]}}))  # still, mid-gap
+    # still, mid-gap
+    board, _ = virtual_board(CFG.with_overrides({"initial": {"x0": [-0.02, 0.0, 0.0, -0.02, 0.0]}}))
     s = board.read_sample(1.0)
     assert s is not None and s.counts != (0, 0)
     board.zero_encoders(ZERO_CART2)

@@ -1,6 +1,6 @@
-"""One CAN layout in three places: the DBC (firmware_bridge/ecp210.dbc), the signal table of docs/protocol.md
-section 7, and the firmware's own packers (core/proto_can.c, called through ctypes). Each is derived
-independently here and checked against the others bit for bit."""
+"""One CAN layout in three places: the DBC (firmware_bridge/ecp210.dbc), the signal table of
+docs/protocol.md section 7, and the firmware's own packers (core/proto_can.c, called through
+ctypes). Each is derived independently here and checked against the others bit for bit."""
 
 from __future__ import annotations
 
@@ -20,7 +20,9 @@ REPO = Path(__file__).resolve().parent.parent
 DBC = REPO / "firmware_bridge" / "ecp210.dbc"
 SPEC = REPO / "docs" / "protocol.md"
 
-Layout = dict[tuple[str, int | None, str], tuple[int, int, bool, bool]]  # (frame, mux, signal) -> (start, length, signed, float)
+Layout = dict[
+    tuple[str, int | None, str], tuple[int, int, bool, bool]
+]  # (frame, mux, signal) -> (start, length, signed, float)
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +31,13 @@ def db() -> cantools.database.can.Database:
 
 
 def spec_layout() -> Layout:
-    """The signal table of docs/protocol.md section 7, as (start bit, length, signed, float) per signal."""
+    """The signal table of docs/protocol.md section 7, as (start bit, length, signed, float) per
+    signal."""
     text = SPEC.read_text()
     section = text[text.index("## 7. CAN mapping") : text.index("### Frame budget")]
-    rows = re.findall(r"^\| (\w+) \|\s*(\d*)\s*\| (\d+)(?:-(\d+))? \| (\w+) \| (\w+) \|", section, flags=re.M)
+    rows = re.findall(
+        r"^\| (\w+) \|\s*(\d*)\s*\| (\d+)(?:-(\d+))? \| (\w+) \| (\w+) \|", section, flags=re.M
+    )
     out: Layout = {}
     for frame, mux, lo, hi, signal, typ in rows:
         if frame == "frame":
@@ -42,7 +47,13 @@ def spec_layout() -> Layout:
         assert m is not None, f"unknown type {typ!r} in the spec table"
         kind, width = (m.group(1), int(m.group(2))) if m.group(1) else ("u", 1)
         assert width == end - start + 1, f"{frame}.{signal}: bits {lo}-{hi} but type {typ}"
-        out[(frame, int(mux) if mux else None, signal)] = (start, width, kind in "if", kind == "f")  # a float is signed
+        # a float is signed
+        out[(frame, int(mux) if mux else None, signal)] = (
+            start,
+            width,
+            kind in "if",
+            kind == "f",
+        )
     return out
 
 
@@ -66,8 +77,13 @@ def test_spec_table_and_dbc_agree(db: cantools.database.can.Database) -> None:
 def test_spec_frame_table_matches_dbc_ids_and_lengths(db: cantools.database.can.Database) -> None:
     text = SPEC.read_text()
     section = text[text.index("## 7. CAN mapping") : text.index("Signals (bits counted")]
-    rows = re.findall(r"^\| 0x([0-9A-F]{3}) \| (\w+) \| (host→board|board→host) \| (\d) \|", section, flags=re.M)
-    spec = {name: (int(ident, 16), int(dlc), "HOST" if d == "host→board" else "BOARD") for ident, name, d, dlc in rows}
+    rows = re.findall(
+        r"^\| 0x([0-9A-F]{3}) \| (\w+) \| (host→board|board→host) \| (\d) \|", section, flags=re.M
+    )
+    spec = {
+        name: (int(ident, 16), int(dlc), "HOST" if d == "host→board" else "BOARD")
+        for ident, name, d, dlc in rows
+    }
     assert spec == {m.name: (m.frame_id, m.length, m.senders[0]) for m in db.messages}
 
 
@@ -79,21 +95,42 @@ class _Frame(ctypes.Structure):
 
 
 class _Telemetry(ctypes.Structure):
-    _fields_ = [("time_us", ctypes.c_uint32), ("enc", ctypes.c_int32 * 2), ("force_mn", ctypes.c_int32),
-                ("status", ctypes.c_uint16), ("faults", ctypes.c_uint16), ("cmd_seq", ctypes.c_uint16),
-                ("cmd_lag", ctypes.c_uint8), ("inputs", ctypes.c_uint8), ("rx_bad", ctypes.c_uint16)]  # fmt: skip
+    _fields_ = [
+        ("time_us", ctypes.c_uint32),
+        ("enc", ctypes.c_int32 * 2),
+        ("force_mn", ctypes.c_int32),
+        ("status", ctypes.c_uint16),
+        ("faults", ctypes.c_uint16),
+        ("cmd_seq", ctypes.c_uint16),
+        ("cmd_lag", ctypes.c_uint8),
+        ("inputs", ctypes.c_uint8),
+        ("rx_bad", ctypes.c_uint16),
+    ]
 
 
 class _ForceCommand(ctypes.Structure):
-    _fields_ = [("force_mn", ctypes.c_int32), ("answers", ctypes.c_uint16), ("flags", ctypes.c_uint8)]
+    _fields_ = [
+        ("force_mn", ctypes.c_int32),
+        ("answers", ctypes.c_uint16),
+        ("flags", ctypes.c_uint8),
+    ]
 
 
 class _HelloReply(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_uint8) for n in ("proto_major", "proto_minor", "fw_major", "fw_minor", "fw_patch", "dac_bits")] + [
-        ("caps", ctypes.c_uint16), ("sample_period_us", ctypes.c_uint32), ("counts_per_m", ctypes.c_float * 2),
-        ("force_limit_max_mn", ctypes.c_int32), ("force_limit_mn", ctypes.c_int32), ("dac_full_scale_mn", ctypes.c_int32),
-        ("watchdog_min_us", ctypes.c_uint32), ("watchdog_max_us", ctypes.c_uint32), ("watchdog_us", ctypes.c_uint32),
-    ]  # fmt: skip
+    _fields_ = [
+        (n, ctypes.c_uint8)
+        for n in ("proto_major", "proto_minor", "fw_major", "fw_minor", "fw_patch", "dac_bits")
+    ] + [
+        ("caps", ctypes.c_uint16),
+        ("sample_period_us", ctypes.c_uint32),
+        ("counts_per_m", ctypes.c_float * 2),
+        ("force_limit_max_mn", ctypes.c_int32),
+        ("force_limit_mn", ctypes.c_int32),
+        ("dac_full_scale_mn", ctypes.c_int32),
+        ("watchdog_min_us", ctypes.c_uint32),
+        ("watchdog_max_us", ctypes.c_uint32),
+        ("watchdog_us", ctypes.c_uint32),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -115,49 +152,104 @@ u8, u16 = st.integers(0, 0xFF), st.integers(0, 0xFFFF)
 
 
 @settings(max_examples=200, deadline=None)
-@given(time_us=st.integers(0, 2**32 - 1), enc=st.tuples(st.integers(-(2**23) + 1, 2**23 - 1), st.integers(-(2**23) + 1, 2**23 - 1)),
-       force=st.integers(-32767, 32767), status=u16, faults=u16, cmd_seq=u16, seq=u8)  # fmt: skip
-def test_firmware_telemetry_decodes_with_the_dbc(db, fw, time_us: int, enc: tuple[int, int], force: int, status: int,
-                                                 faults: int, cmd_seq: int, seq: int) -> None:  # fmt: skip
+@given(
+    time_us=st.integers(0, 2**32 - 1),
+    enc=st.tuples(st.integers(-(2**23) + 1, 2**23 - 1), st.integers(-(2**23) + 1, 2**23 - 1)),
+    force=st.integers(-32767, 32767),
+    status=u16,
+    faults=u16,
+    cmd_seq=u16,
+    seq=u8,
+)
+def test_firmware_telemetry_decodes_with_the_dbc(
+    db,
+    fw,
+    time_us: int,
+    enc: tuple[int, int],
+    force: int,
+    status: int,
+    faults: int,
+    cmd_seq: int,
+    seq: int,
+) -> None:
     t = _Telemetry(time_us, (ctypes.c_int32 * 2)(*enc), force, status, faults, cmd_seq, 1, 0, 0)
     a, b = _Frame(), _Frame()
     fw.ecp_can_pack_telem(ctypes.byref(t), ctypes.c_uint8(seq), ctypes.byref(a), ctypes.byref(b))
     assert _decode(db, a) == {"enc1": enc[0], "enc2": enc[1], "cmd_seq": cmd_seq & 0xFF, "seq": seq}
-    assert _decode(db, b) == {"time_us": time_us & 0xFFFFFF, "status": status & 0xFF, "faults": faults & 0xFF,
-                              "force": force, "seq": seq}  # fmt: skip
+    assert _decode(db, b) == {
+        "time_us": time_us & 0xFFFFFF,
+        "status": status & 0xFF,
+        "faults": faults & 0xFF,
+        "force": force,
+        "seq": seq,
+    }
 
 
 @settings(max_examples=200, deadline=None)
 @given(faults=u16, new=u16, sample=u8, kind=u8, code=u8, ref=u8, reason=u8)
-def test_firmware_fault_ack_estop_decode_with_the_dbc(db, fw, faults: int, new: int, sample: int, kind: int, code: int,
-                                                      ref: int, reason: int) -> None:  # fmt: skip
+def test_firmware_fault_ack_estop_decode_with_the_dbc(
+    db, fw, faults: int, new: int, sample: int, kind: int, code: int, ref: int, reason: int
+) -> None:
     f = _Frame()
-    fw.ecp_can_pack_fault(ctypes.c_uint16(faults), ctypes.c_uint16(new), ctypes.c_uint8(sample), ctypes.byref(f))
+    fw.ecp_can_pack_fault(
+        ctypes.c_uint16(faults), ctypes.c_uint16(new), ctypes.c_uint8(sample), ctypes.byref(f)
+    )
     assert _decode(db, f) == {"faults": faults, "new_faults": new, "sample": sample}
-    fw.ecp_can_pack_ack(ctypes.c_uint8(kind), ctypes.c_uint8(code), ctypes.c_uint8(ref), ctypes.byref(f))
+    fw.ecp_can_pack_ack(
+        ctypes.c_uint8(kind), ctypes.c_uint8(code), ctypes.c_uint8(ref), ctypes.byref(f)
+    )
     assert _decode(db, f) == {"kind": kind, "code": code, "ref": ref}
     fw.ecp_can_pack_estop(ctypes.c_uint8(reason), ctypes.byref(f))
     assert _decode(db, f) == {"reason": reason}
 
 
-_INFO = {0: ("proto_major", "proto_minor", "fw_major", "fw_minor"), 1: ("fw_patch", "dac_bits", "caps"),
-         2: ("sample_period_us",), 3: ("counts_per_m1",), 4: ("counts_per_m2",), 5: ("force_limit_max",),
-         6: ("force_limit",), 7: ("dac_full_scale",), 8: ("watchdog_min_us",), 9: ("watchdog_max_us",), 10: ("watchdog_us",)}  # fmt: skip
+_INFO = {
+    0: ("proto_major", "proto_minor", "fw_major", "fw_minor"),
+    1: ("fw_patch", "dac_bits", "caps"),
+    2: ("sample_period_us",),
+    3: ("counts_per_m1",),
+    4: ("counts_per_m2",),
+    5: ("force_limit_max",),
+    6: ("force_limit",),
+    7: ("dac_full_scale",),
+    8: ("watchdog_min_us",),
+    9: ("watchdog_max_us",),
+    10: ("watchdog_us",),
+}
 
 
 @settings(max_examples=100, deadline=None)
-@given(v8=st.lists(u8, min_size=6, max_size=6), caps=u16, u32s=st.lists(st.integers(0, 2**32 - 1), min_size=4, max_size=4),
-       i32s=st.lists(st.integers(-(2**31), 2**31 - 1), min_size=3, max_size=3),
-       cpm=st.lists(st.floats(width=32, allow_nan=False, allow_infinity=False), min_size=2, max_size=2))  # fmt: skip
-def test_firmware_info_pages_decode_with_the_dbc(db, fw, v8: list[int], caps: int, u32s: list[int], i32s: list[int],
-                                                 cpm: list[float]) -> None:  # fmt: skip
+@given(
+    v8=st.lists(u8, min_size=6, max_size=6),
+    caps=u16,
+    u32s=st.lists(st.integers(0, 2**32 - 1), min_size=4, max_size=4),
+    i32s=st.lists(st.integers(-(2**31), 2**31 - 1), min_size=3, max_size=3),
+    cpm=st.lists(
+        st.floats(width=32, allow_nan=False, allow_infinity=False), min_size=2, max_size=2
+    ),
+)
+def test_firmware_info_pages_decode_with_the_dbc(
+    db, fw, v8: list[int], caps: int, u32s: list[int], i32s: list[int], cpm: list[float]
+) -> None:
     r = _HelloReply(*v8, caps, u32s[0], (ctypes.c_float * 2)(*cpm), *i32s, *u32s[1:])
     expected = {
-        "proto_major": v8[0], "proto_minor": v8[1], "fw_major": v8[2], "fw_minor": v8[3], "fw_patch": v8[4],
-        "dac_bits": v8[5], "caps": caps, "sample_period_us": u32s[0], "counts_per_m1": cpm[0], "counts_per_m2": cpm[1],
-        "force_limit_max": i32s[0], "force_limit": i32s[1], "dac_full_scale": i32s[2], "watchdog_min_us": u32s[1],
-        "watchdog_max_us": u32s[2], "watchdog_us": u32s[3],
-    }  # fmt: skip
+        "proto_major": v8[0],
+        "proto_minor": v8[1],
+        "fw_major": v8[2],
+        "fw_minor": v8[3],
+        "fw_patch": v8[4],
+        "dac_bits": v8[5],
+        "caps": caps,
+        "sample_period_us": u32s[0],
+        "counts_per_m1": cpm[0],
+        "counts_per_m2": cpm[1],
+        "force_limit_max": i32s[0],
+        "force_limit": i32s[1],
+        "dac_full_scale": i32s[2],
+        "watchdog_min_us": u32s[1],
+        "watchdog_max_us": u32s[2],
+        "watchdog_us": u32s[3],
+    }
     f = _Frame()
     for page, names in _INFO.items():
         assert fw.ecp_can_pack_info(ctypes.byref(r), ctypes.c_uint8(page), ctypes.byref(f)) == 0
@@ -167,24 +259,48 @@ def test_firmware_info_pages_decode_with_the_dbc(db, fw, v8: list[int], caps: in
 
 
 @settings(max_examples=200, deadline=None)
-@given(force=st.integers(-32767, 32767), seq=u8, answers=u8, enable=st.booleans(), reserved=st.integers(0, 127))
-def test_dbc_force_cmd_unpacked_by_the_firmware(db, fw, force: int, seq: int, answers: int, enable: bool, reserved: int) -> None:
+@given(
+    force=st.integers(-32767, 32767),
+    seq=u8,
+    answers=u8,
+    enable=st.booleans(),
+    reserved=st.integers(0, 127),
+)
+def test_dbc_force_cmd_unpacked_by_the_firmware(
+    db, fw, force: int, seq: int, answers: int, enable: bool, reserved: int
+) -> None:
     data = db.get_message_by_name("FORCE_CMD").encode(
-        {"force": force, "seq": seq, "answers": answers, "enable": int(enable), "flags_reserved": reserved}, scaling=False, strict=False)
+        {
+            "force": force,
+            "seq": seq,
+            "answers": answers,
+            "enable": int(enable),
+            "flags_reserved": reserved,
+        },
+        scaling=False,
+        strict=False,
+    )
     f = _Frame(0x100, len(data), (ctypes.c_uint8 * 8)(*data))
     m, s = _ForceCommand(), ctypes.c_uint8()
     rc = fw.ecp_can_unpack_force_cmd(ctypes.byref(f), ctypes.byref(m), ctypes.byref(s))
-    if reserved:  # bits 1-7 of the flags byte: the firmware refuses the frame, as the DBC and the spec say
+    # bits 1-7 of the flags byte: the firmware refuses the frame, as the DBC and the spec say
+    if reserved:
         assert rc == -1
         return
-    assert rc == 0 and (m.force_mn, s.value, m.answers, m.flags) == (force, seq, answers, int(enable))
+    assert rc == 0 and (m.force_mn, s.value, m.answers, m.flags) == (
+        force,
+        seq,
+        answers,
+        int(enable),
+    )
 
 
 @settings(max_examples=300, deadline=None)
 @given(page=st.integers(0, 8), value=st.integers(0, 2**32 - 1))
 def test_dbc_config_pages_unpacked_by_the_firmware(db, fw, page: int, value: int) -> None:
-    """Every page the DBC can encode, with any 32-bit value: the firmware takes exactly the values within
-    the DBC signal's range (the spec's rule) and flags the others so that the board NACKs them."""
+    """Every page the DBC can encode, with any 32-bit value: the firmware takes exactly the values
+    within the DBC signal's range (the spec's rule) and flags the others so that the board NACKs
+    them."""
     msg = db.get_message_by_name("CONFIG")
     sig = next(s for s in msg.signals if s.multiplexer_ids and page in s.multiplexer_ids)
     raw = struct.unpack("<i", struct.pack("<I", value))[0] if sig.is_signed else value
@@ -200,7 +316,8 @@ def test_dbc_config_pages_unpacked_by_the_firmware(db, fw, page: int, value: int
 
 
 def _dbc_range(sig: cantools.database.can.Signal) -> tuple[float, float]:
-    """The signal's [minimum, maximum]; cantools reads the DBC's [0|0] ("must be 0") as no range at all."""
+    """The signal's [minimum, maximum]; cantools reads the DBC's [0|0] ("must be 0") as no range at
+    all."""
     if sig.minimum is None and sig.maximum is None:
         return 0.0, 0.0
     assert sig.minimum is not None and sig.maximum is not None
@@ -209,7 +326,14 @@ def _dbc_range(sig: cantools.database.can.Signal) -> tuple[float, float]:
 
 # Pages whose every 32-bit value fits the field: the board judges them against its rules at COMMIT
 # (NACK BAD_VALUE), so their DBC ranges state those rules, not field limits.
-_CHECKED_AT_COMMIT = {"watchdog_us", "force_limit", "travel_min1", "travel_max1", "travel_min2", "travel_max2"}
+_CHECKED_AT_COMMIT = {
+    "watchdog_us",
+    "force_limit",
+    "travel_min1",
+    "travel_max1",
+    "travel_min2",
+    "travel_max2",
+}
 
 
 @settings(max_examples=200, deadline=None)
@@ -220,7 +344,9 @@ def test_dbc_control_unpacked_by_the_firmware(db, fw, op: int, seq: int, arg: in
     assert (decoded["op"], decoded["seq"]) == (op, seq)
     f = _Frame(0x200, 4, (ctypes.c_uint8 * 8)(*data))
     o, s, a = ctypes.c_uint8(), ctypes.c_uint8(), ctypes.c_uint16()
-    rc = fw.ecp_can_unpack_control(ctypes.byref(f), ctypes.byref(o), ctypes.byref(s), ctypes.byref(a))
+    rc = fw.ecp_can_unpack_control(
+        ctypes.byref(f), ctypes.byref(o), ctypes.byref(s), ctypes.byref(a)
+    )
     assert (o.value, s.value, a.value) == (op, seq, arg)
-    zero_ok = op != 3 or decoded["zero_mask"] <= 3 and arg >> 8 == 0
+    zero_ok = op != 3 or (decoded["zero_mask"] <= 3 and arg >> 8 == 0)
     assert rc == (0 if zero_ok else 1)

@@ -1,4 +1,5 @@
-"""The ecp-rt design / sim / config / report commands: outputs, exit codes, messages without tracebacks."""
+"""The ecp-rt design / sim / config / report commands: outputs, exit codes, messages without
+tracebacks."""
 
 import json
 import subprocess
@@ -19,7 +20,18 @@ def test_design_json_has_the_documented_fields(capsys):
     code, out, _ = run_cli(capsys, "design", "--json")
     assert code == 0
     d = json.loads(out)
-    for key in ("gamma", "gamma_min", "feasible", "params", "matrices", "P", "Z", "K", "residual_P", "residual_Z"):
+    for key in (
+        "gamma",
+        "gamma_min",
+        "feasible",
+        "params",
+        "matrices",
+        "P",
+        "Z",
+        "K",
+        "residual_P",
+        "residual_Z",
+    ):
         assert key in d
     assert set(d["matrices"]) == {"A", "B1", "B2", "C1", "C2", "D12", "D21"}
     assert len(d["P"]) == 5 and len(d["Z"][0]) == 5 and len(d["K"][0]) == 5
@@ -51,10 +63,29 @@ def test_tangent_coupling_is_explained(capsys, tmp_path):
 
 
 def test_sim_json_metrics_and_plots(capsys, tmp_path):
-    code, out, _ = run_cli(capsys, "sim", "--scenario", "perturbed", "--controller", "pi", "--duration", "2", "--json", "--plot", str(tmp_path))
+    code, out, _ = run_cli(
+        capsys,
+        "sim",
+        "--scenario",
+        "perturbed",
+        "--controller",
+        "pi",
+        "--duration",
+        "2",
+        "--json",
+        "--plot",
+        str(tmp_path),
+    )
     assert code == 0
     m = json.loads(out)
-    for key in ("settling_time_s", "final_error_m", "peak_force_n", "iae_m_s", "rms_error_m", "duration_s"):
+    for key in (
+        "settling_time_s",
+        "final_error_m",
+        "peak_force_n",
+        "iae_m_s",
+        "rms_error_m",
+        "duration_s",
+    ):
         assert key in m
     assert m["duration_s"] == pytest.approx(2.0)
     assert m["rms_error_m"] is None  # only after 5 s
@@ -64,7 +95,19 @@ def test_sim_json_metrics_and_plots(capsys, tmp_path):
 
 
 def test_sim_compare_overlays_controllers(capsys, tmp_path):
-    code, out, _ = run_cli(capsys, "sim", "--duration", "1", "--compare", "hinf-nominal", "--compare", "pi", "--json", "--plot", str(tmp_path))
+    code, out, _ = run_cli(
+        capsys,
+        "sim",
+        "--duration",
+        "1",
+        "--compare",
+        "hinf-nominal",
+        "--compare",
+        "pi",
+        "--json",
+        "--plot",
+        str(tmp_path),
+    )
     m = json.loads(out)
     assert code == 0 and set(m["compare"]) == {"hinf-nominal", "pi"}
     assert all("unperturbed_hinf_hinf-nominal_pi" in p for p in m["plots"])
@@ -79,7 +122,9 @@ def test_sim_compare_overlays_controllers(capsys, tmp_path):
     ],
 )
 def test_user_mistakes_give_one_line_and_no_traceback(argv, code, needle):
-    proc = subprocess.run([sys.executable, "-m", "ecp_rt.cli", *argv], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ecp_rt.cli", *argv], capture_output=True, text=True
+    )
     assert proc.returncode == code
     assert needle in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -88,7 +133,11 @@ def test_user_mistakes_give_one_line_and_no_traceback(argv, code, needle):
 def test_bad_config_value_names_key_and_file(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[plant]\nm1 = -1.0\n")
-    proc = subprocess.run([sys.executable, "-m", "ecp_rt.cli", "sim", "--config", str(cfg)], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ecp_rt.cli", "sim", "--config", str(cfg)],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert "plant.m1" in proc.stderr and str(cfg) in proc.stderr and "Traceback" not in proc.stderr
 

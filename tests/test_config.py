@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from ecp_rt.config import load_config, default_config_text
+from ecp_rt.config import default_config_text, load_config
 from ecp_rt.errors import ConfigError
 
 
@@ -17,7 +17,17 @@ def write(tmp_path: Path, text: str) -> Path:
 def test_defaults_match_design_doc_table():
     cfg = load_config()
     p = cfg.plant
-    assert (p.m1, p.m2, p.sigma01, p.sigma02, p.fc1, p.fc2, p.k, p.c, p.ab) == (1.3, 1.0, 2.0, 1.5, 0.3, 0.2, 400.0, 0.01, 0.005)
+    assert (p.m1, p.m2, p.sigma01, p.sigma02, p.fc1, p.fc2, p.k, p.c, p.ab) == (
+        1.3,
+        1.0,
+        2.0,
+        1.5,
+        0.3,
+        0.2,
+        400.0,
+        0.01,
+        0.005,
+    )
     assert cfg.encoder.counts_per_m == pytest.approx(2266 * 100)
     assert cfg.force_limit_n == 10.0 and cfg.rate_hz == 1000.0
     assert cfg.qdi == pytest.approx(0.030 - 0.005 - 0.005)
@@ -62,7 +72,7 @@ def test_missing_and_malformed_files(tmp_path):
 def test_overrides_are_validated():
     cfg = load_config()
     assert cfg.with_overrides({"plant": {"m2": 3.0}}).plant.m2 == 3.0
-    with pytest.raises(ConfigError, match="plant.m2"):
+    with pytest.raises(ConfigError, match=r"plant\.m2"):
         cfg.with_overrides({"plant": {"m2": -3.0}})
 
 
@@ -73,7 +83,8 @@ def test_default_text_documents_units():
 
 
 def test_typed_sections_match_the_schema_and_the_values() -> None:
-    """One frozen dataclass per section, with exactly the section's keys, holding the validated values."""
+    """One frozen dataclass per section, with exactly the section's keys, holding the validated
+    values."""
     import dataclasses
 
     from ecp_rt.config import SCHEMA, SECTION_TYPES
@@ -90,5 +101,9 @@ def test_typed_sections_match_the_schema_and_the_values() -> None:
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(view, next(iter(SCHEMA[name])), 0)
     changed = cfg.with_overrides({"loop": {"rate_hz": 500}})
-    assert changed.loop.rate_hz == 500.0 and isinstance(changed.loop.rate_hz, float) and cfg.loop.rate_hz == 1000.0
+    assert (
+        changed.loop.rate_hz == 500.0
+        and isinstance(changed.loop.rate_hz, float)
+        and cfg.loop.rate_hz == 1000.0
+    )
     assert changed.board.can_bitrate == 1_000_000 and isinstance(changed.safety.travel_max_m, float)

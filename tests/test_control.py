@@ -1,4 +1,5 @@
-"""Controllers: exact discretization, agreement with an independent linear simulation, saturation, PI."""
+"""Controllers: exact discretization, agreement with an independent linear simulation, saturation,
+PI."""
 
 import numpy as np
 import pytest
@@ -27,9 +28,11 @@ def test_zoh_discretization_matches_scipy():
 
 
 def closed_loop_matrix(ctrl: HinfController, design, rate):
-    """Discrete closed loop of the linear plant (x1, x2, x4, x5; x3 is the controller's integral) and the controller."""
+    """Discrete closed loop of the linear plant (x1, x2, x4, x5; x3 is the controller's integral)
+    and the controller."""
     m = design.model
-    lam = ctrl.coefficients.K_total - design.K  # regulator gains, applied by the controller (eq 38 puts them inside f1)
+    # regulator gains, applied by the controller (eq 38 puts them inside f1)
+    lam = ctrl.coefficients.K_total - design.K
     A_plant = m.A + m.B2 @ lam
     keep = [0, 1, 3, 4]
     A4 = A_plant[np.ix_(keep, keep)]
@@ -58,7 +61,9 @@ def test_nominal_controller_equals_independent_linear_simulation(cfg, integral):
     ctrl = HinfController(design, cfg, nonlinear_terms=False)
     rng = np.random.default_rng(7)
     n = 400
-    y = np.column_stack([cfg.qdi + 1e-3 * rng.standard_normal(n), cfg.qdo + 1e-3 * rng.standard_normal(n)])
+    y = np.column_stack(
+        [cfg.qdi + 1e-3 * rng.standard_normal(n), cfg.qdo + 1e-3 * rng.standard_normal(n)]
+    )
     tau = np.array([ctrl.step(*row).tau for row in y])
     assert np.max(np.abs(tau)) < cfg.force_limit_n  # stays linear
     e = y - [cfg.qdi, cfg.qdo]
@@ -73,7 +78,11 @@ def test_nominal_controller_equals_independent_linear_simulation(cfg, integral):
         tau_k = -(ctrl.coefficients.K_total @ used)[0]
         ref.append(tau_k)
         # the filter's own model assumed -K xi; the difference enters as a force on cart 1
-        xi = ctrl.coefficients.Phi @ xi + Ge @ e[k] + ctrl.coefficients.Gamma[:, 1] * (tau_k + (ctrl.coefficients.K_total @ xi)[0]) / m1
+        xi = (
+            ctrl.coefficients.Phi @ xi
+            + Ge @ e[k]
+            + ctrl.coefficients.Gamma[:, 1] * (tau_k + (ctrl.coefficients.K_total @ xi)[0]) / m1
+        )
     assert np.allclose(tau, ref, rtol=1e-9, atol=1e-12)
 
 
@@ -121,6 +130,8 @@ def test_filter_init_from_measurement_is_bumpless(cfg):
     ctrl = HinfController(design, cfg_m)
     o = ctrl.step(cfg.qdi - 0.03, cfg.qdo - 0.02)
     assert o.xi == (-0.03, 0.0, 0.0, -0.02, 0.0)
-    assert o.tau_cmd == pytest.approx(-(ctrl.coefficients.K_total[0, 0] * -0.03 + ctrl.coefficients.K_total[0, 3] * -0.02))
+    assert o.tau_cmd == pytest.approx(
+        -(ctrl.coefficients.K_total[0, 0] * -0.03 + ctrl.coefficients.K_total[0, 3] * -0.02)
+    )
     zero = HinfController(design, cfg)  # default: xi(0) = 0 as in the paper
     assert zero.step(cfg.qdi - 0.03, cfg.qdo - 0.02).tau == 0.0

@@ -1,4 +1,5 @@
-"""`ecp-rt run` end to end on the sim backend: fast and real time, the log's content, signals, SIGKILL, bad input."""
+"""`ecp-rt run` end to end on the sim backend: fast and real time, the log's content, signals,
+SIGKILL, bad input."""
 
 from __future__ import annotations
 
@@ -17,9 +18,9 @@ from ecp_rt.cli import main
 from ecp_rt.config import load_config
 from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
+from ecp_rt.plant import SimulatedPlant
 from ecp_rt.replay import replay
 from ecp_rt.runlog import logged_config
-from ecp_rt.plant import SimulatedPlant
 from ecp_rt.scenarios import SCENARIOS, make_controller
 
 # Real-time runs on a shared VM see host stalls of up to ~20 ms (20 missed deadlines at 1 kHz):
@@ -34,14 +35,31 @@ def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict |
 
 
 def ecp_rt(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, "-m", "ecp_rt.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
 def fast_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     path = tmp_path_factory.mktemp("daemon") / "fast.mcap"
-    code = main(["run", "--fast", "--duration", "3", "--scenario", "perturbed", "--log", str(path), "--json"])
+    code = main(
+        [
+            "run",
+            "--fast",
+            "--duration",
+            "3",
+            "--scenario",
+            "perturbed",
+            "--log",
+            str(path),
+            "--json",
+        ]
+    )
     assert code == 0
     return path, {}
 
@@ -66,34 +84,61 @@ def check_log(path: Path, summary: dict) -> None:
     events = list(r.events())
     assert events[0].kind == "enable" and events[-1].kind == "shutdown"
     assert events[-1].detail["control_ticks"] == summary["control_ticks"]
-    assert events[-1].detail["reason"] == summary["stop_reason"] and events[-1].detail["board_disabled"] is True
+    assert (
+        events[-1].detail["reason"] == summary["stop_reason"]
+        and events[-1].detail["board_disabled"] is True
+    )
 
 
-# ---- runs -------------------------------------------------------------------------------------------
+# ---- runs ----------------------------------------------------------------------------------------
 
 
 def test_fast_run_json_summary_and_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "run.mcap"
-    code, d, err = run_cli(capsys, "--fast", "--duration", "2", "--log", str(log), "--json", "--controller", "hinf")
+    code, d, err = run_cli(
+        capsys, "--fast", "--duration", "2", "--log", str(log), "--json", "--controller", "hinf"
+    )
     assert code == 0 and err == ""
-    for key in ("samples", "overruns", "lateness_us", "compute_us", "log_dropped", "log_path", "stop_reason", "final_error_m"):
+    for key in (
+        "samples",
+        "overruns",
+        "lateness_us",
+        "compute_us",
+        "log_dropped",
+        "log_path",
+        "stop_reason",
+        "final_error_m",
+    ):
         assert key in d
     assert set(d["lateness_us"]) >= {"p50", "p99", "max"} and set(d["compute_us"]) >= {"p50", "p99"}
-    assert d["samples"] == 2001 and d["control_ticks"] == 2000 and d["overruns"] == 0 and d["log_dropped"] == 0
-    assert d["lateness_us"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}  # virtual clock: exactly on time
+    assert (
+        d["samples"] == 2001
+        and d["control_ticks"] == 2000
+        and d["overruns"] == 0
+        and d["log_dropped"] == 0
+    )
+    assert d["lateness_us"] == {
+        "p50": 0.0,
+        "p99": 0.0,
+        "max": 0.0,
+    }  # virtual clock: exactly on time
     assert d["stop_kind"] == "duration" and d["board_disabled"] and d["log_path"] == str(log)
     assert d["speed_vs_real_time"] > 3
     check_log(log, d)
 
 
-def test_fast_run_equals_the_closed_loop_simulation(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_fast_run_equals_the_closed_loop_simulation(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The daemon on the sim board is the plain closed loop, plant and controller stepped in turn.
 
     The loop's first tick is sample 1 (sample 0 is due at open, before the loop starts): the plant
     has one zero-force period before the controller's first step.
     """
     log = tmp_path / "hinf.mcap"
-    code, _, _ = run_cli(capsys, "--fast", "--duration", "2", "--scenario", "perturbed", "--log", str(log), "--json")
+    code, _, _ = run_cli(
+        capsys, "--fast", "--duration", "2", "--scenario", "perturbed", "--log", str(log), "--json"
+    )
     assert code == 0
     cfg = load_config()
     plant = SimulatedPlant(cfg, disturbance=SCENARIOS["perturbed"].disturbance)
@@ -114,10 +159,22 @@ def test_real_time_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     cfg.write_text(TOLERANT)
     log = tmp_path / "rt.mcap"
     t0 = time.monotonic()
-    code, d, _ = run_cli(capsys, "--duration", "1.5", "--config", str(cfg), "--log", str(log), "--json", "--scenario", "perturbed")
+    code, d, _ = run_cli(
+        capsys,
+        "--duration",
+        "1.5",
+        "--config",
+        str(cfg),
+        "--log",
+        str(log),
+        "--json",
+        "--scenario",
+        "perturbed",
+    )
     wall = time.monotonic() - t0
     assert code == 0 and d["control_ticks"] == 1500 and d["log_dropped"] == 0
-    assert 1.5 <= wall < 5.0 and d["loop_wall_s"] == pytest.approx(1.5, abs=0.1)  # paced by the board clock
+    # paced by the board clock
+    assert 1.5 <= wall < 5.0 and d["loop_wall_s"] == pytest.approx(1.5, abs=0.1)
     assert d["lateness_us"]["p50"] < 5000 and d["compute_us"]["p50"] > 0
     check_log(log, d)
     assert replay(log).max_abs_force_diff_n == 0.0
@@ -125,7 +182,12 @@ def test_real_time_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
 
 def test_human_summary(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run_cli(capsys, "--fast", "--duration", "0.2", "--controller", "pi")
-    assert code == 0 and "stop       duration" in out and "lateness" in out and "disabled, zero force" in out
+    assert (
+        code == 0
+        and "stop       duration" in out
+        and "lateness" in out
+        and "disabled, zero force" in out
+    )
     assert err == ""  # no status line: stdout is not a terminal
 
 
@@ -138,8 +200,11 @@ def test_status_line_on_a_terminal(tmp_path: Path) -> None:
 
     for extra, want in (([], True), (["--json"], False)):
         master, slave = pty.openpty()
-        proc = subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", *extra],
-                                stdout=slave, stderr=subprocess.PIPE)  # fmt: skip
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", *extra],
+            stdout=slave,
+            stderr=subprocess.PIPE,
+        )
         os.close(slave)
         err = proc.communicate(timeout=60)[1].decode()  # bytes: keep the carriage returns
         try:
@@ -151,7 +216,9 @@ def test_status_line_on_a_terminal(tmp_path: Path) -> None:
         assert proc.returncode == 0
         lines = [part for part in err.split("\r") if part.strip()]
         if want:
-            assert len(lines) >= 3 and all(("x4" in p and "force" in p and "lateness" in p and "overruns" in p) for p in lines)
+            assert len(lines) >= 3 and all(
+                ("x4" in p and "force" in p and "lateness" in p and "overruns" in p) for p in lines
+            )
         else:
             assert err == ""
 
@@ -160,17 +227,23 @@ def test_safety_stop_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str
     cfg = tmp_path / "travel.toml"
     cfg.write_text("[safety]\ntravel_max_m = 0.005\n")  # cart 2 starts at +0.01 m
     code, d, err = run_cli(capsys, "--fast", "--duration", "1", "--config", str(cfg), "--json")
-    assert code == 6 and d["stop_kind"] == "travel" and d["control_ticks"] == 0 and d["board_disabled"]
+    assert (
+        code == 6 and d["stop_kind"] == "travel" and d["control_ticks"] == 0 and d["board_disabled"]
+    )
     assert "run stopped: travel" in err
 
 
-def test_safety_stop_mid_run_on_the_sim_backend(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The sim board reports a cart at the travel limit mid-run: the same safe stop as on a real board (exit 6,
-    the summary, the fault event), and no force on that sample or after it."""
+def test_safety_stop_mid_run_on_the_sim_backend(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The sim board reports a cart at the travel limit mid-run: the same safe stop as on a real
+    board (exit 6, the summary, the fault event), and no force on that sample or after it."""
     cfg = tmp_path / "travel.toml"
     cfg.write_text("[safety]\ntravel_max_m = 0.025\n")  # cart 2 heads for its set point at +0.03 m
     log = tmp_path / "run.mcap"
-    code, d, err = run_cli(capsys, "--fast", "--duration", "5", "--config", str(cfg), "--log", str(log), "--json")
+    code, d, _err = run_cli(
+        capsys, "--fast", "--duration", "5", "--config", str(cfg), "--log", str(log), "--json"
+    )
     assert code == 6 == d["exit_code"] and d["stop_kind"] == "travel" and d["board_disabled"], d
     assert 0 < d["control_ticks"] < 5000 and "travel" in d["stop_reason"]
     events = {e.kind: e.detail for e in open_log(log).events()}
@@ -179,10 +252,12 @@ def test_safety_stop_mid_run_on_the_sim_backend(tmp_path: Path, capsys: pytest.C
     assert after and all(s.tau_n == 0.0 and math.isnan(s.tau_cmd_n) for s in after)
 
 
-# ---- signals and SIGKILL ------------------------------------------------------------------------------
+# ---- signals and SIGKILL -------------------------------------------------------------------------
 
 
-def wait_for_samples(path: Path, proc: subprocess.Popen, n: int = 300, timeout_s: float = 20.0) -> None:
+def wait_for_samples(
+    path: Path, proc: subprocess.Popen, n: int = 300, timeout_s: float = 20.0
+) -> None:
     """Wait until the log holds at least ``n`` samples on disk (in finished chunks)."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -191,7 +266,7 @@ def wait_for_samples(path: Path, proc: subprocess.Popen, n: int = 300, timeout_s
             try:
                 if open_log(path).summary.samples >= n:
                     return
-            except Exception:  # noqa: BLE001 - still being written
+            except Exception:
                 pass
         time.sleep(0.1)
     raise AssertionError(f"{path} did not reach {n} samples")
@@ -203,7 +278,9 @@ def test_signal_stops_cleanly(tmp_path: Path, sig: signal.Signals, code: int) ->
     cfg = tmp_path / "tolerant.toml"
     cfg.write_text(TOLERANT)
     log = tmp_path / "sig.mcap"
-    proc = ecp_rt("run", "--backend", "sim", "--realtime", "--config", str(cfg), "--log", str(log), "--json")
+    proc = ecp_rt(
+        "run", "--backend", "sim", "--realtime", "--config", str(cfg), "--log", str(log), "--json"
+    )
     try:
         wait_for_samples(log, proc)
         proc.send_signal(sig)
@@ -213,7 +290,9 @@ def test_signal_stops_cleanly(tmp_path: Path, sig: signal.Signals, code: int) ->
     assert proc.returncode == code, err
     assert "Traceback" not in err
     d = json.loads(out)
-    assert d["stop_kind"] == "signal" and sig.name in d["stop_reason"] and d["board_disabled"] is True
+    assert (
+        d["stop_kind"] == "signal" and sig.name in d["stop_reason"] and d["board_disabled"] is True
+    )
     check_log(log, d)
     events = list(open_log(log).events())
     assert events[-1].kind == "shutdown" and events[-1].detail["signal"] == int(sig)
@@ -242,30 +321,54 @@ def test_sigkill_leaves_a_log_readable_up_to_its_last_chunk(tmp_path: Path) -> N
     assert res.truncated and res.samples == len(seqs) and res.max_abs_force_diff_n == 0.0
 
 
-# ---- bad input ------------------------------------------------------------------------------------------
+# ---- bad input -----------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
     ("args", "code", "message"),
     [
-        (["run", "--fast", "--duration", "1", "--config", "/nonexistent/rig.toml"], 2, "file not found"),
+        (
+            ["run", "--fast", "--duration", "1", "--config", "/nonexistent/rig.toml"],
+            2,
+            "file not found",
+        ),
         (["run", "--fast"], 2, "--fast needs --duration"),
-        (["run", "--fast", "--duration", "1", "--port", "/dev/ttyUSB0"], 2, "the sim backend has no port"),
-        (["run", "--backend", "serial", "--fast", "--duration", "1"], 2, "--fast needs --backend sim"),
-        (["run", "--backend", "can", "--scenario", "perturbed"], 2, "--scenario is for --backend sim"),
-        (["run", "--fast", "--duration", "1", "--log", "/nonexistent/dir/run.mcap"], 4, "cannot open log file"),
+        (
+            ["run", "--fast", "--duration", "1", "--port", "/dev/ttyUSB0"],
+            2,
+            "the sim backend has no port",
+        ),
+        (
+            ["run", "--backend", "serial", "--fast", "--duration", "1"],
+            2,
+            "--fast needs --backend sim",
+        ),
+        (
+            ["run", "--backend", "can", "--scenario", "perturbed"],
+            2,
+            "--scenario is for --backend sim",
+        ),
+        (
+            ["run", "--fast", "--duration", "1", "--log", "/nonexistent/dir/run.mcap"],
+            4,
+            "cannot open log file",
+        ),
         (["replay", "/nonexistent.mcap"], 4, "does not exist"),
         (["plot", "/nonexistent.mcap", "-o", "/tmp"], 4, "does not exist"),
         (["export", "/nonexistent.mcap", "--csv"], 4, "does not exist"),
     ],
 )
-def test_bad_input_is_a_clear_message(args: list[str], code: int, message: str, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_input_is_a_clear_message(
+    args: list[str], code: int, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(args) == code
-    out, err = capsys.readouterr()
+    _out, err = capsys.readouterr()
     assert message in err and err.startswith("ecp-rt: ") and "Traceback" not in err
 
 
-def test_corrupt_config_and_not_mcap_logs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_corrupt_config_and_not_mcap_logs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[loop\nrate_hz = 1000\n")
     assert main(["run", "--fast", "--duration", "1", "--config", str(bad)]) == 2
@@ -275,7 +378,11 @@ def test_corrupt_config_and_not_mcap_logs(tmp_path: Path, capsys: pytest.Capture
     assert "loop.rate_hz" in capsys.readouterr().err
     text = tmp_path / "notes.mcap"
     text.write_text("not a log\n")
-    for cmd in (["replay", str(text)], ["plot", str(text), "-o", str(tmp_path)], ["export", str(text), "--csv"]):
+    for cmd in (
+        ["replay", str(text)],
+        ["plot", str(text), "-o", str(tmp_path)],
+        ["export", str(text), "--csv"],
+    ):
         assert main(cmd) == 4
         assert "is not an MCAP file" in capsys.readouterr().err
 
@@ -290,7 +397,9 @@ def test_unwritable_log_never_opens_the_board(tmp_path: Path) -> None:
     assert proc.returncode == 4 and "Traceback" not in err and err.count("\n") == 1 and out == ""
 
 
-def test_log_cut_short_is_read_up_to_the_cut(fast_log: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_log_cut_short_is_read_up_to_the_cut(
+    fast_log: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path, _ = fast_log
     cut = tmp_path / "cut.mcap"
     data = path.read_bytes()
@@ -305,11 +414,13 @@ def test_log_cut_short_is_read_up_to_the_cut(fast_log: tuple[Path, dict], tmp_pa
     assert "no 'config' metadata" in capsys.readouterr().err
 
 
-# ---- plot and export ----------------------------------------------------------------------------------
+# ---- plot and export -----------------------------------------------------------------------------
 
 
 @pytest.mark.slow
-def test_plot_and_export(fast_log: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_plot_and_export(
+    fast_log: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path, _ = fast_log
     assert main(["plot", str(path), "-o", str(tmp_path / "fig")]) == 0
     files = capsys.readouterr().out.split()

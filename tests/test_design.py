@@ -1,4 +1,5 @@
-"""H-infinity design: model, assumptions, Riccati solutions, gamma_min against a textbook synthesis."""
+"""H-infinity design: model, assumptions, Riccati solutions, gamma_min against a textbook
+synthesis."""
 
 import dataclasses
 
@@ -7,17 +8,21 @@ import pytest
 import scipy.linalg as sla
 
 from ecp_rt.config import load_config
-from ecp_rt.design import InfeasibleGamma, design_from_config, design_model, gamma_min, solve_riccatis
+from ecp_rt.design import (
+    InfeasibleGamma,
+    design_from_config,
+    design_model,
+    gamma_min,
+    solve_riccatis,
+)
 from ecp_rt.errors import DesignError
+from ecp_rt.report import paper_design_model as paper_model
 from ecp_rt.riccati import RiccatiError, solve_stabilizing_care
 
 
 @pytest.fixture(scope="module")
 def cfg():
     return load_config()
-
-
-from ecp_rt.report import paper_design_model as paper_model
 
 
 def hinfsyn_gamma(m):
@@ -27,7 +32,12 @@ def hinfsyn_gamma(m):
         m.A,
         np.hstack([m.B1, m.B2]),
         np.vstack([m.C1, m.C2]),
-        np.block([[np.zeros((m.C1.shape[0], m.B1.shape[1])), m.D12], [m.D21, np.zeros((m.C2.shape[0], 1))]]),
+        np.block(
+            [
+                [np.zeros((m.C1.shape[0], m.B1.shape[1])), m.D12],
+                [m.D21, np.zeros((m.C2.shape[0], 1))],
+            ]
+        ),
     )
     _, _, gam, _ = control.hinfsyn(plant, m.C2.shape[0], 1)
     return float(gam)
@@ -56,8 +66,17 @@ def test_design_model_is_linearization_of_f1_with_explicit_coupling(cfg):
     p = cfg.plant
     assert m.coupling_stiffness == p.k
     # x2' row: -T/m1 with T = k (x1 - x4), minus the regulator of eq 36
-    l = cfg.controller
-    assert np.allclose(m.A[1], [-p.k / p.m1, -p.sigma01 / p.m1, -l.lambda1 / p.m1, (p.k - l.lambda2) / p.m1, -l.lambda3 / p.m1])
+    gains = cfg.controller
+    assert np.allclose(
+        m.A[1],
+        [
+            -p.k / p.m1,
+            -p.sigma01 / p.m1,
+            -gains.lambda1 / p.m1,
+            (p.k - gains.lambda2) / p.m1,
+            -gains.lambda3 / p.m1,
+        ],
+    )
     assert np.allclose(m.A[4], [p.k / p.m2, 0, 0, -p.k / p.m2, -p.sigma02 / p.m2])
     # A3, A4 hold exactly in the normalized form
     assert np.allclose(m.D12.T @ m.C1, 0) and np.allclose(m.D12.T @ m.D12, 1)
@@ -83,14 +102,33 @@ def test_default_design_solutions_are_verified(cfg):
     g2 = des.gamma**2
     # Independent residual of eq 23 and eq 24 as printed in the paper
     eps = des.epsilon
-    r23 = des.P @ m.A + m.A.T @ des.P + m.C1.T @ m.C1 + des.P @ (m.B1 @ m.B1.T / g2 - m.B2 @ m.B2.T) @ des.P + eps * np.eye(5)
+    r23 = (
+        des.P @ m.A
+        + m.A.T @ des.P
+        + m.C1.T @ m.C1
+        + des.P @ (m.B1 @ m.B1.T / g2 - m.B2 @ m.B2.T) @ des.P
+        + eps * np.eye(5)
+    )
     A_eps = m.A + m.B1 @ m.B1.T @ des.P / g2
-    r24 = A_eps @ des.Z + des.Z @ A_eps.T + m.B1 @ m.B1.T + des.Z @ (des.P @ m.B2 @ m.B2.T @ des.P / g2 - m.C2.T @ m.C2) @ des.Z + eps * np.eye(5)
+    r24 = (
+        A_eps @ des.Z
+        + des.Z @ A_eps.T
+        + m.B1 @ m.B1.T
+        + des.Z @ (des.P @ m.B2 @ m.B2.T @ des.P / g2 - m.C2.T @ m.C2) @ des.Z
+        + eps * np.eye(5)
+    )
     assert np.linalg.norm(r23) < 1e-6 * np.linalg.norm(des.P) ** 2
     assert np.linalg.norm(r24) < 1e-6 * max(1.0, np.linalg.norm(des.Z)) ** 2
     # the state-feedback and filter closed loops are stable
     assert np.max(np.linalg.eigvals(m.A - m.B2 @ des.K).real) < 0
-    assert np.max(np.linalg.eigvals(A_eps - des.Z @ (m.C2.T @ m.C2 - des.P @ m.B2 @ m.B2.T @ des.P / g2)).real) < 0
+    assert (
+        np.max(
+            np.linalg.eigvals(
+                A_eps - des.Z @ (m.C2.T @ m.C2 - des.P @ m.B2 @ m.B2.T @ des.P / g2)
+            ).real
+        )
+        < 0
+    )
 
 
 def test_infeasible_gamma_names_gamma_min(cfg):
@@ -113,7 +151,11 @@ def test_feasibility_is_monotone_around_gamma_min(cfg):
 
 @pytest.mark.parametrize("weights", ["default", "paper"])
 def test_gamma_min_agrees_with_textbook_hinfsyn(cfg, weights):
-    m = design_model(cfg.plant, cfg.design, cfg.controller) if weights == "default" else paper_model(cfg)
+    m = (
+        design_model(cfg.plant, cfg.design, cfg.controller)
+        if weights == "default"
+        else paper_model(cfg)
+    )
     ours = gamma_min(m, epsilon=0.0, rel_tol=1e-6)
     ref = hinfsyn_gamma(m)
     assert ours == pytest.approx(ref, rel=0.01)

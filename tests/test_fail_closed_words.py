@@ -1,9 +1,9 @@
-"""Property: the daemon's loop runs on only the board words the spec documents as good, and stops within one
-sample on any other, whatever status, fault and input words a board sends (Hypothesis).
+"""Property: the daemon's loop runs on only the board words the spec documents as good, and stops
+within one sample on any other, whatever status, fault and input words a board sends (Hypothesis).
 
-The board is tests/spec_board.py on its thread-less ``port`` link (deterministic: every read ticks it), the
-host the real serial driver and control loop with the H-infinity controller. The oracle below is written
-from docs/protocol.md section 4.1, not from the driver's code.
+The board is tests/spec_board.py on its thread-less ``port`` link (deterministic: every read ticks
+it), the host the real serial driver and control loop with the H-infinity controller. The oracle
+below is written from docs/protocol.md section 4.1, not from the driver's code.
 """
 
 from __future__ import annotations
@@ -12,16 +12,16 @@ from unittest.mock import patch
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from spec_board import Script, SpecBoard, SpecPort
+from test_loop import ListLogger
 
 from ecp_rt import protocol as p
 from ecp_rt.backends import serial as sb
-from ecp_rt.config import load_config
 from ecp_rt.clock import MonotonicClock
+from ecp_rt.config import load_config
 from ecp_rt.loop import ControlLoop, LoopSettings
-from ecp_rt.stop import SAFETY_STOPS, StopKind
 from ecp_rt.scenarios import make_controller
-from spec_board import Script, SpecBoard, SpecPort
-from test_loop import ListLogger
+from ecp_rt.stop import SAFETY_STOPS, StopKind
 
 S = p.Status
 CFG = load_config().with_overrides({"loop": {"max_consecutive_overruns": 10**9}}, "test")
@@ -32,9 +32,11 @@ TICKS_AFTER = 20  # control ticks a good run goes on after the words change
 
 def documented_good(status: int, faults: int, inputs: int) -> bool:
     """docs/protocol.md 4.1: a running board's words on which the host may go on applying force."""
-    # (ints, not IntFlags: ~ of an IntFlag keeps only its defined bits and would hide the undefined ones)
+    # (ints, not IntFlags: ~ of an IntFlag keeps only its defined bits and would hide the
+    # undefined ones)
     return (
-        status & ~int(S.CLAMPED | S.WARNING) == RUNNING  # enabled, in our session and configuration, nothing else
+        status & ~int(S.CLAMPED | S.WARNING)
+        == RUNNING  # enabled, in our session and configuration, nothing else
         and faults & ~int(p.WARNING_FAULTS) == 0  # warnings only ...
         and bool(status & S.WARNING) == bool(faults)  # ... and shown by status.WARNING
         and inputs == 0  # no switch, amplifier fault or e-stop input
@@ -42,8 +44,13 @@ def documented_good(status: int, faults: int, inputs: int) -> bool:
 
 
 _good = st.builds(
-    lambda clamped, warn: (RUNNING | (S.CLAMPED if clamped else 0) | (S.WARNING if warn else 0), warn, 0),
-    st.booleans(), st.sampled_from([0, *map(int, p.WARNING_FAULTS), int(p.WARNING_FAULTS)]),
+    lambda clamped, warn: (
+        RUNNING | (S.CLAMPED if clamped else 0) | (S.WARNING if warn else 0),
+        warn,
+        0,
+    ),
+    st.booleans(),
+    st.sampled_from([0, *map(int, p.WARNING_FAULTS), int(p.WARNING_FAULTS)]),
 )
 _arbitrary = st.tuples(st.integers(0, 0xFFFF), st.integers(0, 0xFFFF), st.integers(0, 0xFF))
 
@@ -70,7 +77,8 @@ def test_runs_only_on_documented_good_words(words: tuple[int, int, int], after: 
         board.open()
         try:
             settings_ = LoopSettings.from_config(CFG, (after + TICKS_AFTER) / CFG.rate_hz)
-            r = ControlLoop(board, CONTROLLER, settings_, clock=MonotonicClock(), logger=log).run()  # type: ignore[arg-type]
+            # type: ignore[arg-type]
+            r = ControlLoop(board, CONTROLLER, settings_, clock=MonotonicClock(), logger=log).run()
         finally:
             board.close()
     assert spec.errors == [] and spec.fault_sample is not None
@@ -79,7 +87,11 @@ def test_runs_only_on_documented_good_words(words: tuple[int, int, int], after: 
         assert r.control_ticks == after + TICKS_AFTER
         return
     assert r.stop.kind in SAFETY_STOPS and r.stop.kind is not StopKind.OVERRUN, (r.stop, words)
-    assert r.control_ticks == after, (r.control_ticks, words)  # it stopped on the first sample with those words
+    # it stopped on the first sample with those words
+    assert r.control_ticks == after, (
+        r.control_ticks,
+        words,
+    )
     assert spec.enabled_force_after_fault() == []
     assert spec.applied[-1][1:] == (False, 0)  # and left the board disabled, zero force
     assert [e for e, _ in log.events].count("fault") == 1

@@ -27,7 +27,8 @@ TICK_VECTOR_WORD = 16 + 54  # TIM6_DAC_IRQn, after the SP and the 15 exception v
 REQUIRED = os.environ.get("ECP_RT_REQUIRE_TARGET_TOOLS") == "1"
 pytestmark = pytest.mark.skipif(
     shutil.which(PREFIX + "gcc") is None and not REQUIRED,
-    reason="arm-none-eabi-gcc not on PATH (apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi)",
+    reason="arm-none-eabi-gcc not on PATH (apt-get install gcc-arm-none-eabi "
+    "libnewlib-arm-none-eabi)",
 )
 PASSED_RE = re.compile(r"^ecpfw: (\d+) passed, (\d+) failed$", re.M)
 
@@ -56,7 +57,9 @@ def test_stm32_image_builds_and_passes_checks(image: Path) -> None:
 def test_checker_rejects_tick_vector_on_default_handler(image: Path, tmp_path: Path) -> None:
     elf = image / "ecp210_fw.elf"
     vectors = tmp_path / "vectors.bin"
-    extract = run(f"{PREFIX}objcopy", "-O", "binary", "--only-section=.isr_vector", str(elf), str(vectors))
+    extract = run(
+        f"{PREFIX}objcopy", "-O", "binary", "--only-section=.isr_vector", str(elf), str(vectors)
+    )
     assert extract.returncode == 0, extract.stderr
     nm = run(f"{PREFIX}nm", str(elf)).stdout.splitlines()
     default = int(next(line.split()[0] for line in nm if line.endswith(" Default_Handler")), 16)
@@ -64,7 +67,9 @@ def test_checker_rejects_tick_vector_on_default_handler(image: Path, tmp_path: P
     struct.pack_into("<I", table, 4 * TICK_VECTOR_WORD, default | 1)
     vectors.write_bytes(bytes(table))
     broken = tmp_path / "broken.elf"
-    patch = run(f"{PREFIX}objcopy", f"--update-section=.isr_vector={vectors}", str(elf), str(broken))
+    patch = run(
+        f"{PREFIX}objcopy", f"--update-section=.isr_vector={vectors}", str(elf), str(broken)
+    )
     assert patch.returncode == 0, patch.stderr
 
     result = run(sys.executable, str(CHECKER), str(broken))
@@ -73,21 +78,32 @@ def test_checker_rejects_tick_vector_on_default_handler(image: Path, tmp_path: P
     assert len(failed) == 1 and "TIM6_DAC_IRQHandler" in failed[0], result.stdout
 
 
-@pytest.mark.skipif(shutil.which("qemu-system-arm") is None and not REQUIRED, reason="qemu-system-arm not on PATH (apt-get install qemu-system-arm)")
+@pytest.mark.skipif(
+    shutil.which("qemu-system-arm") is None and not REQUIRED,
+    reason="qemu-system-arm not on PATH (apt-get install qemu-system-arm)",
+)
 def test_core_unit_tests_pass_on_an_emulated_cortex_m4(tmp_path: Path) -> None:
-    """The same unit tests as `make test`, built with the image's core objects, on QEMU's mps2-an386."""
+    """The same unit tests as `make test`, built with the image's core objects, on QEMU's
+    mps2-an386."""
     target = run("make", "-C", str(FW), f"BUILD={tmp_path}", "test-cm4")
     assert target.returncode == 0, target.stdout + target.stderr
     host = run("make", "-C", str(FW), f"BUILD={tmp_path / 'host'}", "test")
     assert host.returncode == 0, host.stdout + host.stderr
-    (t_pass, t_fail), (h_pass, h_fail) = (map(int, PASSED_RE.findall(r.stdout)[-1]) for r in (target, host))
-    assert t_fail == h_fail == 0 and t_pass == h_pass > 0  # every host test also ran, and passed, on the target
+    (t_pass, t_fail), (h_pass, h_fail) = (
+        map(int, PASSED_RE.findall(r.stdout)[-1]) for r in (target, host)
+    )
+    # every host test also ran, and passed, on the target
+    assert t_fail == h_fail == 0 and t_pass == h_pass > 0
 
 
-TICK_BUDGET_INSTRUCTIONS = 8400  # 10 % of a 1 ms period at 168 MHz, even at 2 cycles per instruction
+# 10 % of a 1 ms period at 168 MHz, even at 2 cycles per instruction
+TICK_BUDGET_INSTRUCTIONS = 8400
 
 
-@pytest.mark.skipif(shutil.which("qemu-system-arm") is None and not REQUIRED, reason="qemu-system-arm not on PATH (apt-get install qemu-system-arm)")
+@pytest.mark.skipif(
+    shutil.which("qemu-system-arm") is None and not REQUIRED,
+    reason="qemu-system-arm not on PATH (apt-get install qemu-system-arm)",
+)
 def test_board_tick_fits_its_instruction_budget_on_the_cortex_m4(tmp_path: Path) -> None:
     """`make bench-cm4` counts instructions per tick (QEMU -icount: deterministic, not a timing)."""
     result = run("make", "-C", str(FW), f"BUILD={tmp_path}", "bench-cm4")

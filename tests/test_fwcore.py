@@ -68,7 +68,9 @@ def test_c_host_suite_passes() -> None:
     """`make -C firmware_bridge test` (the C unit and stress tests) runs as part of pytest too."""
     make = shutil.which("make")
     assert make is not None, "make is required to build the firmware core"
-    proc = subprocess.run([make, "-s", "-C", str(fwcore._FW_DIR), "test"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [make, "-s", "-C", str(fwcore._FW_DIR), "test"], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "0 failed" in proc.stdout
 
@@ -117,7 +119,11 @@ def test_handshake_reply_decoded_by_python() -> None:
     assert (reply.proto_major, reply.proto_minor) == (p.PROTO_MAJOR, p.PROTO_MINOR)
     assert reply.sample_period_us == b.sample_period_us and reply.sample_rate_hz == 1000.0
     assert reply.counts_per_m == b.counts_per_m and reply.dac_bits == b.dac_bits
-    assert (reply.watchdog_min_us, reply.watchdog_max_us, reply.watchdog_us) == (3000, 1_000_000, 20000)
+    assert (reply.watchdog_min_us, reply.watchdog_max_us, reply.watchdog_us) == (
+        3000,
+        1_000_000,
+        20000,
+    )
     assert reply.force_limit_mn == 10000 and reply.force_limit_max_mn == 15000
     assert rig.core.status & p.Status.SESSION
 
@@ -180,7 +186,9 @@ def test_force_clamp_and_limit_switch_in_c() -> None:
     assert tel.force_mn == 10000 and tel.status & p.Status.CLAMPED
     rig.command(3.0)
     (tel,) = of_type(rig.tick(inputs=p.Input.LSW1_POS), p.Telemetry)
-    assert tel.force_mn == 0 and tel.status & p.Status.LIMIT_BLOCK and tel.inputs == p.Input.LSW1_POS
+    assert (
+        tel.force_mn == 0 and tel.status & p.Status.LIMIT_BLOCK and tel.inputs == p.Input.LSW1_POS
+    )
     assert tel.faults & p.Fault.LIMIT_HIT and rig.core.amp_enabled
     rig.command(-3.0)
     (tel,) = of_type(rig.tick(inputs=p.Input.LSW1_POS), p.Telemetry)
@@ -190,8 +198,16 @@ def test_force_clamp_and_limit_switch_in_c() -> None:
 def test_config_from_python_travel_limits_apply() -> None:
     rig = Rig()
     rig.hello()
-    rig.send(p.Config(watchdog_us=10000, force_limit_mn=5000, travel_min=(-100, -100), travel_max=(100, 100),
-                      travel_limits=True, enc_jump_max=0))
+    rig.send(
+        p.Config(
+            watchdog_us=10000,
+            force_limit_mn=5000,
+            travel_min=(-100, -100),
+            travel_max=(100, 100),
+            travel_limits=True,
+            enc_jump_max=0,
+        )
+    )
     assert of_type(rig.read(), p.Ack) == [p.Ack(p.MsgType.CONFIG, rig.seq)]
     assert rig.core.config()["force_limit_mn"] == 5000
     rig.tick()  # the first sample after power-up is the encoders' reference
@@ -237,10 +253,20 @@ HOST_TYPES = [t for t in p.MsgType if t < 0x80]
 
 
 @settings(max_examples=300)
-@given(st.lists(st.tuples(st.sampled_from(HOST_TYPES + [0x07, 0x42, 0x82]), st.integers(0, 0xFFFF),
-                          st.binary(max_size=30), st.booleans()), max_size=12))
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from([*HOST_TYPES, 7, 66, 130]),
+            st.integers(0, 0xFFFF),
+            st.binary(max_size=30),
+            st.booleans(),
+        ),
+        max_size=12,
+    )
+)
 def test_differential_validation_python_vs_c(records: list[tuple[int, int, bytes, bool]]) -> None:
-    """CRC-valid frames with arbitrary types and payloads (and some corrupted): both sides agree on which are valid."""
+    """CRC-valid frames with arbitrary types and payloads (and some corrupted): both sides agree on
+    which are valid."""
     rig = Rig()
     stream = bytearray()
     py_valid = 0
@@ -284,7 +310,11 @@ def test_can_link_python_to_c_and_back() -> None:
                 s = pairer.feed(msg)
                 if s:
                     samples.append(s)
-    assert reply is not None and reply.counts_per_m == (226600.0, 226600.0) and reply.watchdog_us == 20000
+    assert (
+        reply is not None
+        and reply.counts_per_m == (226600.0, 226600.0)
+        and reply.watchdog_us == 20000
+    )
     assert len(samples) == 12 and pairer.unpaired == 0
     # command over CAN, telemetry back
     core.rx_can(*p.can_encode(p.CanForceCommand(3000, 5, samples[-1].seq, True)))

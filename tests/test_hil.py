@@ -1,9 +1,10 @@
-"""The virtual rig (``ecp-hil serve``) end to end: the daemon over the serial pty and over SLCAN, the board's
-watchdog when the daemon is SIGKILLed, fault injection (corrupted, dropped, duplicated frames; a stalled board;
-a disconnect), the fault injector and the rig's events."""
+"""The virtual rig (``ecp-hil serve``) end to end: the daemon over the serial pty and over SLCAN,
+the board's watchdog when the daemon is SIGKILLed, fault injection (corrupted, dropped, duplicated
+frames; a stalled board; a disconnect), the fault injector and the rig's events."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import random
 import signal
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from hil_support import REPO, Rig, ecp_rt, write_config
 
 from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
@@ -20,7 +22,6 @@ from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
 from ecp_rt.scenarios import make_controller
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
-from hil_support import REPO, Rig, ecp_rt, write_config
 
 RT = ("--realtime", "20")  # SCHED_FIFO for the rig where permitted (an event says when it is not)
 
@@ -34,7 +35,12 @@ def test_frame_faults_in_order_with_delay_and_counts() -> None:
     assert ff.push(1, 0.0) == [] and ff.push(2, 0.001) == []
     s.update(delay_prob=0.0)
     assert ff.push(3, 0.002) == []  # held behind the delayed ones: a serial line does not reorder
-    assert ff.due(0.0049) == [] and ff.due(0.0051) == [1] and ff.due(0.0061) == [2, 3] and ff.next_due() is None
+    assert (
+        ff.due(0.0049) == []
+        and ff.due(0.0051) == [1]
+        and ff.due(0.0061) == [2, 3]
+        and ff.next_due() is None
+    )
     s.update(duplicate=1.0)
     assert ff.push(4, 0.01) == [4, 4]
     s.update(duplicate=0.0, corrupt=1.0)
@@ -56,7 +62,11 @@ def test_corruptions() -> None:
         bad = flip_bit(frame, rng)
         assert bad != frame and bad.endswith(b"\x00") and len(bad) == len(frame)
         line = garble_slcan_line(b"t18080001020304050607\r", rng)
-        assert line[0:1] == b"t" and line.endswith(b"\r") and any(c not in b"0123456789ABCDEF" for c in line[1:-1])
+        assert (
+            line[0:1] == b"t"
+            and line.endswith(b"\r")
+            and any(c not in b"0123456789ABCDEF" for c in line[1:-1])
+        )
     assert truncate_can((0x180, b"\x01\x02"), rng) == (0x180, b"\x01")
 
 
@@ -68,7 +78,11 @@ def test_serve_prints_the_device_then_json_events_and_stops_cleanly() -> None:
     rig = Rig("--transport", "serial")
     assert rig.path.startswith("/dev/pts/")
     ready = rig.wait_for("ready", 5)
-    assert ready["device"] == rig.path and ready["rate_hz"] == 1000.0 and ready["counts"] == [-2266, 2266]
+    assert (
+        ready["device"] == rig.path
+        and ready["rate_hz"] == 1000.0
+        and ready["counts"] == [-2266, 2266]
+    )
     rig.send("drop 2")
     assert rig.wait_for("control", 5)["ok"] is False
     rig.send("corrupt 0.5")
@@ -82,24 +96,47 @@ def test_serve_prints_the_device_then_json_events_and_stops_cleanly() -> None:
 
 @pytest.mark.hardware_like
 def test_serve_refuses_bad_options() -> None:
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "serve", "--transport", "serial", "--drop", "1.5"],
-                       cwd=REPO, capture_output=True, text=True, timeout=30)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "serve", "--transport", "serial", "--drop", "1.5"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 2 and "must be a probability in 0..1" in r.stderr
 
 
 @pytest.mark.hardware_like
 def test_zero_and_status_commands_over_the_serial_pty(tmp_path: Path) -> None:
-    cfg = write_config(tmp_path, "[initial]\nx0 = [-0.02, 0.0, 0.0, -0.02, 0.0]\n")  # carts still, mid-gap
+    # carts still, mid-gap
+    cfg = write_config(tmp_path, "[initial]\nx0 = [-0.02, 0.0, 0.0, -0.02, 0.0]\n")
     with Rig("--transport", "serial", "--config", cfg) as rig:
         ready = rig.wait_for("ready", 5)["counts"]
         r = ecp_rt("zero", "--backend", "serial", "--port", rig.path, "--config", cfg, "--json")
         assert r.returncode == 0, r.stderr
         d = json.loads(r.stdout)
-        assert d["counts_before"] == ready and d["counts_after"] == [0, 0] and d["positions_after_m"] == [0.0, 0.0]
+        assert (
+            d["counts_before"] == ready
+            and d["counts_after"] == [0, 0]
+            and d["positions_after_m"] == [0.0, 0.0]
+        )
         assert rig.wait_for("zero", 5)["counts"] == [0, 0]
-        r = ecp_rt("zero", "--backend", "serial", "--port", rig.path, "--config", cfg, "--carts", "1")
+        r = ecp_rt(
+            "zero", "--backend", "serial", "--port", rig.path, "--config", cfg, "--carts", "1"
+        )
         assert r.returncode == 0 and "cart(s) 1" in r.stdout, r.stderr
-        r = ecp_rt("status", "--backend", "serial", "--port", rig.path, "--config", cfg, "--watch", "0.25", "--json")
+        r = ecp_rt(
+            "status",
+            "--backend",
+            "serial",
+            "--port",
+            rig.path,
+            "--config",
+            cfg,
+            "--watch",
+            "0.25",
+            "--json",
+        )
         assert r.returncode == 0, r.stderr
         lines = [json.loads(line) for line in r.stdout.splitlines()]
         assert len(lines) == 3 and lines[0]["counts"][0] == 0 and lines[0]["status"] == [], lines
@@ -112,7 +149,9 @@ def test_zero_and_status_commands_over_the_serial_pty(tmp_path: Path) -> None:
 
 
 def _sim_error(cfg: str, duration: str) -> float:
-    r = ecp_rt("run", "--backend", "sim", "--fast", "--duration", duration, "--json", "--config", cfg)
+    r = ecp_rt(
+        "run", "--backend", "sim", "--fast", "--duration", duration, "--json", "--config", cfg
+    )
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)["final_error_m"]
 
@@ -123,7 +162,21 @@ def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> No
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", *RT) as rig:
         log = tmp_path / "serial.mcap"
-        r = ecp_rt("run", "--backend", "serial", "--port", rig.path, "--duration", "4", "--json", "--realtime", "--config", cfg, "--log", str(log))
+        r = ecp_rt(
+            "run",
+            "--backend",
+            "serial",
+            "--port",
+            rig.path,
+            "--duration",
+            "4",
+            "--json",
+            "--realtime",
+            "--config",
+            cfg,
+            "--log",
+            str(log),
+        )
         assert r.returncode == 0, r.stderr
         rig.wait_for("disable", 5)
     d = json.loads(r.stdout)
@@ -134,8 +187,15 @@ def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> No
     sim = _sim_error(cfg, "4")
     assert d["board_disabled"] and d["control_ticks"] == 4000
     # same controller, same plant; the board adds one sample of command delay
-    assert d["final_error_m"] < 2e-4 and abs(d["final_error_m"] - sim) < 1e-4, (d["final_error_m"], sim)
-    names = [e["event"] for e in rig.events if e["event"] in ("hello", "config", "enable", "disable", "watchdog_trip")]
+    assert d["final_error_m"] < 2e-4 and abs(d["final_error_m"] - sim) < 1e-4, (
+        d["final_error_m"],
+        sim,
+    )
+    names = [
+        e["event"]
+        for e in rig.events
+        if e["event"] in ("hello", "config", "enable", "disable", "watchdog_trip")
+    ]
     assert names == ["hello", "config", "enable", "disable"]
 
 
@@ -144,7 +204,19 @@ def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> No
 def test_daemon_regulates_over_slcan(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)  # board.can_interface = "slcan" is the default
     with Rig("--transport", "slcan", *RT) as rig:
-        r = ecp_rt("run", "--backend", "can", "--port", rig.path, "--duration", "3", "--json", "--realtime", "--config", cfg)
+        r = ecp_rt(
+            "run",
+            "--backend",
+            "can",
+            "--port",
+            rig.path,
+            "--duration",
+            "3",
+            "--json",
+            "--realtime",
+            "--config",
+            cfg,
+        )
         assert r.returncode == 0, r.stderr
         rig.wait_for("disable", 5)
     d = json.loads(r.stdout)
@@ -155,10 +227,27 @@ def test_daemon_regulates_over_slcan(tmp_path: Path) -> None:
 
 @pytest.mark.hardware_like
 def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
-    cfg = write_config(tmp_path, "[loop]\nmax_consecutive_overruns = 1000000\n[board]\nlink_timeout_s = 0.1\n")
+    cfg = write_config(
+        tmp_path, "[loop]\nmax_consecutive_overruns = 1000000\n[board]\nlink_timeout_s = 0.1\n"
+    )
     with Rig("--transport", "serial", *RT) as rig:
-        daemon = subprocess.Popen([sys.executable, "-m", "ecp_rt.cli", "run", "--backend", "serial", "--port", rig.path,
-                                   "--config", cfg], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        daemon = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ecp_rt.cli",
+                "run",
+                "--backend",
+                "serial",
+                "--port",
+                rig.path,
+                "--config",
+                cfg,
+            ],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             rig.wait_for("enable", 20)
             time.sleep(0.3)
@@ -168,8 +257,13 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
             daemon.kill()
             daemon.wait()
     watchdog_ms = load_config(cfg).board.watchdog_timeout_s * 1e3
-    assert trip["force_n"] == 0.0 and trip["amp_enabled"] is False and trip["watchdog_ms"] == watchdog_ms
-    # measured on the board's clock from the tick that received the last command: timeout + 2 ticks at most
+    assert (
+        trip["force_n"] == 0.0
+        and trip["amp_enabled"] is False
+        and trip["watchdog_ms"] == watchdog_ms
+    )
+    # measured on the board's clock from the tick that received the last command: timeout + 2
+    # ticks at most
     assert watchdog_ms < trip["since_last_command_ms"] <= watchdog_ms + 2.0
     assert rig.named("disable")[-1]["faults"] == ["WATCHDOG"]
 
@@ -178,11 +272,30 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
 def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", "--stall-at", "0.5", "--stall-ms", "400", *RT) as rig:
-        r = ecp_rt("run", "--backend", "serial", "--port", rig.path, "--duration", "10", "--json", "--config", cfg)
+        r = ecp_rt(
+            "run",
+            "--backend",
+            "serial",
+            "--port",
+            rig.path,
+            "--duration",
+            "10",
+            "--json",
+            "--config",
+            cfg,
+        )
         rig.wait_for("stall_end", 5)
     assert r.returncode == 5 and "no sample from the board for 100 ms (link lost)" in r.stderr
-    order = [e["event"] for e in rig.events if e["event"] in ("stall", "disable", "stall_end", "watchdog_trip")]
-    assert order == ["stall", "disable", "stall_end"]  # the daemon's disable reached the stalled board
+    order = [
+        e["event"]
+        for e in rig.events
+        if e["event"] in ("stall", "disable", "stall_end", "watchdog_trip")
+    ]
+    assert order == [
+        "stall",
+        "disable",
+        "stall_end",
+    ]  # the daemon's disable reached the stalled board
     assert rig.named("disable")[0]["force_n"] == 0.0
 
 
@@ -190,21 +303,54 @@ def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
 def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", "--disconnect-at", "0.5", *RT) as rig:
-        r = ecp_rt("run", "--backend", "serial", "--port", rig.path, "--duration", "10", "--json", "--config", cfg)
+        r = ecp_rt(
+            "run",
+            "--backend",
+            "serial",
+            "--port",
+            rig.path,
+            "--duration",
+            "10",
+            "--json",
+            "--config",
+            cfg,
+        )
         trip = rig.wait_for("watchdog_trip", 5)
-    assert r.returncode == 5 and f"serial link to the board lost ({rig.path}): " in r.stderr, r.stderr
-    assert "read failed" in r.stderr or "write failed: [Errno 5]" in r.stderr  # whichever call met the closed pty first
+    assert r.returncode == 5 and f"serial link to the board lost ({rig.path}): " in r.stderr, (
+        r.stderr
+    )
+    # whichever call met the closed pty first
+    assert "read failed" in r.stderr or "write failed: [Errno 5]" in r.stderr
     assert "Traceback" not in r.stderr
-    assert [e["event"] for e in rig.events if e["event"] in ("disconnect", "watchdog_trip")] == ["disconnect", "watchdog_trip"]
-    assert trip["force_n"] == 0.0 and trip["amp_enabled"] is False and trip["since_last_command_ms"] <= 200.0 + 2.0
+    assert [e["event"] for e in rig.events if e["event"] in ("disconnect", "watchdog_trip")] == [
+        "disconnect",
+        "watchdog_trip",
+    ]
+    assert (
+        trip["force_n"] == 0.0
+        and trip["amp_enabled"] is False
+        and trip["since_last_command_ms"] <= 200.0 + 2.0
+    )
 
 
 @pytest.mark.hardware_like
 def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> None:
-    """Both directions, with the H-infinity controller in the loop (driven here, in the test process)."""
+    """Both directions, with the H-infinity controller in the loop (driven here, in the test
+    process)."""
     cfg = load_config()
     controller = make_controller("hinf", cfg)
-    faults = ("--corrupt", "0.005", "--drop", "0.005", "--duplicate", "0.005", "--fault-direction", "both", "--seed", "1")
+    faults = (
+        "--corrupt",
+        "0.005",
+        "--drop",
+        "0.005",
+        "--duplicate",
+        "0.005",
+        "--fault-direction",
+        "both",
+        "--seed",
+        "1",
+    )
     with Rig("--transport", "serial", *faults, *RT) as rig:
         board = sb.create_board(cfg, rig.path)
         board.open()
@@ -225,13 +371,17 @@ def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> Non
     assert rstats["event"] == "stats"
     seqs = [s.seq for s in samples]
     assert seqs == sorted(set(seqs))  # no sample twice, none out of order
-    steps = [max(abs(a.counts[i] - b.counts[i]) for i in (0, 1)) for a, b in zip(samples, samples[1:])]
+    steps = [
+        max(abs(a.counts[i] - b.counts[i]) for i in (0, 1)) for a, b in itertools.pairwise(samples)
+    ]
     assert max(steps) < 200  # no corrupted value got through (the carts move < 1 mm per ms)
     assert first_fault is None, first_fault  # isolated errors: counted, the run goes on
-    assert stats["bad_frames"] > 0 and stats["bad_crc"] > 0  # corrupted telemetry, dropped by the CRC check
+    # corrupted telemetry, dropped by the CRC check
+    assert stats["bad_frames"] > 0 and stats["bad_crc"] > 0
     assert stats["samples_lost"] > 0 and stats["seq_gaps"] > 0  # dropped (and corrupted) telemetry
     assert stats["duplicates"] > 0  # duplicated telemetry, never returned twice
     assert stats["board_rx_bad"] > 0  # corrupted commands, rejected by the board
     core = rstats["core"]
-    assert core["rx_bad_crc"] > 0 and core["rx_dup_cmd"] > 0 and core["cmd_gaps"] > 0  # seen on the board's side
+    # seen on the board's side
+    assert core["rx_bad_crc"] > 0 and core["rx_dup_cmd"] > 0 and core["cmd_gaps"] > 0
     assert core["watchdog_trips"] == 0

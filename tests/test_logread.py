@@ -27,10 +27,26 @@ def make_sample(i: int) -> Sample:
     """A smoothly varying sample with quantized counts and full-precision floats."""
     c = (round(6798 * math.sin(i * 2e-3)), round(4532 * math.cos(i * 1e-3)))
     return Sample(
-        1000.0 + i * 1e-3 + 1e-7 * math.sin(i), i * 1e-3, i, c, (c[0] / 226600, c[1] / 226600),
-        (math.sin(i * 1e-3) / 3, math.cos(i * 1e-3) / 7, i * 1e-6 / 3, -0.01 * math.sin(i * 3e-3), 0.1 / 3),
-        -0.0123 * math.sin(i * 1e-3), 4.9 * math.sin(i * 2e-3), 0.1 + 0.2, 0.3, 25.5, 150.0, 1,
-    )  # fmt: skip
+        1000.0 + i * 1e-3 + 1e-7 * math.sin(i),
+        i * 1e-3,
+        i,
+        c,
+        (c[0] / 226600, c[1] / 226600),
+        (
+            math.sin(i * 1e-3) / 3,
+            math.cos(i * 1e-3) / 7,
+            i * 1e-6 / 3,
+            -0.01 * math.sin(i * 3e-3),
+            0.1 / 3,
+        ),
+        -0.0123 * math.sin(i * 1e-3),
+        4.9 * math.sin(i * 2e-3),
+        0.1 + 0.2,
+        0.3,
+        25.5,
+        150.0,
+        1,
+    )
 
 
 def write_log(path: Path, n: int) -> list[Sample]:
@@ -91,7 +107,13 @@ def test_summary_of_complete_log(complete_log: tuple[Path, list[Sample]]) -> Non
     path, samples = complete_log
     with open_log(path) as r:
         s = r.summary
-        assert (s.samples, s.events, s.truncated, r.truncated, s.dropped) == (3000, 2, False, False, 0)
+        assert (s.samples, s.events, s.truncated, r.truncated, s.dropped) == (
+            3000,
+            2,
+            False,
+            False,
+            0,
+        )
         assert s.t_start_s == samples[0].t_host_s and s.t_end_s == samples[-1].t_host_s
         assert s.duration_s == pytest.approx(2.999, abs=1e-5)
         assert s.bytes == path.stat().st_size
@@ -114,7 +136,9 @@ def test_cut_file_reads_up_to_last_complete_chunk(
     assert r.metadata()["config"] == {"toml": "a = 1\n"}
 
 
-def test_damaged_chunk_stops_reading_there(complete_log: tuple[Path, list[Sample]], tmp_path: Path) -> None:
+def test_damaged_chunk_stops_reading_there(
+    complete_log: tuple[Path, list[Sample]], tmp_path: Path
+) -> None:
     path, samples = complete_log
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF
@@ -135,15 +159,18 @@ def test_header_only_file_is_truncated_and_empty(tmp_path: Path) -> None:
     assert r.summary.t_start_s is None and r.summary.duration_s == 0.0
 
 
-WRITER_SCRIPT = textwrap.dedent(
-    """
+WRITER_SCRIPT = (
+    textwrap.dedent(
+        """
     import math, sys, time
     sys.path.insert(0, sys.argv[2])
     from ecp_rt.mcaplog import McapLogger
     from ecp_rt.sample import Sample
     """
-) + inspect.getsource(make_sample) + textwrap.dedent(
-    """
+    )
+    + inspect.getsource(make_sample)
+    + textwrap.dedent(
+        """
     log = McapLogger(sys.argv[1])
     log.write_metadata("config", {"toml": "a = 1"})
     log.log_event("enable", {})
@@ -156,6 +183,7 @@ WRITER_SCRIPT = textwrap.dedent(
         if i % 250 == 0:
             print(i, flush=True)
     """
+    )
 )
 
 
@@ -164,8 +192,10 @@ def test_sigkill_leaves_a_readable_log(tmp_path: Path) -> None:
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-c", WRITER_SCRIPT, str(path), str(REPO)],
-        stdout=subprocess.PIPE, text=True, cwd=REPO,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     try:
         logged = 0
         assert proc.stdout is not None
@@ -203,13 +233,21 @@ def test_csv_export(complete_log: tuple[Path, list[Sample]], tmp_path: Path) -> 
         assert float(row[col["t_host [s]"]]) == s.t_host_s  # full precision
         assert int(row[col["seq"]]) == s.seq
         assert (int(row[col["counts_1 [count]"]]), int(row[col["counts_2 [count]"]])) == s.counts
-        assert tuple(float(row[col[f"xi_{k} [{u}]"]]) for k, u in enumerate(["m", "m/s", "m s", "m", "m/s"], 1)) == s.xi
+        assert (
+            tuple(
+                float(row[col[f"xi_{k} [{u}]"]])
+                for k, u in enumerate(["m", "m/s", "m s", "m", "m/s"], 1)
+            )
+            == s.xi
+        )
         assert float(row[col["tau [N]"]]) == s.tau_n and int(row[col["status"]]) == s.status
     buf = io.StringIO()
     assert to_csv(open_log(path), buf) == len(samples)
     assert buf.getvalue() == out.read_text()
 
 
-def test_csv_to_unwritable_path_is_a_clear_error(complete_log: tuple[Path, list[Sample]], tmp_path: Path) -> None:
+def test_csv_to_unwritable_path_is_a_clear_error(
+    complete_log: tuple[Path, list[Sample]], tmp_path: Path
+) -> None:
     with pytest.raises(LogError, match="cannot write CSV"):
         to_csv(open_log(complete_log[0]), tmp_path / "no" / "dir" / "x.csv")

@@ -1,4 +1,5 @@
-"""The control loop: absolute deadlines without drift, overrun policy, safety stops, shutdown, real-time setup."""
+"""The control loop: absolute deadlines without drift, overrun policy, safety stops, shutdown,
+real-time setup."""
 
 from __future__ import annotations
 
@@ -8,22 +9,23 @@ import random
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 
 from ecp_rt import realtime as realtime_mod
 from ecp_rt.backends.sim import SimBoard
-from ecp_rt.config import load_config
-from ecp_rt.errors import ConfigError
-from ecp_rt.control import ControlOutput, PIController
-from ecp_rt.hal import BoardError, BoardSample, Status
 from ecp_rt.clock import MonotonicClock, VirtualClock
+from ecp_rt.config import load_config
+from ecp_rt.control import ControlOutput, PIController
+from ecp_rt.errors import ConfigError
+from ecp_rt.hal import BoardError, BoardSample, Status
 from ecp_rt.loop import ControlLoop, LoopSettings, guard_force
 from ecp_rt.realtime import LatencyHistogram, apply_realtime
-from ecp_rt.stop import StopFlag, StopKind, StopReason
 from ecp_rt.sample import Sample
+from ecp_rt.stop import StopFlag, StopKind, StopReason
 
 CFG = load_config()
 PERIOD = 1.0 / CFG.rate_hz
@@ -40,7 +42,9 @@ class ListLogger:
     def log_sample(self, s: Sample) -> None:
         self.samples.append(s)
 
-    def log_event(self, kind: str, detail: dict[str, Any] | None = None, t_host_s: float | None = None) -> None:
+    def log_event(
+        self, kind: str, detail: dict[str, Any] | None = None, t_host_s: float | None = None
+    ) -> None:
         self.events.append((kind, dict(detail or {})))
 
     @property
@@ -51,7 +55,9 @@ class ListLogger:
 class SpyBoard:
     """Wraps a SimBoard: records every force written, can alter samples or swallow writes."""
 
-    def __init__(self, inner: SimBoard, alter: Callable[[BoardSample], BoardSample | None] | None = None) -> None:
+    def __init__(
+        self, inner: SimBoard, alter: Callable[[BoardSample], BoardSample | None] | None = None
+    ) -> None:
         self.inner = inner
         self.units = inner.units
         self.alter = alter
@@ -83,8 +89,12 @@ class SpyBoard:
 class Counting:
     """A controller wrapper: counts steps, optionally simulates compute time or misbehaves."""
 
-    def __init__(self, inner: Any, before: Callable[[int], None] | None = None,
-                 result: Callable[[int, ControlOutput], ControlOutput] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        inner: Any,
+        before: Callable[[int], None] | None = None,
+        result: Callable[[int, ControlOutput], ControlOutput] | None = None,
+    ) -> None:
         self.inner, self.before, self.result = inner, before, result
         self.name, self.rate_hz = inner.name, inner.rate_hz
         self.n = 0
@@ -109,7 +119,9 @@ def make(duration: float | None = 1.0, cfg=CFG, alter=None, controller=None, clo
     board = SpyBoard(inner, alter)
     ctl = controller or Counting(PIController(cfg))
     log = ListLogger()
-    lp = ControlLoop(board, ctl, LoopSettings.from_config(cfg, duration), clock=clock, logger=log, **kw)
+    lp = ControlLoop(
+        board, ctl, LoopSettings.from_config(cfg, duration), clock=clock, logger=log, **kw
+    )
     return lp, board, ctl, log, clock
 
 
@@ -124,21 +136,28 @@ def assert_safe_end(board: SpyBoard, log: ListLogger, kind: StopKind) -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-# ---- timing ---------------------------------------------------------------------------------------
+# ---- timing --------------------------------------------------------------------------------------
 
 
 def test_virtual_clock_deadlines_exact_no_drift_with_jittery_compute() -> None:
     rng = random.Random(3)
     clock = VirtualClock()
-    ctl = Counting(PIController(CFG), before=lambda n: clock.advance(rng.uniform(0.0, 0.9) * PERIOD))
+    ctl = Counting(
+        PIController(CFG), before=lambda n: clock.advance(rng.uniform(0.0, 0.9) * PERIOD)
+    )
     lp, board, _, log, _ = make(duration=20.0, controller=ctl, clock=clock)
     r = lp.run()
     assert r.stop.kind is StopKind.DURATION and r.control_ticks == 20_000 and r.overruns == 0
     ctl_samples = log.samples[: r.control_ticks]
     assert all(s.lateness_us == 0.0 for s in ctl_samples)
-    # tick k is processed exactly at its absolute deadline t0 + k * period, after 20 000 jittery ticks
+    # tick k is processed exactly at its absolute deadline t0 + k * period, after 20 000
+    # jittery ticks
     assert all(s.t_host_s == s.seq * PERIOD for s in ctl_samples)
-    assert r.lateness_us == {"p50": 0.0, "p99": 0.0, "max": 0.0} and r.board_time_s == pytest.approx(20.0)
+    assert r.lateness_us == {
+        "p50": 0.0,
+        "p99": 0.0,
+        "max": 0.0,
+    } and r.board_time_s == pytest.approx(20.0)
     assert_safe_end(board, log, StopKind.DURATION)
 
 
@@ -154,22 +173,28 @@ def test_one_sample_logged_per_tick_and_the_shutdown_record() -> None:
 
 @pytest.mark.parametrize("ppm", [-100.0, 100.0])
 def test_deadlines_follow_a_board_clock_a_little_off_the_hosts(ppm: float) -> None:
-    """A board crystal 100 ppm slow (or fast): without correction the slow one would look 3 ms late after 30 s."""
+    """A board crystal 100 ppm slow (or fast): without correction the slow one would look 3 ms late
+    after 30 s."""
     clock = VirtualClock()
     board_cfg = CFG.with_overrides({"loop": {"rate_hz": CFG.rate_hz * (1.0 - ppm * 1e-6)}})
     inner = SimBoard(board_cfg, clock=clock)
     inner.open()
     board, log = SpyBoard(inner), ListLogger()
-    lp = ControlLoop(board, PIController(CFG), LoopSettings.from_config(CFG, 30.0), clock=clock, logger=log)
+    lp = ControlLoop(
+        board, PIController(CFG), LoopSettings.from_config(CFG, 30.0), clock=clock, logger=log
+    )
     r = lp.run()
     assert r.stop.kind is StopKind.DURATION and r.overruns == 0
-    assert r.lateness_us["max"] <= 2 * abs(ppm) * 0.25 + 1.0  # at most two 0.25 s windows of drift (us)
+    # at most two 0.25 s windows of drift (us)
+    assert r.lateness_us["max"] <= 2 * abs(ppm) * 0.25 + 1.0
 
 
 def test_overrun_policy_stops_after_n_consecutive_misses() -> None:
     cfg = CFG.with_overrides({"loop": {"max_consecutive_overruns": 5}})
     clock = VirtualClock()
-    ctl = Counting(PIController(cfg), before=lambda n: clock.advance(1.5 * PERIOD) if n >= 100 else None)
+    ctl = Counting(
+        PIController(cfg), before=lambda n: clock.advance(1.5 * PERIOD) if n >= 100 else None
+    )
     lp, board, _, log, _ = make(duration=2.0, cfg=cfg, controller=ctl, clock=clock)
     r = lp.run()
     assert r.stop.kind is StopKind.OVERRUN and "5 consecutive deadline misses" in r.stop.message
@@ -180,7 +205,9 @@ def test_overrun_policy_stops_after_n_consecutive_misses() -> None:
 
 def test_isolated_overruns_are_counted_not_fatal() -> None:
     clock = VirtualClock()
-    ctl = Counting(PIController(CFG), before=lambda n: clock.advance(1.2 * PERIOD) if n % 50 == 7 else None)
+    ctl = Counting(
+        PIController(CFG), before=lambda n: clock.advance(1.2 * PERIOD) if n % 50 == 7 else None
+    )
     lp, _, _, log, _ = make(duration=1.0, controller=ctl, clock=clock)
     r = lp.run()
     assert r.stop.kind is StopKind.DURATION and r.overruns == 20
@@ -192,7 +219,9 @@ def test_real_time_slow_controller_stops_with_a_clear_reason() -> None:
     # 40 in a row: more than a stall of the host itself makes (VMs: up to ~20 ms), so the slow
     # controller (2.5 periods per step from tick 50 on) is what stops the run
     cfg = CFG.with_overrides({"loop": {"max_consecutive_overruns": 40}})
-    ctl = Counting(PIController(cfg), before=lambda n: time.sleep(2.5 * PERIOD) if n >= 50 else None)
+    ctl = Counting(
+        PIController(cfg), before=lambda n: time.sleep(2.5 * PERIOD) if n >= 50 else None
+    )
     lp, board, _, log, _ = make(duration=2.0, cfg=cfg, controller=ctl, clock=MonotonicClock())
     r = lp.run()
     assert r.stop.kind is StopKind.OVERRUN and "40 consecutive deadline misses" in r.stop.message
@@ -217,15 +246,31 @@ def test_nan_from_the_controller_never_reaches_the_board() -> None:
     assert_safe_end(board, log, StopKind.NAN)
 
 
-@pytest.mark.parametrize("bit", [Status.ENCODER_FAULT, Status.BOARD_FAULT, Status.ESTOP, Status.PROTOCOL_FAULT, Status.LINK_FAULT])
+@pytest.mark.parametrize(
+    "bit",
+    [
+        Status.ENCODER_FAULT,
+        Status.BOARD_FAULT,
+        Status.ESTOP,
+        Status.PROTOCOL_FAULT,
+        Status.LINK_FAULT,
+    ],
+)
 def test_fault_bit_stops_before_the_controller_runs(bit: Status) -> None:
-    """A fault bit is a safety stop (exit 6); a link fault is a link stop, like a lost link (exit 5)."""
-    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status | bit) if s.seq == 30 else s)
+    """A fault bit is a safety stop (exit 6); a link fault is a link stop, like a lost link (exit
+    5)."""
+    lp, board, ctl, log, _ = make(
+        alter=lambda s: s._replace(status=s.status | bit) if s.seq == 30 else s
+    )
     r = lp.run()
     kind = StopKind.LINK if bit is Status.LINK_FAULT else StopKind.FAULT
     assert r.stop.kind is kind and (bit is Status.LINK_FAULT or bit.name in r.stop.message)
     assert ctl.n == r.control_ticks == 29  # samples 1..29; sample 30 never reached the controller
-    assert log.samples[29].seq == 30 and log.samples[29].tau_n == 0.0 and math.isnan(log.samples[29].tau_cmd_n)
+    assert (
+        log.samples[29].seq == 30
+        and log.samples[29].tau_n == 0.0
+        and math.isnan(log.samples[29].tau_cmd_n)
+    )
     assert_safe_end(board, log, kind)
 
 
@@ -234,32 +279,44 @@ def test_watchdog_trip_of_the_board_stops_the_loop() -> None:
     board.drop_writes_after = 20  # the commands stop reaching the board
     r = lp.run()
     assert r.stop.kind is StopKind.FAULT and "WATCHDOG_TRIPPED" in r.stop.message
-    assert r.control_ticks == 20 + int(round(CFG.board.watchdog_timeout_s / PERIOD))
+    assert r.control_ticks == 20 + round(CFG.board.watchdog_timeout_s / PERIOD)
     assert log.events[-1][0] == "shutdown"
 
 
 def test_board_dropping_the_amplifier_stops() -> None:
-    lp, board, _, log, _ = make(alter=lambda s: s._replace(status=s.status & ~Status.ENABLED) if s.seq == 40 else s)
+    lp, _board, _, _log, _ = make(
+        alter=lambda s: s._replace(status=s.status & ~Status.ENABLED) if s.seq == 40 else s
+    )
     r = lp.run()
-    assert r.stop.kind is StopKind.FAULT and "disabled the amplifier" in r.stop.message and r.control_ticks == 39
+    assert (
+        r.stop.kind is StopKind.FAULT
+        and "disabled the amplifier" in r.stop.message
+        and r.control_ticks == 39
+    )
 
 
 def test_board_that_never_enables_stops() -> None:
-    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status & ~Status.ENABLED))
+    lp, _board, _ctl, _log, _ = make(alter=lambda s: s._replace(status=s.status & ~Status.ENABLED))
     r = lp.run()
-    assert r.stop.kind is StopKind.FAULT and "did not report the amplifier enabled" in r.stop.message
+    assert (
+        r.stop.kind is StopKind.FAULT and "did not report the amplifier enabled" in r.stop.message
+    )
     assert r.control_ticks == round(0.1 * CFG.rate_hz)
 
 
 def test_limit_switch_stops() -> None:
-    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(status=s.status | Status.LIMIT_SWITCH) if s.seq == 25 else s)
+    lp, board, ctl, log, _ = make(
+        alter=lambda s: s._replace(status=s.status | Status.LIMIT_SWITCH) if s.seq == 25 else s
+    )
     r = lp.run()
     assert r.stop.kind is StopKind.TRAVEL and "limit switch" in r.stop.message and ctl.n == 24
     assert_safe_end(board, log, StopKind.TRAVEL)
 
 
 def test_implausible_encoder_jump_stops() -> None:
-    lp, board, ctl, log, _ = make(alter=lambda s: s._replace(counts=(s.counts[0] + 5000, s.counts[1])) if s.seq == 40 else s)
+    lp, board, ctl, log, _ = make(
+        alter=lambda s: s._replace(counts=(s.counts[0] + 5000, s.counts[1])) if s.seq == 40 else s
+    )
     r = lp.run()
     assert r.stop.kind is StopKind.JUMP and "implausible encoder jump" in r.stop.message
     assert ctl.n == 39
@@ -268,7 +325,7 @@ def test_implausible_encoder_jump_stops() -> None:
 
 def test_travel_limit_stops_before_any_force() -> None:
     cfg = CFG.with_overrides({"safety": {"travel_max_m": 0.005}})  # cart 2 starts at +0.01 m
-    lp, board, ctl, log, _ = make(cfg=cfg)
+    lp, board, ctl, _log, _ = make(cfg=cfg)
     r = lp.run()
     assert r.stop.kind is StopKind.TRAVEL and "outside the travel" in r.stop.message
     assert ctl.n == 0 and r.control_ticks == 0 and board.forces == [0.0, 0.0]
@@ -300,7 +357,7 @@ def test_board_error_is_a_link_stop() -> None:
             raise BoardError("cable pulled")
         return s
 
-    lp, board, _, log, _ = make(alter=fail)
+    lp, board, _, _log, _ = make(alter=fail)
     r = lp.run()  # not raised: a stop with its result, so the daemon can report it
     assert r.stop.kind is StopKind.LINK and "cable pulled" in r.stop.message
     assert board.forces[-1] == 0.0 and board.calls[-1] == "disable"
@@ -311,10 +368,16 @@ def test_board_error_is_a_link_stop() -> None:
 
 def test_signal_flag_stops_at_the_next_tick() -> None:
     flag = StopFlag()
-    ctl = Counting(PIController(CFG), before=lambda n: flag.on_signal(signal.SIGTERM) if n == 99 else None)
+    ctl = Counting(
+        PIController(CFG), before=lambda n: flag.on_signal(signal.SIGTERM) if n == 99 else None
+    )
     lp, board, _, log, _ = make(duration=None, controller=ctl, stop_flag=flag)
     r = lp.run()
-    assert r.stop.kind is StopKind.SIGNAL and r.stop.signum == signal.SIGTERM and "SIGTERM" in r.stop.message
+    assert (
+        r.stop.kind is StopKind.SIGNAL
+        and r.stop.signum == signal.SIGTERM
+        and "SIGTERM" in r.stop.message
+    )
     assert r.control_ticks == 100
     assert_safe_end(board, log, StopKind.SIGNAL)
 
@@ -332,7 +395,11 @@ def test_log_writer_failure_stops() -> None:
     lp, board, _, log, _ = make()
     log.error = OSError(28, "No space left on device")
     r = lp.run()
-    assert r.stop.kind is StopKind.LOG and "No space left" in r.stop.message and board.forces[-1] == 0.0
+    assert (
+        r.stop.kind is StopKind.LOG
+        and "No space left" in r.stop.message
+        and board.forces[-1] == 0.0
+    )
 
 
 def test_run_twice_starts_afresh() -> None:
@@ -344,7 +411,7 @@ def test_run_twice_starts_afresh() -> None:
     assert r.control_ticks == 200 and r.samples == 201 and lp.lateness.n == lp.compute.n == 200
 
 
-# ---- helpers --------------------------------------------------------------------------------------
+# ---- helpers -------------------------------------------------------------------------------------
 
 
 def test_guard_force_and_histogram() -> None:
@@ -364,10 +431,23 @@ def test_realtime_setup_falls_back_with_warnings(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
     monkeypatch.setattr(realtime_mod, "_libc", lambda: None)
-    cfg = CFG.with_overrides({"loop": {"sched_fifo_priority": 80, "cpu_affinity": 0, "lock_memory": True, "cpu_dma_latency_us": -1}})
+    cfg = CFG.with_overrides(
+        {
+            "loop": {
+                "sched_fifo_priority": 80,
+                "cpu_affinity": 0,
+                "lock_memory": True,
+                "cpu_dma_latency_us": -1,
+            }
+        }
+    )
     rt = apply_realtime(cfg)
     text = " ".join(rt.warnings)
-    assert "mlockall failed" in text and "SCHED_FIFO priority 80 not permitted" in text and "cannot pin" in text
+    assert (
+        "mlockall failed" in text
+        and "SCHED_FIFO priority 80 not permitted" in text
+        and "cannot pin" in text
+    )
     assert [a for a in rt.applied if not a.startswith("GIL switch interval")] == []
     rt.restore()
 
@@ -382,13 +462,20 @@ def test_realtime_setup_applies_and_restores() -> None:
 
 
 def test_cpu_dma_latency_is_held_while_running_and_released(tmp_path: Path) -> None:
-    qos = tmp_path / "cpu_dma_latency"  # a file in place of the PM QoS device: what was written, and when closed
+    # a file in place of the PM QoS device: what was written, and when closed
+    qos = tmp_path / "cpu_dma_latency"
     qos.write_bytes(b"")
     rt = realtime_mod.RealtimeSetup()
     realtime_mod._hold_cpu_dma_latency(7, rt, str(qos))
-    assert qos.read_bytes() == (7).to_bytes(4, sys.byteorder) and rt.applied == [f"CPU wake-up latency held at 7 us ({qos})"]
+    assert qos.read_bytes() == (7).to_bytes(4, sys.byteorder) and rt.applied == [
+        f"CPU wake-up latency held at 7 us ({qos})"
+    ]
+
     def held() -> bool:
-        return any(os.path.realpath(f"/proc/self/fd/{fd}") == str(qos) for fd in os.listdir("/proc/self/fd"))
+        return any(
+            os.path.realpath(f"/proc/self/fd/{fd}") == str(qos)
+            for fd in os.listdir("/proc/self/fd")
+        )
 
     assert held()
     rt.restore()
@@ -400,13 +487,23 @@ def test_cpu_dma_latency_is_held_while_running_and_released(tmp_path: Path) -> N
 
 def test_gil_switch_interval_is_set_in_real_time_runs_and_restored() -> None:
     before = sys.getswitchinterval()
-    rt = apply_realtime(CFG.with_overrides({"loop": {"gil_switch_interval_us": 50.0}}), scheduling=False)
-    assert sys.getswitchinterval() == pytest.approx(50e-6) and rt.applied[0] == f"GIL switch interval 50 us (was {before * 1e6:g} us)"
-    assert [a.split(" (")[0] for a in rt.applied[1:]] == ["timer slack 1 ns"]  # unprivileged, so also without --realtime
+    rt = apply_realtime(
+        CFG.with_overrides({"loop": {"gil_switch_interval_us": 50.0}}), scheduling=False
+    )
+    assert (
+        sys.getswitchinterval() == pytest.approx(50e-6)
+        and rt.applied[0] == f"GIL switch interval 50 us (was {before * 1e6:g} us)"
+    )
+    assert [a.split(" (")[0] for a in rt.applied[1:]] == [
+        "timer slack 1 ns"
+    ]  # unprivileged, so also without --realtime
     rt.restore()
     assert sys.getswitchinterval() == before
-    rt = apply_realtime(CFG.with_overrides({"loop": {"gil_switch_interval_us": 0.0}}), scheduling=False)
-    assert not any(a.startswith("GIL") for a in rt.applied) and sys.getswitchinterval() == before  # 0: Python's own
+    rt = apply_realtime(
+        CFG.with_overrides({"loop": {"gil_switch_interval_us": 0.0}}), scheduling=False
+    )
+    # 0: Python's own
+    assert not any(a.startswith("GIL") for a in rt.applied) and sys.getswitchinterval() == before
     rt.restore()
     with pytest.raises(ConfigError, match="gil_switch_interval_us"):
         CFG.with_overrides({"loop": {"gil_switch_interval_us": -1.0}})

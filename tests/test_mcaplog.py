@@ -65,7 +65,9 @@ def test_independent_ros2msg_cdr_decoder_agrees(tmp_path: Path) -> None:
         s = make_sample(i)
         for field in Sample._fields:
             got, want = getattr(m, field), getattr(s, field)
-            assert (list(got) if isinstance(want, tuple) else got) == (list(want) if isinstance(want, tuple) else want)
+            assert (list(got) if isinstance(want, tuple) else got) == (
+                list(want) if isinstance(want, tuple) else want
+            )
 
 
 def test_round_trip_samples_events_metadata(tmp_path: Path) -> None:
@@ -74,7 +76,9 @@ def test_round_trip_samples_events_metadata(tmp_path: Path) -> None:
     P = np.random.default_rng(0).normal(size=(5, 5))
     with McapLogger(path) as log:
         log.write_metadata("config", {"toml": '[plant]\nm1 = 1.3\nname = "rig \u00e9"\n'})
-        log.write_metadata("design", {"gamma": repr(4.8), "gamma_min": repr(1.6), "P": encode_array(P)})
+        log.write_metadata(
+            "design", {"gamma": repr(4.8), "gamma_min": repr(1.6), "P": encode_array(P)}
+        )
         log.log_event("enable", {"by": "test"}, t_host_s=999.5)
         for s in samples:
             log.log_sample(s)
@@ -97,7 +101,13 @@ def test_round_trip_samples_events_metadata(tmp_path: Path) -> None:
     assert events[1].detail["code"] == 3 and events[1].detail["value"] == 0.5
     assert events[2].detail == {"reason": "end of test"}
     summ = r.summary
-    assert (summ.samples, summ.events, summ.dropped, summ.truncated, summ.problem) == (1500, 3, 0, False, None)
+    assert (summ.samples, summ.events, summ.dropped, summ.truncated, summ.problem) == (
+        1500,
+        3,
+        0,
+        False,
+        None,
+    )
     assert (summ.t_start_s, summ.t_end_s) == (samples[0].t_host_s, samples[-1].t_host_s)
 
 
@@ -120,7 +130,9 @@ def test_one_message_per_sample_no_loss_at_normal_rate(tmp_path: Path) -> None:
     assert summary.statistics.chunk_count >= n // 260  # chunks of at most ~0.25 s at 1 kHz
     r = open_log(path)
     assert [s.seq for s in r.samples()] == list(range(n))
-    assert [m.log_time for m in _messages(path, "/sample")] == [int(make_sample(i).t_host_s * 1e9) for i in range(n)]
+    assert [m.log_time for m in _messages(path, "/sample")] == [
+        int(make_sample(i).t_host_s * 1e9) for i in range(n)
+    ]
 
 
 def _messages(path: Path, topic: str) -> list:
@@ -150,7 +162,11 @@ def test_full_queue_drops_are_counted_and_logged(tmp_path: Path) -> None:
     kept = [s.seq for s in r.samples()]
     assert kept == list(range(len(kept))) and len(kept) == stats.samples_written
     drops = [e for e in r.events() if e.kind == "drop"]
-    assert drops and drops[-1].detail["final"] and drops[-1].detail["total_samples"] == stats.samples_dropped
+    assert (
+        drops
+        and drops[-1].detail["final"]
+        and drops[-1].detail["total_samples"] == stats.samples_dropped
+    )
     assert sum(e.detail["samples"] for e in drops) == stats.samples_dropped
     assert r.summary.dropped == stats.samples_dropped
 
@@ -196,7 +212,9 @@ def test_events_without_time_use_the_logger_clock(tmp_path: Path) -> None:
         log.log_event("enable")
         with pytest.raises(ValueError, match="t_host_s"):
             log.log_event("bad", {}, t_host_s=-1.0)
-    assert [(e.t_host_s, e.kind) for e in open_log(tmp_path / "v.mcap").events()] == [(42.0, "enable")]
+    assert [(e.t_host_s, e.kind) for e in open_log(tmp_path / "v.mcap").events()] == [
+        (42.0, "enable")
+    ]
 
 
 def test_after_close_samples_count_as_dropped(tmp_path: Path) -> None:

@@ -1,4 +1,5 @@
-"""Tests of the simulated plant against closed-form solutions, invariants and the interface contract."""
+"""Tests of the simulated plant against closed-form solutions, invariants and the interface
+contract."""
 
 from __future__ import annotations
 
@@ -30,7 +31,9 @@ def cfg_with(plant=None, sim=None, **sections):
 FRICTIONLESS = {"sigma01": 0.0, "sigma02": 0.0, "fc1": 0.0, "fc2": 0.0}
 
 
-def run(plant: SimulatedPlant, n: int, force: float = 0.0) -> list[tuple[float, float, float, float]]:
+def run(
+    plant: SimulatedPlant, n: int, force: float = 0.0
+) -> list[tuple[float, float, float, float]]:
     out = []
     for _ in range(n):
         plant.step(force)
@@ -105,7 +108,7 @@ def test_saturation_and_nonfinite_force():
     assert a.state == b.state
 
 
-# ---------------------------------------------------------------------------- friction: Filippov stick-slip
+# ---------------------------------------------------------------------------- friction: Filippov st
 
 # a gap so wide that the carts never touch: each cart is an independent block
 WIDE = {"c": 10.0}
@@ -124,7 +127,7 @@ def test_block_slides_to_rest_exactly_and_stays():
     x2s, _ = block_exact(ts2, -v2, p2.m2, p2.sigma02, p2.fc2)
 
     worst = 0.0
-    n = int(math.ceil(max(ts1, ts2) / p.dt)) + 500
+    n = math.ceil(max(ts1, ts2) / p.dt) + 500
     for _ in range(n):
         p.step(0.0)
         t = p.t
@@ -132,7 +135,9 @@ def test_block_slides_to_rest_exactly_and_stays():
         e1 = block_exact(min(t, ts1), v1, p1.m1, p1.sigma01, p1.fc1)
         e2 = block_exact(min(t, ts2), -v2, p2.m2, p2.sigma02, p2.fc2)
         worst = max(worst, abs(qi - q10 - e1[0]), abs(-(qo - q20) - e2[0]))
-        worst = max(worst, abs(vi - (e1[1] if t < ts1 else 0.0)), abs(-vo - (e2[1] if t < ts2 else 0.0)))
+        worst = max(
+            worst, abs(vi - (e1[1] if t < ts1 else 0.0)), abs(-vo - (e2[1] if t < ts2 else 0.0))
+        )
         if t > ts1:
             assert vi == 0.0  # exactly at rest, no chattering through zero
         if t > ts2:
@@ -163,7 +168,9 @@ def test_stop_time_is_located_inside_the_step(substeps):
     run(p, int(ts / p.dt) + 20)
     (ev,) = [e for e in p.events if e.cart == 1]
     assert ev.kind == "stick" and ev.t == pytest.approx(ts, abs=1e-10)
-    assert p.state[0] - q0 == pytest.approx(block_exact(ts, v0, pp.m1, pp.sigma01, pp.fc1)[0], abs=1e-11)
+    assert p.state[0] - q0 == pytest.approx(
+        block_exact(ts, v0, pp.m1, pp.sigma01, pp.fc1)[0], abs=1e-11
+    )
 
 
 def test_force_below_coulomb_level_never_moves_a_cart():
@@ -222,7 +229,8 @@ def test_breakaway_under_a_ramp_and_reverse_slide():
 
 
 def test_stuck_cart_is_pushed_off_through_the_contact():
-    """Cart 2 sticks until the spring force reaches Fc2; cart 1 keeps pushing with a constant force."""
+    """Cart 2 sticks until the spring force reaches Fc2; cart 1 keeps pushing with a constant
+    force."""
     cfg = cfg_with(plant={"sigma01": 0.0})
     pp = cfg.plant
     p = SimulatedPlant(cfg, x0=[0.0] * 5)
@@ -235,7 +243,8 @@ def test_stuck_cart_is_pushed_off_through_the_contact():
             assert p.state[2] == qo0  # exactly still while stuck
     assert kinds[:3] == [(1, "breakaway"), (0, "engage"), (2, "breakaway")]
     # between engage and breakaway cart 1 (sigma0 = 0) compresses the spring from 0 to Fc2/k:
-    # m1 x'' = F - Fc1 - k x, x(0) = 0, x'(0) = v_e, so x = A + B sin(w t) + C cos(w t), A = (F - Fc1)/k
+    # m1 x'' = F - Fc1 - k x, x(0) = 0, x'(0) = v_e, so x = A + B sin(w t) + C cos(w t), A =
+    # (F - Fc1)/k
     ev = {(e.cart, e.kind): e.t for e in p.events}
     t_engage = ev[(0, "engage")]
     v_e = math.sqrt(2.0 * (0.5 - pp.fc1) / pp.m1 * (pp.c / 2.0))  # constant acceleration over c/2
@@ -255,7 +264,8 @@ def test_stuck_cart_is_pushed_off_through_the_contact():
 
 
 def test_preloaded_contact_sticks_each_cart_independently():
-    """Carts at rest with a compressed spring: each sticks while the spring force is within its Fc."""
+    """Carts at rest with a compressed spring: each sticks while the spring force is within its
+    Fc."""
     pp = BASE.plant
     # T = 0.16 N: below both Coulomb levels (0.3, 0.2): nothing moves, ever
     p = SimulatedPlant(BASE, x0=[pp.c / 2 + 0.16 / pp.k, 0.0, 0.0, 0.0, 0.0])
@@ -263,7 +273,8 @@ def test_preloaded_contact_sticks_each_cart_independently():
     run(p, 300)
     assert p.state == start and p.sticking == (True, True)
     assert p.transmitted_force_n == pytest.approx(0.16, rel=1e-9)
-    # T = 0.25 N: cart 2 (Fc2 = 0.2) is pushed off, cart 1 (Fc1 = 0.3) holds; cart 2 then sticks again
+    # T = 0.25 N: cart 2 (Fc2 = 0.2) is pushed off, cart 1 (Fc1 = 0.3) holds; cart 2 then
+    # sticks again
     p = SimulatedPlant(BASE, x0=[pp.c / 2 + 0.25 / pp.k, 0.0, 0.0, 0.0, 0.0])
     qi0, _, qo0, _ = p.state
     for _ in range(500):
@@ -317,7 +328,13 @@ def test_engaged_linear_motion_matches_matrix_exponential():
     # state (qi, vi, qo, vo); T = k (qi - qo + off - half)
     off = pp.ab + pp.c / 2
     a = np.array(
-        [[0, 1, 0, 0], [-k / m1, -s1 / m1, k / m1, 0], [0, 0, 0, 1], [k / m2, 0, -k / m2, -s2 / m2]], dtype=float
+        [
+            [0, 1, 0, 0],
+            [-k / m1, -s1 / m1, k / m1, 0],
+            [0, 0, 0, 1],
+            [k / m2, 0, -k / m2, -s2 / m2],
+        ],
+        dtype=float,
     )
     b = np.array([0.0, (force - k * (off - half)) / m1, 0.0, k * (off - half) / m2])
     aug = np.zeros((5, 5))
@@ -342,7 +359,9 @@ def test_deadzone_transmitted_force():
         p.step(f)
         qi, _, qo, _ = p.state
         d = qi - qo + pp.ab + pp.c / 2
-        assert p.transmitted_force_n == pytest.approx(model.deadzone_force(d, pp.k, pp.c), rel=1e-12)
+        assert p.transmitted_force_n == pytest.approx(
+            model.deadzone_force(d, pp.k, pp.c), rel=1e-12
+        )
     assert p.transmitted_force_n != 0.0
 
 
@@ -350,29 +369,43 @@ def test_deadzone_transmitted_force():
 @pytest.mark.parametrize("with_disturbance", [False, True])
 def test_smooth_backlash_force_and_trajectory(shape, with_disturbance):
     cfg = BASE.with_overrides(
-        {"simulation": {"backlash_model": "smooth"}, "plant": {"fc1": 0.0, "fc2": 0.0}, "design": {"smooth_backlash": shape}}
+        {
+            "simulation": {"backlash_model": "smooth"},
+            "plant": {"fc1": 0.0, "fc2": 0.0},
+            "design": {"smooth_backlash": shape},
+        }
     )
     pp = cfg.plant
     hs = model.smooth_eta_scale(pp.c, shape)
     off = pp.ab + pp.c / 2
     amp = 0.2 if with_disturbance else 0.0
-    p = SimulatedPlant(cfg, x0=[0.0, 0.15, 0.0, 0.0, 0.0], disturbance=lambda t: (amp * math.sin(10 * t), 0.0))
+    p = SimulatedPlant(
+        cfg, x0=[0.0, 0.15, 0.0, 0.0, 0.0], disturbance=lambda t: (amp * math.sin(10 * t), 0.0)
+    )
 
     def rhs(t, y):
         qi, vi, qo, vo = y
         tr = model.smooth_force(qi - qo + off, pp.k, hs)
-        return [vi, (0.3 - tr - pp.sigma01 * vi + amp * math.sin(10 * t)) / pp.m1, vo, (tr - pp.sigma02 * vo) / pp.m2]
+        return [
+            vi,
+            (0.3 - tr - pp.sigma01 * vi + amp * math.sin(10 * t)) / pp.m1,
+            vo,
+            (tr - pp.sigma02 * vo) / pp.m2,
+        ]
 
     n = 1000
     ts = [(i + 1) * p.dt for i in range(n)]
-    ref = solve_ivp(rhs, (0.0, ts[-1]), list(p.state), method="DOP853", t_eval=ts, rtol=1e-13, atol=1e-15)
+    ref = solve_ivp(
+        rhs, (0.0, ts[-1]), list(p.state), method="DOP853", t_eval=ts, rtol=1e-13, atol=1e-15
+    )
     worst = 0.0
     for i in range(n):
         p.step(0.3)
         qi, _, qo, _ = p.state
         assert p.transmitted_force_n == model.smooth_force(qi - qo + off, pp.k, hs)
         worst = max(worst, max(abs(a - b) for a, b in zip(p.state, ref.y[:, i])))
-    # RK4 itself is at round-off; the disturbance held at sub-step midpoints costs O(h^2) (~5e-9 m here)
+    # RK4 itself is at round-off; the disturbance held at sub-step midpoints costs O(h^2)
+    # (~5e-9 m here)
     assert worst < (1e-8 if with_disturbance else 1e-12)
 
 
@@ -400,7 +433,8 @@ def test_dahl_approaches_coulomb_for_large_stiffness():
 
 
 def test_dahl_presliding_matches_a_stiff_ode_solution():
-    """Below Fc the Dahl model only pre-slides (it creeps a little: a known Dahl property, eq 10 as written)."""
+    """Below Fc the Dahl model only pre-slides (it creeps a little: a known Dahl property, eq 10 as
+    written)."""
     sigma1 = 1e5
     cfg = cfg_with(plant=WIDE, sim={"friction_model": "dahl", "dahl_sigma1": [sigma1, sigma1]})
     pp = cfg.plant
@@ -409,13 +443,20 @@ def test_dahl_presliding_matches_a_stiff_ode_solution():
     q0 = p.state[0]
 
     def rhs(t, y):
-        q, v, fd = y
+        _q, v, fd = y
         return [v, (f - pp.sigma01 * v - fd) / pp.m1, model.dahl_rate(fd, v, sigma1, pp.fc1)]
 
     n = 100
     ts = [(i + 1) * p.dt for i in range(n)]
-    ref = solve_ivp(rhs, (0, ts[-1]), [0.0, 0.0, 0.0], method="Radau", t_eval=ts, rtol=1e-11,
-                    atol=[1e-15, 1e-13, 1e-12])
+    ref = solve_ivp(
+        rhs,
+        (0, ts[-1]),
+        [0.0, 0.0, 0.0],
+        method="Radau",
+        t_eval=ts,
+        rtol=1e-11,
+        atol=[1e-15, 1e-13, 1e-12],
+    )
     for i in range(n):
         p.step(f)
         assert p.state[0] - q0 == pytest.approx(ref.y[0, i], abs=1e-12)
@@ -437,7 +478,7 @@ def test_dahl_constant_force_steady_velocity_matches_coulomb():
     assert p.dahl_state[0] == pytest.approx(pp.fc1, rel=1e-12)
 
 
-# ---------------------------------------------------------------------------- general path = fast path
+# ---------------------------------------------------------------------------- general path = fast p
 
 
 @pytest.mark.parametrize("with_disturbance", [False, True])
@@ -459,7 +500,9 @@ def test_general_integrator_agrees_with_the_fast_linear_path(with_disturbance):
     assert max(abs(a - b) for a, b in zip(fast.state, slow.state)) < 1e-12
 
 
-@pytest.mark.parametrize("overrides", [{}, {"backlash_model": "smooth"}, {"friction_model": "dahl"}])
+@pytest.mark.parametrize(
+    "overrides", [{}, {"backlash_model": "smooth"}, {"friction_model": "dahl"}]
+)
 def test_closed_loop_trajectory_is_converged_in_the_substep_count(overrides):
     """Stick-slip, contact and feedback together: 5 and 20 sub-steps give the same trajectory."""
     runs = []
@@ -476,7 +519,7 @@ def test_closed_loop_trajectory_is_converged_in_the_substep_count(overrides):
     assert np.max(np.abs(a - b)) < 1e-11
 
 
-# ---------------------------------------------------------------------------- energy bound (property)
+# ---------------------------------------------------------------------------- energy bound (propert
 
 
 @settings(max_examples=40, deadline=None)
@@ -505,7 +548,7 @@ def test_energy_never_increases_without_input(x1, x2, x4, x5, friction, backlash
     assert p.event_overflows == 0
 
 
-# ---------------------------------------------------------------------------- encoder and disturbance
+# ---------------------------------------------------------------------------- encoder and disturban
 
 
 def test_quantization_to_counts():

@@ -51,8 +51,21 @@ def test_cobs_roundtrip(data: bytes) -> None:
     assert p.cobs_decode(enc) == data
 
 
-REPLY = p.HelloReply(1, 0, (1, 2, 3), 12, int(p.Caps.SERIAL | p.Caps.CAN), 1000, (226600.0, 2266.5), 15000, 10000,
-                     20000, 3000, 1_000_000, 20000)
+REPLY = p.HelloReply(
+    1,
+    0,
+    (1, 2, 3),
+    12,
+    int(p.Caps.SERIAL | p.Caps.CAN),
+    1000,
+    (226600.0, 2266.5),
+    15000,
+    10000,
+    20000,
+    3000,
+    1_000_000,
+    20000,
+)
 
 MESSAGES: list[p.Message] = [
     p.Hello(),
@@ -63,8 +76,17 @@ MESSAGES: list[p.Message] = [
     p.Estop(),
     p.Zero(1),
     REPLY,
-    p.Telemetry(2**32 - 1, (-(2**31), 2**31 - 1), -10000, int(p.Status.ENABLED | p.Status.CONFIGURED),
-                int(p.Fault.ENC_RANGE), 7, 1, int(p.Input.LSW2_POS), 65535),
+    p.Telemetry(
+        2**32 - 1,
+        (-(2**31), 2**31 - 1),
+        -10000,
+        int(p.Status.ENABLED | p.Status.CONFIGURED),
+        int(p.Fault.ENC_RANGE),
+        7,
+        1,
+        int(p.Input.LSW2_POS),
+        65535,
+    ),
     p.FaultReport(123, 3, 1, 0x80, 9),
     p.Ack(p.MsgType.CONFIG, 77),
     p.Nack(p.MsgType.CONFIG, 78, p.AckCode.BUSY),
@@ -88,9 +110,17 @@ def test_payload_layouts_are_documented_sizes() -> None:
     sizes = {type(m): len(m.pack()) for m in MESSAGES}
     assert sizes[p.Hello] == 4 and sizes[p.ForceCommand] == 8 and sizes[p.Config] == 28
     assert sizes[p.HelloReply] == 44 and sizes[p.Telemetry] == 28 and sizes[p.FaultReport] == 12
-    assert sizes[p.Ack] == 4 and sizes[p.Estop] == 0 and sizes[p.ClearFault] == 4 and sizes[p.Zero] == 4
+    assert (
+        sizes[p.Ack] == 4
+        and sizes[p.Estop] == 0
+        and sizes[p.ClearFault] == 4
+        and sizes[p.Zero] == 4
+    )
     # a known frame, byte for byte (also asserted against the C core in test_fwcore)
-    assert p.encode_frame(p.ForceCommand(2500, 7, True), 42).hex() == "0202022a03c4090102070201055c830ea100"
+    assert (
+        p.encode_frame(p.ForceCommand(2500, 7, True), 42).hex()
+        == "0202022a03c4090102070201055c830ea100"
+    )
 
 
 def test_force_from_newtons() -> None:
@@ -115,7 +145,11 @@ def _raw_frame(mtype: int, seq: int, payload: bytes, *, rsv: int = 0) -> bytes:
     [
         (_raw_frame(0x42, 1, b"abcd"), "type"),
         (_raw_frame(p.MsgType.FORCE_COMMAND, 1, bytes(7)), "length"),
-        (_raw_frame(p.MsgType.FORCE_COMMAND, 1, bytes(6) + b"\x02\x00"), "length"),  # undefined flag
+        # undefined flag
+        (
+            _raw_frame(p.MsgType.FORCE_COMMAND, 1, bytes(6) + b"\x02\x00"),
+            "length",
+        ),
         (_raw_frame(p.MsgType.TELEMETRY, 1, bytes(26) + b"\x01\x00"), "length"),  # reserved field
         (_raw_frame(p.MsgType.HELLO, 1, b"\x01\x00\x00\x00", rsv=1), "header"),
         (p.cobs_encode(b"\x01\x02\x03"), "short"),
@@ -148,7 +182,7 @@ def test_decoder_resynchronises_and_counts() -> None:
     dec = p.FrameDecoder()
     frames = []
     for i in range(0, len(stream), 7):  # arbitrary chunking
-        frames += dec.feed(stream[i:i + 7])
+        frames += dec.feed(stream[i : i + 7])
     assert frames == [p.Frame(1, p.Hello())] * 2
     assert dec.stats.frames == 2
     # "12" and the half frame are broken COBS, the 100-byte run is oversize, two empty blocks
@@ -176,7 +210,9 @@ def test_fuzz_random_bytes_never_raise_and_never_yield_garbage(chunks: list[byte
     st.lists(st.sampled_from(MESSAGES), min_size=1, max_size=8),
     st.data(),
 )
-def test_fuzz_corrupted_frames_are_never_accepted(msgs: list[p.Message], data: st.DataObject) -> None:
+def test_fuzz_corrupted_frames_are_never_accepted(
+    msgs: list[p.Message], data: st.DataObject
+) -> None:
     """Valid frames interleaved with corrupted copies: exactly the valid ones come out, in order."""
     stream = bytearray()
     expected = []
@@ -241,8 +277,15 @@ def test_can_saturation_pairing_and_info() -> None:
 
 @pytest.mark.parametrize(
     "can_id, data",
-    [(0x123, b""), (p.CanId.FORCE_CMD, bytes(4)), (p.CanId.FORCE_CMD, bytes(4) + b"\x02"), (p.CanId.CONTROL, b"\x09\x00\x00\x00"),
-     (p.CanId.CONFIG, b"\x09" + bytes(4)), (p.CanId.INFO, b"\x0b" + bytes(4)), (p.CanId.TELEM_A, bytes(7))],
+    [
+        (0x123, b""),
+        (p.CanId.FORCE_CMD, bytes(4)),
+        (p.CanId.FORCE_CMD, bytes(4) + b"\x02"),
+        (p.CanId.CONTROL, b"\x09\x00\x00\x00"),
+        (p.CanId.CONFIG, b"\x09" + bytes(4)),
+        (p.CanId.INFO, b"\x0b" + bytes(4)),
+        (p.CanId.TELEM_A, bytes(7)),
+    ],
 )
 def test_can_decode_rejects(can_id: int, data: bytes) -> None:
     with pytest.raises(p.ProtocolError):

@@ -1,4 +1,5 @@
-"""Replay: bit-exact with the logged config and design, what-if with another config or controller."""
+"""Replay: bit-exact with the logged config and design, what-if with another config or
+controller."""
 
 from __future__ import annotations
 
@@ -35,7 +36,9 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 @pytest.mark.parametrize("name", ["hinf", "hinf-nominal", "pi", "500hz"])
 def test_replay_with_the_logged_config_is_bit_exact(logs: dict[str, Path], name: str) -> None:
     res = replay(logs[name])
-    n_ctl = [e for e in open_log(logs[name]).events() if e.kind == "shutdown"][-1].detail["control_ticks"]
+    n_ctl = [e for e in open_log(logs[name]).events() if e.kind == "shutdown"][-1].detail[
+        "control_ticks"
+    ]
     assert res.samples == n_ctl > 0
     assert res.max_abs_force_diff_n == 0.0 and res.exact and res.position_mismatches == 0
     assert res.design_source == ("none" if name == "pi" else "log")
@@ -43,21 +46,45 @@ def test_replay_with_the_logged_config_is_bit_exact(logs: dict[str, Path], name:
 
 
 @pytest.mark.slow
-def test_replay_with_another_config_shows_the_difference(logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_replay_with_another_config_shows_the_difference(
+    logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     other = tmp_path / "other.toml"
     other.write_text("[design]\nrho = 300.0\n[loop]\nrate_hz = 2000.0\n")
-    assert main(["replay", str(logs["hinf"]), "--config", str(other), "--json", "--plot", str(tmp_path / "fig")]) == 0
+    assert (
+        main(
+            [
+                "replay",
+                str(logs["hinf"]),
+                "--config",
+                str(other),
+                "--json",
+                "--plot",
+                str(tmp_path / "fig"),
+            ]
+        )
+        == 0
+    )
     d = json.loads(capsys.readouterr().out)
     assert d["design_source"] == "recomputed" and not d["exact"]
-    assert d["max_abs_force_diff_n"] > 0.01 and d["rms_force_diff_n"] > 0 and d["max_diff_t_board_s"] is not None
+    assert (
+        d["max_abs_force_diff_n"] > 0.01
+        and d["rms_force_diff_n"] > 0
+        and d["max_diff_t_board_s"] is not None
+    )
     assert any("logged rate 1000 Hz" in n for n in d["notes"])  # the replay runs at the logged rate
     assert len(d["plots"]) == 3 and all(Path(p).exists() for p in d["plots"])
 
 
 def test_replay_with_another_controller(logs: dict[str, Path]) -> None:
     res = replay(logs["hinf"], controller="hinf-nominal")
-    assert res.controller == "hinf-nominal" and res.design_source == "log" and res.max_abs_force_diff_n > 0
-    res = replay(logs["pi"], controller="hinf")  # a PI log has no H-infinity design: computed from its config
+    assert (
+        res.controller == "hinf-nominal"
+        and res.design_source == "log"
+        and res.max_abs_force_diff_n > 0
+    )
+    # a PI log has no H-infinity design: computed from its config
+    res = replay(logs["pi"], controller="hinf")
     assert res.design_source == "recomputed" and res.samples > 0
 
 
@@ -66,7 +93,9 @@ def test_design_is_rebuilt_exactly_and_tampering_is_detected(logs: dict[str, Pat
     meta = r.metadata()["design"]
     cfg = logged_config(r)
     design = design_from_log(meta, cfg)
-    assert np.array_equal(design.P, decode_array(meta["P"])) and design.gamma == json.loads(meta["gamma"])
+    assert np.array_equal(design.P, decode_array(meta["P"])) and design.gamma == json.loads(
+        meta["gamma"]
+    )
     tampered = dict(meta, A=encode_array(decode_array(meta["A"]) * 1.0000001))
     with pytest.raises(LogError, match="matrix A"):
         design_from_log(tampered, cfg)
@@ -74,16 +103,24 @@ def test_design_is_rebuilt_exactly_and_tampering_is_detected(logs: dict[str, Pat
         design_from_log({k: v for k, v in meta.items() if k != "Z"}, cfg)
 
 
-def test_replay_steps_on_the_logged_filter_not_a_recomputed_one(logs: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
-    """A machine whose matrix exponential rounds differently (simulated by nudging it) still replays exactly."""
+def test_replay_steps_on_the_logged_filter_not_a_recomputed_one(
+    logs: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A machine whose matrix exponential rounds differently (simulated by nudging it) still replays
+    exactly."""
     import ecp_rt.control as control
 
     exact_zoh = control.zoh_discretize
-    monkeypatch.setattr(control, "zoh_discretize", lambda F, dt: tuple(m * (1 + 1e-12) for m in exact_zoh(F, dt)))
+    monkeypatch.setattr(
+        control, "zoh_discretize", lambda F, dt: tuple(m * (1 + 1e-12) for m in exact_zoh(F, dt))
+    )
     res = replay(logs["hinf"])
     assert res.design_source == "log" and res.exact and not res.notes
-    r = open_log(logs["hinf"])  # the nudge is real: a filter recomputed here differs from the logged one
-    recomputed = control.filter_coefficients(design_from_log(r.metadata()["design"], logged_config(r)), logged_config(r), 1000.0)
+    # the nudge is real: a filter recomputed here differs from the logged one
+    r = open_log(logs["hinf"])
+    recomputed = control.filter_coefficients(
+        design_from_log(r.metadata()["design"], logged_config(r)), logged_config(r), 1000.0
+    )
     assert not np.array_equal(recomputed.Phi, decode_array(r.metadata()["design"]["Phi"]))
 
 
@@ -91,7 +128,12 @@ def test_logged_filter_is_checked(logs: dict[str, Path]) -> None:
     meta = open_log(logs["hinf"]).metadata()["design"]
     coeffs = coefficients_from_log(meta)
     assert coeffs is not None and coeffs.rate_hz == 1000.0 and coeffs.spectral_radius < 1.0
-    assert coefficients_from_log({k: v for k, v in meta.items() if k not in ("Phi", "Gamma", "GammaL", "K_total")}) is None
+    assert (
+        coefficients_from_log(
+            {k: v for k, v in meta.items() if k not in ("Phi", "Gamma", "GammaL", "K_total")}
+        )
+        is None
+    )
     with pytest.raises(LogError, match="lacks 'GammaL'"):
         coefficients_from_log({k: v for k, v in meta.items() if k != "GammaL"})
     unstable = dict(meta, Phi=encode_array(decode_array(meta["Phi"]) * 2.0))
@@ -107,7 +149,9 @@ def test_cli_replay_text(logs: dict[str, Path], capsys: pytest.CaptureFixture[st
     assert "bit-exact" in out and "force diff max 0 N" in out
 
 
-def test_a_log_not_written_by_the_daemon(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_log_not_written_by_the_daemon(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path = tmp_path / "plain.mcap"
     with McapLogger(path):
         pass

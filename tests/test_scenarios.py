@@ -1,5 +1,5 @@
-"""The paper's experiments in simulation, against the design targets of docs/design.md section 7 (default rig,
-paper's initial conditions).
+"""The paper's experiments in simulation, against the design targets of docs/design.md section 7
+(default rig, paper's initial conditions).
 
 The default weights and gains were chosen with bench/scan_design.py for robustness over a set of
 plant and initial-condition perturbations (docs/design.md, "Tuning"); these tests check the
@@ -75,13 +75,21 @@ def test_trace_is_consistent(runs, cfg):
 
 @pytest.mark.parametrize(
     "override",
-    [{"plant": {"fc1": 0.40, "fc2": 0.27}}, {"plant": {"m1": 1.45, "k": 330.0}}, {"initial": {"x0": [-0.01, 0.0, 0.0, 0.01, 0.0]}}],
+    [
+        {"plant": {"fc1": 0.40, "fc2": 0.27}},
+        {"plant": {"m1": 1.45, "k": 330.0}},
+        {"initial": {"x0": [-0.01, 0.0, 0.0, 0.01, 0.0]}},
+    ],
     ids=["friction+33%", "m1+12%,k-18%", "small-x0"],
 )
 def test_hinf_reaches_set_point_under_perturbation(cfg, override):
     """Designed for the nominal rig, run on a perturbed one: still within 0.5 mm by 3.1 s."""
     des = design_from_config(cfg)
     perturbed = cfg.with_overrides(override)
-    m = metrics(run_closed_loop(perturbed, make_controller("hinf", perturbed, des), SCENARIOS["unperturbed"], 10.0))
+    m = metrics(
+        run_closed_loop(
+            perturbed, make_controller("hinf", perturbed, des), SCENARIOS["unperturbed"], 10.0
+        )
+    )
     assert m["settling_time_s"] is not None and m["settling_time_s"] <= 3.1
     assert m["final_error_m"] <= 1e-4

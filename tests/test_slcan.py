@@ -1,5 +1,6 @@
-"""ecp-rt's SLCAN bus (ecp_rt.backends.slcan): the strict line parser, noise on the adapter's serial side,
-and a run over the virtual rig's SLCAN adapter that goes on through noise bytes, counting them."""
+"""ecp-rt's SLCAN bus (ecp_rt.backends.slcan): the strict line parser, noise on the adapter's serial
+side, and a run over the virtual rig's SLCAN adapter that goes on through noise bytes, counting
+them."""
 
 from __future__ import annotations
 
@@ -8,12 +9,12 @@ import tty
 from collections.abc import Iterator
 
 import pytest
+from hil_support import Rig
 
 from ecp_rt.backends import can as cb
 from ecp_rt.backends.slcan import SlcanBus, SlcanLineError, parse_line
 from ecp_rt.config import load_config
 from ecp_rt.hal import Status
-from hil_support import Rig
 
 CFG = load_config()
 
@@ -24,7 +25,12 @@ def test_parse_line_accepts_exactly_the_slcan_grammar() -> None:
     m = parse_line(b"t1003C409071234\r")  # DLC 3 and a 4-digit time stamp
     assert m is not None and bytes(m.data) == bytes.fromhex("C40907")
     m = parse_line(b"T000001FF2ABCD\r")
-    assert m is not None and m.is_extended_id and m.arbitration_id == 0x1FF and bytes(m.data) == b"\xab\xcd"
+    assert (
+        m is not None
+        and m.is_extended_id
+        and m.arbitration_id == 0x1FF
+        and bytes(m.data) == b"\xab\xcd"
+    )
     m = parse_line(b"r1004\r")
     assert m is not None and m.is_remote_frame and m.dlc == 4
     for reply in (b"\r", b"z\r", b"Z\r", b"V1013\r", b"NECP0\r", b"F00\r"):
@@ -32,8 +38,16 @@ def test_parse_line_accepts_exactly_the_slcan_grammar() -> None:
     with pytest.raises(SlcanLineError) as refused:
         parse_line(b"\a")
     assert refused.value.refused
-    for bad in (b"\x85t1808000102030405\r", b"t18\x8580001020304050607\r", b"t1809\r", b"t18080001\r", b"t1G00\r",
-                b"x1800\r", b"t1800 \r", b"t1802ABC\r"):  # fmt: skip
+    for bad in (
+        b"\x85t1808000102030405\r",
+        b"t18\x8580001020304050607\r",
+        b"t1809\r",
+        b"t18080001\r",
+        b"t1G00\r",
+        b"x1800\r",
+        b"t1800 \r",
+        b"t1802ABC\r",
+    ):
         with pytest.raises(SlcanLineError) as e:
             parse_line(bad)
         assert not e.value.refused, bad
@@ -55,7 +69,8 @@ def adapter() -> Iterator[tuple[int, SlcanBus]]:
 
 
 def test_a_noise_byte_costs_one_line_not_the_link(adapter: tuple[int, SlcanBus]) -> None:
-    """python-can 4.6.1 raises CanOperationError on a byte >= 0x80 and never recovers; this bus drops one line."""
+    """python-can 4.6.1 raises CanOperationError on a byte >= 0x80 and never recovers; this bus
+    drops one line."""
     master, bus = adapter
     frame = b"t18080001020304050607\r"
     os.write(master, frame + b"\x85" + frame + b"t18\xff80001020304050607\r" + frame)
@@ -71,12 +86,15 @@ def test_a_noise_byte_costs_one_line_not_the_link(adapter: tuple[int, SlcanBus])
 
 
 def test_recv_does_not_block_beyond_its_timeout(adapter: tuple[int, SlcanBus]) -> None:
-    """recv(0) with nothing on the line returns None (python-can's own waits its 1 ms serial timeout per byte)."""
+    """recv(0) with nothing on the line returns None (python-can's own waits its 1 ms serial timeout
+    per byte)."""
     master, bus = adapter
     assert bus.recv(0.0) is None
     os.write(master, b"t280484090000\r")
     m = bus.recv(0.5)
-    assert m is not None and m.arbitration_id == 0x280 and bytes(m.data) == bytes.fromhex("84090000")
+    assert (
+        m is not None and m.arbitration_id == 0x280 and bytes(m.data) == bytes.fromhex("84090000")
+    )
 
 
 def test_garbage_without_a_line_end_is_dropped(adapter: tuple[int, SlcanBus]) -> None:
@@ -93,8 +111,8 @@ def test_garbage_without_a_line_end_is_dropped(adapter: tuple[int, SlcanBus]) ->
 
 @pytest.mark.hardware_like
 def test_run_goes_on_through_noise_bytes_on_the_slcan_line() -> None:
-    """Noise bytes on the adapter's serial side while the driver runs at 1 kHz: counted, the frames they hit
-    dropped, every sample in order and fault-free, the amplifier on to the end."""
+    """Noise bytes on the adapter's serial side while the driver runs at 1 kHz: counted, the frames
+    they hit dropped, every sample in order and fault-free, the amplifier on to the end."""
     with Rig("--transport", "slcan", "--realtime", "20") as rig:
         board = cb.CanBoard(CFG, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0})
         board.open()
@@ -111,8 +129,11 @@ def test_run_goes_on_through_noise_bytes_on_the_slcan_line() -> None:
         board.close()
         rig.wait_for("disable", 5)
     assert stats["bad_adapter"] >= 3 and stats["dead"] is None and stats["link_fault"] is None
-    assert not any(s.status & Status.faults() for s in samples) and samples[-1].status & Status.ENABLED
+    assert (
+        not any(s.status & Status.faults() for s in samples) and samples[-1].status & Status.ENABLED
+    )
     seqs = [s.seq for s in samples]
     assert seqs == sorted(set(seqs))
-    assert stats["samples_lost"] <= 3 + stats["telemetry_unpaired"]  # at most the frames the noise landed in
+    # at most the frames the noise landed in
+    assert stats["samples_lost"] <= 3 + stats["telemetry_unpaired"]
     assert [e["ok"] for e in rig.events if e["event"] == "control"] == [True, True, True]

@@ -1,4 +1,5 @@
-"""Interface-board backends behind :class:`ecp_rt.hal.Board`, selected by name (:data:`ecp_rt.hal.BACKENDS`).
+"""Interface-board backends behind :class:`ecp_rt.hal.Board`, selected by name
+(:data:`ecp_rt.hal.BACKENDS`).
 
 Each backend module provides ``create_board(cfg: RigConfig, port: str | None, **options) -> Board``
 (:func:`ecp_rt.hal.make_board` calls it):

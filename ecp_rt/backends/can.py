@@ -9,8 +9,9 @@ anything python-can opens by interface name: ``slcan`` (a USB-CAN adapter, or ``
 The protocol flows, supervision and status mapping are those of the serial driver
 (:class:`ecp_rt.backends.link.LinkBoard`); what differs on CAN:
 
-- handshake: CONTROL(HELLO) answered by ACK(HELLO) and then the 11 INFO pages of the HELLO reply (one
-  per board tick); only pages after the ACK count, so a stale reply is never taken for this one;
+- handshake: CONTROL(HELLO) answered by ACK(HELLO) and then the 11 INFO pages of the HELLO reply
+  (one per board tick); only pages after the ACK count, so a stale reply is never taken for this
+  one;
 - configuration: the CONFIG pages one at a time, each acknowledged, then COMMIT (stop-and-wait);
 - narrower fields: counts int24, board time 24 bits, seq 8 bits (unwrapped with the board time),
   status and faults as their low bytes; the full fault word comes with the board's FAULT frames.
@@ -44,11 +45,10 @@ class CanBoard(LinkBoard):
     """The interface board on a python-can bus.
 
     Args:
-        cfg: rig configuration.
-        interface: python-can interface name (``slcan``, ``socketcan``, ``virtual``, ...).
-        channel: the interface's channel (for ``slcan`` the adapter's serial device).
-        bitrate: CAN bit rate (1 Mbit/s for the board).
-        bus_kwargs: further keyword arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+        cfg: rig configuration. interface: python-can interface name (``slcan``, ``socketcan``,
+        ``virtual``, ...). channel: the interface's channel (for ``slcan`` the adapter's serial
+        device). bitrate: CAN bit rate (1 Mbit/s for the board). bus_kwargs: further keyword
+        arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
     """
 
     SEQ_BITS = 8
@@ -56,8 +56,14 @@ class CanBoard(LinkBoard):
     LINK = "CAN"
     LINK_CAP = p.Caps.CAN
 
-    def __init__(self, cfg: RigConfig, interface: str, channel: str, bitrate: int,
-                 bus_kwargs: dict[str, Any] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cfg: RigConfig,
+        interface: str,
+        channel: str,
+        bitrate: int,
+        bus_kwargs: dict[str, Any] | None = None,
+    ) -> None:
         super().__init__(cfg, f"{interface}:{channel}")
         self.interface = interface
         self.channel = channel
@@ -70,25 +76,43 @@ class CanBoard(LinkBoard):
         self._acks: list[p.CanAck] = []
         self._info = p.InfoAssembler()
         self._hello_reply: p.HelloReply | None = None
-        self._hello_seq: int | None = None  # the HELLO whose ACK came: INFO pages after it are its reply
+        # the HELLO whose ACK came: INFO pages after it are its reply
+        self._hello_seq: int | None = None
         self._faults_hi = 0  # fault bits above the low byte, from FAULT frames
         self._answered = [0] * 256  # the sample seq each command seq answered (for the command lag)
         self._can_counters: dict[str, int] = {
-            "bad_decode": 0, "bad_adapter": 0, "adapter_refused": 0, "other_host_frames": 0, "ignored": 0,
-        }  # fmt: skip
+            "bad_decode": 0,
+            "bad_adapter": 0,
+            "adapter_refused": 0,
+            "other_host_frames": 0,
+            "ignored": 0,
+        }
 
     # ---- bus I/O -------------------------------------------------------------------------------
 
     def _connect(self) -> None:
-        filters = [{"can_id": int(i), "can_mask": 0x7FF, "extended": False} for i in (*_BOARD_IDS, *_HOST_IDS)]
+        filters = [
+            {"can_id": int(i), "can_mask": 0x7FF, "extended": False}
+            for i in (*_BOARD_IDS, *_HOST_IDS)
+        ]
         try:
-            if self.interface == "slcan":  # python-can's, with a non-blocking, noise-proof receive side
-                self._bus = SlcanBus(self.channel, bitrate=self.bitrate, can_filters=filters, **self.bus_kwargs)
+            # python-can's, with a non-blocking, noise-proof receive side
+            if self.interface == "slcan":
+                self._bus = SlcanBus(
+                    self.channel, bitrate=self.bitrate, can_filters=filters, **self.bus_kwargs
+                )
             else:
-                self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
-                                    can_filters=filters, **self.bus_kwargs)  # fmt: skip
+                self._bus = can.Bus(
+                    interface=self.interface,
+                    channel=self.channel,
+                    bitrate=self.bitrate,
+                    can_filters=filters,
+                    **self.bus_kwargs,
+                )
         except (can.CanError, OSError, ValueError, ImportError, TypeError) as e:
-            raise BoardError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {e}") from None
+            raise BoardError(
+                f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {e}"
+            ) from None
         self._pairer = p.CanTelemetryPairer()
         self._info = p.InfoAssembler()
 
@@ -97,7 +121,7 @@ class CanBoard(LinkBoard):
         if bus is not None:
             try:
                 bus.shutdown()
-            except Exception:  # noqa: BLE001 - a dead adapter may fail in any way on shutdown
+            except Exception:
                 pass
 
     def _send_frame(self, msg: p.CanMessage) -> None:
@@ -106,8 +130,10 @@ class CanBoard(LinkBoard):
         assert self._bus is not None
         arb, data = p.can_encode(msg)
         try:
-            self._bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False),
-                           timeout=max(0.01, self.link_timeout_s))  # fmt: skip
+            self._bus.send(
+                can.Message(arbitration_id=arb, data=data, is_extended_id=False),
+                timeout=max(0.01, self.link_timeout_s),
+            )
         except (can.CanError, OSError, ValueError) as e:
             raise self._lost(f"send failed: {e}") from None
 
@@ -121,8 +147,10 @@ class CanBoard(LinkBoard):
             try:
                 msg = self._bus.recv(wait)
             except SlcanLineError as e:
-                # a line the adapter's driver cannot parse (noise on the adapter's serial side), or the
-                # adapter refusing one of our commands (BEL): counted, the line dropped, the link goes on
+                # a line the adapter's driver cannot parse (noise on the adapter's
+                # serial side), or the
+                # adapter refusing one of our commands (BEL): counted, the line
+                # dropped, the link goes on
                 self._can_counters["adapter_refused" if e.refused else "bad_adapter"] += 1
                 if self.monitor is not None and e.refused:
                     self.monitor.error()
@@ -174,7 +202,9 @@ class CanBoard(LinkBoard):
             if s is not None:
                 words = BoardWords(s.status, s.faults | self._faults_hi, None, narrow=True)
                 lag = (s.seq - self._answered[s.cmd_seq]) & 0xFF
-                self._on_telemetry(s.seq, s.time_us24, s.enc, s.force_mn, words, s.cmd_seq, lag, None)
+                self._on_telemetry(
+                    s.seq, s.time_us24, s.enc, s.force_mn, words, s.cmd_seq, lag, None
+                )
         elif isinstance(m, p.CanAck):
             if m.code != p.AckCode.OK:
                 self._counters["nacks"] += 1
@@ -207,8 +237,10 @@ class CanBoard(LinkBoard):
 
         ack = self._exchange(send, answer, timeout_s)
         if ack is None:
-            raise BoardError(f"no answer from the board ({self.where}) to {type(msg).__name__} after "
-                             f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+            raise BoardError(
+                f"no answer from the board ({self.where}) to {type(msg).__name__} after "
+                f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms"
+            )
         return ack
 
     def _next_ctl(self) -> int:
@@ -229,7 +261,10 @@ class CanBoard(LinkBoard):
             return seq
 
         def answer(seq: int) -> p.HelloReply | None:
-            if any(a.kind == p.MsgType.HELLO and a.ref == seq and a.code == p.AckCode.VERSION for a in self._acks):
+            if any(
+                a.kind == p.MsgType.HELLO and a.ref == seq and a.code == p.AckCode.VERSION
+                for a in self._acks
+            ):
                 raise self._version_refused()
             return self._hello_reply
 
@@ -237,16 +272,24 @@ class CanBoard(LinkBoard):
         if reply is not None:
             return reply
         raise BoardError(
-            f"no INFO reply to HELLO on {self.where} within {self.REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms: is the board "
-            f"powered and on this bus, is the bit rate ({self.bitrate} bit/s) right, is the bus terminated?"
+            f"no INFO reply to HELLO on {self.where} within {self.REQUEST_ATTEMPTS} x "
+            f"{timeout * 1e3:.0f} ms: is the board "
+            f"powered and on this bus, is the bit rate ({self.bitrate} bit/s) right, is the bus "
+            "terminated?"
         )
 
     def _configure(self, cfg: p.Config) -> None:
         for page in p.config_pages(cfg):
             ack = self._request(page, p.MsgType.CONFIG, page.page, 0.05)
             if ack.code != p.AckCode.OK:
-                what = "COMMIT" if page.page == p.CanConfigPage.COMMIT else p.CanConfigPage(page.page).name
-                raise BoardError(f"the board refused CONFIG page {what} ({code_name(ack.code)}): {cfg}")
+                what = (
+                    "COMMIT"
+                    if page.page == p.CanConfigPage.COMMIT
+                    else p.CanConfigPage(page.page).name
+                )
+                raise BoardError(
+                    f"the board refused CONFIG page {what} ({code_name(ack.code)}): {cfg}"
+                )
 
     def _clear_faults(self) -> tuple[int, int]:
         seq = self._next_ctl()
@@ -273,7 +316,8 @@ class CanBoard(LinkBoard):
         self._cmd_seq = cmd_seq & 0xFF
 
     def link_stats(self) -> dict[str, Any]:
-        """Link counters (see :meth:`LinkBoard.link_stats`) plus the CAN ones (unpaired telemetry, ...)."""
+        """Link counters (see :meth:`LinkBoard.link_stats`) plus the CAN ones (unpaired telemetry,
+        ...)."""
         out = super().link_stats()
         out.update(self._can_counters)
         out["telemetry_unpaired"] = self._pairer.unpaired
@@ -284,4 +328,6 @@ def create_board(cfg: RigConfig, port: str | None = None) -> CanBoard:
     """The CAN board of ``cfg`` (HAL entry point): ``port`` overrides ``board.can_channel``."""
     b = cfg.board
     kwargs = {"sleep_after_open": b.slcan_sleep_after_open_s} if b.can_interface == "slcan" else {}
-    return CanBoard(cfg, b.can_interface, port if port is not None else b.can_channel, b.can_bitrate, kwargs)
+    return CanBoard(
+        cfg, b.can_interface, port if port is not None else b.can_channel, b.can_bitrate, kwargs
+    )

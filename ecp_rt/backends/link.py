@@ -11,10 +11,11 @@ only move frames. Lifecycle (:class:`ecp_rt.hal.Board`):
   The amplifier is off.
 - :meth:`~LinkBoard.enable`: CLEAR_FAULT -> ACK, then a force command (0 N, ENABLE) until a sample
   that consumed it shows the amplifier on (or the refusal, as a :class:`~ecp_rt.hal.BoardError`).
-- :meth:`~LinkBoard.read_sample` / :meth:`~LinkBoard.write_force`: one telemetry sample in, one force
-  command (mN, clamped by :meth:`Units.safe_force`, ``answers`` = the sample it was computed from) out.
-- :meth:`~LinkBoard.close`: zero force and disable (confirmed by a sample when the link allows), then
-  the port is closed. The board's watchdog covers a host that dies without closing.
+- :meth:`~LinkBoard.read_sample` / :meth:`~LinkBoard.write_force`: one telemetry sample in, one
+  force command (mN, clamped by :meth:`Units.safe_force`, ``answers`` = the sample it was computed
+  from) out.
+- :meth:`~LinkBoard.close`: zero force and disable (confirmed by a sample when the link allows),
+  then the port is closed. The board's watchdog covers a host that dies without closing.
 
 Link supervision (:class:`LinkMonitor`): bad frames (by reason), duplicated and stale samples
 (dropped, never returned), sequence gaps and lost samples, silences, the board's own count of bad
@@ -43,14 +44,23 @@ from ecp_rt.config import RigConfig
 from ecp_rt.hal import ZERO_BOTH, Board, BoardError, BoardInfo, BoardSample, Status, Units
 
 __all__ = [
-    "LINK_ERROR_BURST", "LINK_ERROR_LEAK", "BoardLimits", "BoardWords", "LinkMonitor", "LinkBoard", "map_status",
-    "bit_names", "fault_names",
+    "LINK_ERROR_BURST",
+    "LINK_ERROR_LEAK",
+    "BoardLimits",
+    "BoardWords",
+    "LinkBoard",
+    "LinkMonitor",
+    "bit_names",
+    "fault_names",
+    "map_status",
 ]
 
 
-#: Errors (bad frames, lost/duplicated/stale samples, frames the board rejected) tolerated in a burst.
+# : Errors (bad frames, lost/duplicated/stale samples, frames the board rejected) tolerated in a
+# burst.
 LINK_ERROR_BURST = 10
-#: One error is forgiven per this many good samples: a sustained error rate above 1/LEAK latches a fault.
+# : One error is forgiven per this many good samples: a sustained error rate above 1/LEAK latches
+# a fault.
 LINK_ERROR_LEAK = 20
 
 
@@ -93,15 +103,19 @@ class BoardWords:
     def as_dict(self) -> dict[str, Any]:
         """The words and their names, for the run log's ``fault`` event."""
         return {
-            "status": self.status, "status_bits": bit_names(p.Status, self.status),
-            "faults": self.faults, "fault_bits": bit_names(p.Fault, self.faults),
-            "inputs": self.inputs, "input_bits": None if self.inputs is None else bit_names(p.Input, self.inputs),
+            "status": self.status,
+            "status_bits": bit_names(p.Status, self.status),
+            "faults": self.faults,
+            "fault_bits": bit_names(p.Fault, self.faults),
+            "inputs": self.inputs,
+            "input_bits": None if self.inputs is None else bit_names(p.Input, self.inputs),
             "narrow": self.narrow,
-        }  # fmt: skip
+        }
 
 
 def bit_names(flags: type[IntFlag], word: int) -> str:
-    """``"ENABLED|SESSION"`` for a word of ``flags``; undefined bits as ``bit12``; ``"none"`` for 0."""
+    """``"ENABLED|SESSION"`` for a word of ``flags``; undefined bits as ``bit12``; ``"none"`` for
+    0."""
     names = [f.name for f in flags if word & f and f.name]
     known = sum(int(f) for f in flags)
     names += [f"bit{i}" for i in range(16) if word & ~known & (1 << i)]
@@ -109,7 +123,8 @@ def bit_names(flags: type[IntFlag], word: int) -> str:
 
 
 def map_status(words: BoardWords) -> tuple[int, str | None]:
-    """The :class:`ecp_rt.hal.Status` bits of a sample, and what in the board's words the host cannot accept.
+    """The :class:`ecp_rt.hal.Status` bits of a sample, and what in the board's words the host
+    cannot accept.
 
     The fail-closed rule (docs/protocol.md 4): disabling faults map to the HAL's fault bits
     (watchdog, e-stop, encoder, board); AT_SWITCH and PAST_TRAVEL become LIMIT_SWITCH and
@@ -137,17 +152,25 @@ def _contradictions(words: BoardWords) -> list[str]:
     S, F = p.Status, p.Fault
     visible_st = 0xFF if words.narrow else 0xFFFF
     problems = []
-    for name, word, known in (("status", st, p.STATUS_KNOWN), ("faults", fl, p.FAULT_KNOWN), ("inputs", inp or 0, p.INPUT_KNOWN)):
+    for name, word, known in (
+        ("status", st, p.STATUS_KNOWN),
+        ("faults", fl, p.FAULT_KNOWN),
+        ("inputs", inp or 0, p.INPUT_KNOWN),
+    ):
         if word & ~known:
             problems.append(f"undefined {name} bits {word & ~known:#06x}")
     disabling = fl & p.DISABLING_FAULTS
     if st & S.FAULT and not disabling:
         where = " (on CAN the bits above 7 come only with the FAULT frame)" if words.narrow else ""
-        problems.append(f"status.FAULT without a disabling fault the host knows (faults {fl:#06x}){where}")
+        problems.append(
+            f"status.FAULT without a disabling fault the host knows (faults {fl:#06x}){where}"
+        )
     if disabling & (0xFF if words.narrow else 0xFFFF) and not st & S.FAULT:
         problems.append(f"disabling fault {bit_names(F, disabling)} without status.FAULT")
     if not st & S.SESSION:
-        problems.append("the board reports no session with this host (reset, or a HELLO from elsewhere)")
+        problems.append(
+            "the board reports no session with this host (reset, or a HELLO from elsewhere)"
+        )
     if st & S.ENABLE_REFUSED:
         problems.append("the board refuses to enable the amplifier (status.ENABLE_REFUSED)")
     if st & S.LIMIT_BLOCK and not st & (S.AT_SWITCH | S.PAST_TRAVEL):
@@ -156,13 +179,22 @@ def _contradictions(words: BoardWords) -> list[str]:
         problems.append("status.CLAMPED / LIMIT_BLOCK while the amplifier is disabled")
     if visible_st & S.WARNING:
         if bool(st & S.WARNING) != bool(fl & p.WARNING_FAULTS):
-            problems.append(f"status.WARNING {'set' if st & S.WARNING else 'clear'} but warning faults {fl & p.WARNING_FAULTS:#06x}")
+            problems.append(
+                f"status.WARNING {'set' if st & S.WARNING else 'clear'} but warning faults "
+                f"{fl & p.WARNING_FAULTS:#06x}"
+            )
         if not st & S.CONFIGURED:
-            problems.append("the board runs on its defaults, not the host's CONFIG (status.CONFIGURED clear: reset?)")
+            problems.append(
+                "the board runs on its defaults, not the host's CONFIG (status.CONFIGURED clear: "
+                "reset?)"
+            )
     if inp is not None:
         switches = inp & (p.Input.LSW1_NEG | p.Input.LSW1_POS | p.Input.LSW2_NEG | p.Input.LSW2_POS)
         if bool(switches) != bool(st & S.AT_SWITCH):
-            problems.append(f"limit-switch inputs {switches:#04x} but status.AT_SWITCH {'set' if st & S.AT_SWITCH else 'clear'}")
+            problems.append(
+                f"limit-switch inputs {switches:#04x} but status.AT_SWITCH "
+                f"{'set' if st & S.AT_SWITCH else 'clear'}"
+            )
         if inp & p.Input.AMP_FAULT and not fl & F.AMP_FAULT:
             problems.append("amplifier-fault input active without the AMP_FAULT fault")
         if inp & p.Input.ESTOP and not fl & F.ESTOP:
@@ -171,12 +203,14 @@ def _contradictions(words: BoardWords) -> list[str]:
 
 
 def fault_names(faults: int) -> str:
-    """``"WATCHDOG|ESTOP"`` for a board fault word (undefined bits as ``bit12``), ``"none"`` when 0."""
+    """``"WATCHDOG|ESTOP"`` for a board fault word (undefined bits as ``bit12``), ``"none"`` when
+    0."""
     return bit_names(p.Fault, faults)
 
 
 class _Queued(NamedTuple):
-    """A received sample waiting for :meth:`LinkBoard.read_sample`, with what the driver knows of it."""
+    """A received sample waiting for :meth:`LinkBoard.read_sample`, with what the driver knows of
+    it."""
 
     sample: BoardSample
     seq_raw: int  # the sample number as on the wire
@@ -198,15 +232,15 @@ def _after(seq: int, ref: int) -> bool:
     return 0 < (seq - ref) & 0xFFFFFFFF < 0x80000000
 
 
-
 def _us(seconds: float) -> int:
     """Seconds to the wire's integer microseconds."""
-    return int(round(seconds * 1e6))
+    return round(seconds * 1e6)
 
 
 @dataclass(frozen=True)
 class BoardLimits:
-    """What the driver configures on the board, from the rig configuration (converted by :class:`Units`)."""
+    """What the driver configures on the board, from the rig configuration (converted by
+    :class:`Units`)."""
 
     watchdog_us: int
     force_limit_mn: int
@@ -216,11 +250,14 @@ class BoardLimits:
 
     @classmethod
     def from_config(cls, cfg: RigConfig, units: Units) -> BoardLimits:
-        """``board.watchdog_timeout_s``, ``actuator.force_limit_n``, ``safety.travel_*_m`` and ``safety.max_step_m``."""
+        """``board.watchdog_timeout_s``, ``actuator.force_limit_n``, ``safety.travel_*_m`` and
+        ``safety.max_step_m``."""
         safety = cfg.safety
         tmin, tmax = safety.travel_min_m, safety.travel_max_m
         if not tmin < tmax:
-            raise BoardError(f"safety.travel_min_m = {tmin:g} m must be below safety.travel_max_m = {tmax:g} m")
+            raise BoardError(
+                f"safety.travel_min_m = {tmin:g} m must be below safety.travel_max_m = {tmax:g} m"
+            )
         step = units.m_to_counts((safety.max_step_m, safety.max_step_m))
         return cls(
             watchdog_us=_us(cfg.board.watchdog_timeout_s),
@@ -231,29 +268,42 @@ class BoardLimits:
         )
 
     def check(self, reply: p.HelloReply, units: Units) -> None:
-        """Raise :class:`BoardError` when the board cannot take this configuration or measures differently."""
+        """Raise :class:`BoardError` when the board cannot take this configuration or measures
+        differently."""
         for cart in (0, 1):
             board_cpm, cfg_cpm = float(reply.counts_per_m[cart]), float(units.counts_per_m[cart])
             if not (math.isfinite(board_cpm) and abs(board_cpm - cfg_cpm) <= 1e-6 * abs(cfg_cpm)):
                 raise BoardError(
-                    f"encoder resolution mismatch on cart {cart + 1}: the board reports {board_cpm:.9g} counts/m, "
-                    f"the configuration has encoder.counts_per_m = {cfg_cpm:.9g}; positions would be wrong by a "
-                    "factor, so the board is not used (fix the configuration or the board's encoder setup)"
+                    f"encoder resolution mismatch on cart {cart + 1}: the board reports "
+                    f"{board_cpm:.9g} counts/m, "
+                    f"the configuration has encoder.counts_per_m = {cfg_cpm:.9g}; positions would "
+                    "be wrong by a "
+                    "factor, so the board is not used (fix the configuration or the board's "
+                    "encoder setup)"
                 )
         if not reply.watchdog_min_us <= self.watchdog_us <= reply.watchdog_max_us:
             raise BoardError(
-                f"board.watchdog_timeout_s = {self.watchdog_us / 1e6:g} s is outside the board's accepted range "
+                f"board.watchdog_timeout_s = {self.watchdog_us / 1e6:g} s is outside the board's "
+                "accepted range "
                 f"{reply.watchdog_min_us / 1e6:g} .. {reply.watchdog_max_us / 1e6:g} s"
             )
         if not 0 < self.force_limit_mn <= reply.force_limit_max_mn:
             raise BoardError(
-                f"actuator.force_limit_n = {self.force_limit_mn / 1000:g} N exceeds the board's ceiling of "
+                f"actuator.force_limit_n = {self.force_limit_mn / 1000:g} N exceeds the board's "
+                "ceiling of "
                 f"{reply.force_limit_max_mn / 1000:g} N"
             )
 
     def message(self) -> p.Config:
         """The CONFIG message (travel limits enforced by the board)."""
-        return p.Config(self.watchdog_us, self.force_limit_mn, self.travel_min, self.travel_max, True, self.enc_jump_max)
+        return p.Config(
+            self.watchdog_us,
+            self.force_limit_mn,
+            self.travel_min,
+            self.travel_max,
+            True,
+            self.enc_jump_max,
+        )
 
 
 class LinkMonitor:
@@ -261,20 +311,29 @@ class LinkMonitor:
 
     ``seq_bits`` / ``time_bits``: widths of the sample number and the microsecond board clock on the
     wire (16/32 on serial, 8/24 on CAN). The sample gap is inferred from the board time and made
-    consistent with the narrow sequence number, so wraps and long gaps are unambiguous; a sample with
-    the previous one's number and time is a duplicate, one whose time lies behind is stale.
+    consistent with the narrow sequence number, so wraps and long gaps are unambiguous; a sample
+    with the previous one's number and time is a duplicate, one whose time lies behind is stale.
     """
 
-    def __init__(self, seq_bits: int, time_bits: int, period_us: int, link_timeout_s: float) -> None:
+    def __init__(
+        self, seq_bits: int, time_bits: int, period_us: int, link_timeout_s: float
+    ) -> None:
         self._seq_mod = 1 << seq_bits
         self._time_mod = 1 << time_bits
         self.period_us = period_us
         self.link_timeout_s = link_timeout_s
         self._max_gap = max(1, int(link_timeout_s * 1e6 // period_us))
         self.counters: dict[str, int] = {
-            "samples": 0, "seq_gaps": 0, "samples_lost": 0, "duplicates": 0, "stale": 0, "stalls": 0,
-            "bad_frames": 0, "board_rx_bad": 0, "faults_latched": 0,
-        }  # fmt: skip
+            "samples": 0,
+            "seq_gaps": 0,
+            "samples_lost": 0,
+            "duplicates": 0,
+            "stale": 0,
+            "stalls": 0,
+            "bad_frames": 0,
+            "board_rx_bad": 0,
+            "faults_latched": 0,
+        }
         self.max_silence_s = 0.0
         self.fault: str | None = None
         self._bucket = 0.0
@@ -287,7 +346,8 @@ class LinkMonitor:
         self._silent = False
 
     def rearm(self) -> None:
-        """Clear a latched link fault and the error burst (explicit re-enable); counters are kept."""
+        """Clear a latched link fault and the error burst (explicit re-enable); counters are
+        kept."""
         self.fault = None
         self._bucket = 0.0
         self.last_rx = time.monotonic()
@@ -313,20 +373,27 @@ class LinkMonitor:
         self.error(n)
 
     def summary(self) -> str:
+        """The error counters in one line, for the link-fault message."""
         c = self.counters
-        return (f"{c['bad_frames']} bad frames, {c['samples_lost']} samples lost, {c['duplicates']} duplicated, "
-                f"{c['stale']} stale, {c['board_rx_bad']} rejected by the board")  # fmt: skip
+        return (
+            f"{c['bad_frames']} bad frames, {c['samples_lost']} samples lost, {c['duplicates']} "
+            "duplicated, "
+            f"{c['stale']} stale, {c['board_rx_bad']} rejected by the board"
+        )
 
     def silence(self, now: float) -> None:
-        """Called when a wait for data ended empty: a silence longer than the link timeout latches a fault."""
+        """Called when a wait for data ended empty: a silence longer than the link timeout latches a
+        fault."""
         quiet = now - self.last_rx
         if quiet > self.max_silence_s:
             self.max_silence_s = quiet
         if quiet > self.link_timeout_s and not self._silent:
             self._silent = True
             self.counters["stalls"] += 1
-            self._latch(f"no telemetry from the board for {quiet * 1e3:.0f} ms (board.link_timeout_s = "
-                        f"{self.link_timeout_s * 1e3:g} ms): link lost or board stalled")  # fmt: skip
+            self._latch(
+                f"no telemetry from the board for {quiet * 1e3:.0f} ms (board.link_timeout_s = "
+                f"{self.link_timeout_s * 1e3:g} ms): link lost or board stalled"
+            )
 
     def board_rx_bad(self, count16: int) -> None:
         """The board's count of frames from us it rejected (mod 2^16), from telemetry."""
@@ -338,7 +405,8 @@ class LinkMonitor:
         self._board_rx_bad = count16
 
     def accept(self, seq_raw: int, time_raw: int, now: float) -> tuple[int, float] | None:
-        """Unwrapped ``(sample number, board time in s)`` of a sample, or None for a duplicate / stale one."""
+        """Unwrapped ``(sample number, board time in s)`` of a sample, or None for a duplicate /
+        stale one."""
         c = self.counters
         if self._seq >= 0:
             dt = (time_raw - self._last_time_raw) % self._time_mod
@@ -356,9 +424,12 @@ class LinkMonitor:
                 lost = gap - 1
                 c["seq_gaps"] += 1
                 c["samples_lost"] += lost
-                if lost > self._max_gap:  # named for what it is, before it also overflows the burst budget
-                    self._latch(f"{lost} samples lost in a row ({lost * self.period_us / 1e3:g} ms > "
-                                f"board.link_timeout_s = {self.link_timeout_s * 1e3:g} ms)")  # fmt: skip
+                # named for what it is, before it also overflows the burst budget
+                if lost > self._max_gap:
+                    self._latch(
+                        f"{lost} samples lost in a row ({lost * self.period_us / 1e3:g} ms > "
+                        f"board.link_timeout_s = {self.link_timeout_s * 1e3:g} ms)"
+                    )
                 self.error(lost)
             else:
                 self._bucket = max(0.0, self._bucket - 1.0 / LINK_ERROR_LEAK)
@@ -378,20 +449,24 @@ class LinkMonitor:
 
 
 class LinkBoard(Board):
-    """The interface board over one link: the protocol flows and link supervision common to serial and CAN.
+    """The interface board over one link: the protocol flows and link supervision common to serial
+    and CAN.
 
     Subclasses move the frames: :meth:`_connect`, :meth:`_disconnect`, :meth:`_pump` (receive and
     dispatch, calling :meth:`_on_telemetry`), :meth:`_hello`, :meth:`_configure`,
-    :meth:`_clear_faults`, :meth:`_zero`, :meth:`_send_force`, :meth:`_send_estop`, :meth:`_continue_after`.
+    :meth:`_clear_faults`, :meth:`_zero`, :meth:`_send_force`, :meth:`_send_estop`,
+    :meth:`_continue_after`.
     """
 
     #: widths on the wire of the sample number and the board clock
     SEQ_BITS = 16
     TIME_BITS = 32
     LINK = "serial"
-    #: the HELLO reply's capability bit of this link (a board must say it has the link it answers on)
+    # : the HELLO reply's capability bit of this link (a board must say it has the link it
+    # answers on)
     LINK_CAP = p.Caps.SERIAL
-    #: sends of a request (HELLO, CONFIG, CLEAR_FAULT, ZERO) before the board counts as not answering
+    # : sends of a request (HELLO, CONFIG, CLEAR_FAULT, ZERO) before the board counts as not
+    # answering
     REQUEST_ATTEMPTS = 3
 
     def __init__(self, cfg: RigConfig, where: str) -> None:
@@ -408,20 +483,30 @@ class LinkBoard(Board):
         self._answers = 0
         self._newest = 0  # seq of the newest sample received
         self._want_enabled = False
-        self._running = False  # enabled by enable() and not disabled since: the driver guards the output itself
+        # enabled by enable() and not disabled since: the driver guards the output itself
+        self._running = False
         self._dying = False  # inside _lost: the last-gasp sends must not recurse
         self._last_status = 0
         self._last_faults = 0
         self._protocol_fault: str | None = None  # latched: a board frame the host cannot interpret
-        self._read_words: BoardWords | None = None  # the board's words of the newest sample read ...
+        # the board's words of the newest sample read ...
+        self._read_words: BoardWords | None = None
         self._read_problem: str | None = None  # ... and what in them the host could not accept
         self._cmd_sent: dict[int, float] = {}
         self._rtt: deque[float] = deque(maxlen=4096)
         self._counters: dict[str, int] = {
-            "commands_sent": 0, "frames_received": 0, "unexpected_frames": 0, "nacks": 0, "fault_reports": 0,
-            "request_retries": 0, "late_commands": 0, "commands_coalesced": 0, "protocol_faults": 0,
-            "driver_disables": 0, "last_gasp_frames": 0,
-        }  # fmt: skip
+            "commands_sent": 0,
+            "frames_received": 0,
+            "unexpected_frames": 0,
+            "nacks": 0,
+            "fault_reports": 0,
+            "request_retries": 0,
+            "late_commands": 0,
+            "commands_coalesced": 0,
+            "protocol_faults": 0,
+            "driver_disables": 0,
+            "last_gasp_frames": 0,
+        }
 
     # ---- link-specific hooks -------------------------------------------------------------------
 
@@ -466,12 +551,14 @@ class LinkBoard(Board):
 
     @abc.abstractmethod
     def _continue_after(self, cmd_seq: int) -> None:
-        """Number the next command after ``cmd_seq``, the board's last one (from a previous session, maybe),
-        so that an echo of it is never taken for one of ours."""
+        """Number the next command after ``cmd_seq``, the board's last one (from a previous session,
+        maybe), so that an echo of it is never taken for one of ours."""
 
     # ---- shared machinery ----------------------------------------------------------------------
 
-    def _exchange(self, send: Callable[[], int], answer: Callable[[int], _A | None], timeout_s: float) -> _A | None:
+    def _exchange(
+        self, send: Callable[[], int], answer: Callable[[int], _A | None], timeout_s: float
+    ) -> _A | None:
         """Request and answer, resent up to :attr:`REQUEST_ATTEMPTS` times (resends are counted).
 
         ``send`` sends the request and returns what identifies its answer (a seq or a page);
@@ -493,11 +580,14 @@ class LinkBoard(Board):
         return None
 
     def _version_refused(self) -> BoardError:
-        return BoardError(f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
-                          "(NACK VERSION): update the firmware or ecp-rt")  # fmt: skip
+        return BoardError(
+            f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
+            "(NACK VERSION): update the firmware or ecp-rt"
+        )
 
     def _lost(self, what: str) -> BoardError:
-        """Mark the link dead and return the error to raise, after a last try at zero force, disable, ESTOP.
+        """Mark the link dead and return the error to raise, after a last try at zero force,
+        disable, ESTOP.
 
         The port may still carry a frame out even when receiving failed (or the failure was one
         bad moment); the board's watchdog is the backstop when it does not.
@@ -508,7 +598,10 @@ class LinkBoard(Board):
         self._dying = True
         self._want_enabled = self._running = False
         sent = []
-        for name, send in (("disable", lambda: self._send_force(0, self._answers, False)), ("ESTOP", self._send_estop)):
+        for name, send in (
+            ("disable", lambda: self._send_force(0, self._answers, False)),
+            ("ESTOP", self._send_estop),
+        ):
             try:
                 send()
                 sent.append(name)
@@ -516,7 +609,8 @@ class LinkBoard(Board):
                 pass
         self._dying = False
         self._counters["last_gasp_frames"] = len(sent)
-        self._dead = f"{message} ({' and '.join(sent) + ' sent' if sent else 'disable and ESTOP could not be sent'})"
+        tried = " and ".join(sent) + " sent" if sent else "disable and ESTOP could not be sent"
+        self._dead = f"{message} ({tried})"
         return BoardError(self._dead)
 
     def _check(self) -> None:
@@ -533,9 +627,19 @@ class LinkBoard(Board):
             self.monitor.silence(time.monotonic())
         return got
 
-    def _on_telemetry(self, seq_raw: int, time_raw: int, enc: tuple[int, int], force_mn: int, words: BoardWords,
-                      cmd_seq: int, cmd_lag: int, rx_bad: int | None) -> None:  # fmt: skip
-        """One telemetry sample as received: supervise it, interpret the board's words, queue it for :meth:`read_sample`."""
+    def _on_telemetry(
+        self,
+        seq_raw: int,
+        time_raw: int,
+        enc: tuple[int, int],
+        force_mn: int,
+        words: BoardWords,
+        cmd_seq: int,
+        cmd_lag: int,
+        rx_bad: int | None,
+    ) -> None:
+        """One telemetry sample as received: supervise it, interpret the board's words, queue it for
+        :meth:`read_sample`."""
         mon = self.monitor
         if mon is None:
             return
@@ -567,25 +671,29 @@ class LinkBoard(Board):
         self._pending.append(_Queued(sample, seq_raw, cmd_seq, words, problem))
 
     def _guard_output(self, answers: int) -> None:
-        """The driver's own safe reaction to a fault: zero force and disable at once, before the loop
-        has even read the sample (the loop then stops on it)."""
+        """The driver's own safe reaction to a fault: zero force and disable at once, before the
+        loop has even read the sample (the loop then stops on it)."""
         if self._want_enabled:
             self._want_enabled = self._running = False
             self._counters["driver_disables"] += 1
             self._send_force(0, answers, False)
 
     def _on_fault_report(self, faults: int, undefined: dict[str, int]) -> None:
-        """A FAULT frame: undefined bits latch a protocol fault; a disabling fault while running disables at once."""
+        """A FAULT frame: undefined bits latch a protocol fault; a disabling fault while running
+        disables at once."""
         self._counters["fault_reports"] += 1
         if undefined:
             words = ", ".join(f"{name} {bits:#06x}" for name, bits in undefined.items())
-            self.latch_protocol_fault(f"a FAULT frame with undefined bits ({words}; faults {fault_names(faults)})")
+            self.latch_protocol_fault(
+                f"a FAULT frame with undefined bits ({words}; faults {fault_names(faults)})"
+            )
         elif faults & p.DISABLING_FAULTS and self._running:
             self._guard_output(self._answers)
 
     def latch_protocol_fault(self, reason: str) -> None:
         """The board sent something the host cannot interpret: every following sample carries
-        PROTOCOL_FAULT until :meth:`enable` (an explicit re-enable), and the output is guarded now."""
+        PROTOCOL_FAULT until :meth:`enable` (an explicit re-enable), and the output is guarded
+        now."""
         if self._protocol_fault is None:
             self._protocol_fault = reason
             self._counters["protocol_faults"] += 1
@@ -598,7 +706,8 @@ class LinkBoard(Board):
         return item.sample
 
     def _next(self, deadline: float) -> _Queued | None:
-        """Pop the next queued sample with its raw seq and echoed cmd_seq, waiting until ``deadline``."""
+        """Pop the next queued sample with its raw seq and echoed cmd_seq, waiting until
+        ``deadline``."""
         while not self._pending:
             if time.monotonic() >= deadline:
                 return None
@@ -608,7 +717,8 @@ class LinkBoard(Board):
     # ---- Board interface ---------------------------------------------------------------------
 
     def open(self) -> BoardInfo:
-        """Connect, handshake, configure and wait for the first sample; the amplifier is disabled."""
+        """Connect, handshake, configure and wait for the first sample; the amplifier is
+        disabled."""
         if self._open:
             raise BoardError(f"the {self.LINK} board ({self.where}) is already open")
         self._dead = None
@@ -618,20 +728,28 @@ class LinkBoard(Board):
             reply = self._hello()
             if reply.proto_major != p.PROTO_MAJOR:
                 raise BoardError(
-                    f"the board ({self.where}) speaks wire protocol {reply.proto_major}.{reply.proto_minor}, this "
-                    f"driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}: update the firmware or ecp-rt so that the major versions match"
+                    f"the board ({self.where}) speaks wire protocol "
+                    f"{reply.proto_major}.{reply.proto_minor}, this "
+                    f"driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}: update the firmware or ecp-rt so "
+                    "that the major versions match"
                 )
             try:
                 reply.check(self.LINK_CAP)
             except p.ProtocolError as e:
-                raise BoardError(f"the board ({self.where}) sent an implausible HELLO reply, not used: {e}") from None
+                raise BoardError(
+                    f"the board ({self.where}) sent an implausible HELLO reply, not used: {e}"
+                ) from None
             self.limits.check(reply, self.units)
             self.reply = reply
-            self.monitor = LinkMonitor(self.SEQ_BITS, self.TIME_BITS, reply.sample_period_us, self.link_timeout_s)
+            self.monitor = LinkMonitor(
+                self.SEQ_BITS, self.TIME_BITS, reply.sample_period_us, self.link_timeout_s
+            )
             self._configure(self.limits.message())
             first = self._next(time.monotonic() + max(0.2, 20 * reply.sample_period_us / 1e6))
             if first is None:
-                raise BoardError(f"the board ({self.where}) answered the handshake but sends no telemetry")
+                raise BoardError(
+                    f"the board ({self.where}) answered the handshake but sends no telemetry"
+                )
             self._continue_after(first.cmd_seq)
             self._pending.clear()
         except BaseException:
@@ -641,14 +759,16 @@ class LinkBoard(Board):
         fw = ".".join(str(v) for v in reply.fw_version)
         caps = "|".join(c.name for c in p.Caps if reply.caps & c and c.name) or "none"
         return BoardInfo(
-            name=f"ECP-210 interface board on {self.where} ({self.LINK}; caps {caps}; {reply.dac_bits}-bit DAC)",
+            name=f"ECP-210 interface board on {self.where} ({self.LINK}; caps {caps}; "
+            f"{reply.dac_bits}-bit DAC)",
             protocol_version=f"{reply.proto_major}.{reply.proto_minor}",
             firmware_version=fw,
             sample_rate_hz=reply.sample_rate_hz,
         )
 
     def close(self) -> None:
-        """Zero force and disable (confirmed by a sample when the link still works), then disconnect."""
+        """Zero force and disable (confirmed by a sample when the link still works), then
+        disconnect."""
         if not self._open:
             return
         try:
@@ -668,21 +788,28 @@ class LinkBoard(Board):
             self._disconnect()
 
     def _confirm(self, mine: set[int], sent_at: int, deadline: float) -> bool:
-        """Wait for a sample that consumed one of the commands ``mine`` and shows zero force, disabled."""
+        """Wait for a sample that consumed one of the commands ``mine`` and shows zero force,
+        disabled."""
         while True:
             item = self._next(deadline)
             if item is None:
                 return False
             sample, echo = item.sample, item.cmd_seq
-            if _after(sample.seq, sent_at) and echo in mine and not sample.status & _HAL_ENABLED and sample.applied_force_n == 0.0:
+            if (
+                _after(sample.seq, sent_at)
+                and echo in mine
+                and not sample.status & _HAL_ENABLED
+                and sample.applied_force_n == 0.0
+            ):
                 return True
 
     def enable(self) -> None:
-        """Clear the board's latched faults and the driver's link fault, then enable (confirmed by a sample).
+        """Clear the board's latched faults and the driver's link fault, then enable (confirmed by a
+        sample).
 
-        Samples taken before the enabling command went out are skipped; if two samples after it still
-        do not show it consumed (lost on the way), it is sent again (a fresh command, so the board's
-        watchdog is fed). The confirming sample is returned by the next :meth:`read_sample`.
+        Samples taken before the enabling command went out are skipped; if two samples after it
+        still do not show it consumed (lost on the way), it is sent again (a fresh command, so the
+        board's watchdog is fed). The confirming sample is returned by the next :meth:`read_sample`.
         """
         self._check()
         assert self.reply is not None and self.monitor is not None
@@ -690,8 +817,10 @@ class LinkBoard(Board):
         self._protocol_fault = None
         code, still = self._clear_faults()
         if code == p.AckCode.STILL_ACTIVE:
-            raise BoardError(f"cannot enable: the board's fault(s) {fault_names(still)} are still active "
-                             "(e-stop pressed, amplifier fault, limit-switch wiring or encoder range?)")  # fmt: skip
+            raise BoardError(
+                f"cannot enable: the board's fault(s) {fault_names(still)} are still active "
+                "(e-stop pressed, amplifier fault, limit-switch wiring or encoder range?)"
+            )
         if code != p.AckCode.OK:
             raise BoardError(f"cannot enable: the board refused CLEAR_FAULT ({code_name(code)})")
         timeout = max(0.1, 20 * self.reply.sample_period_us / 1e6)
@@ -703,7 +832,9 @@ class LinkBoard(Board):
             item = self._next(deadline)
             if item is None:
                 self.disable()
-                raise BoardError(f"the board ({self.where}) did not enable within {timeout * 1e3:.0f} ms")
+                raise BoardError(
+                    f"the board ({self.where}) did not enable within {timeout * 1e3:.0f} ms"
+                )
             sample, seq_raw, echo = item.sample, item.seq_raw, item.cmd_seq
             if not _after(sample.seq, sent_at):
                 continue  # taken before the command went out
@@ -713,8 +844,10 @@ class LinkBoard(Board):
                     self._running = True
                     return
                 self.disable()
-                raise BoardError(f"the board refused to enable (faults {fault_names(self._last_faults)}, "
-                                 f"status 0x{self._last_status:x})")  # fmt: skip
+                raise BoardError(
+                    f"the board refused to enable (faults {fault_names(self._last_faults)}, "
+                    f"status 0x{self._last_status:x})"
+                )
             if _after(sample.seq, sent_at + 2):
                 sent_at = self._newest
                 mine.add(self._send_force(0, seq_raw, True))
@@ -726,18 +859,21 @@ class LinkBoard(Board):
         self._send_force(0, self._answers, False)
 
     def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
-        """ZERO the selected carts' counts on the board (refused while enabled). Samples received before
-        the board's ACK are dropped, so the next sample read counts from the new origin."""
+        """ZERO the selected carts' counts on the board (refused while enabled). Samples received
+        before the board's ACK are dropped, so the next sample read counts from the new origin."""
         self._check()
         if self._want_enabled or self._last_status & _HAL_ENABLED:
-            raise BoardError("cannot zero the encoders while the amplifier is enabled: disable first")
+            raise BoardError(
+                "cannot zero the encoders while the amplifier is enabled: disable first"
+            )
         code = self._zero(carts & ZERO_BOTH)
         if code != p.AckCode.OK:
             raise BoardError(f"the board ({self.where}) refused ZERO ({code_name(code)})")
         self._pending.clear()
 
     def read_sample(self, timeout_s: float) -> BoardSample | None:
-        """The next TELEMETRY sample (in order, none skipped), or None if none arrived within ``timeout_s``."""
+        """The next TELEMETRY sample (in order, none skipped), or None if none arrived within
+        ``timeout_s``."""
         self._check()
         if self._pending:
             return self._take()
@@ -754,9 +890,9 @@ class LinkBoard(Board):
 
         A host working off a backlog computes forces from samples older than the newest one already
         received; the board would apply only the last command before its next tick anyway, so while
-        a newer sample is queued an enabling command is not sent (counted as ``commands_coalesced``):
-        the one answering the newest sample follows at once. This keeps the link at one command
-        per sample (the CAN frame budget). Disabling commands are always sent.
+        a newer sample is queued an enabling command is not sent (counted as
+        ``commands_coalesced``): the one answering the newest sample follows at once. This keeps the
+        link at one command per sample (the CAN frame budget). Disabling commands are always sent.
         """
         self._check()
         enable = self._want_enabled
@@ -769,8 +905,8 @@ class LinkBoard(Board):
     def estop(self) -> None:
         """Send ESTOP (the board zeroes the force and disables at once and latches ESTOP).
 
-        A board that is not open has nothing enabled by us: nothing to do. Raises BoardError when the
-        frame cannot be sent (then only the board's watchdog stops the motor).
+        A board that is not open has nothing enabled by us: nothing to do. Raises BoardError when
+        the frame cannot be sent (then only the board's watchdog stops the motor).
         """
         self._want_enabled = self._running = False
         if not self._open:
@@ -782,7 +918,8 @@ class LinkBoard(Board):
     # ---- diagnostics ---------------------------------------------------------------------------
 
     def fault_detail(self) -> dict[str, Any]:
-        """The board's words of the newest sample read and the driver's reasons (see :meth:`Board.fault_detail`)."""
+        """The board's words of the newest sample read and the driver's reasons (see
+        :meth:`Board.fault_detail`)."""
         out: dict[str, Any] = {}
         if self._read_words is not None:
             out["board"] = self._read_words.as_dict()
@@ -794,7 +931,8 @@ class LinkBoard(Board):
         return out
 
     def link_stats(self) -> dict[str, Any]:
-        """Every link counter by name (for the run log): samples, gaps, bad frames by reason, round trips, ..."""
+        """Every link counter by name (for the run log): samples, gaps, bad frames by reason, round
+        trips, ..."""
         out: dict[str, Any] = dict(self._counters)
         mon = self.monitor
         if mon is not None:

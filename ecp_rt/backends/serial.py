@@ -15,7 +15,7 @@ import io
 import select
 from typing import Any
 
-import serial  # type: ignore[import-untyped]
+import serial
 
 from ecp_rt import protocol as p
 from ecp_rt.backends.link import BoardWords, LinkBoard, code_name
@@ -31,14 +31,12 @@ def _failed(what: str, e: Exception) -> str:
     return text if text.startswith(f"{what} failed") else f"{what} failed: {text}"
 
 
-
 class SerialBoard(LinkBoard):
     """The interface board on a serial port (any pyserial URL or device path).
 
     Args:
-        cfg: rig configuration.
-        url: device path or pyserial URL.
-        baudrate: UART rate (a USB CDC board ignores it).
+        cfg: rig configuration. url: device path or pyserial URL. baudrate: UART rate (a USB CDC
+        board ignores it).
     """
 
     def __init__(self, cfg: RigConfig, url: str, baudrate: int) -> None:
@@ -59,7 +57,11 @@ class SerialBoard(LinkBoard):
     def _connect(self) -> None:
         try:
             self._port = serial.serial_for_url(
-                self.url, baudrate=self.baudrate, timeout=0, write_timeout=max(0.05, self.link_timeout_s), exclusive=True
+                self.url,
+                baudrate=self.baudrate,
+                timeout=0,
+                write_timeout=max(0.05, self.link_timeout_s),
+                exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as e:
             raise BoardError(f"cannot open the serial port {self.url!r}: {e}") from None
@@ -88,7 +90,9 @@ class SerialBoard(LinkBoard):
         try:
             self._port.write(frame)
         except serial.SerialTimeoutException:
-            raise self._lost(f"write timed out after {self._port.write_timeout * 1e3:g} ms (board not reading)") from None
+            raise self._lost(
+                f"write timed out after {self._port.write_timeout * 1e3:g} ms (board not reading)"
+            ) from None
         except (serial.SerialException, OSError) as e:
             raise self._lost(_failed("write", e)) from None
 
@@ -121,7 +125,8 @@ class SerialBoard(LinkBoard):
             return False
         frames = self._decoder.feed(data)
         bad = self._decoder.stats.bad
-        if bad != self._bad_seen:  # charged before the chunk's samples are queued: they carry a fault it causes
+        # charged before the chunk's samples are queued: they carry a fault it causes
+        if bad != self._bad_seen:
             if self.monitor is not None:
                 self.monitor.bad_frame(bad - self._bad_seen)
             self._bad_seen = bad
@@ -129,8 +134,10 @@ class SerialBoard(LinkBoard):
             if malformed != self._malformed_seen:
                 self._malformed_seen = malformed
                 self.latch_protocol_fault(
-                    "a CRC-valid frame the host cannot decode (reserved header byte, unknown type, wrong length or a "
-                    f"reserved field set; rejects so far: {self._decoder.stats.by_reason}): the board speaks another protocol"
+                    "a CRC-valid frame the host cannot decode (reserved header byte, unknown type, "
+                    "wrong length or a "
+                    f"reserved field set; rejects so far: {self._decoder.stats.by_reason}): the "
+                    "board speaks another protocol"
                 )
         for frame in frames:
             self._dispatch(frame)
@@ -141,7 +148,16 @@ class SerialBoard(LinkBoard):
         self._counters["frames_received"] += 1
         if isinstance(msg, p.Telemetry):
             words = BoardWords(msg.status, msg.faults, msg.inputs)
-            self._on_telemetry(frame.seq, msg.time_us, msg.enc, msg.force_mn, words, msg.cmd_seq, msg.cmd_lag, msg.rx_bad)
+            self._on_telemetry(
+                frame.seq,
+                msg.time_us,
+                msg.enc,
+                msg.force_mn,
+                words,
+                msg.cmd_seq,
+                msg.cmd_lag,
+                msg.rx_bad,
+            )
         elif isinstance(msg, p.Ack):  # ACK or NACK
             if isinstance(msg, p.Nack):
                 self._counters["nacks"] += 1
@@ -169,8 +185,10 @@ class SerialBoard(LinkBoard):
 
         reply = self._exchange(send, answer, timeout_s)
         if reply is None:
-            raise BoardError(f"no answer from the board ({self.where}) to {p.MsgType(msg.TYPE).name} after "
-                             f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms")  # fmt: skip
+            raise BoardError(
+                f"no answer from the board ({self.where}) to {p.MsgType(msg.TYPE).name} after "
+                f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms"
+            )
         return reply
 
     # ---- protocol flows ------------------------------------------------------------------------
@@ -184,17 +202,26 @@ class SerialBoard(LinkBoard):
             return self._send(p.Hello())
 
         def answer(seq: int) -> p.HelloReply | None:
-            if any(r.type == p.MsgType.HELLO and r.seq == seq and r.code == p.AckCode.VERSION for r in self._replies):
+            if any(
+                r.type == p.MsgType.HELLO and r.seq == seq and r.code == p.AckCode.VERSION
+                for r in self._replies
+            ):
                 raise self._version_refused()
             return self._hello_reply
 
         reply = self._exchange(send, answer, timeout)
         if reply is not None:
             return reply
-        echo = " (our own frames came back: a loopback, or TX wired to RX)" if self._counters["unexpected_frames"] else ""
+        echo = (
+            " (our own frames came back: a loopback, or TX wired to RX)"
+            if self._counters["unexpected_frames"]
+            else ""
+        )
         raise BoardError(
-            f"no HELLO_REPLY from {self.url!r} within {self.REQUEST_ATTEMPTS} x {timeout * 1e3:.0f} ms{echo}: is the "
-            f"interface board connected and powered, is this its port, is the baud rate ({self.baudrate}) right?"
+            f"no HELLO_REPLY from {self.url!r} within {self.REQUEST_ATTEMPTS} x "
+            f"{timeout * 1e3:.0f} ms{echo}: is the "
+            "interface board connected and powered, is this its port, is the baud rate "
+            f"({self.baudrate}) right?"
         )
 
     def _configure(self, cfg: p.Config) -> None:
@@ -221,7 +248,8 @@ class SerialBoard(LinkBoard):
         self._seq = cmd_seq & 0xFFFF
 
     def link_stats(self) -> dict[str, Any]:
-        """Link counters (see :meth:`LinkBoard.link_stats`) plus the decoder's bad frames by reason."""
+        """Link counters (see :meth:`LinkBoard.link_stats`) plus the decoder's bad frames by
+        reason."""
         out = super().link_stats()
         for reason, n in self._decoder.stats.by_reason.items():
             out[f"bad_{reason}"] = n
@@ -230,4 +258,6 @@ class SerialBoard(LinkBoard):
 
 def create_board(cfg: RigConfig, port: str | None = None) -> SerialBoard:
     """The serial board of ``cfg`` (HAL entry point): ``port`` overrides ``board.serial_port``."""
-    return SerialBoard(cfg, port if port is not None else cfg.board.serial_port, cfg.board.serial_baudrate)
+    return SerialBoard(
+        cfg, port if port is not None else cfg.board.serial_port, cfg.board.serial_baudrate
+    )

@@ -6,9 +6,9 @@ The simulated board behaves like the interface board's firmware (firmware_bridge
   host time ``epoch + n / rate_hz`` on the board's clock (``epoch``: when :meth:`SimBoard.open` was
   called). With a :class:`~ecp_rt.clock.MonotonicClock` that is the wall clock (a real-time run:
   :meth:`SimBoard.read_sample` blocks until the sample is due); with a
-  :class:`~ecp_rt.clock.VirtualClock` waiting jumps ahead (a ``--fast`` run: the next sample at once).
-  Every sample is delivered, in order, with a contiguous sequence number: a host that falls behind
-  reads the backlog, as from a driver's receive queue.
+  :class:`~ecp_rt.clock.VirtualClock` waiting jumps ahead (a ``--fast`` run: the next sample at
+  once). Every sample is delivered, in order, with a contiguous sequence number: a host that falls
+  behind reads the backlog, as from a driver's receive queue.
 - **Force.** A force written while sample ``n`` is the newest (board time in ``[n, n+1) / rate``) is
   held over the period from ``n`` to ``n+1`` (zero-order hold; the command's transport delay is not
   modelled). Periods that end before a call are simulated first with the force then in effect, so a
@@ -19,9 +19,9 @@ The simulated board behaves like the interface board's firmware (firmware_bridge
 - **Watchdog.** While enabled, a period that ends more than ``board.watchdog_timeout_s`` of board
   time after the last ``write_force`` (or ``enable``) zeroes the force, disables and latches
   ``WATCHDOG_TRIPPED`` until the next ``enable``.
-- **Travel limits** (``safety.travel_min_m`` / ``travel_max_m``): force pushing towards a limit
-  that either cart has reached (they are coupled through the gap in both directions) is refused,
-  i.e. zeroed; force away from it is applied. ``TRAVEL_LIMIT`` is set while a cart is at or past a limit.
+- **Travel limits** (``safety.travel_min_m`` / ``travel_max_m``): force pushing towards a limit that
+  either cart has reached (they are coupled through the gap in both directions) is refused, i.e.
+  zeroed; force away from it is applied. ``TRAVEL_LIMIT`` is set while a cart is at or past a limit.
 - **E-stop.** :meth:`SimBoard.estop` zeroes the force and disables at once and latches ``ESTOP``.
 - **Zero.** :meth:`SimBoard.zero_encoders` (disabled only) moves the encoder origin to the present
   positions for the rest of the session; the travel limits follow it, as on the board.
@@ -34,9 +34,19 @@ from __future__ import annotations
 from collections import deque
 
 from ecp_rt import __version__
-from ecp_rt.config import RigConfig
-from ecp_rt.hal import ZERO_BOTH, ZERO_CART1, ZERO_CART2, Board, BoardError, BoardInfo, BoardSample, Status, Units
 from ecp_rt.clock import Clock, MonotonicClock
+from ecp_rt.config import RigConfig
+from ecp_rt.hal import (
+    ZERO_BOTH,
+    ZERO_CART1,
+    ZERO_CART2,
+    Board,
+    BoardError,
+    BoardInfo,
+    BoardSample,
+    Status,
+    Units,
+)
 from ecp_rt.plant import Disturbance, SimulatedPlant
 
 _U32 = 0xFFFFFFFF
@@ -48,7 +58,8 @@ _TRAVEL = int(Status.TRAVEL_LIMIT)
 
 
 class SimBoard(Board):
-    """A simulated interface board driving a :class:`~ecp_rt.plant.SimulatedPlant` (see the module docstring).
+    """A simulated interface board driving a :class:`~ecp_rt.plant.SimulatedPlant` (see the module
+    docstring).
 
     Args:
         cfg: rig configuration (plant, simulation, encoder, actuator, loop.rate_hz, safety, board).
@@ -98,10 +109,13 @@ class SimBoard(Board):
     # ---- Board interface -----------------------------------------------------------------------
 
     def open(self) -> BoardInfo:
-        """Create the plant at its initial state and start the sample clock (sample 0 is due now)."""
+        """Create the plant at its initial state and start the sample clock (sample 0 is due
+        now)."""
         if self._open:
             raise BoardError("the simulated board is already open")
-        self._plant = SimulatedPlant(self.cfg, x0=self._x0, disturbance=self._disturbance, rate_hz=self.rate_hz)
+        self._plant = SimulatedPlant(
+            self.cfg, x0=self._x0, disturbance=self._disturbance, rate_hz=self.rate_hz
+        )
         self._epoch = self.clock.now()
         self._produced = 0
         self._enabled, self._force, self._clamped, self._latched = False, 0.0, False, 0
@@ -112,7 +126,8 @@ class SimBoard(Board):
         self._open = True
         p, sim = self.cfg.plant, self.cfg.simulation
         return BoardInfo(
-            name=f"ecp-rt simulated ECP-210 ({sim.backlash_model} backlash c = {p.c:g} m, {sim.friction_model} friction)",
+            name=f"ecp-rt simulated ECP-210 ({sim.backlash_model} backlash c = {p.c:g} m, "
+            f"{sim.friction_model} friction)",
             protocol_version="sim",
             firmware_version=__version__,
             sample_rate_hz=self.rate_hz,
@@ -138,7 +153,8 @@ class SimBoard(Board):
         self._enabled, self._force, self._clamped = False, 0.0, False
 
     def read_sample(self, timeout_s: float) -> BoardSample | None:
-        """The next sample, waiting on the board's clock until it is due; None if not due within ``timeout_s``."""
+        """The next sample, waiting on the board's clock until it is due; None if not due within
+        ``timeout_s``."""
         self._check_open()
         clock = self.clock
         now = clock.now()
@@ -162,7 +178,8 @@ class SimBoard(Board):
         return sample
 
     def write_force(self, force_n: float) -> None:
-        """Command a force for the current period (clamped; ignored while disabled; feeds the watchdog)."""
+        """Command a force for the current period (clamped; ignored while disabled; feeds the
+        watchdog)."""
         self._check_open()
         self._catch_up()
         if not self._enabled:
@@ -178,7 +195,8 @@ class SimBoard(Board):
         self._latched |= _ESTOP
 
     def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
-        """Count from the present positions from the next sample on (this session: every open starts the plant anew)."""
+        """Count from the present positions from the next sample on (this session: every open starts
+        the plant anew)."""
         self._check_open()
         if self._enabled:
             raise BoardError("cannot zero the encoders while the amplifier is enabled")
@@ -205,7 +223,8 @@ class SimBoard(Board):
             self._produce()
 
     def _produce(self) -> None:
-        """Simulate the next period with the force in effect and queue the sample latched at its end."""
+        """Simulate the next period with the force in effect and queue the sample latched at its
+        end."""
         n = self._produced + 1
         if self._enabled and n * self._dt - self._t_cmd > self._watchdog_s:
             self._enabled, self._force, self._clamped = False, 0.0, False
@@ -214,7 +233,9 @@ class SimBoard(Board):
         f = self._force if self._enabled else 0.0
         if f != 0.0:
             q1, q2 = self._q
-            if (f > 0.0 and (q1 >= self._tmax or q2 >= self._tmax)) or (f < 0.0 and (q1 <= self._tmin or q2 <= self._tmin)):
+            if (f > 0.0 and (q1 >= self._tmax or q2 >= self._tmax)) or (
+                f < 0.0 and (q1 <= self._tmin or q2 <= self._tmin)
+            ):
                 f = 0.0
         assert self._plant is not None
         self._plant.step(f)
@@ -243,7 +264,10 @@ def create_board(
     clock: Clock | None = None,
     disturbance: Disturbance | None = None,
 ) -> SimBoard:
-    """A simulated board from ``cfg`` (HAL entry point). The sim has no port: passing one is an error."""
+    """A simulated board from ``cfg`` (HAL entry point). The sim has no port: passing one is an
+    error."""
     if port is not None:
-        raise BoardError(f"the sim backend has no port (got {port!r}); --port is for the serial and can backends")
+        raise BoardError(
+            f"the sim backend has no port (got {port!r}); --port is for the serial and can backends"
+        )
     return SimBoard(cfg, clock=clock, disturbance=disturbance)

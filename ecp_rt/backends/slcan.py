@@ -1,4 +1,5 @@
-"""python-can's ``slcan`` interface, with its serial side made non-blocking and robust to line noise.
+"""python-can's ``slcan`` interface, with its serial side made non-blocking and robust to line
+noise.
 
 python-can 4.6.1 (the newest release) reads an SLCAN adapter one byte per system call, each read
 blocking up to its 1 ms serial timeout, and decodes every line as UTF-8 inside its error check. On
@@ -39,7 +40,8 @@ _REPLIES = re.compile(rb"^(?:[zZ]?|[Vv][0-9A-Fa-f]{4}|N[0-9A-Za-z]{4}|F[0-9A-Fa-
 
 
 class SlcanLineError(ValueError):
-    """A line from the adapter that is not a valid SLCAN line (``refused``: the adapter answered BEL)."""
+    """A line from the adapter that is not a valid SLCAN line (``refused``: the adapter answered
+    BEL)."""
 
     def __init__(self, message: str, *, refused: bool = False) -> None:
         super().__init__(message)
@@ -47,7 +49,8 @@ class SlcanLineError(ValueError):
 
 
 def parse_line(line: bytes) -> can.Message | None:
-    """The frame of one SLCAN line (ending in CR); None for an adapter reply. Raises :class:`SlcanLineError`."""
+    """The frame of one SLCAN line (ending in CR); None for an adapter reply. Raises
+    :class:`SlcanLineError`."""
     if line == b"\a":
         raise SlcanLineError("the adapter answered BEL (a command was refused)", refused=True)
     m = _FRAME.match(line)
@@ -55,33 +58,47 @@ def parse_line(line: bytes) -> can.Message | None:
         std, ext, dlc_c, rest = m.groups()
         dlc = int(dlc_c)
         if len(rest) not in (2 * dlc, 2 * dlc + 4):  # data, and an optional time stamp
-            raise SlcanLineError(f"SLCAN frame line with {len(rest)} hex digits for DLC {dlc}: {line!r}")
-        return can.Message(arbitration_id=int(std or ext, 16), is_extended_id=ext is not None, dlc=dlc,
-                           data=bytes.fromhex(rest[: 2 * dlc].decode()), timestamp=time.time())  # fmt: skip
+            raise SlcanLineError(
+                f"SLCAN frame line with {len(rest)} hex digits for DLC {dlc}: {line!r}"
+            )
+        return can.Message(
+            arbitration_id=int(std or ext, 16),
+            is_extended_id=ext is not None,
+            dlc=dlc,
+            data=bytes.fromhex(rest[: 2 * dlc].decode()),
+            timestamp=time.time(),
+        )
     m = _REMOTE.match(line)
     if m is not None:
         std, ext, dlc_c, _ = m.groups()
-        return can.Message(arbitration_id=int(std or ext, 16), is_extended_id=ext is not None, dlc=int(dlc_c),
-                           is_remote_frame=True, timestamp=time.time())  # fmt: skip
+        return can.Message(
+            arbitration_id=int(std or ext, 16),
+            is_extended_id=ext is not None,
+            dlc=int(dlc_c),
+            is_remote_frame=True,
+            timestamp=time.time(),
+        )
     if _REPLIES.match(line):
         return None
     raise SlcanLineError(f"not an SLCAN line: {line[:_MAX_LINE]!r}")
 
 
-class SlcanBus(slcanBus):  # type: ignore[misc]
-    """python-can's ``slcan`` bus with the receive side of the module docstring; the same arguments."""
+class SlcanBus(slcanBus):
+    """python-can's ``slcan`` bus with the receive side of the module docstring; the same
+    arguments."""
 
     def __init__(self, channel: str, **kwargs: Any) -> None:
         kwargs["timeout"] = 0  # the serial port never blocks; waiting is select's job
         super().__init__(channel, **kwargs)
         try:
             self._fd: int | None = self.serialPortOrig.fileno()
-        except Exception:  # noqa: BLE001 - URL ports (loop://, socket://) may have none: poll instead
+        except Exception:
             self._fd = None
         self.lines_dropped = 0
 
     def _fill(self, deadline: float | None) -> bool:
-        """Read what the port holds, waiting until ``deadline`` (None: forever) for the first byte."""
+        """Read what the port holds, waiting until ``deadline`` (None: forever) for the first
+        byte."""
         port = self.serialPortOrig
         while True:
             waiting = port.in_waiting
@@ -112,7 +129,8 @@ class SlcanBus(slcanBus):  # type: ignore[misc]
         return None
 
     def _read(self, timeout: float | None) -> str | None:
-        """One line as text (python-can's own queries use this), without blocking beyond ``timeout``."""
+        """One line as text (python-can's own queries use this), without blocking beyond
+        ``timeout``."""
         line = self._read_line(timeout)
         return None if line is None else line.decode("ascii", errors="replace")
 

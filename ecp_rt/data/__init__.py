@@ -1,0 +1,1 @@
+"""Packaged data: the default rig configuration (``default_rig.toml``)."""

@@ -135,7 +135,13 @@ class CanForceCommand:
     ID: ClassVar[int] = CanId.FORCE_CMD
 
     def pack(self) -> bytes:
-        return struct.pack("<hBBB", _sat(self.force_mn, 32767), self.seq & 0xFF, self.answers & 0xFF, 1 if self.enable else 0)
+        return struct.pack(
+            "<hBBB",
+            _sat(self.force_mn, 32767),
+            self.seq & 0xFF,
+            self.answers & 0xFF,
+            1 if self.enable else 0,
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> CanForceCommand:
@@ -157,8 +163,11 @@ class CanTelemetryA:
     ID: ClassVar[int] = CanId.TELEM_A
 
     def pack(self) -> bytes:
-        return (_u24le(_sat(self.enc1, _ENC24)) + _u24le(_sat(self.enc2, _ENC24))
-                + bytes((self.cmd_seq & 0xFF, self.seq & 0xFF)))
+        return (
+            _u24le(_sat(self.enc1, _ENC24))
+            + _u24le(_sat(self.enc2, _ENC24))
+            + bytes((self.cmd_seq & 0xFF, self.seq & 0xFF))
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> CanTelemetryA:
@@ -168,7 +177,8 @@ class CanTelemetryA:
 
 @dataclass(frozen=True)
 class CanTelemetryB:
-    """TELEM_B (board -> host): 24-bit board time, status and fault low bytes, int16 mN, sample seq."""
+    """TELEM_B (board -> host): 24-bit board time, status and fault low bytes, int16 mN, sample
+    seq."""
 
     time_us24: int
     status: int
@@ -178,8 +188,13 @@ class CanTelemetryB:
     ID: ClassVar[int] = CanId.TELEM_B
 
     def pack(self) -> bytes:
-        return _u24le(self.time_us24) + struct.pack("<BBhB", self.status & 0xFF, self.faults & 0xFF,
-                                                      _sat(self.force_mn, 32767), self.seq & 0xFF)
+        return _u24le(self.time_us24) + struct.pack(
+            "<BBhB",
+            self.status & 0xFF,
+            self.faults & 0xFF,
+            _sat(self.force_mn, 32767),
+            self.seq & 0xFF,
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> CanTelemetryB:
@@ -191,7 +206,8 @@ class CanTelemetryB:
 
 @dataclass(frozen=True)
 class CanControl:
-    """CONTROL (host -> board): ``op`` HELLO (arg = major | minor << 8), CLEAR_FAULT (arg = mask), ZERO (arg = mask)."""
+    """CONTROL (host -> board): ``op`` HELLO (arg = major | minor << 8), CLEAR_FAULT (arg = mask),
+    ZERO (arg = mask)."""
 
     op: int
     seq: int
@@ -200,14 +216,17 @@ class CanControl:
 
     @classmethod
     def hello(cls, seq: int, major: int = PROTO_MAJOR, minor: int = PROTO_MINOR) -> CanControl:
+        """CONTROL(HELLO): open a session for protocol ``major.minor``."""
         return cls(CanOp.HELLO, seq, major | minor << 8)
 
     @classmethod
     def clear_fault(cls, seq: int, mask: int = 0xFFFF) -> CanControl:
+        """CONTROL(CLEAR_FAULT): clear the latched faults in ``mask`` whose cause is gone."""
         return cls(CanOp.CLEAR_FAULT, seq, mask)
 
     @classmethod
     def zero(cls, seq: int, mask: int = 3) -> CanControl:
+        """CONTROL(ZERO): zero the encoders in ``mask`` (bit 0 cart 1, bit 1 cart 2)."""
         return cls(CanOp.ZERO, seq, mask)
 
     def pack(self) -> bytes:
@@ -224,7 +243,8 @@ class CanControl:
 
 @dataclass(frozen=True)
 class CanAck:
-    """ACK (board -> host): ``kind`` is the serial MsgType of the request, ``code`` an AckCode, ``ref`` its seq or page."""
+    """ACK (board -> host): ``kind`` is the serial MsgType of the request, ``code`` an AckCode,
+    ``ref`` its seq or page."""
 
     kind: int
     code: int
@@ -242,7 +262,8 @@ class CanAck:
 
 @dataclass(frozen=True)
 class CanConfig:
-    """CONFIG (host -> board): one staged page, ``value`` as 32 bits (signed pages are two's complement)."""
+    """CONFIG (host -> board): one staged page, ``value`` as 32 bits (signed pages are two's
+    complement)."""
 
     page: int
     value: int
@@ -258,12 +279,16 @@ class CanConfig:
         if page > CanConfigPage.ENC_JUMP_MAX:
             raise ProtocolError(f"CONFIG page {page} unknown", reason="length")
         if not config_value_fits(page, value):
-            raise ProtocolError(f"CONFIG page {CanConfigPage(page).name}: value {value:#x} does not fit the field", reason="length")
+            raise ProtocolError(
+                f"CONFIG page {CanConfigPage(page).name}: value {value:#x} does not fit the field",
+                reason="length",
+            )
         return cls(page, value)
 
 
 def config_value_fits(page: int, value: int) -> bool:
-    """Whether ``value`` fits CAN CONFIG page ``page`` without truncation or undefined bits (COMMIT: 0)."""
+    """Whether ``value`` fits CAN CONFIG page ``page`` without truncation or undefined bits (COMMIT:
+    0)."""
     P = CanConfigPage
     if page == P.COMMIT:
         return value == 0
@@ -293,10 +318,30 @@ class CanInfo:
         return cls(data[0], bytes(data[1:5]))
 
 
-CanMessage = Union[CanEstop, CanFault, CanForceCommand, CanTelemetryA, CanTelemetryB, CanControl, CanAck, CanConfig, CanInfo]
+CanMessage = Union[  # noqa: UP007 - a runtime alias: Python 3.11 cannot `|` the classes here
+    CanEstop,
+    CanFault,
+    CanForceCommand,
+    CanTelemetryA,
+    CanTelemetryB,
+    CanControl,
+    CanAck,
+    CanConfig,
+    CanInfo,
+]
 _CAN_BY_ID: dict[int, Any] = {
     cls.ID: cls
-    for cls in (CanEstop, CanFault, CanForceCommand, CanTelemetryA, CanTelemetryB, CanControl, CanAck, CanConfig, CanInfo)
+    for cls in (
+        CanEstop,
+        CanFault,
+        CanForceCommand,
+        CanTelemetryA,
+        CanTelemetryB,
+        CanControl,
+        CanAck,
+        CanConfig,
+        CanInfo,
+    )
 }
 
 
@@ -306,21 +351,30 @@ def can_encode(msg: CanMessage) -> tuple[int, bytes]:
 
 
 def can_decode(arbitration_id: int, data: bytes | bytearray) -> CanMessage:
-    """Typed message of a received frame. Raises :class:`ProtocolError` for foreign IDs (reason ``"type"``) or bad content."""
+    """Typed message of a received frame. Raises :class:`ProtocolError` for foreign IDs (reason
+    ``"type"``) or bad content."""
     cls = _CAN_BY_ID.get(arbitration_id)
     if cls is None:
-        raise ProtocolError(f"CAN id 0x{arbitration_id:03x} is not part of the protocol", reason="type")
-    return cls.unpack(bytes(data))
+        raise ProtocolError(
+            f"CAN id 0x{arbitration_id:03x} is not part of the protocol", reason="type"
+        )
+    msg: CanMessage = cls.unpack(bytes(data))
+    return msg
 
 
 def config_pages(cfg: Config) -> list[CanConfig]:
-    """The CONFIG frames that set ``cfg`` over CAN, COMMIT last (send them one at a time, waiting for each ACK)."""
+    """The CONFIG frames that set ``cfg`` over CAN, COMMIT last (send them one at a time, waiting
+    for each ACK)."""
     P = CanConfigPage
     vals = [
-        (P.WATCHDOG_US, cfg.watchdog_us), (P.FORCE_LIMIT_MN, cfg.force_limit_mn),
-        (P.TRAVEL_MIN1, cfg.travel_min[0]), (P.TRAVEL_MAX1, cfg.travel_max[0]),
-        (P.TRAVEL_MIN2, cfg.travel_min[1]), (P.TRAVEL_MAX2, cfg.travel_max[1]),
-        (P.FLAGS, 1 if cfg.travel_limits else 0), (P.ENC_JUMP_MAX, cfg.enc_jump_max),
+        (P.WATCHDOG_US, cfg.watchdog_us),
+        (P.FORCE_LIMIT_MN, cfg.force_limit_mn),
+        (P.TRAVEL_MIN1, cfg.travel_min[0]),
+        (P.TRAVEL_MAX1, cfg.travel_max[0]),
+        (P.TRAVEL_MIN2, cfg.travel_min[1]),
+        (P.TRAVEL_MAX2, cfg.travel_max[1]),
+        (P.FLAGS, 1 if cfg.travel_limits else 0),
+        (P.ENC_JUMP_MAX, cfg.enc_jump_max),
     ]
     return [CanConfig(int(p), v & 0xFFFFFFFF) for p, v in vals] + [CanConfig(int(P.COMMIT), 0)]
 
@@ -328,10 +382,19 @@ def config_pages(cfg: Config) -> list[CanConfig]:
 def info_pages(reply: HelloReply) -> list[CanInfo]:
     """The INFO frames of a HELLO reply (what the board sends over CAN), pages 0..10."""
     P = CanInfoPage
-    u32, i32, f32 = (lambda v: struct.pack("<I", v)), (lambda v: struct.pack("<i", v)), (lambda v: struct.pack("<f", v))
+    u32, i32, f32 = (
+        (lambda v: struct.pack("<I", v)),
+        (lambda v: struct.pack("<i", v)),
+        (lambda v: struct.pack("<f", v)),
+    )
     return [
-        CanInfo(P.VERSIONS, bytes((reply.proto_major, reply.proto_minor, reply.fw_version[0], reply.fw_version[1]))),
-        CanInfo(P.BOARD, bytes((reply.fw_version[2], reply.dac_bits)) + struct.pack("<H", reply.caps)),
+        CanInfo(
+            P.VERSIONS,
+            bytes((reply.proto_major, reply.proto_minor, reply.fw_version[0], reply.fw_version[1])),
+        ),
+        CanInfo(
+            P.BOARD, bytes((reply.fw_version[2], reply.dac_bits)) + struct.pack("<H", reply.caps)
+        ),
         CanInfo(P.SAMPLE_PERIOD_US, u32(reply.sample_period_us)),
         CanInfo(P.COUNTS_PER_M1, f32(reply.counts_per_m[0])),
         CanInfo(P.COUNTS_PER_M2, f32(reply.counts_per_m[1])),
@@ -345,12 +408,14 @@ def info_pages(reply: HelloReply) -> list[CanInfo]:
 
 
 class InfoAssembler:
-    """Collects INFO pages; :meth:`feed` returns the :class:`HelloReply` once all 11 pages arrived."""
+    """Collects INFO pages; :meth:`feed` returns the :class:`HelloReply` once all 11 pages
+    arrived."""
 
     def __init__(self) -> None:
         self._pages: dict[int, bytes] = {}
 
     def feed(self, info: CanInfo) -> HelloReply | None:
+        """Take one INFO page; the whole reply once its 11 pages are in (a page 0 starts anew)."""
         if info.page == CanInfoPage.VERSIONS:
             self._pages.clear()
         self._pages[info.page] = info.raw
@@ -358,14 +423,31 @@ class InfoAssembler:
             return None
         p = self._pages
         P = CanInfoPage
-        u32 = lambda k: struct.unpack("<I", p[k])[0]  # noqa: E731
-        i32 = lambda k: struct.unpack("<i", p[k])[0]  # noqa: E731
-        f32 = lambda k: struct.unpack("<f", p[k])[0]  # noqa: E731
+
+        def u32(k: int) -> int:
+            return int(struct.unpack("<I", p[k])[0])
+
+        def i32(k: int) -> int:
+            return int(struct.unpack("<i", p[k])[0])
+
+        def f32(k: int) -> float:
+            return float(struct.unpack("<f", p[k])[0])
+
         v, b = p[P.VERSIONS], p[P.BOARD]
         return HelloReply(
-            v[0], v[1], (v[2], v[3], b[0]), b[1], struct.unpack("<H", b[2:4])[0], u32(P.SAMPLE_PERIOD_US),
-            (f32(P.COUNTS_PER_M1), f32(P.COUNTS_PER_M2)), i32(P.FORCE_LIMIT_MAX_MN), i32(P.FORCE_LIMIT_MN),
-            i32(P.DAC_FULL_SCALE_MN), u32(P.WATCHDOG_MIN_US), u32(P.WATCHDOG_MAX_US), u32(P.WATCHDOG_US),
+            v[0],
+            v[1],
+            (v[2], v[3], b[0]),
+            b[1],
+            struct.unpack("<H", b[2:4])[0],
+            u32(P.SAMPLE_PERIOD_US),
+            (f32(P.COUNTS_PER_M1), f32(P.COUNTS_PER_M2)),
+            i32(P.FORCE_LIMIT_MAX_MN),
+            i32(P.FORCE_LIMIT_MN),
+            i32(P.DAC_FULL_SCALE_MN),
+            u32(P.WATCHDOG_MIN_US),
+            u32(P.WATCHDOG_MAX_US),
+            u32(P.WATCHDOG_US),
         )
 
 
@@ -393,6 +475,7 @@ class CanTelemetryPairer:
         self.unpaired = 0
 
     def feed(self, msg: CanTelemetryA | CanTelemetryB) -> CanSample | None:
+        """Take one telemetry frame; the joined sample when it completes a pair, else None."""
         if isinstance(msg, CanTelemetryA):
             if self._a is not None:
                 self.unpaired += 1
@@ -402,4 +485,12 @@ class CanTelemetryPairer:
         if a is None or a.seq != msg.seq:
             self.unpaired += 1 + (a is not None)
             return None
-        return CanSample(msg.seq, (a.enc1, a.enc2), a.cmd_seq, msg.time_us24, msg.status, msg.faults, msg.force_mn)
+        return CanSample(
+            msg.seq,
+            (a.enc1, a.enc2),
+            a.cmd_seq,
+            msg.time_us24,
+            msg.status,
+            msg.faults,
+            msg.force_mn,
+        )

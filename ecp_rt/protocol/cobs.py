@@ -38,7 +38,8 @@ def cobs_encode(data: bytes | bytearray) -> bytes:
 
 
 def cobs_decode(block: bytes | bytearray) -> bytes:
-    """Decode one COBS block (without its delimiter). Raises :class:`ProtocolError` (reason ``"cobs"``)."""
+    """Decode one COBS block (without its delimiter). Raises :class:`ProtocolError` (reason
+    ``"cobs"``)."""
     n = len(block)
     if n == 0:
         raise ProtocolError("empty COBS block", reason="cobs")

@@ -75,7 +75,14 @@ class Fault(IntFlag):
 
 
 #: Faults that disable the amplifier and refuse enable until cleared; the others are warnings.
-DISABLING_FAULTS = Fault.WATCHDOG | Fault.ESTOP | Fault.ENC_JUMP | Fault.AMP_FAULT | Fault.LSW_WIRING | Fault.ENC_RANGE
+DISABLING_FAULTS = (
+    Fault.WATCHDOG
+    | Fault.ESTOP
+    | Fault.ENC_JUMP
+    | Fault.AMP_FAULT
+    | Fault.LSW_WIRING
+    | Fault.ENC_RANGE
+)
 WARNING_FAULTS = Fault.LIMIT_HIT | Fault.TRAVEL_HIT | Fault.TICK_LATE
 
 
@@ -100,7 +107,8 @@ class Caps(IntFlag):
     ESTOP_IN = 1 << 4
 
 
-#: The bits this protocol version defines in each flag word; any other bit is undefined (docs/protocol.md 1).
+# : The bits this protocol version defines in each flag word; any other bit is undefined
+# (docs/protocol.md 1).
 STATUS_KNOWN = int(sum(Status))
 FAULT_KNOWN = int(sum(Fault))
 INPUT_KNOWN = int(sum(Input))
@@ -128,7 +136,9 @@ def _check_range(name: str, value: int, lo: int, hi: int) -> None:
 
 def _length(payload: bytes, want: int, what: str) -> None:
     if len(payload) != want:
-        raise ProtocolError(f"{what} payload is {len(payload)} bytes, expected {want}", reason="length")
+        raise ProtocolError(
+            f"{what} payload is {len(payload)} bytes, expected {want}", reason="length"
+        )
 
 
 @dataclass(frozen=True)
@@ -173,12 +183,13 @@ class ForceCommand:
         """Round a force in N to the wire's mN. NaN and infinities raise :class:`ProtocolError`."""
         if not math.isfinite(force_n):
             raise ProtocolError(f"force must be finite, got {force_n!r}")
-        mn = int(round(force_n * 1000.0))
+        mn = round(force_n * 1000.0)
         mn = max(-(2**31), min(2**31 - 1, mn))
         return cls(mn, answers & 0xFFFF, enable)
 
     @property
     def force_n(self) -> float:
+        """The force in newtons."""
         return self.force_mn / 1000.0
 
     def pack(self) -> bytes:
@@ -191,7 +202,9 @@ class ForceCommand:
         _length(payload, cls.FMT.size, "FORCE_COMMAND")
         force, answers, flags, rsv = cls.FMT.unpack(payload)
         if flags & ~1 or rsv:
-            raise ProtocolError("FORCE_COMMAND undefined flag or reserved bits set", reason="length")
+            raise ProtocolError(
+                "FORCE_COMMAND undefined flag or reserved bits set", reason="length"
+            )
         return cls(force, answers, bool(flags & 1))
 
 
@@ -218,8 +231,15 @@ class Config:
         for v in (self.force_limit_mn, *self.travel_min, *self.travel_max):
             _check_range("limit", v, -(2**31), 2**31 - 1)
         return struct.pack(
-            "<IiiiiiHH", self.watchdog_us, self.force_limit_mn, self.travel_min[0], self.travel_max[0],
-            self.travel_min[1], self.travel_max[1], 1 if self.travel_limits else 0, self.enc_jump_max,
+            "<IiiiiiHH",
+            self.watchdog_us,
+            self.force_limit_mn,
+            self.travel_min[0],
+            self.travel_max[0],
+            self.travel_min[1],
+            self.travel_max[1],
+            1 if self.travel_limits else 0,
+            self.enc_jump_max,
         )
 
     @classmethod
@@ -272,7 +292,8 @@ class Estop:
 
 @dataclass(frozen=True)
 class Zero:
-    """ZERO (host -> board): set encoder counts to 0 (bit 0 cart 1, bit 1 cart 2); refused while enabled."""
+    """ZERO (host -> board): set encoder counts to 0 (bit 0 cart 1, bit 1 cart 2); refused while
+    enabled."""
 
     mask: int = 0x3
     TYPE: ClassVar[int] = MsgType.ZERO
@@ -312,23 +333,49 @@ class HelloReply:
 
     @property
     def sample_rate_hz(self) -> float:
+        """The board's sample rate (Hz), from its period; NaN for a period of 0."""
         return 1e6 / self.sample_period_us if self.sample_period_us else math.nan
 
     def pack(self) -> bytes:
         return self.FMT.pack(
-            self.proto_major, self.proto_minor, *self.fw_version, self.dac_bits, self.caps,
-            self.sample_period_us, *self.counts_per_m, self.force_limit_max_mn, self.force_limit_mn,
-            self.dac_full_scale_mn, self.watchdog_min_us, self.watchdog_max_us, self.watchdog_us,
+            self.proto_major,
+            self.proto_minor,
+            *self.fw_version,
+            self.dac_bits,
+            self.caps,
+            self.sample_period_us,
+            *self.counts_per_m,
+            self.force_limit_max_mn,
+            self.force_limit_mn,
+            self.dac_full_scale_mn,
+            self.watchdog_min_us,
+            self.watchdog_max_us,
+            self.watchdog_us,
         )
 
     @classmethod
     def unpack(cls, payload: bytes) -> HelloReply:
         _length(payload, cls.FMT.size, "HELLO_REPLY")
         v = cls.FMT.unpack(payload)
-        return cls(v[0], v[1], (v[2], v[3], v[4]), v[5], v[6], v[7], (v[8], v[9]), v[10], v[11], v[12], v[13], v[14], v[15])
+        return cls(
+            v[0],
+            v[1],
+            (v[2], v[3], v[4]),
+            v[5],
+            v[6],
+            v[7],
+            (v[8], v[9]),
+            v[10],
+            v[11],
+            v[12],
+            v[13],
+            v[14],
+            v[15],
+        )
 
     def check(self, link: Caps) -> None:
-        """Refuse a reply no board of this protocol can send (docs/protocol.md 5.7, the host's HELLO checks).
+        """Refuse a reply no board of this protocol can send (docs/protocol.md 5.7, the host's HELLO
+        checks).
 
         ``link`` is the capability bit of the link the reply came over. The ranges are those the
         firmware checks of its own board at init (``ecpfw_init``), so a reply outside them is a
@@ -349,20 +396,43 @@ class HelloReply:
             yield "sample_period_us", f"= {period} is outside 1 .. {MAX_SAMPLE_PERIOD_US} us"
         for i in (0, 1):
             if not (math.isfinite(cpm[i]) and 0.0 < cpm[i] <= MAX_COUNTS_PER_M):
-                yield f"counts_per_m[{i}]", f"= {cpm[i]!r} is outside (0, {MAX_COUNTS_PER_M:g}] counts/m"
+                yield (
+                    f"counts_per_m[{i}]",
+                    f"= {cpm[i]!r} is outside (0, {MAX_COUNTS_PER_M:g}] counts/m",
+                )
         if not 0 < self.force_limit_max_mn <= 32767:
             yield "force_limit_max_mn", f"= {self.force_limit_max_mn} mN is outside 1 .. 32767 mN"
         if not self.force_limit_max_mn <= self.dac_full_scale_mn <= MAX_DAC_FULL_SCALE_MN:
-            yield "dac_full_scale_mn", (f"= {self.dac_full_scale_mn} mN: the ceiling force_limit_max_mn = {self.force_limit_max_mn} mN "
-                                        f"must be reachable without saturating the DAC, and full scale at most {MAX_DAC_FULL_SCALE_MN} mN")  # fmt: skip
+            yield (
+                "dac_full_scale_mn",
+                (
+                    f"= {self.dac_full_scale_mn} mN: the ceiling force_limit_max_mn = "
+                    f"{self.force_limit_max_mn} mN "
+                    "must be reachable without saturating the DAC, and full scale at most "
+                    f"{MAX_DAC_FULL_SCALE_MN} mN"
+                ),
+            )
         if not 0 < self.force_limit_mn <= self.force_limit_max_mn:
-            yield "force_limit_mn", f"= {self.force_limit_mn} mN is outside 1 .. force_limit_max_mn = {self.force_limit_max_mn} mN"
+            yield (
+                "force_limit_mn",
+                f"= {self.force_limit_mn} mN is outside 1 .. force_limit_max_mn = "
+                f"{self.force_limit_max_mn} mN",
+            )
         wmin, wmax = self.watchdog_min_us, self.watchdog_max_us
         if not 2 * period <= wmin <= wmax <= MAX_WATCHDOG_US:
-            yield "watchdog_min_us", (f"/ watchdog_max_us = {wmin} / {wmax} us: need 2 sample periods ({2 * period} us) <= min "
-                                      f"<= max <= {MAX_WATCHDOG_US} us")  # fmt: skip
+            yield (
+                "watchdog_min_us",
+                (
+                    f"/ watchdog_max_us = {wmin} / {wmax} us: need 2 sample periods ({2 * period} "
+                    "us) <= min "
+                    f"<= max <= {MAX_WATCHDOG_US} us"
+                ),
+            )
         if not wmin <= self.watchdog_us <= wmax:
-            yield "watchdog_us", f"= {self.watchdog_us} us is outside the board's own range {wmin} .. {wmax} us"
+            yield (
+                "watchdog_us",
+                f"= {self.watchdog_us} us is outside the board's own range {wmin} .. {wmax} us",
+            )
 
 
 @dataclass(frozen=True)
@@ -389,11 +459,22 @@ class Telemetry:
 
     @property
     def force_n(self) -> float:
+        """The force in newtons."""
         return self.force_mn / 1000.0
 
     def pack(self) -> bytes:
-        return self.FMT.pack(self.time_us, *self.enc, self.force_mn, self.status, self.faults, self.cmd_seq,
-                             self.cmd_lag, self.inputs, self.rx_bad, 0)
+        return self.FMT.pack(
+            self.time_us,
+            *self.enc,
+            self.force_mn,
+            self.status,
+            self.faults,
+            self.cmd_seq,
+            self.cmd_lag,
+            self.inputs,
+            self.rx_bad,
+            0,
+        )
 
     @classmethod
     def unpack(cls, payload: bytes) -> Telemetry:
@@ -452,24 +533,53 @@ class Nack(Ack):
     TYPE: ClassVar[int] = MsgType.NACK
 
 
-Message = Union[Hello, ForceCommand, Config, ClearFault, Estop, Zero, HelloReply, Telemetry, FaultReport, Ack, Nack]
+Message = Union[  # noqa: UP007 - a runtime alias: Python 3.11 cannot `|` the classes here
+    Hello,
+    ForceCommand,
+    Config,
+    ClearFault,
+    Estop,
+    Zero,
+    HelloReply,
+    Telemetry,
+    FaultReport,
+    Ack,
+    Nack,
+]
 
 _BY_TYPE: dict[int, Any] = {
     cls.TYPE: cls
-    for cls in (Hello, ForceCommand, Config, ClearFault, Estop, Zero, HelloReply, Telemetry, FaultReport, Ack, Nack)
+    for cls in (
+        Hello,
+        ForceCommand,
+        Config,
+        ClearFault,
+        Estop,
+        Zero,
+        HelloReply,
+        Telemetry,
+        FaultReport,
+        Ack,
+        Nack,
+    )
 }
 
 
 def undefined_bits(msg: object) -> dict[str, int]:
     """The undefined bits set in each flag word of a board -> host message (``{}``: none).
 
-    The words are ``caps`` (HELLO_REPLY), ``status``, ``faults``, ``inputs`` (TELEMETRY), ``faults``,
-    ``new_faults``, ``status`` (FAULT, also the CAN FAULT frame). The codec decodes such a message (its
-    layout is valid); the receiver must fail closed on it (docs/protocol.md section 1.1): the host stops
-    applying force and names the bits.
+    The words are ``caps`` (HELLO_REPLY), ``status``, ``faults``, ``inputs`` (TELEMETRY),
+    ``faults``, ``new_faults``, ``status`` (FAULT, also the CAN FAULT frame). The codec decodes such
+    a message (its layout is valid); the receiver must fail closed on it (docs/protocol.md section
+    1.1): the host stops applying force and names the bits.
     """
-    known = {"caps": CAPS_KNOWN, "status": STATUS_KNOWN, "faults": FAULT_KNOWN, "new_faults": FAULT_KNOWN,
-             "inputs": INPUT_KNOWN}  # fmt: skip
+    known = {
+        "caps": CAPS_KNOWN,
+        "status": STATUS_KNOWN,
+        "faults": FAULT_KNOWN,
+        "new_faults": FAULT_KNOWN,
+        "inputs": INPUT_KNOWN,
+    }
     out = {}
     for name, mask in known.items():
         value = getattr(msg, name, None)

@@ -39,7 +39,9 @@ def encode_frame(message: Message, seq: int, *, leading_delimiter: bool = False)
     """
     payload = message.pack()
     if len(payload) > MAX_PAYLOAD:
-        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", reason="oversize")
+        raise ProtocolError(
+            f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", reason="oversize"
+        )
     raw = struct.pack("<BBH", message.TYPE, 0, seq & 0xFFFF) + payload
     raw += struct.pack("<I", crc32c(raw))
     wire = cobs_encode(raw) + b"\x00"
@@ -56,7 +58,9 @@ def decode_frame(block: bytes | bytearray) -> Frame:
         raise ProtocolError(f"block of {len(block)} bytes exceeds {MAX_ENCODED}", reason="oversize")
     raw = cobs_decode(block)
     if len(raw) < HEADER_LEN + CRC_LEN:
-        raise ProtocolError(f"frame of {len(raw)} bytes is shorter than header + CRC", reason="short")
+        raise ProtocolError(
+            f"frame of {len(raw)} bytes is shorter than header + CRC", reason="short"
+        )
     if len(raw) > MAX_RAW:
         raise ProtocolError(f"frame of {len(raw)} bytes exceeds {MAX_RAW}", reason="oversize")
     body, (crc,) = raw[:-CRC_LEN], struct.unpack("<I", raw[-CRC_LEN:])
@@ -71,7 +75,8 @@ def decode_frame(block: bytes | bytearray) -> Frame:
     return Frame(seq, cls.unpack(bytes(body[HEADER_LEN:])))
 
 
-#: Reasons for rejecting a frame whose CRC matched: not line noise, but a sender speaking another protocol.
+# : Reasons for rejecting a frame whose CRC matched: not line noise, but a sender speaking another
+# protocol.
 CRC_VALID_REJECTS = ("header", "type", "length")
 
 
@@ -130,6 +135,7 @@ class FrameDecoder:
         self.reset()
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+        """The frames completed by ``data`` (any chunking); bad blocks are counted, never raised."""
         data = bytes(data)
         out: list[Frame] = []
         start = 0
