@@ -15,11 +15,13 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "ecp_compiler.h"
+
 #define ECP_COBS_MAX_ENCODED(n) ((n) + (n) / 254u + 1u)
 
 /* Encode n bytes of src into dst (capacity cap). Returns the encoded length (>= 1), or 0 if the
  * output would not fit. No delimiter is written. src and dst must not overlap. */
-size_t ecp_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap);
+ECP_MUST_CHECK size_t ecp_cobs_encode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap);
 
 typedef enum {
     ECP_COBS_OK = 0,
@@ -32,6 +34,6 @@ typedef enum {
 /* Decode the n encoded bytes of src (without the delimiter) into dst (capacity cap). dst may
  * equal src (in-place decoding is safe: the write position never passes the read position).
  * On success stores the decoded length in *out_len and returns ECP_COBS_OK. */
-ecp_cobs_result_t ecp_cobs_decode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap, size_t *out_len);
+ECP_MUST_CHECK ecp_cobs_result_t ecp_cobs_decode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap, size_t *out_len);
 
 #endif /* ECP_COBS_H */

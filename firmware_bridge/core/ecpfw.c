@@ -4,7 +4,17 @@
 
 #include <string.h>
 
+#include "ecp_compiler.h"
 #include "ecp_wire.h"
+
+/* The buffers and the counters that index them fit each other. */
+ECP_STATIC_ASSERT(ECPFW_TX_RING <= 0xFFFFu, tx_ring_indexed_by_uint16);   /* tx_head, tx_len */
+ECP_STATIC_ASSERT(ECPFW_TX_RING >= 1u + ECP_MAX_WIRE, tx_ring_holds_a_frame); /* + leading 0x00 */
+ECP_STATIC_ASSERT(ECPFW_CAN_TXQ <= 0xFFu, can_queue_indexed_by_uint8);    /* can_q_head, can_q_len */
+ECP_STATIC_ASSERT(ECP_CAN_INFO_PAGES <= 0xFFu, info_pages_counted_by_uint8); /* can_info_next */
+ECP_STATIC_ASSERT(ECP_LEN_HELLO_REPLY <= ECP_MAX_PAYLOAD, hello_reply_fits_a_frame);
+ECP_STATIC_ASSERT(ECP_LEN_TELEMETRY <= ECP_MAX_PAYLOAD, telemetry_fits_a_frame);
+ECP_STATIC_ASSERT(ECP_LEN_CONFIG <= ECP_MAX_PAYLOAD, config_fits_a_frame);
 
 #define LSW_POS_MASK (ECP_IN_LSW1_POS | ECP_IN_LSW2_POS)
 #define LSW_NEG_MASK (ECP_IN_LSW1_NEG | ECP_IN_LSW2_NEG)
@@ -809,7 +819,10 @@ int ecpfw_tx_can(ecpfw_ctx_t *ctx, uint16_t *id, uint8_t data[8], uint8_t *dlc)
     } else if (ctx->can_info_next < ECP_CAN_INFO_PAGES) {
         ecp_hello_reply_t r;
         hello_reply_fill(ctx, &r);
-        (void)ecp_can_pack_info(&r, ctx->can_info_next, &f);
+        if (ecp_can_pack_info(&r, ctx->can_info_next, &f) != 0) { /* cannot happen: page < PAGES */
+            ctx->can_info_next = ECP_CAN_INFO_PAGES;
+            return 0;
+        }
         ctx->can_info_next++;
         ctx->can_credit--;
     } else {

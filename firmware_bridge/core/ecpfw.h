@@ -42,6 +42,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "ecp_compiler.h"
+
 #include "encoder.h"
 #include "proto.h"
 #include "proto_can.h"
@@ -177,11 +179,11 @@ typedef struct {
 void ecpfw_board_defaults(ecpfw_board_t *b);
 
 /* Check a runtime configuration against the board: 0 if acceptable, -1 otherwise. */
-int ecpfw_config_check(const ecpfw_board_t *b, const ecp_config_t *c);
+ECP_MUST_CHECK int ecpfw_config_check(const ecpfw_board_t *b, const ecp_config_t *c);
 
 /* Initialise ctx for board b. Returns 0, or -1 if b is inconsistent (then every output of the
  * context stays at zero force / disabled and every input is ignored). */
-int ecpfw_init(ecpfw_ctx_t *ctx, const ecpfw_board_t *b);
+ECP_MUST_CHECK int ecpfw_init(ecpfw_ctx_t *ctx, const ecpfw_board_t *b);
 
 /* Serial bytes from the host, any chunking. Returns the number of complete frames accepted. */
 int ecpfw_rx_bytes(ecpfw_ctx_t *ctx, const uint8_t *buf, size_t n);
@@ -204,7 +206,7 @@ size_t ecpfw_tx_pending(const ecpfw_ctx_t *ctx);
  * Order: the two telemetry frames of the last tick, then at most one sporadic frame per tick,
  * which bounds the board's share of the bus (docs/protocol.md): a pending FAULT report first
  * (the latest one, with all latched bits), then ACKs in order, then INFO pages. */
-int ecpfw_tx_can(ecpfw_ctx_t *ctx, uint16_t *id, uint8_t data[8], uint8_t *dlc);
+ECP_MUST_CHECK int ecpfw_tx_can(ecpfw_ctx_t *ctx, uint16_t *id, uint8_t data[8], uint8_t *dlc);
 
 /* Outputs of the last tick (or of an ESTOP/fault since). */
 float ecpfw_force_output(const ecpfw_ctx_t *ctx);      /* N, after limits and watchdog */

@@ -5,7 +5,9 @@
 #include "ecp_wire.h"
 
 /* The codec assumes IEEE 754 binary32 floats for the counts-per-metre capability fields. */
-typedef char ecp_assert_float_is_32_bits[(sizeof(float) == 4u) ? 1 : -1];
+ECP_STATIC_ASSERT(sizeof(float) == 4u, float_is_32_bits);
+/* The de-framer's block buffer is indexed by a uint16_t length. */
+ECP_STATIC_ASSERT(ECP_MAX_ENCODED <= 0xFFFFu, deframer_indexed_by_uint16);
 
 int ecp_payload_len(uint8_t type)
 {

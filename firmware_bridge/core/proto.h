@@ -19,6 +19,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "ecp_compiler.h"
+
 #include "cobs.h"
 
 #define ECP_PROTO_MAJOR 2u
@@ -209,15 +211,15 @@ size_t ecp_pack_ack(const ecp_ack_t *m, uint8_t *p);
  * this protocol version does not define: the fields are filled, and the receiver must fail closed
  * (stop applying force, name the bits), not ignore them (docs/protocol.md section 1). */
 #define ECP_UNPACK_UNDEFINED_BITS 1
-int ecp_unpack_hello(const uint8_t *p, size_t n, ecp_hello_t *m);
-int ecp_unpack_force_command(const uint8_t *p, size_t n, ecp_force_command_t *m);
-int ecp_unpack_config(const uint8_t *p, size_t n, ecp_config_t *m);
-int ecp_unpack_clear_fault(const uint8_t *p, size_t n, ecp_clear_fault_t *m);
-int ecp_unpack_zero(const uint8_t *p, size_t n, ecp_zero_t *m);
-int ecp_unpack_hello_reply(const uint8_t *p, size_t n, ecp_hello_reply_t *m);
-int ecp_unpack_telemetry(const uint8_t *p, size_t n, ecp_telemetry_t *m);
-int ecp_unpack_fault(const uint8_t *p, size_t n, ecp_fault_t *m);
-int ecp_unpack_ack(const uint8_t *p, size_t n, ecp_ack_t *m);
+ECP_MUST_CHECK int ecp_unpack_hello(const uint8_t *p, size_t n, ecp_hello_t *m);
+ECP_MUST_CHECK int ecp_unpack_force_command(const uint8_t *p, size_t n, ecp_force_command_t *m);
+ECP_MUST_CHECK int ecp_unpack_config(const uint8_t *p, size_t n, ecp_config_t *m);
+ECP_MUST_CHECK int ecp_unpack_clear_fault(const uint8_t *p, size_t n, ecp_clear_fault_t *m);
+ECP_MUST_CHECK int ecp_unpack_zero(const uint8_t *p, size_t n, ecp_zero_t *m);
+ECP_MUST_CHECK int ecp_unpack_hello_reply(const uint8_t *p, size_t n, ecp_hello_reply_t *m);
+ECP_MUST_CHECK int ecp_unpack_telemetry(const uint8_t *p, size_t n, ecp_telemetry_t *m);
+ECP_MUST_CHECK int ecp_unpack_fault(const uint8_t *p, size_t n, ecp_fault_t *m);
+ECP_MUST_CHECK int ecp_unpack_ack(const uint8_t *p, size_t n, ecp_ack_t *m);
 
 /* ---- frames -------------------------------------------------------------------------- */
 typedef enum {
@@ -240,13 +242,13 @@ typedef struct {
 
 /* Build a complete wire frame (COBS-encoded, 0x00-terminated) into out. Returns its length, or
  * 0 if plen > ECP_MAX_PAYLOAD or out is too small (ECP_MAX_WIRE always suffices). */
-size_t ecp_frame_encode(uint8_t type, uint16_t seq, const uint8_t *payload, size_t plen, uint8_t *out, size_t cap);
+ECP_MUST_CHECK size_t ecp_frame_encode(uint8_t type, uint16_t seq, const uint8_t *payload, size_t plen, uint8_t *out, size_t cap);
 
 /* Decode one COBS block (the bytes between two delimiters, delimiter excluded) in place and
  * validate it. On ECP_FRAME_OK, f describes the frame (payload points into buf). For
  * ECP_FRAME_ERR_TYPE and ECP_FRAME_ERR_LENGTH, f->type and f->seq are valid (the CRC matched),
  * so the receiver may answer with a NACK. */
-ecp_frame_status_t ecp_frame_decode(uint8_t *buf, size_t n, ecp_frame_t *f);
+ECP_MUST_CHECK ecp_frame_status_t ecp_frame_decode(uint8_t *buf, size_t n, ecp_frame_t *f);
 
 /* Streaming de-framer: accumulates bytes up to a 0x00 delimiter. */
 typedef struct {
@@ -266,6 +268,6 @@ typedef enum {
 
 /* Feed one byte. On ECP_DEFRAME_BLOCK the block (without delimiter) is buf[0..n); it stays
  * valid until the next call. */
-ecp_deframe_result_t ecp_deframer_push(ecp_deframer_t *d, uint8_t byte, uint8_t **block, size_t *n);
+ECP_MUST_CHECK ecp_deframe_result_t ecp_deframer_push(ecp_deframer_t *d, uint8_t byte, uint8_t **block, size_t *n);
 
 #endif /* ECP_PROTO_H */

@@ -25,6 +25,8 @@
 
 #include <stdint.h>
 
+#include "ecp_compiler.h"
+
 #include "proto.h"
 
 #define ECP_CAN_ID_ESTOP 0x010u
@@ -88,12 +90,12 @@ typedef struct {
 
 /* Cyclic frames. The CAN seq fields are 8 bits: the low byte of the serial-width counters. */
 void ecp_can_pack_force_cmd(const ecp_force_command_t *m, uint8_t seq, ecp_can_frame_t *f);
-int ecp_can_unpack_force_cmd(const ecp_can_frame_t *f, ecp_force_command_t *m, uint8_t *seq);
+ECP_MUST_CHECK int ecp_can_unpack_force_cmd(const ecp_can_frame_t *f, ecp_force_command_t *m, uint8_t *seq);
 /* Telemetry: m->enc saturated to int24, m->force_mn to int16, time/status/faults truncated.
  * seq is the low byte of the sample number; both frames carry it so the host can pair them. */
 void ecp_can_pack_telem(const ecp_telemetry_t *m, uint8_t seq, ecp_can_frame_t *a, ecp_can_frame_t *b);
-int ecp_can_unpack_telem_a(const ecp_can_frame_t *f, int32_t enc[2], uint8_t *cmd_seq, uint8_t *seq);
-int ecp_can_unpack_telem_b(const ecp_can_frame_t *f, uint32_t *time_us24, uint8_t *status, uint8_t *faults, int16_t *force_mn, uint8_t *seq);
+ECP_MUST_CHECK int ecp_can_unpack_telem_a(const ecp_can_frame_t *f, int32_t enc[2], uint8_t *cmd_seq, uint8_t *seq);
+ECP_MUST_CHECK int ecp_can_unpack_telem_b(const ecp_can_frame_t *f, uint32_t *time_us24, uint8_t *status, uint8_t *faults, int16_t *force_mn, uint8_t *seq);
 
 /* Sporadic frames. The unpackers return 0, -1 for a malformed frame (wrong id or DLC, unknown op
  * or page), or ECP_UNPACK_UNDEFINED_BITS when op/page are known but the argument or value has
@@ -102,19 +104,19 @@ int ecp_can_unpack_telem_b(const ecp_can_frame_t *f, uint32_t *time_us24, uint8_
  * board can answer NACK(MALFORMED) for that op or page. FAULT: ECP_UNPACK_UNDEFINED_BITS when a
  * fault word has an undefined bit (the receiver fails closed). */
 void ecp_can_pack_control(uint8_t op, uint8_t seq, uint16_t arg, ecp_can_frame_t *f);
-int ecp_can_unpack_control(const ecp_can_frame_t *f, uint8_t *op, uint8_t *seq, uint16_t *arg);
+ECP_MUST_CHECK int ecp_can_unpack_control(const ecp_can_frame_t *f, uint8_t *op, uint8_t *seq, uint16_t *arg);
 void ecp_can_pack_config(uint8_t page, uint32_t value, ecp_can_frame_t *f);
-int ecp_can_unpack_config(const ecp_can_frame_t *f, uint8_t *page, uint32_t *value);
+ECP_MUST_CHECK int ecp_can_unpack_config(const ecp_can_frame_t *f, uint8_t *page, uint32_t *value);
 /* 1 if value fits CONFIG page `page` (0..ECP_CAN_CFG_PAGES-1) without truncation or undefined bits. */
 int ecp_can_config_value_ok(uint8_t page, uint32_t value);
 void ecp_can_pack_ack(uint8_t kind, uint8_t code, uint8_t ref, ecp_can_frame_t *f);
-int ecp_can_unpack_ack(const ecp_can_frame_t *f, uint8_t *kind, uint8_t *code, uint8_t *ref);
+ECP_MUST_CHECK int ecp_can_unpack_ack(const ecp_can_frame_t *f, uint8_t *kind, uint8_t *code, uint8_t *ref);
 void ecp_can_pack_fault(uint16_t faults, uint16_t new_faults, uint8_t sample, ecp_can_frame_t *f);
-int ecp_can_unpack_fault(const ecp_can_frame_t *f, uint16_t *faults, uint16_t *new_faults, uint8_t *sample);
+ECP_MUST_CHECK int ecp_can_unpack_fault(const ecp_can_frame_t *f, uint16_t *faults, uint16_t *new_faults, uint8_t *sample);
 void ecp_can_pack_estop(uint8_t reason, ecp_can_frame_t *f);
 /* INFO page `page` (0..ECP_CAN_INFO_PAGES-1) of a HELLO reply. Returns -1 for a bad page. */
-int ecp_can_pack_info(const ecp_hello_reply_t *m, uint8_t page, ecp_can_frame_t *f);
+ECP_MUST_CHECK int ecp_can_pack_info(const ecp_hello_reply_t *m, uint8_t page, ecp_can_frame_t *f);
 /* Fill the fields of m carried by one INFO frame; returns the page, or -1 if malformed. */
-int ecp_can_unpack_info(const ecp_can_frame_t *f, ecp_hello_reply_t *m);
+ECP_MUST_CHECK int ecp_can_unpack_info(const ecp_can_frame_t *f, ecp_hello_reply_t *m);
 
 #endif /* ECP_PROTO_CAN_H */

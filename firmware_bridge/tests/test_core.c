@@ -1222,7 +1222,7 @@ TEST(core_tx_frames_start_with_delimiter)
     CHECK_EQ(buf[n - 1], 0); /* trailing delimiter */
     /* a receiver that saw a noise byte just before the first frame still gets both frames */
     ecp_deframer_reset(&d);
-    (void)ecp_deframer_push(&d, 0x55u, &block, &len);
+    CHECK_EQ(ecp_deframer_push(&d, 0x55u, &block, &len), ECP_DEFRAME_MORE);
     for (i = 0; i < n; ++i) {
         if (ecp_deframer_push(&d, buf[i], &block, &len) == ECP_DEFRAME_BLOCK) {
             ecp_frame_t f;
@@ -1296,7 +1296,7 @@ TEST(can_pack_unpack)
     CHECK(m2.force_mn == -12345 && m2.answers == 0xFE && seq == 200 && m2.flags == 1);
     m.force_mn = 100000; /* saturates at int16 */
     ecp_can_pack_force_cmd(&m, 1, &a);
-    ecp_can_unpack_force_cmd(&a, &m2, &seq);
+    CHECK_EQ(ecp_can_unpack_force_cmd(&a, &m2, &seq), 0);
     CHECK_EQ(m2.force_mn, 32767);
     a.data[4] = 0x80;
     CHECK_EQ(ecp_can_unpack_force_cmd(&a, &m2, &seq), -1);
