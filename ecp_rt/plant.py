@@ -132,6 +132,19 @@ def _smooth_potential_shape(x: float) -> float:
     return 0.5 * x2 - (ax + math.log1p(math.exp(-2.0 * ax)) - math.log(2.0))
 
 
+LIMIT_SWITCH_MARGIN_M = 0.01
+
+
+def limit_switch_positions(cfg: RigConfig) -> tuple[float, float]:
+    """Where the simulated rig's negative and positive limit switches sit: ``LIMIT_SWITCH_MARGIN_M``
+    beyond the travel limits (``safety.travel_min_m`` / ``travel_max_m``), as on a rig whose soft
+    limits the daemon keeps inside its end switches."""
+    return (
+        cfg.safety.travel_min_m - LIMIT_SWITCH_MARGIN_M,
+        cfg.safety.travel_max_m + LIMIT_SWITCH_MARGIN_M,
+    )
+
+
 class SimulatedPlant:
     """The two-cart plant of eq 28, integrated with located events (see the module docstring).
 

@@ -50,7 +50,7 @@ import can
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
-from ecp_rt.plant import SimulatedPlant
+from ecp_rt.plant import SimulatedPlant, limit_switch_positions
 from ecp_rt.realtime import LatencyHistogram, set_timer_slack
 from hil import fwcore
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
@@ -450,7 +450,7 @@ class VirtualRig:
         self.period_s = period_us / 1e6
         self._period_us = period_us
         if switches_m is None:
-            switches_m = (cfg.safety.travel_min_m - 0.01, cfg.safety.travel_max_m + 0.01)
+            switches_m = limit_switch_positions(cfg)
         self.switches_m = switches_m
         self.stall_at_s, self.stall_ms, self.disconnect_at_s = stall_at_s, stall_ms, disconnect_at_s
         self.spin_s = spin_s

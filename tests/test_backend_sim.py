@@ -83,7 +83,8 @@ def test_enable_applies_the_clamped_force_and_enable_bit() -> None:
     )
     board.write_force(1e3)
     s = board.read_sample(1.0)
-    assert s.applied_force_n == CFG.force_limit_n and s.status & Status.FORCE_CLAMPED
+    # limited before the board, as a link's driver does: the board itself never clamps
+    assert s.applied_force_n == CFG.force_limit_n and not s.status & Status.FORCE_CLAMPED
     board.write_force(float("nan"))
     s = board.read_sample(1.0)
     assert s.applied_force_n == 0.0

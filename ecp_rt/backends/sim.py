@@ -12,16 +12,20 @@ The simulated board behaves like the interface board's firmware (firmware_bridge
 - **Force.** A force written while sample ``n`` is the newest (board time in ``[n, n+1) / rate``) is
   held over the period from ``n`` to ``n+1`` (zero-order hold; the command's transport delay is not
   modelled). Periods that end before a call are simulated first with the force then in effect, so a
-  late command applies from the period it arrived in. The force is clamped to the force limit
-  (status ``FORCE_CLAMPED``); a non-finite one becomes 0.
+  late command applies from the period it arrived in. The force is clamped to the force limit by
+  :meth:`Units.safe_force`, as a link's driver does before the wire, so the board itself never
+  needs to (``FORCE_CLAMPED`` stays clear, as on the interface board); a non-finite one becomes 0.
 - **Enable / disable.** Force is applied only while enabled (``ENABLED`` bit); ``enable`` clears
-  latched faults; ``disable`` and ``close`` zero the force.
+  latched faults and drops the samples taken before it; ``disable`` and ``close`` zero the force.
 - **Watchdog.** While enabled, a period that ends more than ``board.watchdog_timeout_s`` of board
   time after the last ``write_force`` (or ``enable``) zeroes the force, disables and latches
   ``WATCHDOG_TRIPPED`` until the next ``enable``.
 - **Travel limits** (``safety.travel_min_m`` / ``travel_max_m``): force pushing towards a limit that
   either cart has reached (they are coupled through the gap in both directions) is refused, i.e.
   zeroed; force away from it is applied. ``TRAVEL_LIMIT`` is set while a cart is at or past a limit.
+- **Limit switches**, where the virtual rig has them (:func:`ecp_rt.plant.limit_switch_positions`,
+  on the carts' true positions): ``LIMIT_SWITCH`` while one is active, force further into it
+  refused.
 - **E-stop.** :meth:`SimBoard.estop` zeroes the force and disables at once and latches ``ESTOP``.
 - **Zero.** :meth:`SimBoard.zero_encoders` (disabled only) moves the encoder origin to the present
   positions for the rest of the session; the travel limits follow it, as on the board.
@@ -47,13 +51,13 @@ from ecp_rt.hal import (
     Status,
     Units,
 )
-from ecp_rt.plant import Disturbance, SimulatedPlant
+from ecp_rt.plant import Disturbance, SimulatedPlant, limit_switch_positions
 
 _U32 = 0xFFFFFFFF
 _ENABLED = int(Status.ENABLED)
 _WATCHDOG = int(Status.WATCHDOG_TRIPPED)
 _ESTOP = int(Status.ESTOP)
-_CLAMPED = int(Status.FORCE_CLAMPED)
+_SWITCH = int(Status.LIMIT_SWITCH)
 _TRAVEL = int(Status.TRAVEL_LIMIT)
 
 
@@ -85,6 +89,7 @@ class SimBoard(Board):
         self._dt = 1.0 / self.rate_hz
         self._watchdog_s = cfg.board.watchdog_timeout_s
         self._tmin, self._tmax = cfg.safety.travel_min_m, cfg.safety.travel_max_m
+        self._switches = limit_switch_positions(cfg)
         self._plant: SimulatedPlant | None = None
         self._open = False
         self._rx: deque[tuple[float, BoardSample]] = deque()
@@ -92,7 +97,6 @@ class SimBoard(Board):
         self._produced = 0  # index of the newest simulated sample
         self._enabled = False
         self._force = 0.0
-        self._clamped = False
         self._latched = 0
         self._t_cmd = 0.0  # board time of the last write_force / enable (the watchdog's reference)
         self._q = (0.0, 0.0)  # positions of the newest sample (m), for the travel limits
@@ -118,7 +122,7 @@ class SimBoard(Board):
         )
         self._epoch = self.clock.now()
         self._produced = 0
-        self._enabled, self._force, self._clamped, self._latched = False, 0.0, False, 0
+        self._enabled, self._force, self._latched = False, 0.0, 0
         self._t_cmd = 0.0
         self._zero = [0, 0]
         self._rx.clear()
@@ -140,17 +144,22 @@ class SimBoard(Board):
         self._rx.clear()
 
     def enable(self) -> None:
-        """Clear latched faults (watchdog, e-stop) and enable; the force stays 0 until written."""
+        """Clear latched faults (watchdog, e-stop) and enable; the force stays 0 until written.
+
+        Samples taken before are dropped, as a link's driver skips those taken before its enabling
+        command: the next sample read shows the amplifier on.
+        """
         self._check_open()
         self._catch_up()
+        self._rx.clear()
         self._latched = 0
-        self._enabled, self._force, self._clamped = True, 0.0, False
+        self._enabled, self._force = True, 0.0
         self._t_cmd = self.clock.now() - self._epoch
 
     def disable(self) -> None:
         """Zero the force and disable (from the current period on)."""
         self._catch_up()
-        self._enabled, self._force, self._clamped = False, 0.0, False
+        self._enabled, self._force = False, 0.0
 
     def read_sample(self, timeout_s: float) -> BoardSample | None:
         """The next sample, waiting on the board's clock until it is due; None if not due within
@@ -184,14 +193,12 @@ class SimBoard(Board):
         self._catch_up()
         if not self._enabled:
             return
-        f = self.units.safe_force(force_n)
-        self._clamped = f != force_n and force_n == force_n
-        self._force = f
+        self._force = self.units.safe_force(force_n)
         self._t_cmd = self.clock.now() - self._epoch
 
     def estop(self) -> None:
         """Zero force and disable at once; ``ESTOP`` is latched until :meth:`enable`."""
-        self._enabled, self._force, self._clamped = False, 0.0, False
+        self._enabled, self._force = False, 0.0
         self._latched |= _ESTOP
 
     def zero_encoders(self, carts: int = ZERO_BOTH) -> None:
@@ -227,20 +234,29 @@ class SimBoard(Board):
         end."""
         n = self._produced + 1
         if self._enabled and n * self._dt - self._t_cmd > self._watchdog_s:
-            self._enabled, self._force, self._clamped = False, 0.0, False
+            self._enabled, self._force = False, 0.0
             self._latched |= _WATCHDOG
             self.watchdog_trips += 1
         f = self._force if self._enabled else 0.0
         if f != 0.0:
             q1, q2 = self._q
-            if (f > 0.0 and (q1 >= self._tmax or q2 >= self._tmax)) or (
-                f < 0.0 and (q1 <= self._tmin or q2 <= self._tmin)
+            neg_switch, pos_switch = self._switch_blocks()
+            if (f > 0.0 and (q1 >= self._tmax or q2 >= self._tmax or pos_switch)) or (
+                f < 0.0 and (q1 <= self._tmin or q2 <= self._tmin or neg_switch)
             ):
                 f = 0.0
         assert self._plant is not None
         self._plant.step(f)
         self._produced = n
         self._rx.append((self._epoch + n * self._dt, self._latch(n, self._plant.applied_force_n)))
+
+    def _switch_blocks(self) -> tuple[bool, bool]:
+        """Whether a negative / positive limit switch is active (a cart's true position at or past
+        it)."""
+        assert self._plant is not None
+        qi, _, qo, _ = self._plant.state
+        lo, hi = self._switches
+        return qi <= lo or qo <= lo, qi >= hi or qo >= hi
 
     def _latch(self, n: int, applied: float) -> BoardSample:
         assert self._plant is not None
@@ -250,10 +266,10 @@ class SimBoard(Board):
         status = self._latched
         if self._enabled:
             status |= _ENABLED
-            if self._clamped:
-                status |= _CLAMPED
         if not (self._tmin < q1 < self._tmax and self._tmin < q2 < self._tmax):
             status |= _TRAVEL
+        if self._switch_blocks() != (False, False):
+            status |= _SWITCH
         return BoardSample(n & _U32, self._plant.t, counts, status, applied)
 
 

@@ -1,0 +1,206 @@
+"""One contract, every board: the same assertions against the sim backend, the serial link to the
+virtual rig (the firmware core behind a pseudo-terminal) and CAN on python-can's virtual bus (the
+firmware core behind the bus), in the spirit of python-can's back-to-back tests.
+
+What a :class:`~ecp_rt.hal.Board` must do, through the HAL only: open with the amplifier off, the
+configured limits in force, enable and disable, the force clamp, the watchdog trip and its latching
+until an explicit enable, the e-stop, zeroing, travel limits and limit switches refusing force
+further in, and close. Sample counts are given with a tolerance of a sample or two where a link adds
+its one sample of command delay.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import can
+import pytest
+
+from ecp_rt.backends.can import CanBoard
+from ecp_rt.backends.serial import SerialBoard
+from ecp_rt.backends.sim import SimBoard
+from ecp_rt.clock import VirtualClock
+from ecp_rt.config import RigConfig, load_config
+from ecp_rt.hal import ZERO_CART2, Board, BoardError, BoardSample, Status
+from hil.rig import CanBusLink, SerialPtyLink, VirtualRig
+
+KINDS = ["sim", "serial", "can"]
+# the board's watchdog rides over a shared machine's scheduling gaps, except where it is the subject
+BASE = load_config().with_overrides({"board": {"watchdog_timeout_s": 0.5}}, "contract")
+_channels = itertools.count()
+pytestmark = pytest.mark.hardware_like
+
+
+@contextmanager
+def opened(kind: str, cfg: RigConfig = BASE) -> Iterator[Board]:
+    """An opened board of ``kind``; the virtual rig behind it runs in a thread until the end."""
+    if kind == "sim":
+        board: Board = SimBoard(cfg, clock=VirtualClock())
+        board.open()
+        try:
+            yield board
+        finally:
+            board.close()
+        return
+    rig_bus = None
+    if kind == "serial":
+        link: Any = SerialPtyLink()
+        board = SerialBoard(cfg, link.path, 2_000_000)
+    else:
+        channel = f"contract-{next(_channels)}"
+        rig_bus = can.Bus(interface="virtual", channel=channel)
+        link = CanBusLink(rig_bus)
+        board = CanBoard(cfg, "virtual", channel, 1_000_000)
+    rig = VirtualRig(cfg, link, lambda event: None)
+    stop = threading.Event()
+    thread = threading.Thread(target=rig.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        board.open()
+        yield board
+    finally:
+        board.close()
+        stop.set()
+        thread.join(5)
+        link.close()
+        if rig_bus is not None:
+            rig_bus.shutdown()
+
+
+def run(board: Board, n: int, force: float | None = 0.0) -> list[BoardSample]:
+    """``n`` samples, each answered by ``force`` (None: no command at all)."""
+    out = []
+    for _ in range(n):
+        s = board.read_sample(1.0)
+        assert s is not None, "no sample within 1 s"
+        out.append(s)
+        if force is not None:
+            board.write_force(force)
+    return out
+
+
+def at_rest(**initial: Any) -> RigConfig:
+    """The base config with the carts starting still (x0 in error coordinates)."""
+    x0 = initial.get("x0", [-0.02, 0.0, 0.0, -0.02, 0.0])  # both carts still, the spring slack
+    return BASE.with_overrides({"initial": {"x0": x0}, **initial.get("extra", {})}, "at rest")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_open_disabled_at_the_configured_rate(kind: str) -> None:
+    with opened(kind) as board:
+        samples = run(board, 20, force=None)
+    assert all(not s.status & Status.ENABLED and s.applied_force_n == 0.0 for s in samples)
+    assert [b.seq - a.seq for a, b in itertools.pairwise(samples)] == [1] * 19
+    dt = [b.t_board_s - a.t_board_s for a, b in itertools.pairwise(samples)]
+    assert dt == pytest.approx([1.0 / BASE.rate_hz] * 19)
+    assert not any(s.status & Status.faults() for s in samples)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_enable_disable_and_the_force_clamp(kind: str) -> None:
+    limit = BASE.force_limit_n
+    with opened(kind) as board:
+        board.enable()
+        first = run(board, 1, force=0.5)[0]
+        assert first.status & Status.ENABLED
+        applied = [s.applied_force_n for s in run(board, 5, force=0.5)]
+        assert applied[-1] == 0.5  # mN resolution: exact
+        over = run(board, 5, force=3 * limit)[-1]
+        assert over.applied_force_n == limit and over.status & Status.ENABLED
+        # the host's limit is the board's: the board itself never needs to clamp
+        assert not over.status & Status.FORCE_CLAMPED
+        assert run(board, 5, force=-3 * limit)[-1].applied_force_n == -limit
+        board.disable()
+        after = run(board, 3, force=1.0)
+    assert not after[-1].status & Status.ENABLED and after[-1].applied_force_n == 0.0
+    assert not any(s.status & Status.faults() for s in after)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_watchdog_trips_latches_and_needs_an_explicit_enable(kind: str) -> None:
+    cfg = BASE.with_overrides({"board": {"watchdog_timeout_s": 0.05}}, "watchdog")
+    ticks = round(0.05 * cfg.rate_hz)
+    with opened(kind, cfg) as board:
+        board.enable()
+        run(board, 10, force=0.5)
+        silent = run(board, ticks + 10, force=None)  # commands stop
+        tripped = [i for i, s in enumerate(silent) if s.status & Status.WATCHDOG_TRIPPED]
+        assert tripped, "the watchdog never tripped"
+        assert ticks - 1 <= tripped[0] <= ticks + 2, tripped[0]
+        assert all(s.status & Status.WATCHDOG_TRIPPED for s in silent[tripped[0] :])  # latched
+        trip = silent[tripped[0]]
+        assert not trip.status & Status.ENABLED and trip.applied_force_n == 0.0
+        later = run(board, 10, force=0.5)  # commands again: still latched, still no force
+        assert all(s.status & Status.WATCHDOG_TRIPPED and s.applied_force_n == 0.0 for s in later)
+        board.enable()  # the explicit re-enable clears it
+        again = run(board, 5, force=0.5)
+    assert not again[-1].status & Status.faults() and again[-1].applied_force_n == 0.5
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_estop_zeroes_at_once_latches_and_clears_on_enable(kind: str) -> None:
+    with opened(kind) as board:
+        board.enable()
+        run(board, 5, force=0.5)
+        board.estop()
+        after = run(board, 5, force=0.5)
+        assert all(not s.status & Status.ENABLED and s.applied_force_n == 0.0 for s in after[1:])
+        assert all(s.status & Status.ESTOP for s in after[1:])
+        board.enable()
+        again = run(board, 5, force=0.5)
+    assert not again[-1].status & Status.faults() and again[-1].applied_force_n == 0.5
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_zero_the_encoders_only_while_disabled(kind: str) -> None:
+    with opened(kind, at_rest()) as board:
+        before = run(board, 3, force=None)[-1]
+        assert before.counts[1] != 0
+        board.zero_encoders(ZERO_CART2)
+        s = run(board, 2, force=None)[-1]
+        assert s.counts == (before.counts[0], 0)
+        board.enable()
+        with pytest.raises(BoardError, match="enabled"):
+            board.zero_encoders()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_travel_limit_refuses_force_further_in(kind: str) -> None:
+    """Cart 2 starts beyond travel_max: force toward it is refused, force away from it applied."""
+    cfg = at_rest(extra={"safety": {"travel_max_m": 0.005}})  # cart 2 rests at +0.01 m
+    with opened(kind, cfg) as board:
+        board.enable()
+        pushed = run(board, 5, force=1.0)[-1]
+        assert pushed.status & Status.TRAVEL_LIMIT and pushed.status & Status.ENABLED
+        assert pushed.applied_force_n == 0.0
+        back = run(board, 5, force=-1.0)[-1]
+    assert back.applied_force_n == -1.0 and back.status & Status.TRAVEL_LIMIT
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_limit_switch_refuses_force_further_in(kind: str) -> None:
+    """Cart 2 starts on its positive limit switch (1 cm beyond travel_max): LIMIT_SWITCH, force into
+    it refused, force away applied."""
+    cfg = at_rest(x0=[0.09, 0.0, 0.0, 0.09, 0.0], extra={"safety": {"travel_max_m": 0.105}})
+    with opened(kind, cfg) as board:  # cart 2 at +0.12 m: past travel_max + 1 cm (cart 1 at 0.11 m)
+        board.enable()
+        pushed = run(board, 5, force=1.0)[-1]
+        assert pushed.status & Status.LIMIT_SWITCH and pushed.applied_force_n == 0.0
+        back = run(board, 5, force=-1.0)[-1]
+    assert back.status & Status.LIMIT_SWITCH and back.applied_force_n == -1.0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_close_zeroes_disables_and_is_final(kind: str) -> None:
+    with opened(kind) as board:
+        board.enable()
+        run(board, 5, force=0.5)
+        board.close()
+        board.close()  # idempotent
+        with pytest.raises(BoardError, match="not open"):
+            board.read_sample(0.1)
+        board.estop()  # from any state, also closed
