@@ -408,7 +408,40 @@ def _validated(data: dict[str, dict[str, Any]], source: str) -> RigConfig:
                 problem = check(values[name])
                 if problem:
                     raise ConfigError(f"= {v!r} {problem}", key=dotted, source=source)
-    return RigConfig(data=data, source=source)
+    cfg = RigConfig(data=data, source=source)
+    _check_positions(cfg)
+    return cfg
+
+
+def _check_positions(cfg: RigConfig) -> None:
+    """Cross-key checks: the travel range is a range, and the set points and the simulated carts'
+    initial positions lie inside it (a run that starts outside travel would only stop at once)."""
+    lo, hi = cfg.safety.travel_min_m, cfg.safety.travel_max_m
+    if not lo < hi:
+        raise ConfigError(
+            f"= {lo:g} m must be below safety.travel_max_m = {hi:g} m",
+            key="safety.travel_min_m",
+            source=cfg.source,
+        )
+    x1, _, _, x4, _ = cfg.initial.x0
+    positions = (
+        ("setpoint.qdo", cfg.qdo, "the cart-2 set point"),
+        (
+            "setpoint.qdo",
+            cfg.qdi,
+            "the cart-1 set point qdi = qdo - plant.ab - plant.c/2 (eq 32)",
+        ),
+        ("initial.x0", x1 + cfg.qdi, "cart 1's initial position x0[0] + qdi"),
+        ("initial.x0", x4 + cfg.qdo, "cart 2's initial position x0[3] + qdo"),
+    )
+    for key, position, what in positions:
+        if not lo <= position <= hi:
+            raise ConfigError(
+                f"puts {what} at {position:g} m, outside the travel range "
+                f"[{lo:g}, {hi:g}] m (safety.travel_min_m, safety.travel_max_m)",
+                key=key,
+                source=cfg.source,
+            )
 
 
 def _read_toml(path: Path) -> dict[str, Any]:

@@ -407,6 +407,8 @@ class VirtualRig:
             it is first enabled.
         disconnect_at_s: close the link this long after the board is first enabled.
         spin_s: busy-wait this long before each deadline (precision at the cost of CPU).
+        x0: the plant's initial state in error coordinates (default ``initial.x0``), e.g. to start
+            a cart where no valid configuration may put it.
     """
 
     def __init__(
@@ -423,6 +425,7 @@ class VirtualRig:
         stall_ms: float = 0.0,
         disconnect_at_s: float | None = None,
         spin_s: float = 0.0,
+        x0: tuple[float, float, float, float, float] | None = None,
     ) -> None:
         self.cfg = cfg
         self.link = link
@@ -446,7 +449,7 @@ class VirtualRig:
             sample_period_us=period_us, counts_per_m=(cpm, cpm)
         )
         self.core = FirmwareCore(self.board)
-        self.plant = SimulatedPlant(cfg)
+        self.plant = SimulatedPlant(cfg, x0=x0)
         self.period_s = period_us / 1e6
         self._period_us = period_us
         if switches_m is None:

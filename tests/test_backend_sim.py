@@ -149,11 +149,12 @@ def test_watchdog_covers_a_stalled_host() -> None:
 
 
 def test_travel_limit_refuses_force_into_it_only() -> None:
-    # cart 1 starts at qi = -0.01 m, cart 2 at qo = +0.01 m; a limit at +0.012 m is reached soon
+    # the paper's start shifted 2 cm up: cart 1 at qi = +0.01 m, cart 2 at qo = +0.03 m (on its set
+    # point); a limit at +0.032 m is reached soon
     cfg = CFG.with_overrides(
-        {"safety": {"travel_max_m": 0.012}, "board": {"watchdog_timeout_s": 10.0}}
+        {"safety": {"travel_max_m": 0.032}, "board": {"watchdog_timeout_s": 10.0}}
     )
-    board, _ = virtual_board(cfg)
+    board, _ = virtual_board(cfg, x0=(-0.01, 0.0, 0.0, 0.0, 0.0))
     board.read_sample(0.0)
     board.enable()
     reached = None
@@ -161,7 +162,7 @@ def test_travel_limit_refuses_force_into_it_only() -> None:
         board.write_force(4.0)
         s = board.read_sample(1.0)
         q = board.units.counts_to_m(s.counts)
-        if reached is None and max(q) >= 0.012:
+        if reached is None and max(q) >= 0.032:
             reached = s.seq
             assert s.status & Status.TRAVEL_LIMIT
         elif reached is not None:

@@ -32,14 +32,17 @@ KINDS = ["sim", "serial", "can"]
 # the board's watchdog rides over a shared machine's scheduling gaps, except where it is the subject
 BASE = load_config().with_overrides({"board": {"watchdog_timeout_s": 0.5}}, "contract")
 _channels = itertools.count()
+X0 = tuple[float, float, float, float, float]
+AT_REST: X0 = (-0.02, 0.0, 0.0, -0.02, 0.0)  # both carts still, the spring slack
 pytestmark = pytest.mark.hardware_like
 
 
 @contextmanager
-def opened(kind: str, cfg: RigConfig = BASE) -> Iterator[Board]:
-    """An opened board of ``kind``; the virtual rig behind it runs in a thread until the end."""
+def opened(kind: str, cfg: RigConfig = BASE, x0: X0 | None = None) -> Iterator[Board]:
+    """An opened board of ``kind`` whose plant starts at ``x0`` (error coordinates; default the
+    config's); the virtual rig behind it runs in a thread until the end."""
     if kind == "sim":
-        board: Board = SimBoard(cfg, clock=VirtualClock())
+        board: Board = SimBoard(cfg, clock=VirtualClock(), x0=x0)
         board.open()
         try:
             yield board
@@ -55,7 +58,7 @@ def opened(kind: str, cfg: RigConfig = BASE) -> Iterator[Board]:
         rig_bus = can.Bus(interface="virtual", channel=channel)
         link = CanBusLink(rig_bus)
         board = CanBoard(cfg, "virtual", channel, 1_000_000)
-    rig = VirtualRig(cfg, link, lambda event: None)
+    rig = VirtualRig(cfg, link, lambda event: None, x0=x0)
     stop = threading.Event()
     thread = threading.Thread(target=rig.run, args=(stop,), daemon=True)
     thread.start()
@@ -81,12 +84,6 @@ def run(board: Board, n: int, force: float | None = 0.0) -> list[BoardSample]:
         if force is not None:
             board.write_force(force)
     return out
-
-
-def at_rest(**initial: Any) -> RigConfig:
-    """The base config with the carts starting still (x0 in error coordinates)."""
-    x0 = initial.get("x0", [-0.02, 0.0, 0.0, -0.02, 0.0])  # both carts still, the spring slack
-    return BASE.with_overrides({"initial": {"x0": x0}, **initial.get("extra", {})}, "at rest")
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -157,7 +154,7 @@ def test_estop_zeroes_at_once_latches_and_clears_on_enable(kind: str) -> None:
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_zero_the_encoders_only_while_disabled(kind: str) -> None:
-    with opened(kind, at_rest()) as board:
+    with opened(kind, x0=AT_REST) as board:
         before = run(board, 3, force=None)[-1]
         assert before.counts[1] != 0
         board.zero_encoders(ZERO_CART2)
@@ -171,8 +168,9 @@ def test_zero_the_encoders_only_while_disabled(kind: str) -> None:
 @pytest.mark.parametrize("kind", KINDS)
 def test_travel_limit_refuses_force_further_in(kind: str) -> None:
     """Cart 2 starts beyond travel_max: force toward it is refused, force away from it applied."""
-    cfg = at_rest(extra={"safety": {"travel_max_m": 0.005}})  # cart 2 rests at +0.01 m
-    with opened(kind, cfg) as board:
+    # carts at +0.10 / +0.11 m, the spring slack (a configuration may not start them outside
+    # travel; a rig's carts can be anywhere)
+    with opened(kind, x0=(0.08, 0.0, 0.0, 0.08, 0.0)) as board:
         board.enable()
         pushed = run(board, 5, force=1.0)[-1]
         assert pushed.status & Status.TRAVEL_LIMIT and pushed.status & Status.ENABLED
@@ -185,8 +183,8 @@ def test_travel_limit_refuses_force_further_in(kind: str) -> None:
 def test_limit_switch_refuses_force_further_in(kind: str) -> None:
     """Cart 2 starts on its positive limit switch (1 cm beyond travel_max): LIMIT_SWITCH, force into
     it refused, force away applied."""
-    cfg = at_rest(x0=[0.09, 0.0, 0.0, 0.09, 0.0], extra={"safety": {"travel_max_m": 0.105}})
-    with opened(kind, cfg) as board:  # cart 2 at +0.12 m: past travel_max + 1 cm (cart 1 at 0.11 m)
+    # cart 2 at +0.12 m, past travel_max + 1 cm (cart 1 at 0.11 m, on its switch too)
+    with opened(kind, x0=(0.09, 0.0, 0.0, 0.09, 0.0)) as board:
         board.enable()
         pushed = run(board, 5, force=1.0)[-1]
         assert pushed.status & Status.LIMIT_SWITCH and pushed.applied_force_n == 0.0

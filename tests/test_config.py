@@ -51,6 +51,12 @@ def test_user_file_overrides_only_its_keys(tmp_path):
         ("[initial]\nx0 = [0.0, 0.0]\n", "initial.x0"),
         ("[loop]\nrate_hz = 'fast'\n", "loop.rate_hz"),
         ("[plant]\nk = nan\n", "plant.k"),
+        ("[safety]\ntravel_min_m = 0.1\n", "safety.travel_min_m"),  # = travel_max_m
+        ("[setpoint]\nqdo = 0.5\n", "setpoint.qdo"),
+        ("[setpoint]\nqdo = -0.095\n", "setpoint.qdo"),  # qdi = qdo - 0.01 m below travel_min_m
+        ("[plant]\nab = 0.2\n", "setpoint.qdo"),  # qdi = qdo - ab - c/2 below travel_min_m
+        ("[initial]\nx0 = [-0.15, 0.0, 0.0, -0.02, 0.0]\n", "initial.x0"),  # cart 1 at -0.13 m
+        ("[initial]\nx0 = [-0.03, 0.0, 0.0, 0.071, 0.0]\n", "initial.x0"),  # cart 2 at 0.101 m
     ],
 )
 def test_bad_values_name_key_and_file(tmp_path, text, key):
@@ -60,6 +66,11 @@ def test_bad_values_name_key_and_file(tmp_path, text, key):
     assert info.value.key == key
     assert str(path) in str(info.value) and key in str(info.value)
     assert info.value.exit_code == 2
+
+
+def test_positions_at_the_travel_limits_are_valid(tmp_path):
+    cfg = load_config(write(tmp_path, "[initial]\nx0 = [-0.03, 0.0, 0.0, 0.07, 0.0]\n"))
+    assert cfg.initial.x0[3] + cfg.qdo == pytest.approx(cfg.safety.travel_max_m)
 
 
 def test_missing_and_malformed_files(tmp_path):

@@ -223,14 +223,25 @@ def test_status_line_on_a_terminal(tmp_path: Path) -> None:
             assert err == ""
 
 
-def test_safety_stop_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    ("toml", "key"),
+    [
+        ("[setpoint]\nqdo = 0.5\n", "setpoint.qdo"),  # travel is +-0.1 m
+        ("[safety]\ntravel_max_m = 0.025\n", "setpoint.qdo"),  # below qdo = 0.03 m
+        ("[initial]\nx0 = [-0.03, 0.0, 0.0, 0.08, 0.0]\n", "initial.x0"),  # cart 2 at 0.11 m
+        ("[safety]\ntravel_min_m = 0.2\n", "safety.travel_min_m"),  # above travel_max_m
+    ],
+)
+def test_positions_outside_travel_are_refused_at_validation(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], toml: str, key: str
+) -> None:
+    """A set point or a simulated start outside the travel limits is a config error (exit 2, the
+    key and the limits named), not a run that stops at t = 0."""
     cfg = tmp_path / "travel.toml"
-    cfg.write_text("[safety]\ntravel_max_m = 0.005\n")  # cart 2 starts at +0.01 m
+    cfg.write_text(toml)
     code, d, err = run_cli(capsys, "--fast", "--duration", "1", "--config", str(cfg), "--json")
-    assert (
-        code == 6 and d["stop_kind"] == "travel" and d["control_ticks"] == 0 and d["board_disabled"]
-    )
-    assert "run stopped: travel" in err
+    assert code == 2 == d["exit_code"] and d["stop_kind"] == "config" and d["control_ticks"] == 0
+    assert key in err and "travel" in err
 
 
 def test_safety_stop_mid_run_on_the_sim_backend(
@@ -239,7 +250,8 @@ def test_safety_stop_mid_run_on_the_sim_backend(
     """The sim board reports a cart at the travel limit mid-run: the same safe stop as on a real
     board (exit 6, the summary, the fault event), and no force on that sample or after it."""
     cfg = tmp_path / "travel.toml"
-    cfg.write_text("[safety]\ntravel_max_m = 0.025\n")  # cart 2 heads for its set point at +0.03 m
+    # cart 2 heads for its set point at +0.03 m and overshoots it by about 2.9 cm (docs/results.md)
+    cfg.write_text("[safety]\ntravel_max_m = 0.05\n")
     log = tmp_path / "run.mcap"
     code, d, _err = run_cli(
         capsys, "--fast", "--duration", "5", "--config", str(cfg), "--log", str(log), "--json"

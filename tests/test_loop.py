@@ -112,9 +112,11 @@ class Counting:
         return out
 
 
-def make(duration: float | None = 1.0, cfg=CFG, alter=None, controller=None, clock=None, **kw):
+def make(
+    duration: float | None = 1.0, cfg=CFG, alter=None, controller=None, clock=None, x0=None, **kw
+):
     clock = clock or VirtualClock()
-    inner = SimBoard(cfg, clock=clock)
+    inner = SimBoard(cfg, clock=clock, x0=x0)
     inner.open()
     board = SpyBoard(inner, alter)
     ctl = controller or Counting(PIController(cfg))
@@ -324,8 +326,9 @@ def test_implausible_encoder_jump_stops() -> None:
 
 
 def test_travel_limit_stops_before_any_force() -> None:
-    cfg = CFG.with_overrides({"safety": {"travel_max_m": 0.005}})  # cart 2 starts at +0.01 m
-    lp, board, ctl, _log, _ = make(cfg=cfg)
+    # the carts stand outside travel when the run starts (a config cannot ask for it: config.py
+    # refuses an initial state outside travel; a real rig's carts can be anywhere)
+    lp, board, ctl, _log, _ = make(x0=(-0.03, 0.0, 0.0, 0.08, 0.0))  # cart 2 at +0.11 m
     r = lp.run()
     assert r.stop.kind is StopKind.TRAVEL and "outside the travel" in r.stop.message
     assert ctl.n == 0 and r.control_ticks == 0 and board.forces == [0.0, 0.0]

@@ -253,11 +253,7 @@ class BoardLimits:
         """``board.watchdog_timeout_s``, ``actuator.force_limit_n``, ``safety.travel_*_m`` and
         ``safety.max_step_m``."""
         safety = cfg.safety
-        tmin, tmax = safety.travel_min_m, safety.travel_max_m
-        if not tmin < tmax:
-            raise BoardError(
-                f"safety.travel_min_m = {tmin:g} m must be below safety.travel_max_m = {tmax:g} m"
-            )
+        tmin, tmax = safety.travel_min_m, safety.travel_max_m  # ordered: config.py checks it
         step = units.m_to_counts((safety.max_step_m, safety.max_step_m))
         return cls(
             watchdog_us=_us(cfg.board.watchdog_timeout_s),
