@@ -14,8 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	mkdir -p runs
-	$(BIN)/ecp-rt run --backend sim --duration 10 --log runs/sim.mcap
+	$(BIN)/ecp-rt run --backend sim --duration 10
 
 sim: $(STAMP)
 	$(BIN)/ecp-rt sim --scenario unperturbed --controller hinf --compare hinf-nominal

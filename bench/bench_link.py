@@ -172,6 +172,7 @@ def daemon_run(backend: str, port: str, duration: float, cfg_path: str) -> dict[
             "--duration",
             str(duration),
             "--json",
+            "--no-log",
             "--realtime",
             "--config",
             cfg_path,

@@ -62,6 +62,7 @@ def ecp_rt_run(args: list[str], cfg_text: str, tmp: Path, scenario: str = "pertu
         str(cfg),
         "--log",
         str(log),
+        "--overwrite",  # one scratch log, replaced by each run
         "--json",
         *args,
     ]

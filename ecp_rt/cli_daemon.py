@@ -57,15 +57,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     flag = StopFlag()
     # before the heavy imports: a signal while starting is a clean stop too
     install_signal_handlers(flag)
-    from ecp_rt.daemon import RunOptions, run_daemon
+    from ecp_rt.daemon import RunOptions, default_log_path, run_daemon
 
     mode = "fast" if args.fast else "realtime" if args.realtime else "normal"
+    default_log = args.log is None and not args.no_log
     opts = RunOptions(
         backend=args.backend,
         config=args.config,
         duration_s=args.duration,
         rate_hz=args.rate,
-        log_path=args.log,
+        log_path=str(default_log_path(args.backend)) if default_log else args.log,
+        make_log_dir=default_log,
+        overwrite=args.overwrite,
         mode=mode,
         controller=args.controller,
         scenario=args.scenario,
@@ -348,11 +351,15 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         metavar="HZ",
         help="control and sample rate, overrides loop.rate_hz",
     )
-    p.add_argument(
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
         "--log",
         metavar="F.mcap",
-        help="write every sample, the events and the metadata to this MCAP file",
+        help="write every sample, the events and the metadata to this MCAP file (default: "
+        "runs/<UTC start>-<backend>.mcap, a new file each run); an existing file is refused",
     )
+    g.add_argument("--no-log", action="store_true", help="write no log")
+    p.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
         "--realtime",

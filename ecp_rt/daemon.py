@@ -20,6 +20,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import IO, Any
 
 from ecp_rt import __version__
@@ -60,7 +61,9 @@ class RunOptions:
     config: str | None = None
     duration_s: float | None = None
     rate_hz: float | None = None
-    log_path: str | None = None
+    log_path: str | None = None  # None: no log
+    make_log_dir: bool = False  # create log_path's directory (for a default_log_path())
+    overwrite: bool = False  # replace an existing log_path instead of refusing it
     # "normal" (real time), "realtime" (real time + scheduler/memory settings), "fast"
     mode: str = "normal"
     controller: str = "hinf"
@@ -113,6 +116,42 @@ def _check_options(opts: RunOptions) -> None:
         raise UsageError("--port is for the serial and can backends; the sim backend has no port")
     if opts.duration_s is not None and not opts.duration_s > 0:
         raise UsageError(f"--duration must be > 0 s, got {opts.duration_s}")
+    if opts.overwrite and opts.log_path is None:
+        raise UsageError("--overwrite replaces the --log file; there is none with --no-log")
+
+
+DEFAULT_LOG_DIR = Path("runs")
+
+
+def default_log_path(
+    backend: str, directory: Path = DEFAULT_LOG_DIR, now: datetime | None = None
+) -> Path:
+    """Where a run logs when no ``--log`` is given: ``runs/<UTC start>-<backend>.mcap`` (e.g.
+    ``runs/20261215T014502Z-sim.mcap``), with ``-2``, ``-3``, ... when that name is taken, so
+    earlier logs are kept."""
+    stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+    path = directory / f"{stamp}-{backend}.mcap"
+    n = 1
+    while path.exists():
+        n += 1
+        path = directory / f"{stamp}-{backend}-{n}.mcap"
+    return path
+
+
+def _open_logger(opts: RunOptions, cfg: RigConfig, clock: Clock) -> McapLogger | None:
+    if opts.log_path is None:
+        return None
+    path = Path(opts.log_path)
+    if opts.make_log_dir:  # a user's --log names a directory that must exist; runs/ is made
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            why = e.strerror or e
+            raise LogError(f"cannot create the log directory {path.parent}: {why}") from None
+    queue = 10_000 if opts.mode != "fast" else 50_000
+    return McapLogger(
+        path, overwrite=opts.overwrite, rate_hz=cfg.rate_hz, clock=clock.now, queue_size=queue
+    )
 
 
 def _open_board(opts: RunOptions, cfg: RigConfig, clock: Clock) -> Board:
@@ -258,10 +297,7 @@ def _run(
             opts, LoopResult.never_ran(signalled), rate_hz=cfg.rate_hz, board_opened=False
         )
     clock: Clock = VirtualClock() if opts.mode == "fast" else MonotonicClock()
-    logger: McapLogger | None = None
-    if opts.log_path is not None:
-        queue = 10_000 if opts.mode != "fast" else 50_000
-        logger = McapLogger(opts.log_path, rate_hz=cfg.rate_hz, clock=clock.now, queue_size=queue)
+    logger = _open_logger(opts, cfg, clock)
     rt: RealtimeSetup | None = None
     status = StatusLine(status_stream) if status_stream is not None else None
     board: Board | None = None

@@ -134,7 +134,9 @@ class McapLogger:
     events, and :meth:`close` (or use ``with``) at the end.
 
     Args:
-        path: the MCAP file to create (overwritten if it exists).
+        path: the MCAP file to create.
+        overwrite: replace ``path`` if it exists; by default an existing file is a
+            :class:`~ecp_rt.errors.LogError` and is left untouched.
         rate_hz: nominal sample rate; with ``max_loss_s`` it sets the chunk size.
         max_loss_s: samples a SIGKILL may lose at most, in seconds at ``rate_hz``.
         queue_size: bound of the queue (samples, plus the few events and metadata records in it);
@@ -149,6 +151,7 @@ class McapLogger:
         self,
         path: str | os.PathLike[str],
         *,
+        overwrite: bool = False,
         rate_hz: float = 1000.0,
         max_loss_s: float = 0.25,
         queue_size: int = 10_000,
@@ -189,7 +192,13 @@ class McapLogger:
                     f"Python package {module.split('.')[0]!r} is not installed"
                 ) from None
         try:
-            self._file: IO[bytes] = open(self.path, "wb")
+            self._file: IO[bytes] = open(self.path, "wb" if overwrite else "xb")
+        except FileExistsError:
+            if self.path.is_dir():
+                raise LogError(f"cannot open log file {self.path}: it is a directory") from None
+            raise LogError(
+                f"log file {self.path} exists; choose another name, or replace it with --overwrite"
+            ) from None
         except OSError as e:
             raise LogError(f"cannot open log file {self.path}: {e.strerror or e}") from None
         try:

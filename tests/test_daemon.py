@@ -10,12 +10,14 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
 
 from ecp_rt.cli import main
 from ecp_rt.config import load_config
+from ecp_rt.daemon import default_log_path
 from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
 from ecp_rt.plant import SimulatedPlant
@@ -29,7 +31,7 @@ TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n"
 
 
 def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict | str, str]:
-    code = main(["run", *args])
+    code = main(["run", *args, *([] if "--log" in args else ["--no-log"])])
     out, err = capsys.readouterr()
     return code, (json.loads(out) if "--json" in args else out), err
 
@@ -201,7 +203,7 @@ def test_status_line_on_a_terminal(tmp_path: Path) -> None:
     for extra, want in (([], True), (["--json"], False)):
         master, slave = pty.openpty()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", *extra],
+            [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", "--no-log", *extra],
             stdout=slave,
             stderr=subprocess.PIPE,
         )
@@ -407,6 +409,48 @@ def test_unwritable_log_never_opens_the_board(tmp_path: Path) -> None:
     proc = ecp_rt("run", "--fast", "--duration", "1", "--log", str(ro / "x" / "run.mcap"))
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 4 and "Traceback" not in err and err.count("\n") == 1 and out == ""
+
+
+def test_an_existing_log_is_kept_unless_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = tmp_path / "README.md"
+    log.write_text("# notes\n")
+    code, d, err = run_cli(capsys, "--fast", "--duration", "0.1", "--log", str(log), "--json")
+    assert code == 4 == d["exit_code"] and d["stop_kind"] == "log" and d["board_disabled"] is None
+    assert "exists" in err and "--overwrite" in err and log.read_text() == "# notes\n"
+    args = ("--fast", "--duration", "0.1", "--log", str(log), "--overwrite", "--json")
+    code, d, _ = run_cli(capsys, *args)
+    assert code == 0 and open_log(log).summary.samples == d["samples"] > 0
+    code, _, err = run_cli(capsys, "--fast", "--duration", "0.1", "--no-log", "--overwrite")
+    assert code == 2 and "--overwrite" in err
+
+
+def test_default_logs_are_named_by_start_time_and_backend_and_kept(tmp_path: Path) -> None:
+    """Without --log, each run writes a new runs/<UTC start>-<backend>.mcap (runs/ made if
+    needed): two runs in the same second keep both logs."""
+    for _ in range(2):
+        proc = ecp_rt("run", "--fast", "--duration", "0.1", "--json", cwd=tmp_path)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+    logs = sorted((tmp_path / "runs").iterdir())
+    assert len(logs) == 2, logs
+    for log in logs:
+        stamp = datetime.strptime(log.name[:16], "%Y%m%dT%H%M%SZ").replace(tzinfo=UTC)
+        assert abs((datetime.now(UTC) - stamp).total_seconds()) < 120
+        assert log.name[16:].startswith("-sim") and open_log(log).summary.samples > 0
+    assert json.loads(out)["log_path"] in {str(Path("runs") / log.name) for log in logs}
+
+
+def test_default_log_path_takes_the_next_free_name(tmp_path: Path) -> None:
+    when = datetime(2026, 12, 15, 1, 45, 2, tzinfo=UTC)
+    first = default_log_path("can", tmp_path, when)
+    assert first == tmp_path / "20261215T014502Z-can.mcap"
+    first.touch()
+    second = default_log_path("can", tmp_path, when)
+    assert second == tmp_path / "20261215T014502Z-can-2.mcap"
+    second.touch()
+    assert default_log_path("can", tmp_path, when).name == "20261215T014502Z-can-3.mcap"
 
 
 def test_log_cut_short_is_read_up_to_the_cut(

@@ -294,7 +294,7 @@ def test_sigterm_while_starting_is_a_clean_stop(tmp_path: Path) -> None:
     from hil_support import REPO
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "5", "--json"],
+        [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "5", "--json", "--no-log"],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

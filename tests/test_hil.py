@@ -150,7 +150,16 @@ def test_zero_and_status_commands_over_the_serial_pty(tmp_path: Path) -> None:
 
 def _sim_error(cfg: str, duration: str) -> float:
     r = ecp_rt(
-        "run", "--backend", "sim", "--fast", "--duration", duration, "--json", "--config", cfg
+        "run",
+        "--backend",
+        "sim",
+        "--fast",
+        "--duration",
+        duration,
+        "--json",
+        "--no-log",
+        "--config",
+        cfg,
     )
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)["final_error_m"]
@@ -213,6 +222,7 @@ def test_daemon_regulates_over_slcan(tmp_path: Path) -> None:
             "--duration",
             "3",
             "--json",
+            "--no-log",
             "--realtime",
             "--config",
             cfg,
@@ -243,6 +253,7 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
                 rig.path,
                 "--config",
                 cfg,
+                "--no-log",
             ],
             cwd=REPO,
             stdout=subprocess.DEVNULL,
@@ -281,6 +292,7 @@ def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
             "--duration",
             "10",
             "--json",
+            "--no-log",
             "--config",
             cfg,
         )
@@ -312,6 +324,7 @@ def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: 
             "--duration",
             "10",
             "--json",
+            "--no-log",
             "--config",
             cfg,
         )

@@ -142,7 +142,7 @@ def _messages(path: Path, topic: str) -> list:
 
 def test_chunk_size_bounds_sigkill_loss(tmp_path: Path) -> None:
     for rate, loss in ((1000.0, 0.25), (500.0, 0.1)):
-        log = McapLogger(tmp_path / "c.mcap", rate_hz=rate, max_loss_s=loss)
+        log = McapLogger(tmp_path / "c.mcap", overwrite=True, rate_hz=rate, max_loss_s=loss)
         log.close()
         assert log.chunk_size / SAMPLE_RECORD_BYTES <= rate * loss + 1
 
@@ -196,9 +196,20 @@ def test_unwritable_path_raises_before_the_run(tmp_path: Path, where: str) -> No
     if where == "dev-full" and not path.exists():
         pytest.skip("no /dev/full")
     with pytest.raises(LogError) as e:
-        McapLogger(path)
+        McapLogger(path, overwrite=where == "dev-full")
     assert isinstance(e.value, EcpRtError) and str(path) in str(e.value)
     assert "cannot" in str(e.value)
+
+
+def test_an_existing_file_is_refused_unless_overwrite(tmp_path: Path) -> None:
+    path = tmp_path / "README"
+    path.write_text("not yours to replace\n")
+    with pytest.raises(LogError, match=r"exists.*--overwrite"):
+        McapLogger(path)
+    assert path.read_text() == "not yours to replace\n"
+    with McapLogger(path, overwrite=True):
+        pass
+    assert open_log(path).summary.samples == 0
 
 
 def test_metadata_values_must_be_strings(tmp_path: Path) -> None:

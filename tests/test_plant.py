@@ -110,12 +110,14 @@ def test_saturation_and_nonfinite_force():
 
 # ---------------------------------------------------------------------------- friction: Filippov st
 
-# a gap so wide that the carts never touch: each cart is an independent block
+# a gap so wide that the carts never touch: each cart is an independent block (travel widened to
+# hold the set points)
 WIDE = {"c": 10.0}
+WIDE_TRAVEL = {"safety": {"travel_min_m": -10.0, "travel_max_m": 10.0}}
 
 
 def test_block_slides_to_rest_exactly_and_stays():
-    cfg = cfg_with(plant=WIDE)
+    cfg = cfg_with(plant=WIDE, **WIDE_TRAVEL)
     p1, p2 = cfg.plant, cfg.plant
     v1, v2 = 0.1, -0.08
     p = SimulatedPlant(cfg, x0=[0.0, v1, 0.0, 0.0, v2])
@@ -159,7 +161,7 @@ def test_block_slides_to_rest_exactly_and_stays():
 
 @pytest.mark.parametrize("substeps", [1, 3, 10])
 def test_stop_time_is_located_inside_the_step(substeps):
-    cfg = cfg_with(plant=WIDE, sim={"substeps": substeps})
+    cfg = cfg_with(plant=WIDE, **WIDE_TRAVEL, sim={"substeps": substeps})
     pp = cfg.plant
     v0 = 0.05
     ts = pp.m1 / pp.sigma01 * math.log((v0 + pp.fc1 / pp.sigma01) / (pp.fc1 / pp.sigma01))
@@ -174,7 +176,7 @@ def test_stop_time_is_located_inside_the_step(substeps):
 
 
 def test_force_below_coulomb_level_never_moves_a_cart():
-    cfg = cfg_with(plant=WIDE)
+    cfg = cfg_with(plant=WIDE, **WIDE_TRAVEL)
     fc1, fc2 = cfg.plant.fc1, cfg.plant.fc2
     p = SimulatedPlant(cfg, x0=[0.0] * 5, disturbance=lambda t: (0.0, -0.999 * fc2))
     start = p.state
@@ -186,7 +188,7 @@ def test_force_below_coulomb_level_never_moves_a_cart():
 
 
 def test_force_above_coulomb_level_accelerates_exactly():
-    cfg = cfg_with(plant=WIDE)
+    cfg = cfg_with(plant=WIDE, **WIDE_TRAVEL)
     pp = cfg.plant
     f, w = 0.8, 0.5
     p = SimulatedPlant(cfg, x0=[0.0] * 5, disturbance=lambda t: (0.0, w))
@@ -209,7 +211,7 @@ def test_force_above_coulomb_level_accelerates_exactly():
 
 
 def test_breakaway_under_a_ramp_and_reverse_slide():
-    cfg = cfg_with(plant=WIDE)
+    cfg = cfg_with(plant=WIDE, **WIDE_TRAVEL)
     fc1 = cfg.plant.fc1
     rate = 0.5  # N/s
     p = SimulatedPlant(cfg, x0=[0.0] * 5, disturbance=lambda t: (rate * t, 0.0))
@@ -419,7 +421,11 @@ def test_dahl_approaches_coulomb_for_large_stiffness():
     xs, _ = block_exact(ts, v0, pp.m1, pp.sigma01, pp.fc1)
     errors = []
     for sigma1 in (1e3, 1e4, 1e5):
-        cfg = cfg_with(plant=WIDE, sim={"friction_model": "dahl", "dahl_sigma1": [sigma1, sigma1]})
+        cfg = cfg_with(
+            plant=WIDE,
+            **WIDE_TRAVEL,
+            sim={"friction_model": "dahl", "dahl_sigma1": [sigma1, sigma1]},
+        )
         p = SimulatedPlant(cfg, x0=[0.0, v0, 0.0, 0.0, 0.0])
         q0 = p.state[0]
         run(p, int(ts / p.dt) + 300)
@@ -436,7 +442,9 @@ def test_dahl_presliding_matches_a_stiff_ode_solution():
     """Below Fc the Dahl model only pre-slides (it creeps a little: a known Dahl property, eq 10 as
     written)."""
     sigma1 = 1e5
-    cfg = cfg_with(plant=WIDE, sim={"friction_model": "dahl", "dahl_sigma1": [sigma1, sigma1]})
+    cfg = cfg_with(
+        plant=WIDE, **WIDE_TRAVEL, sim={"friction_model": "dahl", "dahl_sigma1": [sigma1, sigma1]}
+    )
     pp = cfg.plant
     f = 0.5 * pp.fc1
     p = SimulatedPlant(cfg, x0=[0.0] * 5)
@@ -467,7 +475,9 @@ def test_dahl_presliding_matches_a_stiff_ode_solution():
 
 
 def test_dahl_constant_force_steady_velocity_matches_coulomb():
-    cfg = cfg_with(plant=WIDE, sim={"friction_model": "dahl"})  # default sigma1 = 2000 N/m
+    cfg = cfg_with(
+        plant=WIDE, **WIDE_TRAVEL, sim={"friction_model": "dahl"}
+    )  # default sigma1 = 2000 N/m
     pp = cfg.plant
     p = SimulatedPlant(cfg, x0=[0.0] * 5)
     run(p, 3000, force=0.8)
@@ -592,7 +602,7 @@ def test_noise_is_seeded_and_reads_do_not_redraw():
 
 
 def test_disturbance_is_applied_at_substep_midpoints():
-    cfg = cfg_with(plant=WIDE)
+    cfg = cfg_with(plant=WIDE, **WIDE_TRAVEL)
     pp = cfg.plant
     calls: list[float] = []
 
