@@ -2,7 +2,8 @@
 :mod:`ecp_rt.cli_daemon`.
 
 User mistakes end in one clear line on stderr and a non-zero exit code (2 for bad configuration or
-arguments, 3 for an infeasible design), never in a traceback.
+arguments, 3 for an infeasible design, 4 for a log that cannot be read or an output that cannot be
+written), never in a traceback.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ from typing import Any
 
 from ecp_rt import __version__
 from ecp_rt.cliargs import EPILOG_UNITS as EPILOG
+from ecp_rt.cliargs import factor_above_one
 from ecp_rt.cliargs import positive_float as _positive_float
 from ecp_rt.cliargs import print_json as _print_json
 from ecp_rt.config import RigConfig, default_config_text, load_config
-from ecp_rt.errors import EcpRtError
+from ecp_rt.errors import EcpRtError, OutputError
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -46,7 +48,9 @@ def cmd_design(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     try:
         des = design_from_config(cfg, gamma=args.gamma, gamma_factor=args.gamma_factor)
-    except InfeasibleGamma as exc:
+    except InfeasibleGamma as infeasible:
+        how = f"--gamma {1.5 * infeasible.gamma_min:.4g} or --gamma-factor 1.5"
+        exc = InfeasibleGamma(infeasible.gamma, infeasible.gamma_min, infeasible.why, how=how)
         if args.json:
             _print_json(
                 {
@@ -57,7 +61,7 @@ def cmd_design(args: argparse.Namespace) -> int:
                     "params": _params(cfg),
                 }
             )
-        raise
+        raise exc from None
     if args.json:
         _print_json({**des.to_dict(), "params": _params(cfg)})
         return 0
@@ -125,6 +129,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_command(args: argparse.Namespace) -> str:
+    """The ``ecp-rt report`` command line that ``args`` came from (for the report's header)."""
+    import shlex
+
+    words = ["ecp-rt", "report"]
+    if args.config:
+        words += ["--config", args.config]
+    if args.duration != REPORT_DURATION_S:
+        words += ["--duration", f"{args.duration:g}"]
+    if args.output:
+        words += ["-o", args.output]
+    return shlex.join(words)
+
+
+REPORT_DURATION_S = 10.0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """``ecp-rt report``: the paper's figures next to the simulated ones, as markdown."""
     from pathlib import Path
@@ -135,12 +156,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(to_json(report))
         return 0
-    text = to_markdown(report)
+    text = to_markdown(report, _report_command(args))
     if args.output:
         try:
             Path(args.output).write_text(text, encoding="utf-8")
         except OSError as exc:
-            raise EcpRtError(f"cannot write {args.output}: {exc.strerror}") from None
+            raise OutputError(f"cannot write {args.output}: {exc.strerror or exc}") from None
         print(f"wrote {args.output}")
     else:
         sys.stdout.write(text)
@@ -183,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--gamma-factor",
-        type=_positive_float,
+        type=factor_above_one,
         metavar="F",
         help="gamma = F x gamma_min (F > 1; default from the config)",
     )
@@ -241,9 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--duration",
         type=_positive_float,
-        default=10.0,
+        default=REPORT_DURATION_S,
         metavar="S",
-        help="simulated time per run (default 10)",
+        help=f"simulated time per run (default {REPORT_DURATION_S:g})",
     )
     p.add_argument(
         "-o", "--output", metavar="FILE", help="write the Markdown table to FILE instead of stdout"

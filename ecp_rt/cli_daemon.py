@@ -190,20 +190,20 @@ def cmd_plot(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ecp_rt.config import load_config
-    from ecp_rt.errors import EcpRtError, LogError
+    from ecp_rt.errors import LogError
     from ecp_rt.logread import open_log
     from ecp_rt.plots import RunSignals, plot_runs
     from ecp_rt.runlog import logged_config
 
     reader = open_log(args.log)
+    rows = [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n) for s in reader.samples()]
+    if not rows:
+        raise reader.lacks("first sample", "nothing to plot")
     try:
         cfg = logged_config(reader)
     except LogError as e:
         print(f"ecp-rt: warning: {e}; using the default set points", file=sys.stderr)
         cfg = load_config()
-    rows = [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n) for s in reader.samples()]
-    if not rows:
-        raise EcpRtError(f"{reader.path} holds no samples to plot")
     a = np.array(rows, dtype=float)
     label = reader.metadata().get("run", {}).get("controller") or Path(args.log).stem
     sig = RunSignals(
@@ -226,12 +226,15 @@ def cmd_export(args: argparse.Namespace) -> int:
     from ecp_rt.logread import open_log, to_csv
 
     reader = open_log(args.log)
+    cut = f" (the log was cut short: {reader.summary.problem})" if reader.truncated else ""
     if args.out == "-":
-        to_csv(reader, sys.stdout)
+        n = to_csv(reader, sys.stdout)
+        if cut or n == 0:
+            print(f"ecp-rt: note: exported {n} rows{cut}", file=sys.stderr)
         return 0
     out = Path(args.out) if args.out else Path(args.log).with_suffix(".csv")
     n = to_csv(reader, out)
-    print(f"wrote {n} rows to {out}" + (" (the log was cut short)" if reader.truncated else ""))
+    print(f"wrote {n} rows to {out}{cut}")
     return 0
 
 
@@ -475,8 +478,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         description="Write the paper-style PNG figures (position errors x1, x4; estimated "
         "velocities; "
         "control force) of any run log, also one cut short.",
-        epilog="exit codes: 0 written, 1 nothing to plot or directory not writable, 4 log "
-        "unreadable.",
+        epilog="exit codes: 0 written, 4 log unreadable or without samples, or directory not "
+        "writable.",
     )
     p.add_argument("log", metavar="F.mcap", help="run log")
     p.add_argument(

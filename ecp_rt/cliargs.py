@@ -29,6 +29,16 @@ def positive_float(text: str) -> float:
     return value
 
 
+def factor_above_one(text: str) -> float:
+    """argparse type: a finite number > 1 (a multiple of a minimum, e.g. of gamma_min)."""
+    value = _number(text)
+    if not (value > 1 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(
+            f"must be a number > 1 (a multiple of gamma_min), got {text}"
+        )
+    return value
+
+
 def nonnegative_float(text: str) -> float:
     """argparse type: a finite number >= 0."""
     value = _number(text)

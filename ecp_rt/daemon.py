@@ -42,7 +42,8 @@ EXIT_CODES: dict[int, str] = {
     1: "internal error",
     2: "bad configuration or arguments",
     3: "infeasible or failed H-infinity design",
-    4: "the log cannot be written (or writing it failed during the run)",
+    4: "the log cannot be written (an existing file without --overwrite, a missing directory, "
+    "or writing failed during the run)",
     5: "the board cannot be opened, refused or sent an implausible HELLO reply, or the link to it "
     "failed",
     EXIT_SAFETY_STOP: "safety stop: board fault, a board state the daemon cannot interpret (fail "

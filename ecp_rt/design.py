@@ -313,13 +313,18 @@ class InfeasibleGamma(DesignError):
     """The requested gamma is below gamma_min (the Riccati equations have no admissible
     solution)."""
 
-    def __init__(self, gamma: float, gmin: float, why: str) -> None:
+    def __init__(self, gamma: float, gmin: float, why: str, *, how: str | None = None) -> None:
+        """``how``: how to ask for a larger gamma where the error is shown (default: the
+        configuration keys, which every command reads)."""
         self.gamma = gamma
         self.gamma_min = gmin
+        self.why = why
+        how = how or (
+            f"design.gamma > {gmin:.6g}, or design.gamma_factor (e.g. 1.5) without design.gamma, "
+            "in the --config file"
+        )
         super().__init__(
             f"gamma = {gamma:.6g} is infeasible: gamma_min = {gmin:.6g} for this design model "
-            f"({why}). "
-            f"Choose gamma > {gmin:.6g}, e.g. --gamma-factor 1.5, or relax the weights "
-            "(design.rho, "
+            f"({why}). Choose a larger gamma: {how}; or relax the weights (design.rho, "
             "design.noise_level_m, design.disturbance_level_n)."
         )

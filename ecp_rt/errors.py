@@ -35,6 +35,12 @@ class LogError(EcpRtError):
     exit_code = 4
 
 
+class OutputError(EcpRtError):
+    """An output file or directory (figures, a report, a CSV export) cannot be written."""
+
+    exit_code = 4
+
+
 class UsageError(EcpRtError):
     """Options that do not go together (e.g. ``--fast`` with a real board), or an unknown name."""
 

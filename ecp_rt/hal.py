@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from ecp_rt.config import RigConfig
-from ecp_rt.errors import EcpRtError
+from ecp_rt.errors import EcpRtError, UsageError
 
 
 class Status(enum.IntFlag):
@@ -204,7 +204,7 @@ def make_board(name: str, cfg: RigConfig, port: str | None = None, **options: An
     ``options`` go to the backend: the ``sim`` backend takes ``clock`` and ``disturbance``.
     """
     if name not in BACKENDS:
-        raise EcpRtError(f"unknown backend {name!r}; available: {', '.join(BACKENDS)}")
+        raise UsageError(f"unknown backend {name!r}; available: {', '.join(BACKENDS)}")
     try:
         module = importlib.import_module(BACKENDS[name])
     except ModuleNotFoundError as exc:
@@ -215,5 +215,5 @@ def make_board(name: str, cfg: RigConfig, port: str | None = None, **options: An
         return module.create_board(cfg, port, **options)  # type: ignore[no-any-return]
     except TypeError as e:
         if options and "unexpected keyword" in str(e):
-            raise EcpRtError(f"backend {name!r} takes no options {sorted(options)}") from None
+            raise UsageError(f"backend {name!r} takes no options {sorted(options)}") from None
         raise

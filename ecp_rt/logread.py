@@ -22,7 +22,7 @@ from mcap.exceptions import UnsupportedCompressionError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from ecp_rt.errors import LogError
+from ecp_rt.errors import LogError, OutputError
 from ecp_rt.mcaplog import EVENT_TOPIC, SAMPLE_TOPIC
 from ecp_rt.sample import SAMPLE_SCHEMA_NAME, Sample, unpack_sample
 
@@ -83,6 +83,16 @@ class LogReader:
     def truncated(self) -> bool:
         """True if the file was cut short (see :attr:`LogSummary.truncated`)."""
         return self.summary.truncated
+
+    def lacks(self, what: str, otherwise: str) -> LogError:
+        """The error for a log without ``what`` (e.g. "'config' metadata record"): in a log cut
+        short, that the cut came first; else ``otherwise``, why a complete log would lack it."""
+        if self.truncated:
+            return LogError(
+                f"{self.path} was cut short ({self.summary.problem}) before its {what}; it holds "
+                f"{self.summary.samples} samples"
+            )
+        return LogError(f"{self.path} has no {what}: {otherwise}")
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Metadata records by name (``config``, ``design``, ``versions``, ``recording``, ...)."""
@@ -252,7 +262,7 @@ def to_csv(reader: LogReader, out: str | os.PathLike[str] | IO[str]) -> int:
             with open(out, "w", newline="") as f:
                 return to_csv(reader, f)
         except OSError as e:
-            raise LogError(f"cannot write CSV file {out}: {e.strerror or e}") from None
+            raise OutputError(f"cannot write CSV file {out}: {e.strerror or e}") from None
     w = csv.writer(out, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
     n = 0

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ecp_rt.errors import EcpRtError
+from ecp_rt.errors import OutputError
 
 
 @dataclass
@@ -42,7 +42,18 @@ def _out_dir(out_dir: str | Path) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise EcpRtError(f"cannot create plot directory {path}: {exc.strerror}") from None
+        raise OutputError(f"cannot create plot directory {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _save(fig: Any, path: Path) -> Path:
+    plt = _pyplot()
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise OutputError(f"cannot write figure {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -70,10 +81,7 @@ def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Pa
         axes[-1, 0].set_xlabel("t (s)")
         fig.suptitle(f"{stem}: {name.replace('_', ' ')}")
         fig.tight_layout()
-        path = out / f"{stem}_{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        files.append(path)
+        files.append(_save(fig, out / f"{stem}_{name}.png"))
     return files
 
 
@@ -93,7 +101,4 @@ def plot_transmitted_force(
     ax.legend(fontsize=8)
     fig.suptitle(f"{stem}: transmitted force")
     fig.tight_layout()
-    path = out / f"{stem}_transmitted_force.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / f"{stem}_transmitted_force.png")

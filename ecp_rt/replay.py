@@ -28,7 +28,6 @@ import numpy as np
 from ecp_rt.config import load_config
 from ecp_rt.control import FilterCoefficients
 from ecp_rt.design import HinfDesign
-from ecp_rt.errors import LogError
 from ecp_rt.hal import Units
 from ecp_rt.logread import LogReader, open_log
 from ecp_rt.loop import guard_force
@@ -116,9 +115,7 @@ def replay(
     run = meta.get("run", {})
     name = controller or run.get("controller")
     if not name:
-        raise LogError(
-            f"{reader.path} has no 'run' metadata naming its controller; pass --controller"
-        )
+        raise reader.lacks("'run' metadata naming its controller", "pass --controller")
     notes: list[str] = []
     if reader.truncated:
         notes.append(f"the log was cut short ({reader.summary.problem}); replaying what it holds")
@@ -180,7 +177,7 @@ def replay(
         if keep_signals:
             rows.append((s.t_board_s, q1, q2, s.tau_n, tau, *s.xi, *out.xi))
     if n == 0:
-        raise LogError(f"{reader.path} holds no control samples to replay")
+        raise reader.lacks("first control sample", "the run stopped before its first control tick")
     res = ReplayResult(
         log_path=str(reader.path),
         controller=name,

@@ -107,9 +107,7 @@ def logged_config(reader: LogReader) -> RigConfig:
     """The merged configuration the run used (its ``config`` metadata record)."""
     meta = reader.metadata().get("config")
     if meta is None or "json" not in meta:
-        raise LogError(
-            f"{reader.path} has no 'config' metadata record: it was not written by `ecp-rt run`"
-        )
+        raise reader.lacks("'config' metadata record", "it was not written by `ecp-rt run`")
     try:
         data = json.loads(meta["json"])
     except json.JSONDecodeError as e:

@@ -12,7 +12,7 @@ import numpy as np
 from ecp_rt.config import RigConfig
 from ecp_rt.control import Controller, FilterCoefficients, HinfController, PIController
 from ecp_rt.design import HinfDesign, design_from_config
-from ecp_rt.errors import EcpRtError
+from ecp_rt.errors import UsageError
 from ecp_rt.model import smooth_eta_scale, smooth_force
 from ecp_rt.plant import SimulatedPlant
 
@@ -67,7 +67,7 @@ def make_controller(
             rate_hz=rate_hz,
             coefficients=coefficients,
         )
-    raise EcpRtError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 
 @dataclass
@@ -91,7 +91,7 @@ def run_closed_loop(
 ) -> Trace:
     """Simulate the plant under ``controller`` for ``duration_s`` at the controller's rate."""
     if not duration_s > 0:
-        raise EcpRtError(f"duration must be > 0 s, got {duration_s}")
+        raise UsageError(f"duration must be > 0 s, got {duration_s}")
     plant = SimulatedPlant(cfg, disturbance=scenario.disturbance, rate_hz=controller.rate_hz)
     controller.reset()
     n = round(duration_s * controller.rate_hz)

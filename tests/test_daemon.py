@@ -20,6 +20,7 @@ from ecp_rt.config import load_config
 from ecp_rt.daemon import default_log_path
 from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
+from ecp_rt.mcaplog import McapLogger
 from ecp_rt.plant import SimulatedPlant
 from ecp_rt.replay import replay
 from ecp_rt.runlog import logged_config
@@ -464,10 +465,21 @@ def test_log_cut_short_is_read_up_to_the_cut(
     d = json.loads(capsys.readouterr().out)
     assert d["truncated"] and d["samples"] > 0 and d["max_abs_force_diff_n"] == 0.0
     assert main(["export", str(cut), "--csv", "-o", str(tmp_path / "cut.csv")]) == 0
-    assert "(the log was cut short)" in capsys.readouterr().out
-    cut.write_bytes(data[:20])  # nothing but the magic and part of the header
-    assert main(["replay", str(cut)]) == 4
-    assert "no 'config' metadata" in capsys.readouterr().err
+    assert "(the log was cut short: unreadable after byte" in capsys.readouterr().out
+    for size in (20, 100):  # the magic and part of the header; the header and a schema
+        cut.write_bytes(data[:size])
+        for cmd in (["replay"], ["plot", "-o", str(tmp_path / "fig")]):
+            assert main([cmd[0], str(cut), *cmd[1:]]) == 4
+            err = capsys.readouterr().err
+            assert f"was cut short (unreadable after byte {size}" in err, err
+            assert "not written by" not in err and "holds 0 samples" in err
+        assert main(["export", str(cut), "--csv", "-o", "-"]) == 0
+        assert "exported 0 rows (the log was cut short" in capsys.readouterr().err
+    not_ours = tmp_path / "other.mcap"  # complete, but not a run log
+    with McapLogger(not_ours):
+        pass
+    assert main(["replay", str(not_ours)]) == 4
+    assert "it was not written by `ecp-rt run`" in capsys.readouterr().err
 
 
 # ---- plot and export -----------------------------------------------------------------------------
@@ -485,3 +497,9 @@ def test_plot_and_export(
     lines = (tmp_path / "run.csv").read_text().splitlines()
     assert len(lines) == open_log(path).summary.samples + 1 and lines[0].startswith("t_host [s]")
     assert main(["export", str(path), "--csv"]) == 0 and path.with_suffix(".csv").exists()
+    capsys.readouterr()
+    # unwritable outputs: exit 4, one line
+    assert main(["plot", str(path), "-o", str(tmp_path / "run.csv")]) == 4  # a file, not a dir
+    assert main(["export", str(path), "--csv", "-o", str(tmp_path)]) == 4  # a dir, not a file
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(line.startswith("ecp-rt: cannot ") for line in err), err

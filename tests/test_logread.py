@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from ecp_rt.errors import EcpRtError, LogError
+from ecp_rt.errors import EcpRtError, LogError, OutputError
 from ecp_rt.logread import CSV_COLUMNS, open_log, to_csv
 from ecp_rt.mcaplog import McapLogger
 from ecp_rt.sample import Sample
@@ -249,5 +249,6 @@ def test_csv_export(complete_log: tuple[Path, list[Sample]], tmp_path: Path) -> 
 def test_csv_to_unwritable_path_is_a_clear_error(
     complete_log: tuple[Path, list[Sample]], tmp_path: Path
 ) -> None:
-    with pytest.raises(LogError, match="cannot write CSV"):
+    with pytest.raises(OutputError, match="cannot write CSV") as e:
         to_csv(open_log(complete_log[0]), tmp_path / "no" / "dir" / "x.csv")
+    assert e.value.exit_code == 4
