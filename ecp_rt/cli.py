@@ -23,6 +23,29 @@ from ecp_rt.config import RigConfig, default_config_text, load_config
 from ecp_rt.errors import EcpRtError, OutputError
 
 
+def _sim_epilog() -> str:
+    from ecp_rt.scenarios import RMS_FROM_S, SETTLING_BAND_M
+
+    band_mm = SETTLING_BAND_M * 1e3
+    return f"""\
+metrics (of x4 = qo - qdo, the cart-2 error, on the true simulated state; --json keys in SI):
+  settling_time_s  first time after which |x4| stays within {band_mm:g} mm to the end (null: never)
+  final_error_m    |x4| at the end of the run
+  rms_error_m      RMS of x4 over t >= {RMS_FROM_S:g} s (null for shorter runs)
+  iae_m_s          integral of |x4| over the run
+  peak_force_n     largest |tau| applied (after the force limit)
+  duration_s       simulated time
+
+`ecp-rt run --backend sim` runs the same plant and controller through the daemon, with two
+differences: its control starts one sample later (the board's sample 0 comes before the loop:
+one period at zero force), and its final_error_m is |qo - qdo| as the encoder reads it at the
+last control tick. With unperturbed defaults the two final errors differ by under a count;
+with stick-slip, a one-sample shift can leave cart 2 stuck elsewhere (perturbed: tenths of a
+mm). Its other figures are timing, not metrics.
+
+{EPILOG}"""
+
+
 def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
@@ -124,9 +147,52 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(result)
     else:
-        for key, value in result.items():
-            print(f"{key:18s} {value}")
+        print(_sim_table(result, names, cfg))
     return 0
+
+
+def _sim_table(result: dict[str, Any], names: list[str], cfg: RigConfig) -> str:
+    """``ecp-rt sim``'s human output: one row of metrics per controller, with units."""
+
+    def cell(v: float | None, scale: float, fmt: str) -> str:
+        return "never" if v is None else format(v * scale, fmt)
+
+    by_name = {result["controller"]: result, **result.get("compare", {})}
+    head = ("controller", "settling", "final |x4|", "RMS x4 t>=5s", "IAE x4", "peak |tau|")
+    units = ("", "s", "mm", "mm", "mm s", "N")
+    rows = [head, units]
+    for name in names:
+        m = by_name[name]
+        rows.append(
+            (
+                name,
+                cell(m["settling_time_s"], 1.0, ".3f"),
+                cell(m["final_error_m"], 1e3, ".4g"),
+                cell(m["rms_error_m"], 1e3, ".4g"),
+                cell(m["iae_m_s"], 1e3, ".4g"),
+                cell(m["peak_force_n"], 1.0, ".3f"),
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    table = [
+        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+        for r in rows
+    ]
+    count_um = 1e6 / cfg.encoder.counts_per_m
+    lines = [
+        f"scenario {result['scenario']}, {result['rate_hz']:g} Hz, "
+        f"{result['duration_s']:g} s simulated; x4 = qo - qdo, the true cart-2 error",
+        "",
+        *table,
+        "",
+        "`ecp-rt run --backend sim` differs in two ways: its control starts one sample later (the",
+        "board's sample 0 comes before the loop), and its final |x4| is what the encoder reads at",
+        f"its last control tick (1 count = {count_um:.2f} um). Where cart 2 sticks depends on such",
+        "details: its final |x4| can differ by more than a count (ecp-rt sim --help).",
+    ]
+    if "plots" in result:
+        lines += ["", "figures:", *(f"  {f}" for f in result["plots"])]
+    return "\n".join(lines)
 
 
 def _report_command(args: argparse.Namespace) -> str:
@@ -218,7 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
     from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
 
     p = sub.add_parser(
-        "sim", help="closed-loop simulation of one of the paper's experiments", epilog=EPILOG
+        "sim",
+        help="closed-loop simulation of one of the paper's experiments",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=_sim_epilog(),
     )
     p.add_argument(
         "--scenario",

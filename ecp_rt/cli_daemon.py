@@ -94,7 +94,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         print(f"compute    p50 {_us(cmp_['p50'])}, p99 {_us(cmp_['p99'])}, max {_us(cmp_['max'])}")
         fe = d["final_error_m"]
-        print(f"final |x4| {'-' if fe is None else f'{fe * 1e3:.3f} mm'}")
+        where = "encoder reading at the last control tick"
+        if d["backend"] == "sim":  # why it is not `ecp-rt sim`'s figure (see its --help)
+            where += "; ecp-rt sim reports the true state, control from sample 0"
+        print(f"final |x4| {'-' if fe is None else f'{fe * 1e3:.4g} mm ({where})'}")
         if d["log_path"] is not None:
             print(
                 f"log        {d['log_path']}: {d['log_written']} samples, {d['log_dropped']} "

@@ -191,6 +191,8 @@ def test_human_summary(capsys: pytest.CaptureFixture[str]) -> None:
         and "lateness" in out
         and "disabled, zero force" in out
     )
+    assert "final |x4| " in out and "encoder reading at the last control tick" in out
+    assert "ecp-rt sim reports the true state" in out  # why the figure is not sim's
     assert err == ""  # no status line: stdout is not a terminal
 
 
