@@ -298,6 +298,8 @@ def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
         )
         rig.wait_for("stall_end", 5)
     assert r.returncode == 5 and "no sample from the board for 100 ms (link lost)" in r.stderr
+    d = json.loads(r.stdout)  # the summary, also on this way out
+    assert d["exit_code"] == 5 and d["stop_kind"] == "link" and "link lost" in d["stop_reason"]
     order = [
         e["event"]
         for e in rig.events
@@ -332,6 +334,8 @@ def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: 
     assert r.returncode == 5 and f"serial link to the board lost ({rig.path}): " in r.stderr, (
         r.stderr
     )
+    d = json.loads(r.stdout)  # `ecp-hil serve --disconnect-at`: the summary still comes
+    assert d["exit_code"] == 5 and d["stop_kind"] == "link" and d["control_ticks"] > 0
     # whichever call met the closed pty first
     assert "read failed" in r.stderr or "write failed: [Errno 5]" in r.stderr
     assert "Traceback" not in r.stderr
