@@ -9,7 +9,7 @@ serial``):
 - round trip, measured by the rig on one clock: a TELEMETRY frame leaves the board -> the
   FORCE_COMMAND answering it arrives (pty both ways, the driver's decode, the H-infinity step, the
   encode); target p99 <= 500 us (the command must land before the next tick);
-- the daemon's loop at 1 kHz for --duration s: overruns (target 0), lateness, compute;
+- the daemon's loop at 1 kHz for --duration s: overruns, lateness, compute;
 - for context, the raw pseudo-terminal ping-pong between two processes on this machine, and the
   driver's per-sample protocol work (decode one telemetry frame, encode one command).
 
@@ -18,11 +18,15 @@ of every frame on python-can's ``virtual`` bus (driver + rig in-process, worst-c
 in docs/protocol.md section 7), and the daemon over SLCAN (``ecp-rt run --backend can``) for
 --can-duration s.
 
-Command coverage over SLCAN: the share of enabled board ticks whose fresh force command answered the
-sample just before (a command that misses its tick is overwritten by the next one), counted by the
-rig; the driver with ecp-rt's SLCAN bus (``ecp_rt.backends.slcan``) and, for comparison, with
-python-can's stock ``slcan`` bus, each in-process against ``ecp-hil serve --transport slcan`` for
---can-duration s.
+SLCAN before/after: the daemon's loop in-process (ControlLoop with the --realtime settings) over
+the rig's SLCAN pty for --can-duration s, with ecp-rt's SLCAN bus (``ecp_rt.backends.slcan``) and
+with python-can's stock ``slcan`` bus: overruns, lateness, and command coverage (the share of
+enabled board ticks whose fresh force command answered the sample just before, counted by the
+rig).
+
+Timing judged against the machine: before each of those figures, bench/timer_floor.c runs as long
+under SCHED_FIFO (interleaved), and a "judged" line compares the medians: over a link the loop's
+lateness p99 within the floor's p99 + 300 us and at most twice the floor's overruns.
 
 Both rig and daemon ask for SCHED_FIFO (rig 20, daemon 10 through loop.sched_fifo_priority); a
 machine that refuses it runs them normally (the daemon's JSON says so). The run configuration keeps
@@ -54,9 +58,14 @@ import can
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from machine_floor import c_timer_floor, judge, median_floor
+
 from ecp_rt import protocol as p
 from ecp_rt.backends.can import CanBoard
+from ecp_rt.clock import MonotonicClock
 from ecp_rt.config import load_config
+from ecp_rt.loop import ControlLoop, LoopSettings
+from ecp_rt.realtime import apply_realtime
 from ecp_rt.scenarios import make_controller
 from hil.rig import CanBusLink, VirtualRig
 
@@ -287,31 +296,35 @@ def can_slcan(duration: float, cfg_path: str) -> dict[str, Any]:
     }
 
 
-def slcan_coverage(duration: float, stock: bool) -> dict[str, Any]:
-    """The CAN driver in-process over the rig's SLCAN pty at 1 kHz; ``stock``: python-can's own
-    slcan bus."""
+def slcan_loop(duration: float, cfg_path: str, stock: bool) -> dict[str, Any]:
+    """The daemon's loop (ControlLoop, --realtime settings) in-process, its CAN driver over the
+    rig's SLCAN pty at 1 kHz, for ``duration`` s; ``stock``: with python-can's own slcan bus
+    instead of ecp-rt's. Overruns and lateness from the loop, command coverage from the rig."""
     from can.interfaces.slcan import slcanBus
 
     from ecp_rt.backends import can as can_backend
 
-    cfg = load_config()
+    cfg = load_config(cfg_path)
     rig = RigProcess("--transport", "slcan", "--realtime", "20")
     ours = can_backend.SlcanBus
     if stock:
         can_backend.SlcanBus = slcanBus  # type: ignore[misc]
     board = CanBoard(cfg, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0})
-    controller = make_controller("hinf", cfg)
+    loop = ControlLoop(
+        board,
+        make_controller("hinf", cfg),
+        LoopSettings.from_config(cfg, duration),
+        clock=MonotonicClock(),
+    )
+    rt = None
     try:
         board.open()
-        board.enable()
-        for _ in range(int(duration * cfg.rate_hz)):
-            s = board.read_sample(0.5)
-            if s is None:
-                break
-            q1, q2 = board.units.counts_to_m(s.counts)
-            board.write_force(controller.step(q1, q2).tau)
+        rt = apply_realtime(cfg, scheduling=True)
+        result = loop.run()
         link = board.link_stats()
     finally:
+        if rt is not None:
+            rt.restore()
         board.close()
         can_backend.SlcanBus = ours  # type: ignore[misc]
         stats = rig.stop()
@@ -319,6 +332,11 @@ def slcan_coverage(duration: float, stock: bool) -> dict[str, Any]:
         "coverage_pct": 100.0 * stats["commands_on_time"] / max(1, stats["ticks_enabled"]),
         "ticks_enabled": stats["ticks_enabled"],
         "late_commands": link["late_commands"],
+        "overruns": result.overruns,
+        "control_ticks": result.control_ticks,
+        "stop": str(result.stop),
+        "loop_lateness_p50_us": result.lateness_us["p50"],
+        "loop_lateness_p99_us": result.lateness_us["p99"],
         "round_trip_p50_us": stats["round_trip_us"]["p50"],
         "round_trip_p99_us": stats["round_trip_us"]["p99"],
     }
@@ -331,6 +349,15 @@ def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
         ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and x == x for x in vals)
         out[key] = statistics.median(vals) if ok else v
     return out
+
+
+LINK_MARGIN_US = 300.0  # over a link, the loop's lateness p99 may exceed the floor's by this much
+FLOORED = {  # the figures judged against the machine's timer floor
+    "serial": "serial pty, daemon",
+    "can_slcan": "SLCAN, daemon",
+    "slcan_loop": "SLCAN, loop in-process, ecp-rt's bus",
+    "slcan_loop_stock": "SLCAN, loop in-process, python-can 4.6's slcan bus",
+}
 
 
 def main() -> None:
@@ -355,21 +382,36 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg_path = str(Path(tmp) / "bench.toml")
         Path(cfg_path).write_text(BENCH_CONFIG)
-        out = {
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in FLOORED}
+        floors: dict[str, list[dict[str, Any] | None]] = {name: [] for name in FLOORED}
+        for _ in range(a.repeat):  # each figure interleaved with its own floor run
+            for name, seconds, measure in (
+                ("serial", a.duration, lambda: serial_run(a.duration, cfg_path, a.spin_us)),
+                ("can_slcan", a.can_duration, lambda: can_slcan(a.can_duration, cfg_path)),
+                ("slcan_loop", a.can_duration, lambda: slcan_loop(a.can_duration, cfg_path, False)),
+                (
+                    "slcan_loop_stock",
+                    a.can_duration,
+                    lambda: slcan_loop(a.can_duration, cfg_path, True),
+                ),
+            ):
+                floors[name].append(c_timer_floor(seconds, True, Path(tmp)))
+                runs[name].append(measure())
+        out: dict[str, Any] = {
             "codec_us": _median([codec_us() for _ in range(a.repeat)]),
             "pty_ping_pong_us": _median([pty_ping_pong() for _ in range(a.repeat)]),
-            "serial": _median(
-                [serial_run(a.duration, cfg_path, a.spin_us) for _ in range(a.repeat)]
-            ),
             "can_virtual": _median([can_virtual(a.can_duration) for _ in range(a.repeat)]),
-            "can_slcan": _median([can_slcan(a.can_duration, cfg_path) for _ in range(a.repeat)]),
-            "slcan_coverage": _median(
-                [slcan_coverage(a.can_duration, stock=False) for _ in range(a.repeat)]
-            ),
-            "slcan_coverage_stock": _median(
-                [slcan_coverage(a.can_duration, stock=True) for _ in range(a.repeat)]
-            ),
         }
+        for name, label in FLOORED.items():
+            out[name] = _median(runs[name])
+            floor = out[name]["c_timer_floor_us"] = median_floor(floors[name])
+            out[name]["judged"] = judge(
+                label,
+                out[name]["loop_lateness_p99_us"],
+                out[name]["overruns"],
+                floor,
+                LINK_MARGIN_US,
+            )
     if a.json:
         print(json.dumps(out, indent=2))
         return
@@ -392,7 +434,7 @@ def main() -> None:
     )
     print(
         f"serial closed loop {a.duration:g} s    {s['control_ticks']} ticks, {s['overruns']} "
-        "overruns (target 0), "
+        "overruns, "
         f"{s['seq_gaps']} seq gaps, stop: {s['stop']}"
     )
     print(
@@ -424,14 +466,26 @@ def main() -> None:
         f"p99 {cs['round_trip_p99_us']:.0f} us; stop: {cs['stop']}"
     )
     for key, label in (
-        ("slcan_coverage", "ecp-rt's SLCAN bus "),
-        ("slcan_coverage_stock", "python-can's slcan"),
+        ("slcan_loop", "ecp-rt's SLCAN bus "),
+        ("slcan_loop_stock", "python-can's slcan"),
     ):
         c = out[key]
         print(
-            f"SLCAN coverage, {label}  {c['coverage_pct']:.1f} % of {c['ticks_enabled']} ticks "
-            "answered on time; "
-            f"round trip p50 {c['round_trip_p50_us']:.0f} us, p99 {c['round_trip_p99_us']:.0f} us"
+            f"SLCAN loop, {label}      {c['coverage_pct']:.1f} % of {c['ticks_enabled']} ticks "
+            f"answered on time; {c['overruns']} overruns, loop lateness p99 "
+            f"{c['loop_lateness_p99_us']:.0f} us; round trip p50 {c['round_trip_p50_us']:.0f} us, "
+            f"p99 {c['round_trip_p99_us']:.0f} us"
+        )
+    print(f"timing judged against the machine (C timer floor, SCHED_FIFO, {a.repeat} interleaved):")
+    for name in FLOORED:
+        print(f"  {out[name]['judged']['line']}")
+    stock, ours = out["slcan_loop_stock"], out["slcan_loop"]
+    floor = out["slcan_loop"]["c_timer_floor_us"]
+    if floor is not None:
+        print(
+            f"SLCAN before/after: overruns {stock['overruns']:g} (python-can's bus) -> "
+            f"{ours['overruns']:g} (ecp-rt's) against the floor's {floor['overruns']:g}; coverage "
+            f"{stock['coverage_pct']:.1f} % -> {ours['coverage_pct']:.1f} %"
         )
 
 

@@ -16,14 +16,17 @@ Figures (medians over the runs):
 3. ``--fast``: a ``--fast-duration`` s experiment at 1 kHz, how many times faster than real time
    (loop only, and the whole command including start-up and the design), perturbed (the plant's
    slow path: a disturbance at every sub-step) and unperturbed.
-4. The host's own floor: wake-up lateness of a bare ``time.sleep`` loop to absolute 1 ms deadlines
-   (no plant, no controller, no logging), and of the same loop in C (bench/timer_floor.c,
-   clock_nanosleep), with and without SCHED_FIFO. On a VM this is dominated by the hypervisor.
+4. The machine's floor, measured in the same run and interleaved with the daemon's: before each
+   real-time run, bench/timer_floor.c (a C thread that only sleeps to absolute deadlines,
+   clock_nanosleep) for as long at the same rate, with SCHED_FIFO when the run is ``--realtime``.
+   For context also a bare Python ``time.sleep`` loop to 1 ms deadlines.
 5. With ``--gil-compare``: 1 kHz ``--realtime`` with the configured GIL switch interval and with
    Python's own 5 ms (``loop.gil_switch_interval_us = 0``), runs interleaved, to show what it buys.
 
-Targets (idle 2-core machine): 1 kHz lateness p99 <= 200 us, 0 overruns in 60 s, 0 log drops;
-fast mode >= 10x real time for a 10 s run.
+Targets, judged against the machine (a "judged" line per figure, from the medians): at 1 kHz with
+logging, lateness p99 <= the floor's p99 + 100 us and overruns <= 2x the floor's over the same
+time (the same rule is printed for the other rates); 0 log drops; fast mode >= 10x real time for
+a 10 s run.
 """
 
 from __future__ import annotations
@@ -31,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -39,9 +41,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine_floor import c_timer_floor, judge, median_floor
+
 # counts every overrun instead of stopping
 RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
 REALTIME = RELAXED  # --realtime with the configured defaults (SCHED_FIFO 49, mlockall)
+LOOP_MARGIN_US = 100.0  # the daemon's lateness p99 may exceed the floor's by this much
 
 
 def ecp_rt_run(args: list[str], cfg_text: str, tmp: Path, scenario: str = "perturbed") -> dict:
@@ -92,40 +97,6 @@ def sleep_floor(seconds: float, period: float = 1e-3) -> dict:
         lat.append((now() - due) * 1e6)
     lat.sort()
     return {"p50": lat[n // 2], "p99": lat[int(n * 0.99)], "max": lat[-1]}
-
-
-_FLOOR_RE = re.compile(
-    r"p50 ([\d.]+) us, p99 ([\d.]+) us, p99.9 ([\d.]+) us, max ([\d.]+) us; periods overrun (\d+)"
-)
-
-
-def c_timer_floor(seconds: float, fifo: bool, tmp: Path) -> dict | None:
-    """bench/timer_floor.c at 1 kHz: the kernel timer's own lateness (us); None without a C
-    compiler."""
-    exe = tmp / "timer_floor"
-    if not exe.exists():
-        src = Path(__file__).with_name("timer_floor.c")
-        if subprocess.run(
-            ["cc", "-O2", "-std=c99", "-o", str(exe), str(src)], capture_output=True, check=False
-        ).returncode:
-            return None
-    out = subprocess.run(
-        [str(exe), "1000", str(seconds), *(["fifo"] if fifo else [])],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    m = _FLOOR_RE.search(out.stdout)
-    if m is None:
-        return None
-    return {
-        "p50": float(m[1]),
-        "p99": float(m[2]),
-        "p99.9": float(m[3]),
-        "max": float(m[4]),
-        "overruns": int(m[5]),
-        "fifo_refused": "refused" in out.stderr,
-    }
 
 
 def median(runs: list[dict], *path: str) -> float:
@@ -181,6 +152,17 @@ def print_rt(s: dict) -> None:
     for stop in s["stops"]:
         print(f"  {'':<34}a run ended early: {stop}")
     sys.stdout.flush()
+
+
+def print_floor(floor: dict | None, fifo: bool) -> None:
+    if floor is None:
+        print("  C timer floor: not measured (no C compiler)")
+        return
+    print(
+        f"  {'C timer floor' + (', SCHED_FIFO' if fifo else ''):<32} lateness p50 "
+        f"{floor['p50']:7.0f}  p99 {floor['p99']:7.0f}  max {floor['max']:8.0f} us | "
+        f"overruns {floor['overruns']:6.0f}  (median of {floor['runs']}, interleaved)"
+    )
 
 
 def main() -> None:
@@ -246,18 +228,6 @@ def main() -> None:
                 f"max {f['max']:.0f} us",
                 flush=True,
             )
-            for fifo in (False, True):
-                c = out[f"c_timer_floor{'_fifo' if fifo else ''}_us"] = c_timer_floor(
-                    min(args.duration, 10.0), fifo, tmp
-                )
-                if c is not None:
-                    fifo_note = ", SCHED_FIFO" if fifo and not c["fifo_refused"] else ""
-                    print(
-                        f"host floor (C clock_nanosleep{fifo_note}): lateness p50 {c['p50']:.0f}  "
-                        f"p99 {c['p99']:.0f}  p99.9 {c['p99.9']:.0f}  max {c['max']:.0f} us, "
-                        f"{c['overruns']} periods overrun",
-                        flush=True,
-                    )
             print(f"real time, perturbed scenario, {args.duration:g} s per run:", flush=True)
         dur = ["--duration", str(args.duration)]
         figures = []
@@ -273,11 +243,25 @@ def main() -> None:
                 ),
             ]
         for key, label, extra, cfg_text in figures:
-            out[key] = summarize(
-                label, [ecp_rt_run([*dur, *extra], cfg_text, tmp) for _ in range(args.runs)]
+            rate = float(extra[1])
+            fifo = "--realtime" in extra
+            floors, runs = [], []
+            for _ in range(args.runs):  # interleaved: floor, daemon, floor, daemon, ...
+                floors.append(c_timer_floor(args.duration, fifo, tmp, rate))
+                runs.append(ecp_rt_run([*dur, *extra], cfg_text, tmp))
+            out[key] = summarize(label, runs)
+            floor = out[key]["c_timer_floor_us"] = median_floor(floors)
+            verdict = out[key]["judged"] = judge(
+                label,
+                out[key]["lateness_us"]["p99"],
+                out[key]["overruns"],
+                floor,
+                LOOP_MARGIN_US,
             )
             if text:
+                print_floor(floor, fifo)
                 print_rt(out[key])
+                print(f"  {verdict['line']}", flush=True)
         if realtime and args.gil_compare:
             # interleaved, so that the machine's changing load hits both settings alike
             gil_runs: dict[str, list[dict]] = {"configured": [], "5 ms": []}

@@ -9,7 +9,9 @@
  *   cc -O2 -std=c99 -o timer_floor bench/timer_floor.c && ./timer_floor [rate_hz] [seconds] [fifo]
  *
  * With a third argument the thread asks for SCHED_FIFO 80 and mlockall (needs root or
- * CAP_SYS_NICE; a refusal is printed and the run goes on without).
+ * CAP_SYS_NICE; a refusal is printed and the run goes on without). The timer slack is 1 ns in
+ * every case, as in the daemon's real-time modes (the kernel's default of 50 us would let a
+ * normal thread's sleep end that late).
  */
 #define _GNU_SOURCE
 #include <sched.h>
@@ -17,6 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
+#include <sys/prctl.h>
 #include <time.h>
 
 static long long ns_of(const struct timespec *t)
@@ -43,6 +46,9 @@ int main(int argc, char **argv)
     if (rate <= 0 || seconds <= 0 || late == NULL) {
         fprintf(stderr, "usage: %s [rate_hz > 0] [seconds > 0] [fifo]\n", argv[0]);
         return 2;
+    }
+    if (prctl(PR_SET_TIMERSLACK, 1UL, 0UL, 0UL, 0UL) != 0) {
+        perror("timer slack refused");
     }
     if (argc > 3) {
         struct sched_param sp;
