@@ -3,10 +3,12 @@
 Per tick::
 
     sample = board.read_sample()  # blocks until the board's next sample: its clock paces the loop
-    safety checks                 # fault bits, amplifier dropped, bad positions, travel out =
-    controller.step(y1, y2) NaN guard                     # a non-finite force never reaches the
-    board board.write_force(out.tau) log the sample                # one /sample message per tick,
-    off the hot path (McapLogger)
+    safety checks                 # fault bits, amplifier dropped, bad or implausible positions,
+                                  # travel
+    out = controller.step(y1, y2)
+    NaN guard                     # a non-finite force never reaches the board
+    board.write_force(out.tau)
+    log the sample                # one /sample message per tick, off the hot path (a SampleLog)
 
 Timing. Tick ``k`` (the ``k``-th board sample since the first, by sequence number) is due at the
 absolute deadline ``t0 + k * period``; nothing ever sleeps "one period", so waits and compute
@@ -44,12 +46,11 @@ from ecp_rt.clock import Clock
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import Board, BoardError, BoardSample, Status
 from ecp_rt.realtime import LatencyHistogram
-from ecp_rt.sample import Sample
+from ecp_rt.sample import Sample, SampleLog
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 
 if TYPE_CHECKING:
     from ecp_rt.control import Controller
-    from ecp_rt.mcaplog import McapLogger
 
 _U32 = 0xFFFFFFFF
 _NAN = math.nan
@@ -157,7 +158,7 @@ class ControlLoop:
         settings: LoopSettings,
         *,
         clock: Clock,
-        logger: McapLogger | None = None,
+        logger: SampleLog | None = None,
         stop_flag: StopFlag | None = None,
         on_status: StatusCallback | None = None,
         wait_for_log: bool = False,

@@ -157,13 +157,14 @@ class SimulatedPlant:
         rate_hz: control rate; the period ``dt = 1 / rate_hz``. Default ``cfg.rate_hz``.
 
     Attributes:
-        t: plant time (s), ``n_steps * dt``. dt: control period (s). ``substeps``: sub-steps per
-        period. applied_force_n: the saturated force held over the last period (N).
+        t: plant time (s), ``n_steps * dt``.
+        dt: control period (s). ``substeps``: sub-steps per period.
+        applied_force_n: the saturated force held over the last period (N).
         transmitted_force_n: the backlash force ``T`` at the end of the last step (N).
-        nonfinite_forces: how many commanded forces were not finite (and replaced by 0). events: the
-        most recent located :class:`PlantEvent` (bounded deque, oldest dropped). event_count: total
-        number of located events. event_overflows: sub-steps that hit the per-sub-step event cap
-        (should stay 0).
+        nonfinite_forces: how many commanded forces were not finite (and replaced by 0).
+        events: the most recent located :class:`PlantEvent` (bounded deque, oldest dropped).
+        event_count: total number of located events.
+        event_overflows: sub-steps that hit the per-sub-step event cap (should stay 0).
     """
 
     def __init__(

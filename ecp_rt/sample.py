@@ -9,8 +9,8 @@ are float64, so a replay sees the exact logged values.
 from __future__ import annotations
 
 import struct
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple, Union
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, Union
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -21,6 +21,7 @@ __all__ = [
     "SAMPLE_SCHEMA_NAME",
     "SAMPLE_STRUCT",
     "Sample",
+    "SampleLog",
     "pack_sample",
     "unpack_sample",
 ]
@@ -124,3 +125,24 @@ def unpack_sample(data: bytes) -> Sample:
         raise ValueError(f"not an ecp_rt/msg/Sample CDR little-endian message ({len(data)} bytes)")
     v = SAMPLE_STRUCT.unpack(data)
     return Sample(v[1], v[2], v[3], v[4:6], v[6:8], v[8:13], *v[13:])
+
+
+class SampleLog(Protocol):
+    """Where the loop sends its samples and events (:class:`ecp_rt.mcaplog.McapLogger` is one):
+    the loop depends on this, not on the log's file format."""
+
+    def log_sample(self, sample: Sample) -> None:
+        """Queue one sample; never blocks."""
+
+    def log_event(
+        self, kind: str, detail: Mapping[str, Any] | None = None, t_host_s: float | None = None
+    ) -> None:
+        """Queue one event."""
+
+    @property
+    def written(self) -> int:
+        """Samples written so far."""
+
+    @property
+    def error(self) -> BaseException | None:
+        """The error that stopped writing, if any."""

@@ -6,9 +6,9 @@ exposes the core API (``ecpfw.h``) in Python types::
 
     core = FirmwareCore()                       # nominal ECP-210 board, see board_defaults()
     core.rx_bytes(serial_bytes_from_host)       # or core.rx_can(arbitration_id, data)
-    core.tick(now_us, (raw16_cart1, raw16_cart2), inputs=0) core.force_output
-    # N actually commanded, after limits/watchdog core.tx()                                   #
-    serial bytes to the host; core.tx_can() frames
+    core.tick(now_us, (raw16_cart1, raw16_cart2), inputs=0)
+    core.force_output                           # N actually commanded, after limits/watchdog
+    core.tx()                                   # serial bytes to the host; core.tx_can() frames
 
 The library is located by ``$ECPFW_LIB`` if set, else next to the sources; when it is missing or
 older than the sources it is built with ``make -C firmware_bridge lib``. A missing ``make`` or C

@@ -395,12 +395,13 @@ class VirtualRig:
     """The simulated plant behind the firmware core on ``link`` (see the module docstring).
 
     Args:
-        cfg: rig configuration (plant, simulation, encoder, initial state, loop.rate_hz). link: the
-        host link. emit: called with each event dict (from the rig's thread). faults:
-        fault-injection settings (changed at run time by :meth:`command`). seed: seed of the fault
-        injector's random numbers. board_counts_per_m: the board's encoder resolution (default: the
-        configuration's), to test
-            a mismatch.
+        cfg: rig configuration (plant, simulation, encoder, initial state, loop.rate_hz).
+        link: the host link.
+        emit: called with each event dict (from the rig's thread).
+        faults: fault-injection settings (changed at run time by :meth:`command`).
+        seed: seed of the fault injector's random numbers.
+        board_counts_per_m: the board's encoder resolution (default: the configuration's), to
+            test a mismatch.
         switches_m: positions (m) at or beyond which the negative / positive limit switches of each
             cart are active; default 1 cm beyond ``safety.travel_min_m`` / ``travel_max_m``.
         stall_at_s, stall_ms: stall the board's output for ``stall_ms`` ms, ``stall_at_s`` s after

@@ -201,8 +201,10 @@ def test_sim_human_output_is_a_table_with_units(capsys):
     m = json.loads(out_json)
     hinf, pi = lines[head + 2].split(), lines[head + 3].split()
     assert hinf[0] == "hinf" and float(hinf[2]) == pytest.approx(m["final_error_m"] * 1e3, 1e-3)
-    assert pi[0] == "pi" and pi[1] == "never" and float(pi[5]) == pytest.approx(
-        m["compare"]["pi"]["peak_force_n"], abs=1e-3
+    assert (
+        pi[0] == "pi"
+        and pi[1] == "never"
+        and float(pi[5]) == pytest.approx(m["compare"]["pi"]["peak_force_n"], abs=1e-3)
     )
     assert "ecp-rt run --backend sim` differs" in out
 

@@ -45,10 +45,11 @@ class CanBoard(LinkBoard):
     """The interface board on a python-can bus.
 
     Args:
-        cfg: rig configuration. interface: python-can interface name (``slcan``, ``socketcan``,
-        ``virtual``, ...). channel: the interface's channel (for ``slcan`` the adapter's serial
-        device). bitrate: CAN bit rate (1 Mbit/s for the board). bus_kwargs: further keyword
-        arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+        cfg: rig configuration.
+        interface: python-can interface name (``slcan``, ``socketcan``, ``virtual``, ...).
+        channel: the interface's channel (for ``slcan`` the adapter's serial device).
+        bitrate: CAN bit rate (1 Mbit/s for the board).
+        bus_kwargs: further keyword arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
     """
 
     SEQ_BITS = 8

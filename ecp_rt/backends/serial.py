@@ -35,8 +35,9 @@ class SerialBoard(LinkBoard):
     """The interface board on a serial port (any pyserial URL or device path).
 
     Args:
-        cfg: rig configuration. url: device path or pyserial URL. baudrate: UART rate (a USB CDC
-        board ignores it).
+        cfg: rig configuration.
+        url: device path or pyserial URL.
+        baudrate: UART rate (a USB CDC board ignores it).
     """
 
     def __init__(self, cfg: RigConfig, url: str, baudrate: int) -> None:
