@@ -84,14 +84,14 @@ class _BusRig:
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self.monitor = can.Bus(interface="virtual", channel=self.channel)
         self.events: list[dict] = []
-        # type: ignore[arg-type]
-        self.rig = VirtualRig(cfg, CanBusLink(self.bus), self.events.append, **kw)
+        self.cfg = cfg
+        self.rig = VirtualRig(cfg, CanBusLink(self.bus), self.events.append, **kw)  # type: ignore[arg-type]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self.rig.run, args=(self._stop,), daemon=True)
         self._thread.start()
 
     def board(self) -> cb.CanBoard:
-        return cb.CanBoard(CFG, "virtual", self.channel, 1_000_000)
+        return cb.CanBoard(self.cfg, "virtual", self.channel, 1_000_000)
 
     def stop(self) -> None:
         self._stop.set()
@@ -107,7 +107,20 @@ def bus_rig():
     r.stop()
 
 
-def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
+# the watchdog rides over a loaded machine's scheduling gaps here (its timing is tested elsewhere):
+# a 50 ms stall of this test's thread must not end a test about the lifecycle
+RIDES_OVER_STALLS = CFG.with_overrides({"board": {"watchdog_timeout_s": 0.5}}, "lifecycle")
+
+
+@pytest.fixture
+def steady_rig():
+    r = _BusRig(RIDES_OVER_STALLS)
+    yield r
+    r.stop()
+
+
+def test_virtual_bus_lifecycle(steady_rig: _BusRig) -> None:
+    bus_rig = steady_rig
     board = bus_rig.board()
     info = board.open()
     assert info.name.startswith(f"ECP-210 interface board on virtual:{bus_rig.channel} (CAN")
@@ -116,7 +129,7 @@ def test_virtual_bus_lifecycle(bus_rig: _BusRig) -> None:
         1000.0,
     )
     assert bus_rig.rig.core.config() == {
-        "watchdog_us": 50_000,
+        "watchdog_us": 500_000,
         "force_limit_mn": 10_000,
         "travel_min": (-22660, -22660),
         "travel_max": (22660, 22660),
