@@ -158,10 +158,12 @@ def print_floor(floor: dict | None, fifo: bool) -> None:
     if floor is None:
         print("  C timer floor: not measured (no C compiler)")
         return
+    a = floor["absolute"]
     print(
         f"  {'C timer floor' + (', SCHED_FIFO' if fifo else ''):<32} lateness p50 "
         f"{floor['p50']:7.0f}  p99 {floor['p99']:7.0f}  max {floor['max']:8.0f} us | "
-        f"overruns {floor['overruns']:6.0f}  (median of {floor['runs']}, interleaved)"
+        f"overruns {floor['overruns']:6.0f}  (median of {floor['runs']}, interleaved; on its "
+        f"earliest wake-up's grid; absolute p50 {a['p50']:.0f}, p99 {a['p99']:.0f} us)"
     )
 
 

@@ -5,6 +5,10 @@ targets are relative to what ``bench/timer_floor.c`` (a C thread that only sleep
 deadlines) gets from the same machine in the same benchmark run, interleaved with the daemon's
 runs: the daemon's lateness p99 within ``floor p99 + margin`` and its overruns at most twice the
 floor's over the same time.
+
+Both on the same footing: the daemon measures lateness on a grid set by its earliest sample (its
+``t0`` follows the earliest delivery, docs/daemon.md), so the floor is judged on the grid of its
+own earliest wake-up (timer_floor.c's second line); the absolute figures are kept for context.
 """
 
 from __future__ import annotations
@@ -15,9 +19,11 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-_FLOOR_RE = re.compile(
+_FIGURES = (
     r"p50 ([\d.]+) us, p99 ([\d.]+) us, p99.9 ([\d.]+) us, max ([\d.]+) us; periods overrun (\d+)"
 )
+_ABSOLUTE_RE = re.compile(r"periods\): lateness " + _FIGURES)
+_GRID_RE = re.compile(r"as the daemon measures\): lateness " + _FIGURES)
 OVERRUN_FACTOR = 2  # the daemon may overrun at most this many times as often as the floor
 
 
@@ -40,17 +46,19 @@ def c_timer_floor(
         text=True,
         check=False,
     )
-    m = _FLOOR_RE.search(out.stdout)
-    if m is None:
+    grid, absolute = _GRID_RE.search(out.stdout), _ABSOLUTE_RE.search(out.stdout)
+    if grid is None or absolute is None:
         return None
     return {
-        "p50": float(m[1]),
-        "p99": float(m[2]),
-        "p99.9": float(m[3]),
-        "max": float(m[4]),
-        "overruns": int(m[5]),
-        "fifo_refused": "refused" in out.stderr,
+        **_figures(grid),
+        "absolute": _figures(absolute),
+        "fifo_refused": "SCHED_FIFO refused" in out.stderr,
     }
+
+
+def _figures(m: re.Match[str]) -> dict[str, float]:
+    keys = ("p50", "p99", "p99.9", "max")
+    return {k: float(m[i + 1]) for i, k in enumerate(keys)} | {"overruns": int(m[5])}
 
 
 def median_floor(floors: list[dict[str, Any] | None]) -> dict[str, Any] | None:
@@ -59,7 +67,9 @@ def median_floor(floors: list[dict[str, Any] | None]) -> dict[str, Any] | None:
     if not got:
         return None
     keys = ("p50", "p99", "p99.9", "max", "overruns")
-    return {k: statistics.median(f[k] for f in got) for k in keys} | {"runs": len(got)}
+    absolute = {k: statistics.median(f["absolute"][k] for f in got) for k in keys}
+    grid = {k: statistics.median(f[k] for f in got) for k in keys}
+    return grid | {"absolute": absolute, "runs": len(got)}
 
 
 def judge(

@@ -4,7 +4,8 @@
  * print the wake-up lateness (median, p99, p99.9, max) and the share of periods overrun.
  *
  * No Python, no work per period: the floor under bench/bench_loop.py. If this already misses a
- * lateness target, no user-space loop on this machine will meet it.
+ * lateness target, no user-space loop on this machine will meet it. A second line gives the same
+ * figures on the grid of the earliest wake-up, the way the daemon measures its own lateness.
  *
  *   cc -O2 -std=c99 -o timer_floor bench/timer_floor.c && ./timer_floor [rate_hz] [seconds] [fifo]
  *
@@ -79,7 +80,17 @@ int main(int argc, char **argv)
     printf("timer floor at %.0f Hz over %.0f s (%zu periods): lateness p50 %.1f us, p99 %.1f us, "
            "p99.9 %.1f us, max %.1f us; periods overrun %zu (%.2f %%)\n",
            rate, seconds, n, late[n / 2] / 1e3, late[(size_t)(0.99 * (double)n)] / 1e3,
-           late[(size_t)(0.999 * (double)n)] / 1e3, late[n - 1] / 1e3, overruns, 100.0 * (double)overruns / (double)n);
+           late[(size_t)(0.999 * (double)n)] / 1e3, late[n - 1] / 1e3, overruns,
+           100.0 * (double)overruns / (double)n);
+    /* The daemon measures lateness on a grid that its earliest sample sets (its t0 follows the
+     * earliest delivery), so the fastest wake-up counts as on time there: the same view here. */
+    for (i = 0; i < n && late[i] - late[0] < period; ++i) {
+    }
+    printf("on the earliest wake-up's grid (as the daemon measures): lateness p50 %.1f us, "
+           "p99 %.1f us, p99.9 %.1f us, max %.1f us; periods overrun %zu\n",
+           (late[n / 2] - late[0]) / 1e3, (late[(size_t)(0.99 * (double)n)] - late[0]) / 1e3,
+           (late[(size_t)(0.999 * (double)n)] - late[0]) / 1e3, (late[n - 1] - late[0]) / 1e3,
+           n - i);
     free(late);
     return 0;
 }
