@@ -5,6 +5,7 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 runs=${STRESS_RUNS:-10}
+mkdir -p build
 hog_cpu=$(( $(nproc) - 1 ))
 taskset -c "$hog_cpu" sh -c 'while :; do :; done' &
 hog=$!
