@@ -432,34 +432,9 @@ class ControlLoop:
                 # ---- control
                 out = step(q1, q2)
                 tau = out.tau
-                if tau - tau != 0.0:  # NaN or infinite
-                    pending = None
-                    write(0.0)
-                    if log is not None:
-                        log(
-                            Sample(
-                                t,
-                                s.t_board_s,
-                                s.seq,
-                                s.counts,
-                                (q1, q2),
-                                out.xi,
-                                out.tau_d,
-                                out.u,
-                                out.tau_cmd,
-                                0.0,
-                                late * 1e6,
-                                (perf() - p0) * 1e6,
-                                status,
-                            )
-                        )
-                    ticks += 1
-                    return StopReason(
-                        StopKind.NAN,
-                        f"the controller returned a non-finite force {tau!r} N (tau_cmd "
-                        f"{out.tau_cmd!r})",
-                    )
-                write(tau)
+                finite = tau - tau == 0.0  # neither NaN nor infinite
+                applied = tau if finite else 0.0  # a non-finite force never reaches the board
+                write(applied)
                 done = now()
                 cmp_us = (perf() - p0) * 1e6
                 late_us = late * 1e6
@@ -475,7 +450,7 @@ class ControlLoop:
                             out.tau_d,
                             out.u,
                             out.tau_cmd,
-                            tau,
+                            applied,
                             late_us,
                             cmp_us,
                             status,
@@ -483,6 +458,12 @@ class ControlLoop:
                     )
                 pending = None
                 ticks += 1
+                if not finite:
+                    return StopReason(
+                        StopKind.NAN,
+                        f"the controller returned a non-finite force {tau!r} N (tau_cmd "
+                        f"{out.tau_cmd!r})",
+                    )
                 prev1, prev2 = q1, q2
                 # ---- timing statistics and the overrun policy
                 i = int(late_us)

@@ -74,6 +74,14 @@ def opened(kind: str, cfg: RigConfig = BASE, x0: X0 | None = None) -> Iterator[B
             rig_bus.shutdown()
 
 
+def drain(board: Board) -> list[BoardSample]:
+    """The samples the host has received already and not read yet (without waiting)."""
+    out = []
+    while (s := board.read_sample(0.0)) is not None:
+        out.append(s)
+    return out
+
+
 def run(board: Board, n: int, force: float | None = 0.0) -> list[BoardSample]:
     """``n`` samples, each answered by ``force`` (None: no command at all)."""
     out = []
@@ -144,9 +152,15 @@ def test_estop_zeroes_at_once_latches_and_clears_on_enable(kind: str) -> None:
         board.enable()
         run(board, 5, force=0.5)
         board.estop()
-        after = run(board, 5, force=0.5)
-        assert all(not s.status & Status.ENABLED and s.applied_force_n == 0.0 for s in after[1:])
-        assert all(s.status & Status.ESTOP for s in after[1:])
+        # samples already received when the e-stop went out were taken before the board had it
+        # (a loaded host reads a backlog); of those to come, only one may have been in flight
+        backlog = drain(board)
+        seen = backlog + run(board, 5, force=0.5)
+        first = next(i for i, s in enumerate(seen) if s.status & Status.ESTOP)
+        assert first <= len(backlog) + 1, (first, len(backlog))
+        stopped = seen[first:]  # latched: every later sample e-stopped, disabled, at zero force
+        assert all(s.status & Status.ESTOP for s in stopped)
+        assert all(not s.status & Status.ENABLED and s.applied_force_n == 0.0 for s in stopped)
         board.enable()
         again = run(board, 5, force=0.5)
     assert not again[-1].status & Status.faults() and again[-1].applied_force_n == 0.5

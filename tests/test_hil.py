@@ -148,6 +148,28 @@ def test_zero_and_status_commands_over_the_serial_pty(tmp_path: Path) -> None:
 # ---- the daemon over the rig --------------------------------------------------------------------
 
 
+def run_daemon(
+    backend: str, port: str, duration: str, cfg: str, *extra: str
+) -> subprocess.CompletedProcess[str]:
+    """``ecp-rt run --backend BACKEND --port PORT --duration S --json --config CFG EXTRA...``;
+    without ``--log`` in ``extra`` it writes no log."""
+    log = () if "--log" in extra else ("--no-log",)
+    return ecp_rt(
+        "run",
+        "--backend",
+        backend,
+        "--port",
+        port,
+        "--duration",
+        duration,
+        "--json",
+        "--config",
+        cfg,
+        *log,
+        *extra,
+    )
+
+
 def _sim_error(cfg: str, duration: str) -> float:
     r = ecp_rt(
         "run",
@@ -171,21 +193,7 @@ def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> No
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", *RT) as rig:
         log = tmp_path / "serial.mcap"
-        r = ecp_rt(
-            "run",
-            "--backend",
-            "serial",
-            "--port",
-            rig.path,
-            "--duration",
-            "4",
-            "--json",
-            "--realtime",
-            "--config",
-            cfg,
-            "--log",
-            str(log),
-        )
+        r = run_daemon("serial", rig.path, "4", cfg, "--realtime", "--log", str(log))
         assert r.returncode == 0, r.stderr
         rig.wait_for("disable", 5)
     d = json.loads(r.stdout)
@@ -213,20 +221,7 @@ def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> No
 def test_daemon_regulates_over_slcan(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)  # board.can_interface = "slcan" is the default
     with Rig("--transport", "slcan", *RT) as rig:
-        r = ecp_rt(
-            "run",
-            "--backend",
-            "can",
-            "--port",
-            rig.path,
-            "--duration",
-            "3",
-            "--json",
-            "--no-log",
-            "--realtime",
-            "--config",
-            cfg,
-        )
+        r = run_daemon("can", rig.path, "3", cfg, "--realtime")
         assert r.returncode == 0, r.stderr
         rig.wait_for("disable", 5)
     d = json.loads(r.stdout)
@@ -283,19 +278,7 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
 def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", "--stall-at", "0.5", "--stall-ms", "400", *RT) as rig:
-        r = ecp_rt(
-            "run",
-            "--backend",
-            "serial",
-            "--port",
-            rig.path,
-            "--duration",
-            "10",
-            "--json",
-            "--no-log",
-            "--config",
-            cfg,
-        )
+        r = run_daemon("serial", rig.path, "10", cfg)
         rig.wait_for("stall_end", 5)
     assert r.returncode == 5 and "no sample from the board for 100 ms (link lost)" in r.stderr
     d = json.loads(r.stdout)  # the summary, also on this way out
@@ -317,19 +300,7 @@ def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
 def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)
     with Rig("--transport", "serial", "--disconnect-at", "0.5", *RT) as rig:
-        r = ecp_rt(
-            "run",
-            "--backend",
-            "serial",
-            "--port",
-            rig.path,
-            "--duration",
-            "10",
-            "--json",
-            "--no-log",
-            "--config",
-            cfg,
-        )
+        r = run_daemon("serial", rig.path, "10", cfg)
         trip = rig.wait_for("watchdog_trip", 5)
     assert r.returncode == 5 and f"serial link to the board lost ({rig.path}): " in r.stderr, (
         r.stderr

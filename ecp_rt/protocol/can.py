@@ -11,7 +11,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, ClassVar, Union
+from typing import Any, ClassVar, Union, get_args
 
 from ecp_rt.protocol.errors import ProtocolError
 from ecp_rt.protocol.messages import PROTO_MAJOR, PROTO_MINOR, Config, HelloReply
@@ -329,20 +329,7 @@ CanMessage = Union[  # noqa: UP007 - a runtime alias: Python 3.11 cannot `|` the
     CanConfig,
     CanInfo,
 ]
-_CAN_BY_ID: dict[int, Any] = {
-    cls.ID: cls
-    for cls in (
-        CanEstop,
-        CanFault,
-        CanForceCommand,
-        CanTelemetryA,
-        CanTelemetryB,
-        CanControl,
-        CanAck,
-        CanConfig,
-        CanInfo,
-    )
-}
+_CAN_BY_ID: dict[int, Any] = {cls.ID: cls for cls in get_args(CanMessage)}
 
 
 def can_encode(msg: CanMessage) -> tuple[int, bytes]:

@@ -13,7 +13,7 @@ import struct
 from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from typing import Any, ClassVar, Union
+from typing import Any, ClassVar, Union, get_args
 
 from ecp_rt.protocol.errors import ProtocolError
 
@@ -547,22 +547,7 @@ Message = Union[  # noqa: UP007 - a runtime alias: Python 3.11 cannot `|` the cl
     Nack,
 ]
 
-_BY_TYPE: dict[int, Any] = {
-    cls.TYPE: cls
-    for cls in (
-        Hello,
-        ForceCommand,
-        Config,
-        ClearFault,
-        Estop,
-        Zero,
-        HelloReply,
-        Telemetry,
-        FaultReport,
-        Ack,
-        Nack,
-    )
-}
+_BY_TYPE: dict[int, Any] = {cls.TYPE: cls for cls in get_args(Message)}
 
 
 def undefined_bits(msg: object) -> dict[str, int]:
