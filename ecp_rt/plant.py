@@ -83,6 +83,7 @@ import numpy as np
 
 from ecp_rt import model
 from ecp_rt.config import RigConfig
+from ecp_rt.plant_exact import ExactModes, SinusoidalDisturbance
 
 Disturbance = Callable[[float], tuple[float, float]]
 
@@ -209,7 +210,26 @@ class SimulatedPlant:
         self._qo, self._vo = x[3] + self._qdo, x[4]
         self._fd1 = self._fd2 = 0.0  # Dahl friction states (N)
 
+        if isinstance(disturbance, SinusoidalDisturbance) and disturbance.amplitudes == (0.0, 0.0):
+            disturbance = None  # a zero disturbance: none at all
         self._disturbance = disturbance
+        self._exact: ExactModes | None = None
+        self._exact_omega = 0.0
+        sinusoid = disturbance if isinstance(disturbance, SinusoidalDisturbance) else None
+        if self._fast and (disturbance is None or sinusoid is not None):
+            modes = ExactModes(self._m1, self._m2, self._sg1, self._sg2, self._k, self.dt, sinusoid)
+            if modes.resolves_contact:
+                self._exact = modes
+                self._exact_omega = sinusoid.omega if sinusoid is not None else 0.0
+        # how fast the disturbance can change the net force on each cart (N/s)
+        self._w_rate = (
+            (
+                abs(sinusoid.amplitudes[0]) * sinusoid.omega,
+                abs(sinusoid.amplitudes[1]) * sinusoid.omega,
+            )
+            if sinusoid is not None
+            else (0.0, 0.0)
+        )
         self._nsteps = 0
         self.t = 0.0
         self.applied_force_n = 0.0
@@ -314,7 +334,9 @@ class SimulatedPlant:
             f = -lim
         self.applied_force_n = f
 
-        if self._fast:
+        if self._exact is not None and self._advance_exact(f):
+            pass
+        elif self._fast:
             self._advance_fast(f)
         else:
             self._advance(f)
@@ -375,6 +397,121 @@ class SimulatedPlant:
 
         self._qi, self._vi, self._qo, self._vo = qi, vi, qo, vo
         self._w_last = (f1 - f, w12)
+
+    def _advance_exact(self, f: float) -> bool:
+        """One control period in one exact step of the frozen mode (:mod:`ecp_rt.plant_exact`), if
+        no event can happen in it: True then; False, with nothing changed, otherwise, and the
+        located sub-steps integrate the period.
+
+        The mode is classified as the sub-step path does (the disturbance held at the first
+        sub-step's midpoint). The step is taken only if the plant is *calm* at both ends of the
+        period: every sliding cart moves faster than twice what its acceleration could take away
+        in a period, every stuck cart's net force stays below its Coulomb level by twice what it
+        can change in a period, and the contact gap is farther from its edge than twice the
+        distance the carts can close in a period. A stop, a breakaway, a grazing contact or any
+        other event within the period is thus never stepped over, and the event sequence is the
+        sub-step path's.
+        """
+        assert self._exact is not None
+        qi, vi, qo, vo = self._qi, self._vi, self._qo, self._vo
+        off, half, k = self._off, self._half, self._k
+        fc1, fc2 = self._fc1, self._fc2
+        t0, h, dt = self.t, self._h, self.dt
+        dist = self._disturbance
+        w11, w12 = dist(t0 + 0.5 * h) if dist is not None else (0.0, 0.0)
+        d = qi - qo + off
+        if d > half:
+            r, kk, kr = 1, k, k * half
+        elif d < -half:
+            r, kk, kr = -1, k, -k * half
+        else:
+            r, kk, kr = 0, 0.0, 0.0
+        tr = kk * d - kr
+        f1 = f + w11
+        # each cart: sliding direction s, or stuck; a stuck cart about to slide is an event
+        st1 = st2 = False
+        s1 = s2 = 0.0
+        ev1 = ev2 = _EV_NONE
+        if fc1 > 0.0:
+            if vi != 0.0:
+                s1, ev1 = (1.0 if vi > 0.0 else -1.0), _EV_VELOCITY
+            elif -fc1 <= f1 - tr <= fc1:
+                st1, ev1 = True, _EV_STUCK
+            else:
+                return False
+        if fc2 > 0.0:
+            if vo != 0.0:
+                s2, ev2 = (1.0 if vo > 0.0 else -1.0), _EV_VELOCITY
+            elif -fc2 <= w12 + tr <= fc2:
+                st2, ev2 = True, _EV_STUCK
+            else:
+                return False
+        if st1 and st2 and dist is None:  # nothing moves and no force changes: exactly static
+            self._evmode = (ev1, s1, ev2, s2, r, f1, w12)
+            self._w_last = (w11, w12)
+            return True
+        mode = (r, kk, kr, s1, s2, st1, st2, f)
+        if not self._calm(qi, vi, qo, vo, w11, w12, mode):
+            return False
+        spring = kk * off - kr  # the contact force's constant part
+        u1 = f - fc1 * s1 - spring
+        u2 = spring - fc2 * s2
+        if dist is not None:
+            omega = self._exact_omega
+            sn, cs = math.sin(omega * t0), math.cos(omega * t0)
+        else:
+            sn = cs = 0.0
+        # in (dq, vi, qo, vo), dq = qi - qo; qo's column of P is the unit vector
+        row_dq, row_vi, row_qo, row_vo = self._exact.rows(st1, st2, r != 0)
+        a0, a1, a3, a4, a5, a6, a7 = row_dq
+        b0, b1, b3, b4, b5, b6, b7 = row_vi
+        c0, c1, c3, c4, c5, c6, c7 = row_qo
+        e0, e1, e3, e4, e5, e6, e7 = row_vo
+        dq = qi - qo
+        ndq = a0 * dq + a1 * vi + a3 * vo + a4 * u1 + a5 * u2 + a6 * sn + a7 * cs
+        nvi = b0 * dq + b1 * vi + b3 * vo + b4 * u1 + b5 * u2 + b6 * sn + b7 * cs
+        nqo = qo + (c0 * dq + c1 * vi + c3 * vo + c4 * u1 + c5 * u2 + c6 * sn + c7 * cs)
+        nvo = e0 * dq + e1 * vi + e3 * vo + e4 * u1 + e5 * u2 + e6 * sn + e7 * cs
+        nqi = nqo + ndq
+        we11, we12 = dist(t0 + dt - 0.5 * h) if dist is not None else (0.0, 0.0)
+        if not self._calm(nqi, nvi, nqo, nvo, we11, we12, mode):
+            return False
+        self._qi, self._vi, self._qo, self._vo = nqi, nvi, nqo, nvo
+        self._evmode = (ev1, s1, ev2, s2, r, f1, w12)
+        self._w_last = (we11, we12)
+        return True
+
+    def _calm(
+        self,
+        qi: float,
+        vi: float,
+        qo: float,
+        vo: float,
+        w11: float,
+        w12: float,
+        mode: tuple[int, float, float, float, float, bool, bool, float],
+    ) -> bool:
+        """Whether no event of ``mode`` is within reach of the state in one period (see
+        :meth:`_advance_exact`)."""
+        r, kk, kr, s1, s2, st1, st2, f = mode
+        dt = self.dt
+        d = qi - qo + self._off
+        tr = kk * d - kr
+        fn1, fn2 = f + w11 - tr, w12 + tr
+        a1 = 0.0 if st1 else (fn1 - self._fc1 * s1 - self._sg1 * vi) * self._im1
+        a2 = 0.0 if st2 else (fn2 - self._fc2 * s2 - self._sg2 * vo) * self._im2
+        if s1 != 0.0 and s1 * vi <= 2.0 * abs(a1) * dt:
+            return False
+        if s2 != 0.0 and s2 * vo <= 2.0 * abs(a2) * dt:
+            return False
+        rate = self._w_rate
+        if st1 and abs(fn1) + 2.0 * dt * (kk * abs(vi - vo) + rate[0]) > self._fc1:
+            return False
+        if st2 and abs(fn2) + 2.0 * dt * (kk * abs(vi - vo) + rate[1]) > self._fc2:
+            return False
+        reach = 2.0 * (abs(vi - vo) * dt + abs(a1 - a2) * dt * dt)
+        inside = self._half - abs(d) if r == 0 else r * d - self._half
+        return inside > reach
 
     def _advance_fast(self, f: float) -> None:
         """One control period, dead zone + Coulomb: :meth:`_advance` with the linear RK4 and the

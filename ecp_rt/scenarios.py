@@ -3,7 +3,6 @@ metrics."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -15,19 +14,16 @@ from ecp_rt.design import HinfDesign, design_from_config
 from ecp_rt.errors import UsageError
 from ecp_rt.model import smooth_eta_scale, smooth_force
 from ecp_rt.plant import SimulatedPlant
+from ecp_rt.plant_exact import SinusoidalDisturbance
 
 CONTROLLERS = ("hinf", "hinf-nominal", "pi")
 SETTLING_BAND_M = 5e-4  # |x4| band of the settling time (0.5 mm)
 RMS_FROM_S = 5.0  # rms_error_m is taken over t >= 5 s
 
 
-def _no_disturbance(t: float) -> tuple[float, float]:
-    return (0.0, 0.0)
-
-
-def _paper_perturbation(t: float) -> tuple[float, float]:
-    """eq 45: w11 = 0.2 sin(10 t) N on cart 1, nothing on cart 2."""
-    return (0.2 * math.sin(10.0 * t), 0.0)
+_NO_DISTURBANCE = SinusoidalDisturbance(omega=0.0, amplitudes=(0.0, 0.0))
+# eq 45: w11 = 0.2 sin(10 t) N on cart 1, nothing on cart 2 (a sinusoid: integrated exactly)
+_PAPER_PERTURBATION = SinusoidalDisturbance(omega=10.0, amplitudes=(0.2, 0.0))
 
 
 @dataclass(frozen=True)
@@ -40,9 +36,9 @@ class Scenario:
 
 
 SCENARIOS: dict[str, Scenario] = {
-    "unperturbed": Scenario("unperturbed", "paper Fig. 6: no external force", _no_disturbance),
+    "unperturbed": Scenario("unperturbed", "paper Fig. 6: no external force", _NO_DISTURBANCE),
     "perturbed": Scenario(
-        "perturbed", "paper Fig. 7/8: w11 = 0.2 sin(10 t) N (eq 45)", _paper_perturbation
+        "perturbed", "paper Fig. 7/8: w11 = 0.2 sin(10 t) N (eq 45)", _PAPER_PERTURBATION
     ),
 }
 
