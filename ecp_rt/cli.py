@@ -195,6 +195,25 @@ def _sim_table(result: dict[str, Any], names: list[str], cfg: RigConfig) -> str:
     return "\n".join(lines)
 
 
+def _packaged_population() -> str:
+    """The committed population sweep (``ecp_rt/data/sweeps/population.toml``)."""
+    from importlib import resources
+
+    return str(resources.files("ecp_rt.data").joinpath("sweeps/population.toml"))
+
+
+def _population_command(args: argparse.Namespace, rigs: int) -> str:
+    """The ``ecp-rt sweep`` command line of the report's population."""
+    import shlex
+
+    words = ["ecp-rt", "sweep", args.sweep or "ecp_rt/data/sweeps/population.toml"]
+    if args.rigs is not None:
+        words += ["--rigs", str(rigs)]
+    if args.config:
+        words += ["--config", args.config]
+    return shlex.join(words)
+
+
 def _report_command(args: argparse.Namespace) -> str:
     """The ``ecp-rt report`` command line that ``args`` came from (for the report's header)."""
     import shlex
@@ -204,6 +223,12 @@ def _report_command(args: argparse.Namespace) -> str:
         words += ["--config", args.config]
     if args.duration != REPORT_DURATION_S:
         words += ["--duration", f"{args.duration:g}"]
+    if args.sweep:
+        words += ["--sweep", args.sweep]
+    if args.rigs is not None:
+        words += ["--rigs", str(args.rigs)]
+    if args.no_population:
+        words += ["--no-population"]
     if args.output:
         words += ["-o", args.output]
     return shlex.join(words)
@@ -218,7 +243,14 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from ecp_rt.report import build_report, to_json, to_markdown
 
-    report = build_report(load_config(args.config), args.duration)
+    population, command = None, ""
+    if not args.no_population:
+        from ecp_rt.sweep.spec import load_sweep
+
+        config = str(Path(args.config).resolve()) if args.config else None
+        population = load_sweep(args.sweep or _packaged_population(), rigs=args.rigs, config=config)
+        command = _population_command(args, population.rigs)
+    report = build_report(load_config(args.config), args.duration, population, command)
     if args.json:
         _print_json(to_json(report))
         return 0
@@ -231,6 +263,38 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"wrote {args.output}")
     else:
         sys.stdout.write(text)
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    """``ecp-rt tune``: a baseline's gains by optimisation on the configured rig."""
+    from ecp_rt.tune import tune_pid
+
+    cfg = load_config(args.config)
+    res = tune_pid(cfg, duration_s=args.duration, max_evaluations=args.max_evaluations)
+    if args.json:
+        _print_json(
+            {
+                "controller": "pid",
+                "gains": res.gains,
+                "objective_m_s2": res.objective,
+                "start_gains": res.start_gains,
+                "start_objective_m_s2": res.start_objective,
+                "evaluations": res.evaluations,
+                "scenarios": list(res.scenarios),
+                "duration_s": res.duration_s,
+            }
+        )
+        return 0
+    g = res.gains
+    print(
+        f"# [pid] tuned by `ecp-rt tune --controller pid` on {cfg.source}: ITAE of x4 over "
+        f"{', '.join(res.scenarios)}, {res.duration_s:g} s each,\n"
+        f"# {res.objective:.4g} m s^2 (start {res.start_objective:.4g}), "
+        f"{res.evaluations} evaluations\n"
+        f"[pid]\nkp = {g['kp']:.5g}\nki = {g['ki']:.5g}\nkd = {g['kd']:.5g}\n"
+        f"velocity_filter_hz = {cfg.pid.velocity_filter_hz:g}"
+    )
     return 0
 
 
@@ -338,8 +402,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "-o", "--output", metavar="FILE", help="write the Markdown table to FILE instead of stdout"
     )
+    p.add_argument(
+        "--sweep",
+        metavar="SWEEP.toml",
+        help="the population of the robustness section (default: the packaged population)",
+    )
+    p.add_argument("--rigs", type=int, metavar="N", help="rigs of that population (its sweep.rigs)")
+    p.add_argument("--no-population", action="store_true", help="leave out the robustness section")
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "tune",
+        help="tune a baseline controller's gains on the configured rig (scipy.optimize)",
+        description="Find the PID's kp, ki, kd that minimize the ITAE of cart 2's error over the "
+        "unperturbed and perturbed scenarios on the configured (nominal) rig: a coarse grid, "
+        "then Nelder-Mead. Prints a [pid] table for the configuration.",
+        epilog=EPILOG,
+    )
+    p.add_argument("--controller", choices=["pid"], required=True, help="the controller to tune")
+    _add_config(p)
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="simulated time per scenario (default 10)",
+    )
+    p.add_argument(
+        "--max-evaluations",
+        type=int,
+        default=300,
+        metavar="N",
+        help="objective evaluations at most (default 300)",
+    )
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser(
         "config", help="validate a configuration or print the defaults", epilog=EPILOG
@@ -353,8 +451,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the merged configuration as JSON")
     p.set_defaults(func=cmd_config)
     from ecp_rt.cli_daemon import add_commands
+    from ecp_rt.cli_sweep import add_command as add_sweep
 
     add_commands(sub)
+    add_sweep(sub)
     return parser
 
 

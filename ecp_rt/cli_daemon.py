@@ -381,8 +381,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "--controller",
         choices=CONTROLLERS,
         default="hinf",
-        help="hinf (paper, friction/backlash in the filter), hinf-nominal (linear filter) or pi "
-        "(default: hinf)",
+        help="hinf (paper, friction/backlash in the filter), hinf-nominal (linear filter), pid "
+        "(tuned PID on cart 2) or pi-paper (the paper's PI) (default: hinf)",
     )
     p.add_argument(
         "--scenario",

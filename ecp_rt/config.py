@@ -111,8 +111,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "filter_backlash": Key(S, (_one_of("deadzone", "smooth"),)),
         "integral": Key(S, (_one_of("filter", "measured"),)),
         "filter_init": Key(S, (_one_of("zero", "measurement"),)),
+        "cart1_setpoint": Key(S, (_one_of("centre", "contact"),)),
+        "contact_hysteresis_m": Key(F, (_nonnegative,)),
     },
     "pi": {"kp": Key(F), "ki": Key(F)},
+    "pid": {
+        "kp": Key(F, (_nonnegative,)),
+        "ki": Key(F, (_nonnegative,)),
+        "kd": Key(F, (_nonnegative,)),
+        "velocity_filter_hz": Key(F, (_positive,)),
+    },
     "loop": {
         "rate_hz": Key(F, (_positive,)),
         "max_consecutive_overruns": Key(INT, (_positive,)),
@@ -143,6 +151,68 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "link_timeout_s": Key(F, (_positive,)),
     },
 }
+
+
+# : The unit of every numeric key ("1" for a pure number; a list key gives one unit per element).
+UNITS: dict[str, str | tuple[str, ...]] = {
+    "plant.m1": "kg",
+    "plant.m2": "kg",
+    "plant.sigma01": "N s/m",
+    "plant.sigma02": "N s/m",
+    "plant.fc1": "N",
+    "plant.fc2": "N",
+    "plant.k": "N/m",
+    "plant.c": "m",
+    "plant.ab": "m",
+    "simulation.dahl_sigma1": ("N/m", "N/m"),
+    "simulation.noise_std_m": "m",
+    "simulation.noise_seed": "1",
+    "simulation.substeps": "1",
+    "encoder.counts_per_m": "count/m",
+    "actuator.force_limit_n": "N",
+    "setpoint.qdo": "m",
+    "initial.x0": ("m", "m/s", "m s", "m", "m/s"),
+    "design.rho": "N/m",
+    "design.noise_level_m": "m",
+    "design.disturbance_level_n": "N",
+    "design.epsilon": "1",
+    "design.gamma_factor": "1",
+    "design.gamma": "1",
+    "design.bisection_rel_tol": "1",
+    "controller.lambda1": "kg/s^3",
+    "controller.lambda2": "kg/s^2",
+    "controller.lambda3": "kg/s",
+    "controller.contact_hysteresis_m": "m",
+    "pi.kp": "N/m",
+    "pi.ki": "N/(m s)",
+    "pid.kp": "N/m",
+    "pid.ki": "N/(m s)",
+    "pid.kd": "N s/m",
+    "pid.velocity_filter_hz": "Hz",
+    "loop.rate_hz": "Hz",
+    "loop.max_consecutive_overruns": "1",
+    "loop.sched_fifo_priority": "1",
+    "loop.cpu_affinity": "1",
+    "loop.cpu_dma_latency_us": "us",
+    "loop.enable_grace_s": "s",
+    "loop.gil_switch_interval_us": "us",
+    "safety.travel_min_m": "m",
+    "safety.travel_max_m": "m",
+    "safety.max_step_m": "m",
+    "board.serial_baudrate": "baud",
+    "board.can_bitrate": "bit/s",
+    "board.slcan_sleep_after_open_s": "s",
+    "board.watchdog_timeout_s": "s",
+    "board.link_timeout_s": "s",
+}
+
+
+def unit_of(section: str, name: str, index: int | None = None) -> str:
+    """The unit of ``section.name`` (of its element ``index`` for a list key)."""
+    unit = UNITS[f"{section}.{name}"]
+    if isinstance(unit, tuple):
+        return unit[index if index is not None else 0]
+    return unit
 
 
 @dataclass(frozen=True)
@@ -225,6 +295,8 @@ class ControllerSection:
     filter_backlash: str
     integral: str
     filter_init: str
+    cart1_setpoint: str
+    contact_hysteresis_m: float
 
 
 @dataclass(frozen=True)
@@ -233,6 +305,16 @@ class PiSection:
 
     kp: float
     ki: float
+
+
+@dataclass(frozen=True)
+class PidSection:
+    """``[pid]``: the tuned PID baseline on cart 2's measured position."""
+
+    kp: float
+    ki: float
+    kd: float
+    velocity_filter_hz: float
 
 
 @dataclass(frozen=True)
@@ -285,6 +367,7 @@ SECTION_TYPES: dict[str, type] = {
     "design": DesignSection,
     "controller": ControllerSection,
     "pi": PiSection,
+    "pid": PidSection,
     "loop": LoopSection,
     "safety": SafetySection,
     "board": BoardSection,
@@ -307,6 +390,7 @@ class RigConfig:
     design: DesignSection = field(init=False)
     controller: ControllerSection = field(init=False)
     pi: PiSection = field(init=False)
+    pid: PidSection = field(init=False)
     loop: LoopSection = field(init=False)
     safety: SafetySection = field(init=False)
     board: BoardSection = field(init=False)

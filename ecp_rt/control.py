@@ -31,6 +31,7 @@ The hot path is plain Python on tuples (numpy's per-call overhead would dominate
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
@@ -211,6 +212,9 @@ class HinfController:
         self._fc1, self._fc2 = plant.fc1, plant.fc2
         self._measured_integral = ctl.integral == "measured"
         self._init_from_measurement = ctl.filter_init == "measurement"
+        self._seek_contact = ctl.cart1_setpoint == "contact"
+        self._half_gap = 0.5 * plant.c
+        self._hysteresis = ctl.contact_hysteresis_m
         self._dt = 1.0 / self.rate_hz
         self.reset()
 
@@ -220,6 +224,21 @@ class HinfController:
         self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._integral = 0.0
         self._init_pending = True
+        self._side = 0.0  # cart 1's set point: qdi + side * c/2 (0: the centre)
+
+    def _contact_side(self, e4: float) -> float:
+        """With ``cart1_setpoint = "contact"``: the side (+1, -1) of the gap from which cart 1
+        pushes, from cart 2's error with hysteresis. A change of side moves cart 1's set point by
+        c, and the filter's x1 with it (measured from the new set point)."""
+        side, h = self._side, self._hysteresis
+        new = 1.0 if e4 < -h else -1.0 if e4 > h else side
+        if new == 0.0:  # the first sample, within the hysteresis band
+            new = 1.0 if e4 <= 0.0 else -1.0
+        if new != side:
+            if not self._init_pending:  # the filter starts in the coordinates of its first side
+                self._xi[0] -= (new - side) * self._half_gap
+            self._side = new
+        return new
 
     @property
     def xi(self) -> tuple[float, ...]:
@@ -229,8 +248,9 @@ class HinfController:
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Force for the coming period from the positions measured now; then advance the filter one
         period."""
-        e1 = y1 - self.qdi
         e4 = y2 - self.qdo
+        shift = self._contact_side(e4) * self._half_gap if self._seek_contact else 0.0
+        e1 = y1 - self.qdi - shift
         if self._init_pending:
             self._init_pending = False
             if self._init_from_measurement:
@@ -250,9 +270,9 @@ class HinfController:
         a2 = (tau - tau_model) / self._m1
         a5 = 0.0
         if self.nonlinear_terms:
-            d = x1 - x4
-            # T(d) - kc d
-            backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * d
+            d = x1 - x4 + shift  # the deflection from the centre of the gap
+            # T(d) minus the design model's spring, linear about cart 1's set point
+            backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * (d - shift)
             a2 -= backlash / self._m1
             a5 = backlash / self._m2
         nxt = [
@@ -284,7 +304,7 @@ class PIController:
     filter."""
 
     def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
-        self.name = "pi"
+        self.name = "pi-paper"
         self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
         self.kp, self.ki = cfg.pi.kp, cfg.pi.ki
         self.qdo = cfg.qdo
@@ -307,3 +327,44 @@ class PIController:
         if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
             self._integral = integral + e4 * self._dt
         return ControlOutput(tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0))
+
+
+class PIDController:
+    """A tuned PID on cart 2's measured position, the lab's usual baseline.
+
+    ``tau = -(kp e + ki int e + kd v)`` with ``e = y2 - qdo``; ``v`` is cart 2's velocity from the
+    position difference through a first-order low-pass at ``pid.velocity_filter_hz`` (no
+    derivative kick: it acts on the measurement only). Anti-windup: the integral stops while the
+    force saturates and the error would wind it further. The force limit is the actuator's.
+    """
+
+    def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
+        self.name = "pid"
+        self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
+        pid = cfg.pid
+        self.kp, self.ki, self.kd = pid.kp, pid.ki, pid.kd
+        self.qdo = cfg.qdo
+        self.force_limit = cfg.force_limit_n
+        self._dt = 1.0 / self.rate_hz
+        self._alpha = math.exp(-2.0 * math.pi * pid.velocity_filter_hz * self._dt)
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty the integrator and forget the previous sample."""
+        self._integral = 0.0
+        self._v = 0.0
+        self._last: float | None = None
+
+    def step(self, y1: float, y2: float) -> ControlOutput:
+        """Force from the measured cart-2 position; integral and velocity advanced after use."""
+        e4 = y2 - self.qdo
+        if self._last is not None:
+            raw = (y2 - self._last) / self._dt
+            self._v = self._alpha * self._v + (1.0 - self._alpha) * raw
+        self._last = y2
+        integral = self._integral
+        tau_cmd = -(self.kp * e4 + self.ki * integral + self.kd * self._v)
+        tau = _clip(tau_cmd, self.force_limit)
+        if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
+            self._integral = integral + e4 * self._dt
+        return ControlOutput(tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, self._v))

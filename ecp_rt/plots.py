@@ -28,7 +28,8 @@ class RunSignals:
     tau: np.ndarray  # N, applied force
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """matplotlib's pyplot on the non-interactive Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -37,7 +38,8 @@ def _pyplot() -> Any:
     return plt
 
 
-def _out_dir(out_dir: str | Path) -> Path:
+def output_dir(out_dir: str | Path) -> Path:
+    """``out_dir``, created if needed (an :class:`OutputError` if it cannot be)."""
     path = Path(out_dir)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -46,8 +48,10 @@ def _out_dir(out_dir: str | Path) -> Path:
     return path
 
 
-def _save(fig: Any, path: Path) -> Path:
-    plt = _pyplot()
+def save_figure(fig: Any, path: Path) -> Path:
+    """Save ``fig`` as a PNG at ``path`` and close it (an :class:`OutputError` if it cannot be
+    written)."""
+    plt = pyplot()
     try:
         fig.savefig(path, dpi=110)
     except OSError as exc:
@@ -60,8 +64,8 @@ def _save(fig: Any, path: Path) -> Path:
 def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Path]:
     """Three figures like the paper's Fig. 6-8, one curve per run: errors, velocity estimates,
     force."""
-    plt = _pyplot()
-    out = _out_dir(out_dir)
+    plt = pyplot()
+    out = output_dir(out_dir)
     files = []
     panels = [
         ("position_errors", [("x1", "x1 (mm)"), ("x4", "x4 (mm)")], 1e3),
@@ -81,7 +85,7 @@ def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Pa
         axes[-1, 0].set_xlabel("t (s)")
         fig.suptitle(f"{stem}: {name.replace('_', ' ')}")
         fig.tight_layout()
-        files.append(_save(fig, out / f"{stem}_{name}.png"))
+        files.append(save_figure(fig, out / f"{stem}_{name}.png"))
     return files
 
 
@@ -90,8 +94,8 @@ def plot_transmitted_force(
 ) -> Path:
     """Fig. 5: transmitted force of the dead-zone model (the plant) against the smooth
     approximation."""
-    plt = _pyplot()
-    out = _out_dir(out_dir)
+    plt = pyplot()
+    out = output_dir(out_dir)
     fig, ax = plt.subplots(figsize=(7, 3))
     ax.plot(t, deadzone, label="dead zone (eq 2/3)", linewidth=1.0)
     ax.plot(t, smooth, "--", label="smooth approximation (eq 4/5)", linewidth=1.0)
@@ -101,4 +105,4 @@ def plot_transmitted_force(
     ax.legend(fontsize=8)
     fig.suptitle(f"{stem}: transmitted force")
     fig.tight_layout()
-    return _save(fig, out / f"{stem}_transmitted_force.png")
+    return save_figure(fig, out / f"{stem}_transmitted_force.png")

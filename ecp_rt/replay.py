@@ -32,6 +32,7 @@ from ecp_rt.hal import Units
 from ecp_rt.logread import LogReader, open_log
 from ecp_rt.loop import guard_force
 from ecp_rt.runlog import build_controller, coefficients_from_log, design_from_log, logged_config
+from ecp_rt.scenarios import uses_design
 
 
 @dataclass
@@ -124,7 +125,7 @@ def replay(
     design_source = "none"
     if config is None:
         cfg = cfg_log
-        if name != "pi":
+        if uses_design(name):
             logged_design = meta.get("design", {})
             if "P" in logged_design:
                 design, design_source = design_from_log(logged_design, cfg, str(reader.path)), "log"
@@ -144,7 +145,7 @@ def replay(
                 f"{cfg_log.rate_hz:g} Hz"
             )
             cfg = cfg.with_overrides({"loop": {"rate_hz": cfg_log.rate_hz}}, "logged rate")
-        design_source = "recomputed" if name != "pi" else "none"
+        design_source = "recomputed" if uses_design(name) else "none"
     ctl, _ = build_controller(name, cfg, design, coefficients)
     units = Units(cfg_log)  # the counts are the logged rig's: its encoder scale converts them
     n_ctl = _control_ticks(reader)

@@ -12,7 +12,17 @@ from ecp_rt import __version__
 from ecp_rt.config import RigConfig
 from ecp_rt.design import DesignModel, design_from_config, design_model, gamma_min
 from ecp_rt.model import smooth_eta_scale, smooth_force
-from ecp_rt.scenarios import SCENARIOS, Trace, make_controller, metrics, run_closed_loop
+from ecp_rt.scenarios import (
+    CONTROLLERS,
+    SCENARIOS,
+    Trace,
+    make_controller,
+    metrics,
+    run_closed_loop,
+)
+from ecp_rt.sweep.engine import execute
+from ecp_rt.sweep.spec import Sweep
+from ecp_rt.sweep.table import SUCCESS_WITHIN_S, summary
 
 PAPER_LAMBDA = (0.01, 0.1, 0.01)  # the paper's lambda1, lambda2, lambda3
 
@@ -22,7 +32,7 @@ PAPER: dict[tuple[str, str], dict[str, float | None]] = {
     ("unperturbed", "hinf-nominal"): {"settling_time_s": 6.2, "peak_force_n": 3.0},
     ("perturbed", "hinf"): {"settling_time_s": 5.0, "peak_force_n": None},
     ("perturbed", "hinf-nominal"): {"settling_time_s": 7.0, "peak_force_n": None},
-    ("perturbed", "pi"): {"settling_time_s": None, "peak_force_n": None},
+    ("perturbed", "pi-paper"): {"settling_time_s": None, "peak_force_n": None},
 }
 
 
@@ -34,6 +44,8 @@ class Report:
     runs: dict[tuple[str, str], dict]
     backlash_fit: dict
     config_source: str
+    robustness: dict | None = None  # the summary of the population sweep, if one was run
+    robustness_command: str = ""
 
 
 def paper_design_model(cfg: RigConfig) -> DesignModel:
@@ -61,8 +73,15 @@ def _backlash_fit(cfg: RigConfig, trace: Trace) -> dict:
     return out
 
 
-def build_report(cfg: RigConfig, duration_s: float = 10.0) -> Report:
-    """Run the paper's experiments (both scenarios, all controllers) and collect the comparison."""
+def build_report(
+    cfg: RigConfig,
+    duration_s: float = 10.0,
+    population: Sweep | None = None,
+    population_command: str = "",
+    jobs: int = -1,
+) -> Report:
+    """Run the paper's experiments (both scenarios, all controllers) and collect the comparison;
+    with ``population``, also that sweep (``population_command`` is how to rerun it)."""
     des = design_from_config(cfg)
     design = {
         "gamma": des.gamma,
@@ -75,14 +94,17 @@ def build_report(cfg: RigConfig, duration_s: float = 10.0) -> Report:
     runs = {}
     fit = {}
     for scenario in ("unperturbed", "perturbed"):
-        for name in ("hinf", "hinf-nominal", "pi"):
+        for name in CONTROLLERS:
             trace = run_closed_loop(
                 cfg, make_controller(name, cfg, des), SCENARIOS[scenario], duration_s
             )
             runs[(scenario, name)] = metrics(trace)
             if (scenario, name) == ("unperturbed", "hinf"):
                 fit = _backlash_fit(cfg, trace)
-    return Report(design, runs, fit, cfg.source)
+    robustness = None
+    if population is not None:
+        robustness = summary(population, execute(population.runs(), jobs=jobs))
+    return Report(design, runs, fit, cfg.source, robustness, population_command)
 
 
 def _fmt(v: float | None, unit: str, scale: float = 1.0, digits: int = 2) -> str:
@@ -132,15 +154,24 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
             f"{'-' if p_peak is None else f'~{p_peak} N'} | {_fmt(m['peak_force_n'], 'N')} | "
             f"{_fmt(m['final_error_m'], 'mm', 1e3, 3)} | {_fmt(m['rms_error_m'], 'mm', 1e3, 3)} |"
         )
-    pi = r.runs[("perturbed", "pi")]["rms_error_m"]
     hi = r.runs[("perturbed", "hinf")]["rms_error_m"]
-    ratio = "inf" if not hi else f"{pi / hi:.1f}"
+    pi = r.runs[("perturbed", "pi-paper")]
+    pid = r.runs[("perturbed", "pid")]["rms_error_m"]
+
+    def ratio(v: float) -> str:
+        return "inf" if not hi else f"{v / hi:.1f}"
+
     f = r.backlash_fit
     lines += [
         "",
-        f"Perturbed, RMS error after 5 s, PI / hinf: **{ratio}x** (paper: the H-infinity "
-        "controller 'renders an outstanding performance over the PI').",
+        "Perturbed, RMS error after 5 s against hinf: the paper's PI "
+        f"**{ratio(pi['rms_error_m'])}x**, a tuned PID **{ratio(pid)}x** (paper: the "
+        "H-infinity controller 'renders an outstanding performance over the PI'). With the "
+        f"paper's gains the PI never moves the carts: its peak force, {pi['peak_force_n']:.3f} N, "
+        "is below cart 1's Coulomb friction (plant.fc1), so that comparison says nothing; the "
+        "PID is the one a lab would make.",
         "",
+        *_robustness_lines(r),
         "## Transmitted force (Fig. 5)",
         "",
         "Along the unperturbed hinf run, RMS of the plant's dead-zone force and RMS difference of "
@@ -156,6 +187,47 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
     return "\n".join(lines)
 
 
+def _robustness_lines(r: Report) -> list[str]:
+    s = r.robustness
+    if s is None:
+        return []
+    sw = s["sweep"]
+
+    def q(m: dict, key: str, scale: float = 1.0, fmt: str = ".2f") -> str:
+        return "never" if m[key] is None else format(m[key] * scale, fmt)
+
+    lines = [
+        f"## Robustness: {sw['rigs']} rigs, {sw['duration_s']:g} s per run",
+        "",
+        f"`{r.robustness_command}` ({', '.join(sw['varied'])} varied; the controllers designed "
+        "on the nominal rig). Success: settled to "
+        f"+-{sw['band_m'] * 1e3:g} mm within {SUCCESS_WITHIN_S:g} s and moving less than "
+        f"{sw['moving_p2p_m'] * 1e3:g} mm peak-to-peak over the last 5 s. Settling: the last "
+        "entry into the band over the whole run.",
+        "",
+        "| controller | success | never settled | stalled | still moving | settling p50 / p95 / "
+        "max | overshoot p50 / p95 | peak force p95 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, c in s["controllers"].items():
+        a = c["all"]
+        m = a["metrics"]
+        st, ov = m["settling_time_s"], m["overshoot_m"]
+        rate = "-" if a["success_rate"] is None else f"{100 * a['success_rate']:.1f} %"
+        lines.append(
+            f"| {name} | {rate} | {a['never_settled']} | {a['stalled']} | {a['moving_at_end']} | "
+            f"{q(st, 'p50')} / {q(st, 'p95')} / {q(st, 'max')} s | {q(ov, 'p50', 1e3, '.1f')} / "
+            f"{q(ov, 'p95', 1e3, '.1f')} mm | {q(m['peak_force_n'], 'p95')} N |"
+        )
+    runs = sw["finished_runs"]
+    lines += [
+        "",
+        f"{runs} runs, {sw['failed_runs']} failed, in {sw['wall_s']:.0f} s ({sw['where']}).",
+        "",
+    ]
+    return lines
+
+
 def to_json(r: Report) -> dict:
     """The report as JSON-ready data."""
     return {
@@ -163,4 +235,5 @@ def to_json(r: Report) -> dict:
         "runs": [{"scenario": s, "controller": c, **m} for (s, c), m in r.runs.items()],
         "backlash_fit": r.backlash_fit,
         "config": r.config_source,
+        "robustness": r.robustness,
     }

@@ -19,7 +19,7 @@ from ecp_rt.design import HinfDesign, design_from_config, design_model
 from ecp_rt.errors import DesignError, LogError, UsageError
 from ecp_rt.logread import LogReader, decode_array
 from ecp_rt.mcaplog import encode_array
-from ecp_rt.scenarios import CONTROLLERS, make_controller
+from ecp_rt.scenarios import CONTROLLERS, canonical_name, make_controller, uses_design
 
 __all__ = [
     "build_controller",
@@ -52,12 +52,14 @@ def build_controller(
     ``cfg`` if not given, and the filter discretized from it unless ``coefficients`` (from a log)
     are.
     """
-    if name not in CONTROLLERS:
+    if canonical_name(name) not in CONTROLLERS:
         raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    if name != "pi" and design is None:
+    if not uses_design(name):
+        return make_controller(name, cfg, rate_hz=cfg.rate_hz), None
+    if design is None:
         design = design_from_config(cfg)
     controller = make_controller(name, cfg, design, rate_hz=cfg.rate_hz, coefficients=coefficients)
-    return controller, (design if name != "pi" else None)
+    return controller, design
 
 
 def design_metadata(

@@ -9,14 +9,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from ecp_rt.config import RigConfig
-from ecp_rt.control import Controller, FilterCoefficients, HinfController, PIController
+from ecp_rt.control import (
+    Controller,
+    FilterCoefficients,
+    HinfController,
+    PIController,
+    PIDController,
+)
 from ecp_rt.design import HinfDesign, design_from_config
 from ecp_rt.errors import UsageError
 from ecp_rt.model import smooth_eta_scale, smooth_force
 from ecp_rt.plant import SimulatedPlant
 from ecp_rt.plant_exact import SinusoidalDisturbance
 
-CONTROLLERS = ("hinf", "hinf-nominal", "pi")
+CONTROLLERS = ("hinf", "hinf-nominal", "pid", "pi-paper")
+HINF_CONTROLLERS = ("hinf", "hinf-nominal")  # the ones built from an H-infinity design
+_OLD_NAMES = {"pi": "pi-paper"}  # as logs written before the rename name them
 SETTLING_BAND_M = 5e-4  # |x4| band of the settling time (0.5 mm)
 RMS_FROM_S = 5.0  # rms_error_m is taken over t >= 5 s
 
@@ -52,8 +60,11 @@ def make_controller(
 ) -> Controller:
     """A controller by its CLI name; the H-infinity ones reuse ``design`` (and a logged
     discretization, ``coefficients``) when given."""
-    if name == "pi":
+    name = canonical_name(name)
+    if name == "pi-paper":
         return PIController(cfg, rate_hz=rate_hz)
+    if name == "pid":
+        return PIDController(cfg, rate_hz=rate_hz)
     if name in ("hinf", "hinf-nominal"):
         design = design or design_from_config(cfg)
         return HinfController(
@@ -64,6 +75,16 @@ def make_controller(
             coefficients=coefficients,
         )
     raise UsageError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
+def canonical_name(name: str) -> str:
+    """The controller's current name (``pi`` in older logs is ``pi-paper``)."""
+    return _OLD_NAMES.get(name, name)
+
+
+def uses_design(name: str) -> bool:
+    """Whether the named controller is built from an H-infinity design."""
+    return canonical_name(name) in HINF_CONTROLLERS
 
 
 @dataclass
@@ -139,3 +160,26 @@ def metrics(trace: Trace) -> dict:
         "rms_error_m": float(np.sqrt(np.mean(x4[late] ** 2))) if late.any() else None,
         "duration_s": float(t[-1] + dt),
     }
+
+
+def simulate(
+    plant_cfg: RigConfig, controller: Controller, scenario: str, duration_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closed loop, lean (for sweeps and tuning): ``(t, x4, force)`` per control period, with
+    ``x4`` the true cart-2 error of the rig ``plant_cfg`` and ``controller`` built from whatever
+    configuration it believes."""
+    plant = SimulatedPlant(
+        plant_cfg, disturbance=SCENARIOS[scenario].disturbance, rate_hz=controller.rate_hz
+    )
+    controller.reset()
+    n = round(duration_s * controller.rate_hz)
+    qdo = plant_cfg.qdo
+    x4 = np.empty(n)
+    force = np.empty(n)
+    step, measure, advance = controller.step, plant.measure, plant.step
+    for i in range(n):
+        x4[i] = plant.state[2] - qdo
+        tau = step(*measure()).tau
+        force[i] = tau
+        advance(tau)
+    return np.arange(n) / controller.rate_hz, x4, force

@@ -15,6 +15,19 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 _GRACE_S = 2.0  # a thread or process told to stop in teardown may take this long to go
+# Process-wide helpers that libraries start once and keep for the life of the interpreter, by
+# design (they end with it): Python's and loky's resource trackers (one each, shared by every pool)
+# and distributed's offload thread pool. Nothing a test or ecp-rt starts may match these.
+_LIBRARY_SINGLETON_PROCESSES = ("resource_tracker import main",)
+_LIBRARY_SINGLETON_THREADS = ("Dask-Offload",)
+
+
+def _is_library_singleton(pid: int) -> bool:
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return False
+    return any(marker in cmdline for marker in _LIBRARY_SINGLETON_PROCESSES)
 
 
 def _children() -> set[int]:
@@ -28,9 +41,14 @@ def _children() -> set[int]:
         except OSError:
             continue
         fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
-        if int(fields[1]) == me and fields[0] != "Z":
+        if int(fields[1]) == me and fields[0] != "Z" and not _is_library_singleton(int(entry.name)):
             found.add(int(entry.name))
     return found
+
+
+def _threads() -> set[threading.Thread]:
+    """Live threads, without the libraries' process-wide pools."""
+    return {t for t in threading.enumerate() if not t.name.startswith(_LIBRARY_SINGLETON_THREADS)}
 
 
 def _settle(alive: Callable[[], set[Any]], grace_s: float) -> set[Any]:
@@ -45,10 +63,10 @@ def _settle(alive: Callable[[], set[Any]], grace_s: float) -> set[Any]:
 
 @pytest.fixture(autouse=True)
 def _no_leftover_threads_or_processes() -> Iterator[None]:
-    threads = set(threading.enumerate())
+    threads = _threads()
     children = _children()
     yield
-    new_threads = _settle(lambda: set(threading.enumerate()) - threads, _GRACE_S)
+    new_threads = _settle(lambda: _threads() - threads, _GRACE_S)
     new_children = _settle(lambda: _children() - children, _GRACE_S)
     for pid in new_children:  # do not let one leak spill into the next test
         try:

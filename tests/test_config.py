@@ -118,3 +118,16 @@ def test_typed_sections_match_the_schema_and_the_values() -> None:
         and cfg.loop.rate_hz == 1000.0
     )
     assert changed.board.can_bitrate == 1_000_000 and isinstance(changed.safety.travel_max_m, float)
+
+
+def test_every_numeric_key_has_a_unit():
+    from ecp_rt.config import SCHEMA, UNITS
+
+    numeric = {
+        f"{table}.{name}"
+        for table, keys in SCHEMA.items()
+        for name, key in keys.items()
+        if key.kind in ("float", "int", "floats")
+    }
+    assert numeric == set(UNITS)
+    assert UNITS["initial.x0"] == ("m", "m/s", "m s", "m", "m/s")

@@ -135,3 +135,62 @@ def test_filter_init_from_measurement_is_bumpless(cfg):
     )
     zero = HinfController(design, cfg)  # default: xi(0) = 0 as in the paper
     assert zero.step(cfg.qdi - 0.03, cfg.qdo - 0.02).tau == 0.0
+
+
+def test_pid_law_velocity_filter_and_anti_windup(cfg):
+    import math
+
+    from ecp_rt.control import PIDController
+
+    pid_cfg = cfg.with_overrides(
+        {"pid": {"kp": 100.0, "ki": 10.0, "kd": 5.0, "velocity_filter_hz": 20.0}}
+    )
+    pid = PIDController(pid_cfg)
+    o = pid.step(0.0, cfg.qdo - 0.01)  # first sample: no velocity yet, integral empty
+    assert o.tau == pytest.approx(100.0 * 0.01) and o.xi[4] == 0.0
+    # cart 2 moving at +0.1 m/s: the filtered velocity approaches it with the filter's pole
+    alpha = math.exp(-2.0 * math.pi * 20.0 * 1e-3)
+    y, v = cfg.qdo - 0.01, 0.0
+    for _ in range(20):
+        y += 0.1e-3
+        o = pid.step(0.0, y)
+        v = alpha * v + (1.0 - alpha) * 0.1
+    assert o.xi[4] == pytest.approx(v, rel=1e-9) and 0.99 * 0.1 > v > 0.9 * 0.1
+    integral = o.xi[2]
+    assert o.tau_cmd == pytest.approx(-(100.0 * (y - cfg.qdo) + 10.0 * integral + 5.0 * v))
+    # no derivative kick: a set-point change does not jump the velocity estimate
+    moved = PIDController(pid_cfg.with_overrides({"setpoint": {"qdo": cfg.qdo + 0.01}}))
+    moved.step(0.0, y)
+    assert moved.step(0.0, y).xi[4] == 0.0
+    big = PIDController(pid_cfg.with_overrides({"pid": {"kp": 1e5}}))
+    for _ in range(500):
+        o = big.step(0.0, cfg.qdo - 0.02)
+    assert o.tau == cfg.force_limit_n and big._integral == 0.0  # saturated: no wind-up
+
+
+def test_contact_setpoint_moves_cart_1_to_the_pushing_edge(cfg):
+    contact = cfg.with_overrides({"controller": {"cart1_setpoint": "contact"}})
+    design = design_from_config(contact)
+    ctrl = HinfController(design, contact)
+    half, h = 0.5 * cfg.plant.c, contact.controller.contact_hysteresis_m
+    # cart 2 short of its set point: cart 1's set point is the forward contact, qdi + c/2
+    ctrl.step(cfg.qdi + half, cfg.qdo - 0.01)
+    assert ctrl._side == 1.0
+    x1_before = ctrl._xi[0]
+    # inside the hysteresis band nothing changes; past it, the side flips and x1 is re-measured
+    ctrl.step(cfg.qdi, cfg.qdo + 0.5 * h)
+    assert ctrl._side == 1.0
+    x1_mid = ctrl._xi[0]
+    ctrl.step(cfg.qdi, cfg.qdo + 2.0 * h)
+    assert ctrl._side == -1.0
+    centre = HinfController(
+        design, contact.with_overrides({"controller": {"cart1_setpoint": "centre"}})
+    )
+    assert centre._seek_contact is False
+    assert x1_before != x1_mid  # the filter moved on; the flip itself shifts x1 by +c
+    ctrl2 = HinfController(design, contact)
+    ctrl2.step(cfg.qdi + half, cfg.qdo - 0.01)
+    ctrl2.step(cfg.qdi, cfg.qdo + 0.5 * h)
+    before_flip = list(ctrl2._xi)
+    ctrl2._contact_side(cfg.qdo + 2.0 * h - cfg.qdo)
+    assert ctrl2._xi[0] - before_flip[0] == pytest.approx(2.0 * half)

@@ -184,7 +184,7 @@ def test_real_time_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
 
 
 def test_human_summary(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, err = run_cli(capsys, "--fast", "--duration", "0.2", "--controller", "pi")
+    code, out, err = run_cli(capsys, "--fast", "--duration", "0.2", "--controller", "pi-paper")
     assert (
         code == 0
         and "stop       duration" in out

@@ -25,7 +25,7 @@ def fast_run(path: Path, *extra: str) -> None:
 def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("replay")
     out = {}
-    for name in ("hinf", "hinf-nominal", "pi"):
+    for name in ("hinf", "hinf-nominal", "pi-paper"):
         out[name] = d / f"{name}.mcap"
         fast_run(out[name], "--controller", name, "--scenario", "perturbed")
     out["500hz"] = d / "500hz.mcap"
@@ -33,7 +33,7 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-@pytest.mark.parametrize("name", ["hinf", "hinf-nominal", "pi", "500hz"])
+@pytest.mark.parametrize("name", ["hinf", "hinf-nominal", "pi-paper", "500hz"])
 def test_replay_with_the_logged_config_is_bit_exact(logs: dict[str, Path], name: str) -> None:
     res = replay(logs[name])
     n_ctl = [e for e in open_log(logs[name]).events() if e.kind == "shutdown"][-1].detail[
@@ -41,7 +41,7 @@ def test_replay_with_the_logged_config_is_bit_exact(logs: dict[str, Path], name:
     ]
     assert res.samples == n_ctl > 0
     assert res.max_abs_force_diff_n == 0.0 and res.exact and res.position_mismatches == 0
-    assert res.design_source == ("none" if name == "pi" else "log")
+    assert res.design_source == ("none" if name == "pi-paper" else "log")
     assert res.logged_peak_force_n == res.replayed_peak_force_n > 0
 
 
@@ -84,7 +84,7 @@ def test_replay_with_another_controller(logs: dict[str, Path]) -> None:
         and res.max_abs_force_diff_n > 0
     )
     # a PI log has no H-infinity design: computed from its config
-    res = replay(logs["pi"], controller="hinf")
+    res = replay(logs["pi-paper"], controller="hinf")
     assert res.design_source == "recomputed" and res.samples > 0
 
 

@@ -26,7 +26,7 @@ def runs(cfg):
     des = design_from_config(cfg)
     out = {}
     for scenario in ("unperturbed", "perturbed"):
-        for name in ("hinf", "hinf-nominal", "pi"):
+        for name in ("hinf", "hinf-nominal", "pi-paper"):
             trace = run_closed_loop(cfg, make_controller(name, cfg, des), SCENARIOS[scenario], 10.0)
             out[(scenario, name)] = (trace, metrics(trace))
     return out
@@ -56,7 +56,7 @@ def test_hinf_settles_faster_than_nominal(runs):
 
 def test_perturbed_hinf_beats_pi_by_three(runs):
     hinf = runs[("perturbed", "hinf")][1]["rms_error_m"]
-    pi = runs[("perturbed", "pi")][1]["rms_error_m"]
+    pi = runs[("perturbed", "pi-paper")][1]["rms_error_m"]
     assert 3.0 * hinf <= pi
 
 
