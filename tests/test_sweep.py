@@ -8,7 +8,6 @@ import math
 import re
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -41,15 +40,6 @@ def write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
     path = tmp_path / name
     path.write_text(text)
     return path
-
-
-@pytest.fixture
-def no_lingering_workers() -> Iterator[None]:
-    """joblib keeps its worker processes for reuse; a test shuts them down after itself."""
-    yield
-    from joblib.externals.loky import get_reusable_executor
-
-    get_reusable_executor().shutdown(wait=True)
 
 
 def rows_without_timing(rows: list[dict]) -> list[dict]:
@@ -232,7 +222,7 @@ def test_ctrl_c_keeps_the_finished_rows(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_local_processes_and_a_dask_cluster_give_the_same_rows(
-    tmp_path: Path, no_lingering_workers: None
+    tmp_path: Path,
 ) -> None:
     from distributed import LocalCluster
 
@@ -264,7 +254,7 @@ def test_an_unreachable_scheduler_is_exit_5() -> None:
 
 @pytest.mark.slow
 def test_the_command_writes_the_table_summary_and_figures(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_lingering_workers: None
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     sweep_file = write(tmp_path, SMALL)
     out = tmp_path / "runs.parquet"
