@@ -113,6 +113,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "filter_init": Key(S, (_one_of("zero", "measurement"),)),
         "cart1_setpoint": Key(S, (_one_of("centre", "contact"),)),
         "contact_hysteresis_m": Key(F, (_nonnegative,)),
+        "contact_fraction": Key(
+            F, (lambda v: None if 0 < v <= 1 else "must be in (0, 1] (a fraction of c/2)",)
+        ),
+        "contact_crossing_s": Key(F, (_nonnegative,)),
+        "setpoint_ramp_s": Key(F, (_nonnegative,)),
+        "integral_deadband_m": Key(F, (_nonnegative,)),
+        "integral_reset_on_crossing": Key("bool"),
     },
     "pi": {"kp": Key(F), "ki": Key(F)},
     "pid": {
@@ -154,6 +161,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
 
 
 # : The unit of every numeric key ("1" for a pure number; a list key gives one unit per element).
+# The paper's controller structure, as an overlay on the defaults: cart 1's set point at the centre
+# of the gap (eq 32), the whole initial error at once, an integral that always integrates, and the
+# design for the paper's 0.2 N disturbance. The defaults differ in these keys only (docs/design.md
+# section 8); `ecp-rt report` compares the two.
+PAPER_STRUCTURE: dict[str, dict[str, object]] = {
+    "controller": {
+        "cart1_setpoint": "centre",
+        "setpoint_ramp_s": 0.0,
+        "integral_deadband_m": 0.0,
+        "integral_reset_on_crossing": False,
+    },
+    "design": {"disturbance_level_n": 0.2},
+}
+
 UNITS: dict[str, str | tuple[str, ...]] = {
     "plant.m1": "kg",
     "plant.m2": "kg",
@@ -183,6 +204,10 @@ UNITS: dict[str, str | tuple[str, ...]] = {
     "controller.lambda2": "kg/s^2",
     "controller.lambda3": "kg/s",
     "controller.contact_hysteresis_m": "m",
+    "controller.contact_fraction": "1",
+    "controller.contact_crossing_s": "s",
+    "controller.setpoint_ramp_s": "s",
+    "controller.integral_deadband_m": "m",
     "pi.kp": "N/m",
     "pi.ki": "N/(m s)",
     "pid.kp": "N/m",
@@ -297,6 +322,11 @@ class ControllerSection:
     filter_init: str
     cart1_setpoint: str
     contact_hysteresis_m: float
+    contact_fraction: float
+    contact_crossing_s: float
+    setpoint_ramp_s: float
+    integral_deadband_m: float
+    integral_reset_on_crossing: bool
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,7 @@ from ecp_rt.config import ControllerSection, RigConfig
 from ecp_rt.design import HinfDesign
 from ecp_rt.errors import DesignError
 from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
+from ecp_rt.reference import SoftStart
 
 
 class ControlOutput(NamedTuple):
@@ -213,8 +214,13 @@ class HinfController:
         self._measured_integral = ctl.integral == "measured"
         self._init_from_measurement = ctl.filter_init == "measurement"
         self._seek_contact = ctl.cart1_setpoint == "contact"
-        self._half_gap = 0.5 * plant.c
+        self._half_gap = 0.5 * plant.c * ctl.contact_fraction  # the contact set point's offset
         self._hysteresis = ctl.contact_hysteresis_m
+        self._crossing_s = ctl.contact_crossing_s
+        self._ramp_s = ctl.setpoint_ramp_s
+        self._deadband = ctl.integral_deadband_m
+        self._reset_on_crossing = self._measured_integral and ctl.integral_reset_on_crossing
+        self._sigma1, self._sigma2 = plant.sigma01, plant.sigma02
         self._dt = 1.0 / self.rate_hz
         self.reset()
 
@@ -225,20 +231,45 @@ class HinfController:
         self._integral = 0.0
         self._init_pending = True
         self._side = 0.0  # cart 1's set point: qdi + side * c/2 (0: the centre)
+        self._shift = 0.0  # cart 1's set point offset from the centre now (m)
+        self._crossing = SoftStart(0.0, 0.0)  # the set point's path across the gap
+        self._crossing_n = 0
+        self._path = SoftStart(0.0, 0.0)  # set at the first sample
+        self._n = 0  # samples since the first
+        self._last_e4 = 0.0
 
-    def _contact_side(self, e4: float) -> float:
-        """With ``cart1_setpoint = "contact"``: the side (+1, -1) of the gap from which cart 1
-        pushes, from cart 2's error with hysteresis. A change of side moves cart 1's set point by
-        c, and the filter's x1 with it (measured from the new set point)."""
-        side, h = self._side, self._hysteresis
-        new = 1.0 if e4 < -h else -1.0 if e4 > h else side
-        if new == 0.0:  # the first sample, within the hysteresis band
+    def _contact_shift(self, e4: float, ref_velocity: float) -> float:
+        """With ``cart1_setpoint = "contact"``: cart 1's set point offset from the centre of the
+        gap, ``side * contact_fraction * c/2``. The side (+1, -1) is the one from which cart 1
+        pushes cart 2: while the reference moves, along it; else from the sign of cart 2's error,
+        with hysteresis. Within the integral's dead band cart 1 parks at the centre (side 0),
+        off the spring, and the integral is emptied: no force is needed to hold cart 2, and a
+        disturbance on cart 1 does not reach it. A change of side moves the set point along a
+        minimum-jerk path in ``contact_crossing_s``, and the filter's x1 with it.
+        """
+        side = self._side
+        if ref_velocity:
+            new = 1.0 if ref_velocity > 0.0 else -1.0
+        elif self._n == 1:  # the first sample
             new = 1.0 if e4 <= 0.0 else -1.0
-        if new != side:
-            if not self._init_pending:  # the filter starts in the coordinates of its first side
-                self._xi[0] -= (new - side) * self._half_gap
+        elif abs(e4) <= self._deadband:
+            new = 0.0
+            self._integral = 0.0
+        elif abs(e4) > self._hysteresis:
+            new = 1.0 if e4 < 0.0 else -1.0
+        else:
+            new = side
+        if self._n == 1:  # the filter starts in the coordinates of its first side
+            self._side, self._shift = new, new * self._half_gap
+        elif new != side:
             self._side = new
-        return new
+            self._crossing = SoftStart(self._shift - new * self._half_gap, self._crossing_s)
+            self._crossing_n = 0
+        shift = new * self._half_gap + self._crossing.at(self._crossing_n * self._dt).offset
+        self._crossing_n += 1
+        self._xi[0] -= shift - self._shift
+        self._shift = shift
+        return shift
 
     @property
     def xi(self) -> tuple[float, ...]:
@@ -248,9 +279,13 @@ class HinfController:
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Force for the coming period from the positions measured now; then advance the filter one
         period."""
-        e4 = y2 - self.qdo
-        shift = self._contact_side(e4) * self._half_gap if self._seek_contact else 0.0
-        e1 = y1 - self.qdi - shift
+        if self._init_pending:  # the soft start begins where cart 2 is
+            self._path = SoftStart(y2 - self.qdo, self._ramp_s)
+        ref = self._path.at(self._n * self._dt)
+        self._n += 1
+        e4 = y2 - self.qdo - ref.offset
+        shift = self._contact_shift(e4, ref.velocity) if self._seek_contact else 0.0
+        e1 = y1 - self.qdi - shift - ref.offset
         if self._init_pending:
             self._init_pending = False
             if self._init_from_measurement:
@@ -258,40 +293,51 @@ class HinfController:
         x1, x2, x3, x4, x5 = self._xi
         k = self._k
         tau_model = -(k[0] * x1 + k[1] * x2 + k[2] * x3 + k[3] * x4 + k[4] * x5)  # what F assumes
+        if self._reset_on_crossing and e4 * self._last_e4 < 0.0:
+            self._integral = 0.0  # cart 2 crossed its reference: the old push is spent
+        self._last_e4 = e4
         x3u = self._integral if self._measured_integral else x3  # the x3 the control law uses
-        tau_cmd = tau_model - k[2] * (x3u - x3)
+        # feed-forward of the reference: both carts' inertia and viscous friction along it
+        m1, m2 = self._m1, self._m2
+        tau_ff = (m1 + m2) * ref.acceleration + (self._sigma1 + self._sigma2) * ref.velocity
+        tau_cmd = tau_model - k[2] * (x3u - x3) + tau_ff
         kl = self._kl
         tau_d = -(kl[2] * x3u + kl[3] * x4 + kl[4] * x5)
         tau = _clip(tau_cmd, self.force_limit)
-        if self._measured_integral and (tau == tau_cmd or (tau_cmd > 0) != (e4 < 0)):
-            # rectangle rule; frozen while saturated and winding up
+        if (
+            self._measured_integral
+            and abs(e4) > self._deadband
+            and (tau == tau_cmd or (tau_cmd > 0) != (e4 < 0))
+        ):
+            # rectangle rule; frozen within the dead band and while saturated and winding up
             self._integral = x3u + e4 * self._dt
-        # Nonlinear residual accelerations on x2 and x5 over the coming period (zero-order hold).
-        a2 = (tau - tau_model) / self._m1
-        a5 = 0.0
-        if self.nonlinear_terms:
+        # Residual accelerations on x2 and x5 over the coming period (zero-order hold): the force
+        # F does not assume, the reference's own motion (the states are errors to it), and ...
+        a2 = (tau - tau_model - self._sigma1 * ref.velocity) / m1 - ref.acceleration
+        a5 = -self._sigma2 * ref.velocity / m2 - ref.acceleration
+        if self.nonlinear_terms:  # ... the nonlinear forces
             d = x1 - x4 + shift  # the deflection from the centre of the gap
             # T(d) minus the design model's spring, linear about cart 1's set point
             backlash = self._backlash(d, self._k_spring, self._bl_param) - self._kc * (d - shift)
-            a2 -= backlash / self._m1
-            a5 = backlash / self._m2
+            a2 -= backlash / m1
+            a5 += backlash / m2
         nxt = [
             p1 * x1 + p2 * x2 + p3 * x3 + p4 * x4 + p5 * x5 + l1 * e1 + l4 * e4 + b2 * a2 + b5 * a5
             for p1, p2, p3, p4, p5, l1, l4, b2, b5 in self._update
         ]
         if self.nonlinear_terms:
-            # Coulomb friction, implicit and set-valued (Filippov): over the period
-            # each cart's friction
-            # acceleration f_j in [-Fc_j/m_j, Fc_j/m_j] is chosen so that its next
-            # velocity is zero when
-            # the friction can hold it, else friction is full and opposes the predicted velocity.
-            f2m, f5m = self._fc1 / self._m1, self._fc2 / self._m2
+            # Coulomb friction, implicit and set-valued (Filippov): over the period each cart's
+            # friction acceleration f_j in [-Fc_j/m_j, Fc_j/m_j] is chosen so that its next
+            # velocity (the reference's plus the error's) is zero when the friction can hold it,
+            # else friction is full and opposes the predicted velocity.
+            f2m, f5m = self._fc1 / m1, self._fc2 / m2
             g2, g5 = self._g2, self._g5
+            v_ref = self._path.at(self._n * self._dt).velocity
             f2 = f5 = 0.0
             for _ in range(2):
-                v2 = nxt[1] + g2[1] * f2 + g5[1] * f5
+                v2 = v_ref + nxt[1] + g2[1] * f2 + g5[1] * f5
                 f2 = _clip(f2 - v2 / g2[1], f2m)
-                v5 = nxt[4] + g2[4] * f2 + g5[4] * f5
+                v5 = v_ref + nxt[4] + g2[4] * f2 + g5[4] * f5
                 f5 = _clip(f5 - v5 / g5[4], f5m)
             if f2 or f5:
                 nxt = [v + b2 * f2 + b5 * f5 for v, b2, b5 in zip(nxt, g2, g5)]

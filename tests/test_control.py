@@ -5,14 +5,15 @@ import numpy as np
 import pytest
 import scipy.signal as sig
 
-from ecp_rt.config import load_config
+from ecp_rt.config import PAPER_STRUCTURE, load_config
 from ecp_rt.control import HinfController, PIController, zoh_discretize
 from ecp_rt.design import design_from_config
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config()
+    """The paper's controller structure: the tests below check the law's parts one at a time."""
+    return load_config().with_overrides(PAPER_STRUCTURE)
 
 
 @pytest.fixture(scope="module")
@@ -168,29 +169,86 @@ def test_pid_law_velocity_filter_and_anti_windup(cfg):
     assert o.tau == cfg.force_limit_n and big._integral == 0.0  # saturated: no wind-up
 
 
-def test_contact_setpoint_moves_cart_1_to_the_pushing_edge(cfg):
-    contact = cfg.with_overrides({"controller": {"cart1_setpoint": "contact"}})
-    design = design_from_config(contact)
-    ctrl = HinfController(design, contact)
-    half, h = 0.5 * cfg.plant.c, contact.controller.contact_hysteresis_m
-    # cart 2 short of its set point: cart 1's set point is the forward contact, qdi + c/2
-    ctrl.step(cfg.qdi + half, cfg.qdo - 0.01)
+def contact_controller(cfg, **controller):
+    """A contact-seeking H-infinity controller on ``cfg`` with these [controller] keys."""
+    contact = cfg.with_overrides({"controller": {"cart1_setpoint": "contact", **controller}})
+    return HinfController(design_from_config(contact), contact), contact
+
+
+def test_contact_setpoint_changes_sides_past_the_hysteresis_along_a_path(cfg):
+    ctrl, contact = contact_controller(cfg)
+    ctl = contact.controller
+    offset = ctl.contact_fraction * 0.5 * cfg.plant.c
+    # cart 2 short of its set point: cart 1's set point on the pushing side, qdi + offset
+    ctrl.step(cfg.qdi, cfg.qdo - 0.01)
+    assert ctrl._side == 1.0 and ctrl._shift == pytest.approx(offset)
+    # cart 2 past it within the hysteresis: no change; past the hysteresis: the other side
+    ctrl.step(cfg.qdi, cfg.qdo + 0.5 * ctl.contact_hysteresis_m)
     assert ctrl._side == 1.0
-    x1_before = ctrl._xi[0]
-    # inside the hysteresis band nothing changes; past it, the side flips and x1 is re-measured
-    ctrl.step(cfg.qdi, cfg.qdo + 0.5 * h)
-    assert ctrl._side == 1.0
-    x1_mid = ctrl._xi[0]
-    ctrl.step(cfg.qdi, cfg.qdo + 2.0 * h)
+    # the set point crosses the gap along its path, and the filter's x1 moves with it
+    shifts = []
+    for _ in range(round(ctl.contact_crossing_s * cfg.rate_hz) + 2):
+        ctrl.step(cfg.qdi, cfg.qdo + 2.0 * ctl.contact_hysteresis_m)
+        shifts.append(ctrl._shift)
     assert ctrl._side == -1.0
-    centre = HinfController(
-        design, contact.with_overrides({"controller": {"cart1_setpoint": "centre"}})
-    )
+    assert shifts[-1] == pytest.approx(-offset) and np.all(np.diff(shifts) <= 1e-15)
+    steps = np.abs(np.diff([offset, *shifts]))
+    assert steps.max() < 2.0 * (2.0 * offset) / (ctl.contact_crossing_s * cfg.rate_hz)
+    centre = HinfController(design_from_config(cfg), cfg)
     assert centre._seek_contact is False
-    assert x1_before != x1_mid  # the filter moved on; the flip itself shifts x1 by +c
-    ctrl2 = HinfController(design, contact)
-    ctrl2.step(cfg.qdi + half, cfg.qdo - 0.01)
-    ctrl2.step(cfg.qdi, cfg.qdo + 0.5 * h)
-    before_flip = list(ctrl2._xi)
-    ctrl2._contact_side(cfg.qdo + 2.0 * h - cfg.qdo)
-    assert ctrl2._xi[0] - before_flip[0] == pytest.approx(2.0 * half)
+
+
+def test_contact_setpoint_parks_cart_1_once_cart_2_is_in_the_dead_band(cfg):
+    ctrl, contact = contact_controller(
+        cfg, integral_deadband_m=1e-4, integral_reset_on_crossing=False
+    )
+    ctrl.step(cfg.qdi, cfg.qdo - 0.01)
+    for _ in range(100):  # cart 2 short by 1 mm: the integral grows
+        ctrl.step(cfg.qdi, cfg.qdo - 1e-3)
+    assert ctrl._integral < 0.0 and ctrl._side == 1.0
+    ctrl.step(cfg.qdi, cfg.qdo - 0.5e-4)  # within the dead band
+    assert ctrl._side == 0.0 and ctrl._integral == 0.0
+    for _ in range(round(contact.controller.contact_crossing_s * cfg.rate_hz) + 1):
+        ctrl.step(cfg.qdi, cfg.qdo - 0.5e-4)
+    assert ctrl._shift == pytest.approx(0.0, abs=1e-15)  # parked at the centre of the gap
+
+
+def test_the_dead_band_stops_the_integral_and_a_crossing_empties_it(cfg):
+    design = design_from_config(cfg)
+    banded = cfg.with_overrides({"controller": {"integral_deadband_m": 1e-4}})
+    ctrl = HinfController(design, banded)
+    for _ in range(50):
+        ctrl.step(cfg.qdi, cfg.qdo - 0.5e-4)
+    assert ctrl._integral == 0.0
+    for _ in range(50):
+        ctrl.step(cfg.qdi, cfg.qdo - 2e-4)
+    assert ctrl._integral == pytest.approx(-50 * 2e-4 / cfg.rate_hz)
+    resetting = cfg.with_overrides({"controller": {"integral_reset_on_crossing": True}})
+    ctrl = HinfController(design, resetting)
+    for _ in range(50):
+        ctrl.step(cfg.qdi, cfg.qdo - 2e-4)
+    assert ctrl._integral < 0.0
+    ctrl.step(cfg.qdi, cfg.qdo + 1e-5)  # cart 2 crossed: emptied, then this sample's rectangle
+    assert ctrl._integral == pytest.approx(1e-5 / cfg.rate_hz)
+
+
+def test_the_soft_start_begins_at_cart_2_and_feeds_the_path_forward(cfg):
+    design = design_from_config(cfg)
+    ramp = cfg.with_overrides({"controller": {"setpoint_ramp_s": 1.0}})
+    ctrl = HinfController(design, ramp)
+    first = ctrl.step(cfg.qdi - 0.02, cfg.qdo - 0.02)  # both carts 2 cm short, at rest
+    assert first.tau == 0.0  # on the reference, the filter at zero: nothing to correct
+    # the same errors to the reference with and without the path's motion: the forces differ by
+    # the feed-forward of the path, (m1 + m2) a + (sigma1 + sigma2) v
+    from ecp_rt.reference import SoftStart
+
+    point = SoftStart(-0.02, 1.0).at(1e-3)
+    still = HinfController(design, ramp)
+    still.step(cfg.qdi - 0.02, cfg.qdo - 0.02)
+    still._path = SoftStart(0.0, 0.0)  # the same state, a reference at rest on the set point
+    still._xi = list(ctrl._xi)
+    moving = ctrl.step(cfg.qdi - 0.02 + point.offset + 0.02, cfg.qdo + point.offset)
+    resting = still.step(cfg.qdi, cfg.qdo)
+    m = cfg.plant
+    ff = (m.m1 + m.m2) * point.acceleration + (m.sigma01 + m.sigma02) * point.velocity
+    assert ff > 0.0 and moving.tau_cmd - resting.tau_cmd == pytest.approx(ff, rel=1e-9)

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from ecp_rt.cli import main
-from ecp_rt.config import load_config
+from ecp_rt.config import PAPER_STRUCTURE, load_config
 from ecp_rt.daemon import default_log_path
 from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
@@ -255,8 +255,13 @@ def test_safety_stop_mid_run_on_the_sim_backend(
     """The sim board reports a cart at the travel limit mid-run: the same safe stop as on a real
     board (exit 6, the summary, the fault event), and no force on that sample or after it."""
     cfg = tmp_path / "travel.toml"
-    # cart 2 heads for its set point at +0.03 m and overshoots it by about 2.9 cm (docs/results.md)
-    cfg.write_text("[safety]\ntravel_max_m = 0.05\n")
+    # with the paper's controller structure, cart 2 heads for its set point at +0.03 m and
+    # overshoots it by about 2.9 cm (docs/results.md)
+    paper = "".join(
+        f"[{section}]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in keys.items())
+        for section, keys in PAPER_STRUCTURE.items()
+    )
+    cfg.write_text(paper + "[safety]\ntravel_max_m = 0.05\n")
     log = tmp_path / "run.mcap"
     code, d, _err = run_cli(
         capsys, "--fast", "--duration", "5", "--config", str(cfg), "--log", str(log), "--json"

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ecp_rt.config import RigConfig, load_config
+from ecp_rt.config import PAPER_STRUCTURE, RigConfig, load_config
 from ecp_rt.plant import SimulatedPlant
 from ecp_rt.plant_exact import ExactModes, SinusoidalDisturbance
 from ecp_rt.scenarios import SCENARIOS, make_controller
 
-BASE = load_config()
+BASE = load_config().with_overrides(PAPER_STRUCTURE)  # the controller these runs were checked with
 
 
 def closed_loop(cfg: RigConfig, scenario: str, exact: bool, seconds: float = 6.0):

@@ -1,24 +1,34 @@
-"""The paper's experiments in simulation, against the design targets of docs/design.md section 7
-(default rig, paper's initial conditions).
+"""The paper's experiments in simulation (default rig, paper's initial conditions).
 
-The default weights and gains were chosen with bench/scan_design.py for robustness over a set of
-plant and initial-condition perturbations (docs/design.md, "Tuning"); these tests check the
-targets on the nominal rig and on a few of those perturbations.
+With the paper's controller structure (``PAPER_STRUCTURE``), the weights and gains were chosen with
+bench/scan_design.py for robustness over a set of plant and initial-condition perturbations
+(docs/design.md section 7); most tests here check those targets on the nominal rig and on a few of
+those perturbations. The defaults add the soft start, the contact set point and the integral's
+dead band and reset, chosen on the population sweep (docs/design.md section 8); the last test
+checks them against their nominal targets.
 """
 
 import numpy as np
 import pytest
 
-from ecp_rt.config import load_config
+from ecp_rt.config import PAPER_STRUCTURE, load_config
 from ecp_rt.design import design_from_config
-from ecp_rt.scenarios import SCENARIOS, make_controller, metrics, run_closed_loop, settling_time
+from ecp_rt.scenarios import (
+    SCENARIOS,
+    make_controller,
+    metrics,
+    run_closed_loop,
+    settling_time,
+    simulate,
+)
+from ecp_rt.sweep.metrics import run_metrics
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config()
+    return load_config().with_overrides(PAPER_STRUCTURE)
 
 
 @pytest.fixture(scope="module")
@@ -93,3 +103,15 @@ def test_hinf_reaches_set_point_under_perturbation(cfg, override):
     )
     assert m["settling_time_s"] is not None and m["settling_time_s"] <= 3.1
     assert m["final_error_m"] <= 1e-4
+
+
+@pytest.mark.parametrize(("scenario", "settle_s"), [("unperturbed", 1.5), ("perturbed", 2.5)])
+def test_the_defaults_meet_their_nominal_targets(scenario: str, settle_s: float) -> None:
+    """The defaults on the nominal rig over 20 s: within 0.5 mm for good by ``settle_s`` with at
+    least 0.1 mm to spare over the last 5 s, at most 5 mm past the set point, at most 5 N. These
+    are the targets the defaults were chosen for (on the population, docs/design.md section 8)."""
+    cfg = load_config()
+    t, x4, force = simulate(cfg, make_controller("hinf", cfg), scenario, 20.0)
+    m = run_metrics(t, x4, force)
+    assert m.settling_time_s is not None and m.settling_time_s <= settle_s
+    assert m.band_margin_m >= 1e-4 and m.overshoot_m <= 5e-3 and m.peak_force_n <= 5.0
