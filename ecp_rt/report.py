@@ -9,7 +9,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ecp_rt import __version__
-from ecp_rt.config import RigConfig
+from ecp_rt.config import PAPER_STRUCTURE, RigConfig
 from ecp_rt.design import DesignModel, design_from_config, design_model, gamma_min
 from ecp_rt.model import smooth_eta_scale, smooth_force
 from ecp_rt.scenarios import (
@@ -19,12 +19,20 @@ from ecp_rt.scenarios import (
     make_controller,
     metrics,
     run_closed_loop,
+    simulate,
 )
 from ecp_rt.sweep.engine import execute
+from ecp_rt.sweep.metrics import run_metrics
 from ecp_rt.sweep.spec import Sweep
 from ecp_rt.sweep.table import SUCCESS_WITHIN_S, summary
 
 PAPER_LAMBDA = (0.01, 0.1, 0.01)  # the paper's lambda1, lambda2, lambda3
+PAPER_HINF = "hinf, paper's structure"  # hinf with PAPER_STRUCTURE over the configuration
+TARGETS_S = 20.0  # the strict nominal figures: last entry into the band over this long
+# The nominal targets: settling (last entry into +-0.5 mm) per scenario, margin to the band over
+# the last 5 s, overshoot past the set point, peak force.
+NOMINAL_TARGETS = {"unperturbed": 1.5, "perturbed": 2.5}
+TARGET_MARGIN_M, TARGET_OVERSHOOT_M, TARGET_PEAK_N = 1e-4, 5e-3, 5.0
 
 # What the paper reports (section 4.3/4.4, Fig. 6-8); None where it gives no number.
 PAPER: dict[tuple[str, str], dict[str, float | None]] = {
@@ -46,6 +54,7 @@ class Report:
     config_source: str
     robustness: dict | None = None  # the summary of the population sweep, if one was run
     robustness_command: str = ""
+    targets: dict[tuple[str, str], dict] | None = None  # strict 20 s metrics, hinf both ways
 
 
 def paper_design_model(cfg: RigConfig) -> DesignModel:
@@ -91,20 +100,38 @@ def build_report(
         "coupling": des.model.coupling_choice,
         "K": des.K[0].tolist(),
     }
+    paper_cfg = cfg.with_overrides(PAPER_STRUCTURE, "the paper's structure")
+    paper_des = design_from_config(paper_cfg)
+    hinf_both = {"hinf": (cfg, des), PAPER_HINF: (paper_cfg, paper_des)}
     runs = {}
     fit = {}
+    targets = {}
     for scenario in ("unperturbed", "perturbed"):
-        for name in CONTROLLERS:
-            trace = run_closed_loop(
-                cfg, make_controller(name, cfg, des), SCENARIOS[scenario], duration_s
-            )
+        for name in (*CONTROLLERS, PAPER_HINF):
+            c, d = hinf_both.get(name, (cfg, des))
+            controller = make_controller("hinf" if name == PAPER_HINF else name, c, d)
+            trace = run_closed_loop(c, controller, SCENARIOS[scenario], duration_s)
             runs[(scenario, name)] = metrics(trace)
             if (scenario, name) == ("unperturbed", "hinf"):
                 fit = _backlash_fit(cfg, trace)
+            if name in hinf_both:
+                strict = run_metrics(*simulate(c, controller, scenario, TARGETS_S))
+                targets[(scenario, name)] = strict.as_dict()
     robustness = None
     if population is not None:
         robustness = summary(population, execute(population.runs(), jobs=jobs))
-    return Report(design, runs, fit, cfg.source, robustness, population_command)
+        paper_population = replace(
+            population,
+            nominal=population.nominal.with_overrides(PAPER_STRUCTURE, "the paper's structure"),
+            controllers=("hinf",),
+        )
+        paper_rows = execute(paper_population.runs(), jobs=jobs)
+        paper_summary = summary(paper_population, paper_rows)
+        robustness["controllers"][PAPER_HINF] = paper_summary["controllers"]["hinf"]
+        robustness["sweep"]["wall_s"] += paper_summary["sweep"]["wall_s"]
+        robustness["sweep"]["finished_runs"] += paper_summary["sweep"]["finished_runs"]
+        robustness["sweep"]["failed_runs"] += paper_summary["sweep"]["failed_runs"]
+    return Report(design, runs, fit, cfg.source, robustness, population_command, targets)
 
 
 def _fmt(v: float | None, unit: str, scale: float = 1.0, digits: int = 2) -> str:
@@ -145,7 +172,7 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for (scenario, name), m in r.runs.items():
-        paper = PAPER.get((scenario, name), {})
+        paper = PAPER.get((scenario, "hinf" if name == PAPER_HINF else name), {})
         p_settle = paper.get("settling_time_s")
         p_peak = paper.get("peak_force_n")
         lines.append(
@@ -159,18 +186,20 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
     pid = r.runs[("perturbed", "pid")]["rms_error_m"]
 
     def ratio(v: float) -> str:
-        return "inf" if not hi else f"{v / hi:.1f}"
+        return "inf" if not hi else f"{v / hi:.2g}"
 
     f = r.backlash_fit
     lines += [
         "",
         "Perturbed, RMS error after 5 s against hinf: the paper's PI "
-        f"**{ratio(pi['rms_error_m'])}x**, a tuned PID **{ratio(pid)}x** (paper: the "
+        f"**{ratio(pi['rms_error_m'])}x**, a tuned PID **{ratio(pid)}x** "
+        f"({'larger' if pid > hi else 'smaller'} than hinf's; paper: the "
         "H-infinity controller 'renders an outstanding performance over the PI'). With the "
         f"paper's gains the PI never moves the carts: its peak force, {pi['peak_force_n']:.3f} N, "
         "is below cart 1's Coulomb friction (plant.fc1), so that comparison says nothing; the "
         "PID is the one a lab would make.",
         "",
+        *_target_lines(r),
         *_robustness_lines(r),
         "## Transmitted force (Fig. 5)",
         "",
@@ -185,6 +214,45 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _target_lines(r: Report) -> list[str]:
+    if not r.targets:
+        return []
+    lines = [
+        f"## Nominal targets ({TARGETS_S:g} s, strict settling)",
+        "",
+        "Settling: the last entry into +-0.5 mm over the whole run; margin: 0.5 mm minus the "
+        "largest |x4| over the last 5 s. The defaults against the paper's structure "
+        "(`PAPER_STRUCTURE` in ecp_rt/config.py: cart 1's set point at the centre of the gap, the "
+        "whole initial error at once, a plain integral, the design for 0.2 N).",
+        "",
+        "| scenario | controller | settling | margin at 20 s | overshoot | peak force | met |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (scenario, name), m in r.targets.items():
+        settle = m["settling_time_s"]
+        met = (
+            settle is not None
+            and settle <= NOMINAL_TARGETS[scenario]
+            and m["band_margin_m"] >= TARGET_MARGIN_M
+            and m["overshoot_m"] <= TARGET_OVERSHOOT_M
+            and m["peak_force_n"] <= TARGET_PEAK_N
+        )
+        lines.append(
+            f"| {scenario} | {name} | {_fmt(settle, 's')} | "
+            f"{_fmt(m['band_margin_m'], 'mm', 1e3, 3)} | {_fmt(m['overshoot_m'], 'mm', 1e3, 2)} | "
+            f"{_fmt(m['peak_force_n'], 'N')} | {'yes' if met else 'no'} |"
+        )
+    lines += [
+        "",
+        "Targets: settling <= "
+        + " / ".join(f"{v:g} s ({k})" for k, v in NOMINAL_TARGETS.items())
+        + f", margin >= {TARGET_MARGIN_M * 1e3:g} mm, overshoot <= {TARGET_OVERSHOOT_M * 1e3:g} "
+        f"mm, peak force <= {TARGET_PEAK_N:g} N (the paper: 4.9 N).",
+        "",
+    ]
+    return lines
 
 
 def _robustness_lines(r: Report) -> list[str]:
@@ -222,10 +290,49 @@ def _robustness_lines(r: Report) -> list[str]:
     runs = sw["finished_runs"]
     lines += [
         "",
-        f"{runs} runs, {sw['failed_runs']} failed, in {sw['wall_s']:.0f} s ({sw['where']}).",
+        f"{runs} runs, {sw['failed_runs']} failed, in {sw['wall_s']:.0f} s ({sw['where']}). "
+        f"The `{PAPER_HINF}` row is the same population with `PAPER_STRUCTURE` over the nominal "
+        "configuration.",
         "",
+        *_comparison_lines(s["controllers"]),
     ]
     return lines
+
+
+def _comparison_lines(by: dict) -> list[str]:
+    """The population's verdicts, in words: H-infinity against the tuned PID (p95 settling) and
+    the friction-aware filter against the friction-blind one (median settling)."""
+
+    def settle(name: str, q: str) -> float | None:
+        if name not in by:
+            return None
+        value = by[name]["all"]["metrics"]["settling_time_s"][q]
+        return None if value is None else float(value)
+
+    def verdict(a: str, b: str, q: str, label: str) -> str:
+        va, vb = settle(a, q), settle(b, q)
+        if va is None or vb is None:
+            return f"- {label}: `{a}` {_fmt(va, 's')}, `{b}` {_fmt(vb, 's')}."
+        better = a if va < vb else b if vb < va else None
+        who = "neither (a tie)" if better is None else f"`{better}` is better"
+        return f"- {label}: `{a}` {va:.2f} s, `{b}` {vb:.2f} s: {who}."
+
+    lines = []
+    if "hinf" in by and "pid" in by:
+        lines.append(
+            verdict("hinf", "pid", "p95", "p95 settling, H-infinity against the tuned PID")
+        )
+    if "hinf" in by and "hinf-nominal" in by:
+        lines.append(
+            verdict(
+                "hinf",
+                "hinf-nominal",
+                "p50",
+                "median settling, friction- and backlash-aware filter against the friction-blind "
+                "one (the paper's claim)",
+            )
+        )
+    return [*lines, ""] if lines else []
 
 
 def to_json(r: Report) -> dict:
@@ -236,4 +343,7 @@ def to_json(r: Report) -> dict:
         "backlash_fit": r.backlash_fit,
         "config": r.config_source,
         "robustness": r.robustness,
+        "targets": [
+            {"scenario": s, "controller": c, **m} for (s, c), m in (r.targets or {}).items()
+        ],
     }

@@ -197,7 +197,14 @@ def test_report_markdown_lists_paper_simulation_and_population(capsys, tmp_path)
     assert "## Robustness: 2 rigs, 3 s per run" in text
     assert f"`ecp-rt sweep {sweep} --rigs 2` (plant.fc2 varied" in text
     rows = [line for line in text.splitlines() if line.startswith(("| hinf |", "| pid |"))]
-    assert len(rows) == 2 and "4 runs, 0 failed" in text
+    paper = [line for line in text.splitlines() if line.startswith("| hinf, paper's structure |")]
+    # 2 rigs x (hinf, pid) + the same 2 rigs for hinf with the paper's structure
+    assert len(rows) == 2 and len(paper) == 1 and "6 runs, 0 failed" in text
+    assert "- p95 settling, H-infinity against the tuned PID: `hinf`" in text
+    strict = text.split("## Nominal targets (20 s, strict settling)")[1].split("## ")[0]
+    targets = [line for line in strict.splitlines() if line.startswith("| ")]
+    assert len(targets) == 1 + 4  # the header, both scenarios for both hinf structures
+    assert targets[1].startswith("| unperturbed | hinf | ") and targets[1].endswith("| yes |")
 
 
 def test_sim_human_output_is_a_table_with_units(capsys):
