@@ -43,6 +43,9 @@ class Scenario:
     disturbance: Callable[[float], tuple[float, float]]
 
 
+# Both start from the configuration's initial.x0; the paper's, the default, is x = (-0.03, 0, 0,
+# -0.02, 0): d = x1 - x4 = -c, so the spring starts compressed by c/2 (5 mm) and both carts break
+# away at t = 0, cart 2 first pushed away from its set point.
 SCENARIOS: dict[str, Scenario] = {
     "unperturbed": Scenario("unperturbed", "paper Fig. 6: no external force", _NO_DISTURBANCE),
     "perturbed": Scenario(
