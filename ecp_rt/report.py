@@ -193,7 +193,7 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
         "",
         "Perturbed, RMS error after 5 s against hinf: the paper's PI "
         f"**{ratio(pi['rms_error_m'])}x**, a tuned PID **{ratio(pid)}x** "
-        f"({'larger' if pid > hi else 'smaller'} than hinf's; paper: the "
+        f"({_larger_or_smaller(pid, hi)} than hinf's; paper: the "
         "H-infinity controller 'renders an outstanding performance over the PI'). With the "
         f"paper's gains the PI never moves the carts: its peak force, {pi['peak_force_n']:.3f} N, "
         "is below cart 1's Coulomb friction (plant.fc1), so that comparison says nothing; the "
@@ -214,6 +214,13 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _larger_or_smaller(a: float | None, b: float | None) -> str:
+    """How ``a`` compares with ``b`` in words (either may be missing: a run too short)."""
+    if a is None or b is None:
+        return "not comparable"
+    return "larger" if a > b else "smaller" if a < b else "the same"
 
 
 def _target_lines(r: Report) -> list[str]:

@@ -28,7 +28,9 @@ from ecp_rt.scenarios import SCENARIOS, make_controller
 
 # Real-time runs on a shared VM see host stalls of up to ~20 ms (20 missed deadlines at 1 kHz):
 # these tests are about signals and logs, so they do not let the overrun policy end the run.
-TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n"
+# rides over a loaded machine's scheduling gaps: no stop on overruns, a 0.5 s sim watchdog (the
+# watchdog's own timing has tests of its own)
+TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n[board]\nwatchdog_timeout_s = 0.5\n"
 
 
 def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict | str, str]:

@@ -324,8 +324,11 @@ def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: 
 @pytest.mark.hardware_like
 def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> None:
     """Both directions, with the H-infinity controller in the loop (driven here, in the test
-    process)."""
-    cfg = load_config()
+    process). Timeouts that ride over a loaded machine's stalls (the board's watchdog and the
+    link's own timeouts have tests of their own)."""
+    cfg = load_config().with_overrides(
+        {"board": {"watchdog_timeout_s": 0.5, "link_timeout_s": 0.25}}, "rides over stalls"
+    )
     controller = make_controller("hinf", cfg)
     faults = (
         "--corrupt",

@@ -17,6 +17,11 @@ from ecp_rt.config import load_config
 from ecp_rt.hal import Status
 
 CFG = load_config()
+# the noise test's board: a watchdog and link timeout that ride over a loaded machine's stalls
+# (their own timing has tests of their own)
+RIDES_OVER_STALLS = CFG.with_overrides(
+    {"board": {"watchdog_timeout_s": 0.5, "link_timeout_s": 0.25}}, "rides over stalls"
+)
 
 
 def test_parse_line_accepts_exactly_the_slcan_grammar() -> None:
@@ -114,7 +119,9 @@ def test_run_goes_on_through_noise_bytes_on_the_slcan_line() -> None:
     """Noise bytes on the adapter's serial side while the driver runs at 1 kHz: counted, the frames
     they hit dropped, every sample in order and fault-free, the amplifier on to the end."""
     with Rig("--transport", "slcan", "--realtime", "20") as rig:
-        board = cb.CanBoard(CFG, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0})
+        board = cb.CanBoard(
+            RIDES_OVER_STALLS, "slcan", rig.path, 1_000_000, bus_kwargs={"sleep_after_open": 0}
+        )
         board.open()
         board.enable()
         samples = []
