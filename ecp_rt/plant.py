@@ -146,6 +146,16 @@ def limit_switch_positions(cfg: RigConfig) -> tuple[float, float]:
     )
 
 
+def _contact_region(d: float, half: float, k: float) -> tuple[int, float, float]:
+    """The dead zone at deflection ``d``: the region (+1 forward contact, -1 backward, 0 free)
+    and the transmitted force's slope and offset there, ``T(d) = kk d - kr``."""
+    if d > half:
+        return 1, k, k * half
+    if d < -half:
+        return -1, k, -k * half
+    return 0, 0.0, 0.0
+
+
 class SimulatedPlant:
     """The two-cart plant of eq 28, integrated with located events (see the module docstring).
 
@@ -420,12 +430,7 @@ class SimulatedPlant:
         dist = self._disturbance
         w11, w12 = dist(t0 + 0.5 * h) if dist is not None else (0.0, 0.0)
         d = qi - qo + off
-        if d > half:
-            r, kk, kr = 1, k, k * half
-        elif d < -half:
-            r, kk, kr = -1, k, -k * half
-        else:
-            r, kk, kr = 0, 0.0, 0.0
+        r, kk, kr = _contact_region(d, half, k)
         tr = kk * d - kr
         f1 = f + w11
         # each cart: sliding direction s, or stuck; a stuck cart about to slide is an event
@@ -671,12 +676,7 @@ class SimulatedPlant:
             r = 0
             kk = kr = 0.0
         else:
-            if d > half:
-                r, kk, kr = 1, k, k * half
-            elif d < -half:
-                r, kk, kr = -1, k, -k * half
-            else:
-                r, kk, kr = 0, 0.0, 0.0
+            r, kk, kr = _contact_region(d, half, k)
             tr = kk * d - kr
         fn1 = f1 - tr
         fn2 = f2 + tr
