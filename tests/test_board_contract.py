@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import itertools
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -82,8 +82,15 @@ def drain(board: Board) -> list[BoardSample]:
     return out
 
 
-def run(board: Board, n: int, force: float | None = 0.0) -> list[BoardSample]:
-    """``n`` samples, each answered by ``force`` (None: no command at all)."""
+def run(
+    board: Board, n: int, force: float | None = 0.0, *, fresh: bool = True
+) -> list[BoardSample]:
+    """``n`` samples, each answered by ``force`` (None: no command at all). Samples the host has
+    received already were taken before these commands could reach the board (a loaded host reads
+    a backlog): with ``fresh`` they are drained first, so the ``n`` all follow the first command;
+    without, the ``n`` are the very next samples (counting from the last one read)."""
+    if fresh:
+        drain(board)
     out = []
     for _ in range(n):
         s = board.read_sample(1.0)
@@ -92,6 +99,24 @@ def run(board: Board, n: int, force: float | None = 0.0) -> list[BoardSample]:
         if force is not None:
             board.write_force(force)
     return out
+
+
+def until(
+    board: Board, force: float, ok: Callable[[BoardSample], bool], limit: int = 200
+) -> BoardSample:
+    """Samples answered by ``force`` until one satisfies ``ok`` (at most ``limit``, 0.2 s of
+    samples: a loaded host's link may take a few to carry the command; how fast it does is the
+    benchmarks' and the firmware tests' subject); the last one read."""
+    drain(board)
+    s = None
+    for _ in range(limit):
+        s = board.read_sample(1.0)
+        assert s is not None, "no sample within 1 s"
+        if ok(s):
+            return s
+        board.write_force(force)
+    assert s is not None
+    return s
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -112,17 +137,20 @@ def test_enable_disable_and_the_force_clamp(kind: str) -> None:
         board.enable()
         first = run(board, 1, force=0.5)[0]
         assert first.status & Status.ENABLED
-        applied = [s.applied_force_n for s in run(board, 5, force=0.5)]
-        assert applied[-1] == 0.5  # mN resolution: exact
-        over = run(board, 5, force=3 * limit)[-1]
+        applied = until(board, 0.5, lambda s: s.applied_force_n == 0.5)
+        assert applied.applied_force_n == 0.5  # mN resolution: exact
+        over = until(board, 3 * limit, lambda s: s.applied_force_n != 0.5)
         assert over.applied_force_n == limit and over.status & Status.ENABLED
         # the host's limit is the board's: the board itself never needs to clamp
         assert not over.status & Status.FORCE_CLAMPED
-        assert run(board, 5, force=-3 * limit)[-1].applied_force_n == -limit
+        under = until(board, -3 * limit, lambda s: s.applied_force_n != limit)
+        assert under.applied_force_n == -limit
         board.disable()
-        after = run(board, 3, force=1.0)
-    assert not after[-1].status & Status.ENABLED and after[-1].applied_force_n == 0.0
-    assert not any(s.status & Status.faults() for s in after)
+        after = until(board, 1.0, lambda s: not s.status & Status.ENABLED)
+        later = run(board, 3, force=1.0)
+    assert after.applied_force_n == 0.0
+    assert all(not s.status & Status.ENABLED and s.applied_force_n == 0.0 for s in later)
+    assert not any(s.status & Status.faults() for s in [after, *later])
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -132,18 +160,25 @@ def test_watchdog_trips_latches_and_needs_an_explicit_enable(kind: str) -> None:
     with opened(kind, cfg) as board:
         board.enable()
         run(board, 10, force=0.5)
-        silent = run(board, ticks + 10, force=None)  # commands stop
+        # commands stop: counted from the sample the last command answered
+        silent = run(board, 3 * ticks, force=None, fresh=False)
         tripped = [i for i, s in enumerate(silent) if s.status & Status.WATCHDOG_TRIPPED]
         assert tripped, "the watchdog never tripped"
-        assert ticks - 1 <= tripped[0] <= ticks + 2, tripped[0]
+        # counted in samples read, a loaded host's stalls shift the trip by their length either
+        # way (the rig stamps its ticks with its own clock): its exact timing is the firmware
+        # core's test (core_watchdog_trip_and_explicit_reenable) and the sim backend's, in board
+        # time; here, that it trips, not on the first silent sample, and latches
+        assert 0 < tripped[0] < 3 * ticks, tripped[0]
         assert all(s.status & Status.WATCHDOG_TRIPPED for s in silent[tripped[0] :])  # latched
         trip = silent[tripped[0]]
         assert not trip.status & Status.ENABLED and trip.applied_force_n == 0.0
         later = run(board, 10, force=0.5)  # commands again: still latched, still no force
         assert all(s.status & Status.WATCHDOG_TRIPPED and s.applied_force_n == 0.0 for s in later)
         board.enable()  # the explicit re-enable clears it
-        again = run(board, 5, force=0.5)
-    assert not again[-1].status & Status.faults() and again[-1].applied_force_n == 0.5
+        again = run(board, 20, force=0.5)
+    # (with this test's 50 ms watchdog a loaded host may trip it again later: one clean sample
+    # applying the force shows the latch cleared)
+    assert any(not s.status & Status.faults() and s.applied_force_n == 0.5 for s in again)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -202,7 +237,7 @@ def test_limit_switch_refuses_force_further_in(kind: str) -> None:
         board.enable()
         pushed = run(board, 5, force=1.0)[-1]
         assert pushed.status & Status.LIMIT_SWITCH and pushed.applied_force_n == 0.0
-        back = run(board, 5, force=-1.0)[-1]
+        back = until(board, -1.0, lambda s: s.applied_force_n != 0.0)
     assert back.status & Status.LIMIT_SWITCH and back.applied_force_n == -1.0
 
 
