@@ -20,16 +20,17 @@ from hil.fwcore import FirmwareCore
 
 REPO = Path(__file__).resolve().parent.parent
 
-# Shared CI machines are noisy (this one: 2 vCPUs, 10-20 ms scheduling gaps even under SCHED_FIFO):
-# end-to-end runs use a board watchdog and link timeout that ride over such gaps and do not stop on
-# overruns; the tests that are about the timeouts set their own.
+# Shared CI machines are noisy (this one: 2 vCPUs; the C timer floor itself, bench/timer_floor.c,
+# stalls up to 70-85 ms under SCHED_FIFO on a busy day): end-to-end runs use a board watchdog and
+# link timeout that ride over such gaps (0.5 s / 0.25 s, as tests/test_fail_closed.py) and do not
+# stop on overruns; the tests that are about the timeouts set their own.
 RELAXED = """\
 [loop]
 max_consecutive_overruns = 1000000
 sched_fifo_priority = 5
 [board]
-watchdog_timeout_s = 0.2
-link_timeout_s = 0.1
+watchdog_timeout_s = 0.5
+link_timeout_s = 0.25
 """
 
 

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from hil_support import REPO, Rig, ecp_rt, write_config
+from hil_support import RELAXED, REPO, Rig, ecp_rt, write_config
 
 from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
@@ -274,9 +274,15 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
     assert rig.named("disable")[-1]["faults"] == ["WATCHDOG"]
 
 
+# the link-loss tests are about the timeouts: their own, shorter than the relaxed ones
+TIMEOUTS = RELAXED.replace("watchdog_timeout_s = 0.5", "watchdog_timeout_s = 0.2").replace(
+    "link_timeout_s = 0.25", "link_timeout_s = 0.1"
+)
+
+
 @pytest.mark.hardware_like
 def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
-    cfg = write_config(tmp_path)
+    cfg = write_config(tmp_path, TIMEOUTS)
     with Rig("--transport", "serial", "--stall-at", "0.5", "--stall-ms", "400", *RT) as rig:
         r = run_daemon("serial", rig.path, "10", cfg)
         rig.wait_for("stall_end", 5)
@@ -298,7 +304,7 @@ def test_stalled_board_is_a_clean_safe_stop(tmp_path: Path) -> None:
 
 @pytest.mark.hardware_like
 def test_disconnect_is_a_clear_error_and_the_watchdog_stops_the_motor(tmp_path: Path) -> None:
-    cfg = write_config(tmp_path)
+    cfg = write_config(tmp_path, TIMEOUTS)
     with Rig("--transport", "serial", "--disconnect-at", "0.5", *RT) as rig:
         r = run_daemon("serial", rig.path, "10", cfg)
         trip = rig.wait_for("watchdog_trip", 5)
