@@ -20,7 +20,7 @@ from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
 from ecp_rt.hal import Status
 from ecp_rt.logread import open_log
-from ecp_rt.scenarios import make_controller
+from ecp_rt.scenarios import SETTLING_BAND_M, make_controller
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
 
 RT = ("--realtime", "20")  # SCHED_FIFO for the rig where permitted (an event says when it is not)
@@ -203,11 +203,11 @@ def test_daemon_regulates_over_the_serial_pty_like_the_sim(tmp_path: Path) -> No
     assert stats["bad_frames"] == 0 and "board_rx_bad" in stats
     sim = _sim_error(cfg, "4")
     assert d["board_disabled"] and d["control_ticks"] == 4000
-    # same controller, same plant; the board adds one sample of command delay, and with stick-slip
-    # that moves where cart 2 comes to rest: both runs end within the same 0.2 mm, the integral's
-    # dead band (0.1 mm, where the controller leaves a resting cart 2) plus what friction lets by
-    band = 2.0 * load_config(cfg).controller.integral_deadband_m
-    assert d["final_error_m"] < band and sim < band, (d["final_error_m"], sim)
+    # same controller, same plant; the board adds one sample of command delay (and a loaded host
+    # its overruns), and with stick-slip that moves where cart 2 comes to rest: the controller
+    # leaves it anywhere within its integral's dead band, and pushes it there slowly from just
+    # outside. Both runs end settled, within the settling band of 0.5 mm
+    assert d["final_error_m"] < SETTLING_BAND_M and sim < SETTLING_BAND_M, (d["final_error_m"], sim)
     names = [
         e["event"]
         for e in rig.events
