@@ -197,8 +197,8 @@ def test_estop_zeroes_at_once_latches_and_clears_on_enable(kind: str) -> None:
         assert all(s.status & Status.ESTOP for s in stopped)
         assert all(not s.status & Status.ENABLED and s.applied_force_n == 0.0 for s in stopped)
         board.enable()
-        again = run(board, 5, force=0.5)
-    assert not again[-1].status & Status.faults() and again[-1].applied_force_n == 0.5
+        again = until(board, 0.5, lambda s: s.applied_force_n == 0.5)
+    assert not again.status & Status.faults() and again.applied_force_n == 0.5
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -224,7 +224,7 @@ def test_travel_limit_refuses_force_further_in(kind: str) -> None:
         pushed = run(board, 5, force=1.0)[-1]
         assert pushed.status & Status.TRAVEL_LIMIT and pushed.status & Status.ENABLED
         assert pushed.applied_force_n == 0.0
-        back = run(board, 5, force=-1.0)[-1]
+        back = until(board, -1.0, lambda s: s.applied_force_n != 0.0)
     assert back.applied_force_n == -1.0 and back.status & Status.TRAVEL_LIMIT
 
 

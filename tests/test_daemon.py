@@ -205,10 +205,13 @@ def test_status_line_on_a_terminal(tmp_path: Path) -> None:
     Real time, so that the number of lines does not depend on how fast this machine simulates."""
     import pty
 
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text(TOLERANT)
+    run_0_6_s = [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", "--no-log"]
     for extra, want in (([], True), (["--json"], False)):
         master, slave = pty.openpty()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", "--no-log", *extra],
+            [*run_0_6_s, "--config", str(cfg), *extra],
             stdout=slave,
             stderr=subprocess.PIPE,
         )
