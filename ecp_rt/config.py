@@ -109,6 +109,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lambda2": Key(F),
         "lambda3": Key(F),
         "filter_backlash": Key(S, (_one_of("deadzone", "smooth"),)),
+        "filter_friction_scale": Key(F, (_nonnegative,)),
         "integral": Key(S, (_one_of("filter", "measured"),)),
         "filter_init": Key(S, (_one_of("zero", "measurement"),)),
         "cart1_setpoint": Key(S, (_one_of("centre", "contact"),)),
@@ -203,6 +204,7 @@ UNITS: dict[str, str | tuple[str, ...]] = {
     "controller.lambda1": "kg/s^3",
     "controller.lambda2": "kg/s^2",
     "controller.lambda3": "kg/s",
+    "controller.filter_friction_scale": "1",
     "controller.contact_hysteresis_m": "m",
     "controller.contact_fraction": "1",
     "controller.contact_crossing_s": "s",
@@ -318,6 +320,7 @@ class ControllerSection:
     lambda2: float
     lambda3: float
     filter_backlash: str
+    filter_friction_scale: float
     integral: str
     filter_init: str
     cart1_setpoint: str

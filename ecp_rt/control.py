@@ -210,7 +210,8 @@ class HinfController:
                 smooth_force,
                 smooth_eta_scale(plant.c, cfg.design.smooth_backlash),
             )
-        self._fc1, self._fc2 = plant.fc1, plant.fc2
+        self._fc1 = plant.fc1 * ctl.filter_friction_scale
+        self._fc2 = plant.fc2 * ctl.filter_friction_scale
         self._measured_integral = ctl.integral == "measured"
         self._init_from_measurement = ctl.filter_init == "measurement"
         self._seek_contact = ctl.cart1_setpoint == "contact"

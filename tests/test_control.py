@@ -104,6 +104,25 @@ def test_filter_holds_a_stuck_cart_at_rest(cfg, design):
     assert abs(o.tau) < 1e-6
 
 
+@pytest.mark.parametrize("scale", [0.0, 0.5])
+def test_filter_friction_scale_is_the_friction_the_filter_assumes(cfg, design, scale):
+    """controller.filter_friction_scale scales Fc1, Fc2 inside the filter and nowhere else: the
+    same run as a filter told a rig with those friction levels, and a different one from the full
+    levels (the measurements are a stick-slip approach, where the friction term is active)."""
+    told = cfg.with_overrides(
+        {"plant": {"fc1": scale * cfg.plant.fc1, "fc2": scale * cfg.plant.fc2}}
+    )
+    scaled = cfg.with_overrides({"controller": {"filter_friction_scale": scale}})
+    positions = [(cfg.qdi - 0.02 + 1e-5 * i, cfg.qdo - 0.02 + 5e-6 * i) for i in range(400)]
+
+    def forces(c):
+        ctrl = HinfController(design, c)
+        return [ctrl.step(*y).tau for y in positions]
+
+    assert forces(scaled) == forces(told)
+    assert forces(scaled) != forces(cfg)
+
+
 def test_reset_restores_initial_state(cfg, design):
     ctrl = HinfController(design, cfg)
     first = [ctrl.step(cfg.qdi - 0.01, cfg.qdo - 0.01) for _ in range(20)]
