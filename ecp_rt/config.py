@@ -163,8 +163,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
 
 # : The unit of every numeric key ("1" for a pure number; a list key gives one unit per element).
 # The paper's controller structure, as an overlay on the defaults: cart 1's set point at the centre
-# of the gap (eq 32), the whole initial error at once, an integral that always integrates, and the
-# design for the paper's 0.2 N disturbance. The defaults differ in these keys only (docs/design.md
+# of the gap (eq 32), the whole initial error at once, an integral that always integrates, the
+# filter's friction at the configured levels (eq 39), and the design for the paper's 0.2 N
+# disturbance. The defaults differ in these keys only (docs/design.md
 # section 8); `ecp-rt report` compares the two.
 PAPER_STRUCTURE: dict[str, dict[str, object]] = {
     "controller": {
@@ -172,6 +173,7 @@ PAPER_STRUCTURE: dict[str, dict[str, object]] = {
         "setpoint_ramp_s": 0.0,
         "integral_deadband_m": 0.0,
         "integral_reset_on_crossing": False,
+        "filter_friction_scale": 1.0,
     },
     "design": {"disturbance_level_n": 0.2},
 }

@@ -43,7 +43,7 @@ from ecp_rt.config import ControllerSection, RigConfig
 from ecp_rt.design import HinfDesign
 from ecp_rt.errors import DesignError
 from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
-from ecp_rt.reference import SoftStart
+from ecp_rt.reference import PathPoint, SoftStart
 
 
 class ControlOutput(NamedTuple):
@@ -239,20 +239,21 @@ class HinfController:
         self._n = 0  # samples since the first
         self._last_e4 = 0.0
 
-    def _contact_shift(self, e4: float, ref_velocity: float) -> float:
+    def _contact_shift(self, e4: float, ref: PathPoint) -> float:
         """With ``cart1_setpoint = "contact"``: cart 1's set point offset from the centre of the
         gap, ``side * contact_fraction * c/2``. The side (+1, -1) is the one from which cart 1
-        pushes cart 2: while the reference moves, along it; else from the sign of cart 2's error,
-        with hysteresis. Within the integral's dead band cart 1 parks at the centre (side 0),
-        off the spring, and the integral is emptied: no force is needed to hold cart 2, and a
-        disturbance on cart 1 does not reach it. A change of side moves the set point along a
+        pushes cart 2: at the first sample, toward the set point; while the reference moves, along
+        it; else from the sign of cart 2's error ``e4`` (to the reference), with hysteresis.
+        Within the integral's dead band cart 1 parks at the centre (side 0), off the spring, and
+        the integral is emptied: no force is needed to hold cart 2, and a disturbance on cart 1
+        does not reach it. A change of side moves the set point along a
         minimum-jerk path in ``contact_crossing_s``, and the filter's x1 with it.
         """
         side = self._side
-        if ref_velocity:
-            new = 1.0 if ref_velocity > 0.0 else -1.0
-        elif self._n == 1:  # the first sample
-            new = 1.0 if e4 <= 0.0 else -1.0
+        if self._n == 1:  # the first sample: the soft start begins at cart 2, so e4 is 0 here
+            new = 1.0 if e4 + ref.offset <= 0.0 else -1.0
+        elif ref.velocity:
+            new = 1.0 if ref.velocity > 0.0 else -1.0
         elif abs(e4) <= self._deadband:
             new = 0.0
             self._integral = 0.0
@@ -285,7 +286,7 @@ class HinfController:
         ref = self._path.at(self._n * self._dt)
         self._n += 1
         e4 = y2 - self.qdo - ref.offset
-        shift = self._contact_shift(e4, ref.velocity) if self._seek_contact else 0.0
+        shift = self._contact_shift(e4, ref) if self._seek_contact else 0.0
         e1 = y1 - self.qdi - shift - ref.offset
         if self._init_pending:
             self._init_pending = False

@@ -110,9 +110,13 @@ def test_filter_friction_scale_is_the_friction_the_filter_assumes(cfg, design, s
     same run as a filter told a rig with those friction levels, and a different one from the full
     levels (the measurements are a stick-slip approach, where the friction term is active)."""
     told = cfg.with_overrides(
-        {"plant": {"fc1": scale * cfg.plant.fc1, "fc2": scale * cfg.plant.fc2}}
+        {
+            "plant": {"fc1": scale * cfg.plant.fc1, "fc2": scale * cfg.plant.fc2},
+            "controller": {"filter_friction_scale": 1.0},
+        }
     )
     scaled = cfg.with_overrides({"controller": {"filter_friction_scale": scale}})
+    full = cfg.with_overrides({"controller": {"filter_friction_scale": 1.0}})
     positions = [(cfg.qdi - 0.02 + 1e-5 * i, cfg.qdo - 0.02 + 5e-6 * i) for i in range(400)]
 
     def forces(c):
@@ -120,7 +124,7 @@ def test_filter_friction_scale_is_the_friction_the_filter_assumes(cfg, design, s
         return [ctrl.step(*y).tau for y in positions]
 
     assert forces(scaled) == forces(told)
-    assert forces(scaled) != forces(cfg)
+    assert forces(scaled) != forces(full)
 
 
 def test_reset_restores_initial_state(cfg, design):
@@ -271,3 +275,18 @@ def test_the_soft_start_begins_at_cart_2_and_feeds_the_path_forward(cfg):
     m = cfg.plant
     ff = (m.m1 + m.m2) * point.acceleration + (m.sigma01 + m.sigma02) * point.velocity
     assert ff > 0.0 and moving.tau_cmd - resting.tau_cmd == pytest.approx(ff, rel=1e-9)
+
+
+@pytest.mark.parametrize("start, side", [(-0.02, 1.0), (0.02, -1.0)])
+def test_with_a_soft_start_cart_1_starts_on_the_side_from_which_it_pushes(cfg, start, side):
+    """The soft start begins at cart 2 (its error to the reference is 0 at the first sample), so
+    the first side comes from cart 2's error to the set point: short of it, cart 1 pushes from
+    below (+1); past it, from above (-1), with no crossing of the gap at the second sample."""
+    ctrl, contact = contact_controller(cfg, setpoint_ramp_s=1.0)
+    ctrl.step(cfg.qdi + start, cfg.qdo + start)
+    assert ctrl._side == side
+    assert ctrl._shift == pytest.approx(
+        side * contact.controller.contact_fraction * 0.5 * cfg.plant.c
+    )
+    ctrl.step(cfg.qdi + start, cfg.qdo + start)
+    assert ctrl._side == side
