@@ -73,6 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         controller=args.controller,
         scenario=args.scenario,
         port=args.port,
+        sim_plant=args.sim_plant,
         command_line=list(sys.argv),
     )
     status = sys.stderr if (sys.stdout.isatty() and not args.json) else None
@@ -329,6 +330,16 @@ def _board_options(p: argparse.ArgumentParser, *, sim: bool = True) -> None:
     )
 
 
+def _sim_plant_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--sim-plant",
+        metavar="F.toml",
+        help="sim only: simulate this rig ([plant] and [simulation] keys over the --config) while "
+        "the controller and the log see only the --config; the log records the file's SHA-256, "
+        "never its values",
+    )
+
+
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``run``, ``status``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to
     ``ecp-rt``."""
@@ -389,6 +400,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         choices=sorted(SCENARIOS),
         help="sim only: external forces (default: unperturbed)",
     )
+    _sim_plant_option(p)
     p.add_argument(
         "--json", action="store_true", help="print the run summary as one JSON object on stdout"
     )

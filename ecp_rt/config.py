@@ -78,6 +78,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "k": Key(F, (_positive,)),
         "c": Key(F, (_positive,)),
         "ab": Key(F, (_nonnegative,)),
+        "force_scale": Key(F, (_positive,)),
     },
     "simulation": {
         "backlash_model": Key(S, (_one_of("deadzone", "smooth"),)),
@@ -188,6 +189,7 @@ UNITS: dict[str, str | tuple[str, ...]] = {
     "plant.k": "N/m",
     "plant.c": "m",
     "plant.ab": "m",
+    "plant.force_scale": "1",
     "simulation.dahl_sigma1": ("N/m", "N/m"),
     "simulation.noise_std_m": "m",
     "simulation.noise_seed": "1",
@@ -257,6 +259,7 @@ class PlantParams:
     k: float
     c: float
     ab: float
+    force_scale: float
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from ecp_rt.mcaplog import McapLogger
 from ecp_rt.realtime import RealtimeSetup, apply_realtime
 from ecp_rt.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.scenarios import SCENARIOS
+from ecp_rt.simplant import SimPlant, load_sim_plant
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason, install_signal_handlers
 
 MODES = ("normal", "realtime", "fast")
@@ -70,6 +71,7 @@ class RunOptions:
     controller: str = "hinf"
     scenario: str | None = None  # sim only; default "unperturbed"
     port: str | None = None
+    sim_plant: str | None = None  # sim only: a TOML of the simulated rig (ecp_rt.simplant)
     command_line: list[str] = field(default_factory=list)
 
 
@@ -113,6 +115,8 @@ def _check_options(opts: RunOptions) -> None:
         raise UsageError(
             f"unknown scenario {opts.scenario!r}; one of {', '.join(sorted(SCENARIOS))}"
         )
+    if opts.sim_plant is not None and not sim:
+        raise UsageError("--sim-plant is for --backend sim (the rig a simulated board simulates)")
     if sim and opts.port is not None:
         raise UsageError("--port is for the serial and can backends; the sim backend has no port")
     if opts.duration_s is not None and not opts.duration_s > 0:
@@ -155,18 +159,27 @@ def _open_logger(opts: RunOptions, cfg: RigConfig, clock: Clock) -> McapLogger |
     )
 
 
-def _open_board(opts: RunOptions, cfg: RigConfig, clock: Clock) -> Board:
+def _open_board(
+    opts: RunOptions, cfg: RigConfig, clock: Clock, sim_plant: SimPlant | None
+) -> Board:
     if opts.backend == "sim":
         disturbance = SCENARIOS[opts.scenario or "unperturbed"].disturbance
-        return make_board("sim", cfg, clock=clock, disturbance=disturbance)
+        hardware = sim_plant.config if sim_plant is not None else None
+        return make_board("sim", cfg, clock=clock, disturbance=disturbance, hardware=hardware)
     return make_board(opts.backend, cfg, opts.port)
 
 
 def _run_metadata(
-    opts: RunOptions, cfg: RigConfig, info: Any, rt: RealtimeSetup | None
+    opts: RunOptions,
+    cfg: RigConfig,
+    info: Any,
+    rt: RealtimeSetup | None,
+    sim_plant: SimPlant | None,
 ) -> dict[str, str]:
     return {
         "backend": opts.backend,
+        # that a separate simulated rig was used, and its file's digest: never its values
+        "sim_plant_sha256": sim_plant.sha256 if sim_plant is not None else "",
         "controller": opts.controller,
         "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else "",
         "rate_hz": repr(cfg.rate_hz),
@@ -291,6 +304,7 @@ def _run(
     cfg = load_config(opts.config)
     if opts.rate_hz is not None:
         cfg = cfg.with_overrides({"loop": {"rate_hz": opts.rate_hz}}, "--rate")
+    sim_plant = load_sim_plant(opts.sim_plant, cfg) if opts.sim_plant is not None else None
     controller, design = build_controller(opts.controller, cfg)
     signalled = flag.reason()
     if signalled is not None:  # stopped while starting: the board is never touched
@@ -307,7 +321,7 @@ def _run(
     log_stats = None
     wall0 = time.perf_counter()
     try:
-        board = _open_board(opts, cfg, clock)
+        board = _open_board(opts, cfg, clock, sim_plant)
         info = board.open()
         if abs(info.sample_rate_hz - cfg.rate_hz) > 1e-9 * cfg.rate_hz:
             raise BoardError(
@@ -323,7 +337,7 @@ def _run(
             for w in rt.warnings:
                 print(f"ecp-rt: warning: {w}", file=warn)
         if logger is not None:
-            logger.write_metadata("run", _run_metadata(opts, cfg, info, rt))
+            logger.write_metadata("run", _run_metadata(opts, cfg, info, rt, sim_plant))
         loop = ControlLoop(
             board,
             controller,

@@ -80,6 +80,7 @@ class Units:
         cpm = cfg.encoder.counts_per_m
         self.counts_per_m = (cpm, cpm)
         self.force_limit_n = cfg.force_limit_n
+        self.force_scale = cfg.plant.force_scale
 
     def counts_to_m(self, counts: tuple[int, int]) -> tuple[float, float]:
         """Encoder counts of both carts to positions in metres."""
@@ -90,9 +91,12 @@ class Units:
         return (round(q[0] * self.counts_per_m[0]), round(q[1] * self.counts_per_m[1]))
 
     def safe_force(self, force_n: float) -> float:
-        """The force limit applied once more at the HAL edge; non-finite becomes 0."""
+        """The command for the amplifier that delivers ``force_n`` (N at the cart): divided by
+        ``plant.force_scale``, then the force limit applied once more at the HAL edge; non-finite
+        becomes 0."""
         if not math.isfinite(force_n):
             return 0.0
+        force_n /= self.force_scale
         limit = self.force_limit_n
         return limit if force_n > limit else -limit if force_n < -limit else force_n
 

@@ -201,6 +201,7 @@ class SimulatedPlant:
         s1, s2 = sim.dahl_sigma1
         self._sig1, self._sig2 = float(s1), float(s2)
         self._flim = cfg.force_limit_n
+        self._fscale = float(p.force_scale)
         self._qdi, self._qdo = cfg.qdi, cfg.qdo
 
         rate = cfg.rate_hz if rate_hz is None else float(rate_hz)
@@ -279,7 +280,7 @@ class SimulatedPlant:
             return (False, False)
         tr = self._transmitted(self._qi - self._qo + self._off)
         w11, w12 = self._w_last
-        fn1 = self.applied_force_n + w11 - tr
+        fn1 = self.applied_force_n * self._fscale + w11 - tr
         fn2 = w12 + tr
         return (
             self._fc1 > 0.0 and self._vi == 0.0 and abs(fn1) <= self._fc1,
@@ -343,6 +344,7 @@ class SimulatedPlant:
         elif f < -lim:
             f = -lim
         self.applied_force_n = f
+        f *= self._fscale  # the force the cart receives
 
         if self._exact is not None and self._advance_exact(f):
             pass

@@ -109,7 +109,8 @@ class Trace:
 def run_closed_loop(
     cfg: RigConfig, controller: Controller, scenario: Scenario, duration_s: float
 ) -> Trace:
-    """Simulate the plant under ``controller`` for ``duration_s`` at the controller's rate."""
+    """Simulate the plant under ``controller`` for ``duration_s`` at the controller's rate (its
+    forces divided by ``plant.force_scale`` on the way to the plant, as the HAL does)."""
     if not duration_s > 0:
         raise UsageError(f"duration must be > 0 s, got {duration_s}")
     plant = SimulatedPlant(cfg, disturbance=scenario.disturbance, rate_hz=controller.rate_hz)
@@ -119,6 +120,7 @@ def run_closed_loop(
     rows = []
     out = []
     step, measure = controller.step, plant.measure
+    scale = cfg.plant.force_scale
     for _ in range(n):
         t = plant.t
         qi, vi, qo, vo = plant.state
@@ -126,7 +128,7 @@ def run_closed_loop(
         o = step(y1, y2)
         rows.append((t, qi - qdi, vi, qo - qdo, vo, y1, y2, plant.transmitted_force_n))
         out.append(o)
-        plant.step(o.tau)
+        plant.step(o.tau / scale)
     r = np.array(rows).reshape(-1, 8)
     xi = np.array([o.xi for o in out]).reshape(-1, 5)
     f = np.array([(o.tau_cmd, o.tau, o.tau_d, o.u) for o in out]).reshape(-1, 4)
@@ -166,11 +168,16 @@ def metrics(trace: Trace) -> dict:
 
 
 def simulate(
-    plant_cfg: RigConfig, controller: Controller, scenario: str, duration_s: float
+    plant_cfg: RigConfig,
+    controller: Controller,
+    scenario: str,
+    duration_s: float,
+    believed_force_scale: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The closed loop, lean (for sweeps and tuning): ``(t, x4, force)`` per control period, with
     ``x4`` the true cart-2 error of the rig ``plant_cfg`` and ``controller`` built from whatever
-    configuration it believes."""
+    configuration it believes. Forces go to the plant divided by the ``plant.force_scale`` the
+    controller's configuration believes, as the HAL does (default: the rig's own)."""
     plant = SimulatedPlant(
         plant_cfg, disturbance=SCENARIOS[scenario].disturbance, rate_hz=controller.rate_hz
     )
@@ -180,9 +187,10 @@ def simulate(
     x4 = np.empty(n)
     force = np.empty(n)
     step, measure, advance = controller.step, plant.measure, plant.step
+    scale = plant_cfg.plant.force_scale if believed_force_scale is None else believed_force_scale
     for i in range(n):
         x4[i] = plant.state[2] - qdo
         tau = step(*measure()).tau
         force[i] = tau
-        advance(tau)
+        advance(tau / scale)
     return np.arange(n) / controller.rate_hz, x4, force

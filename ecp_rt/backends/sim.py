@@ -70,6 +70,9 @@ class SimBoard(Board):
         clock: the board's clock; default the host's monotonic clock (real time).
         disturbance: external forces ``w(t) -> (w11, w12)`` in N on the carts (a scenario).
         x0: initial state in error coordinates (default ``initial.x0``).
+        hardware: the simulated rig's own configuration (plant and simulation sections), when it
+            differs from the model ``cfg`` the daemon believes (``--sim-plant``); its values are
+            never reported (the board's name says only that a separate plant is simulated).
     """
 
     def __init__(
@@ -79,8 +82,11 @@ class SimBoard(Board):
         clock: Clock | None = None,
         disturbance: Disturbance | None = None,
         x0: tuple[float, float, float, float, float] | None = None,
+        hardware: RigConfig | None = None,
     ) -> None:
         self.cfg = cfg
+        self.hardware = hardware if hardware is not None else cfg
+        self._hidden = hardware is not None
         self.units = Units(cfg)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self._disturbance = disturbance
@@ -118,7 +124,7 @@ class SimBoard(Board):
         if self._open:
             raise BoardError("the simulated board is already open")
         self._plant = SimulatedPlant(
-            self.cfg, x0=self._x0, disturbance=self._disturbance, rate_hz=self.rate_hz
+            self.hardware, x0=self._x0, disturbance=self._disturbance, rate_hz=self.rate_hz
         )
         self._epoch = self.clock.now()
         self._produced = 0
@@ -129,9 +135,14 @@ class SimBoard(Board):
         self._rx.append((self._epoch, self._latch(0, 0.0)))
         self._open = True
         p, sim = self.cfg.plant, self.cfg.simulation
+        name = (
+            "ecp-rt simulated ECP-210 (a separate simulated plant)"
+            if self._hidden
+            else f"ecp-rt simulated ECP-210 ({sim.backlash_model} backlash c = {p.c:g} m, "
+            f"{sim.friction_model} friction)"
+        )
         return BoardInfo(
-            name=f"ecp-rt simulated ECP-210 ({sim.backlash_model} backlash c = {p.c:g} m, "
-            f"{sim.friction_model} friction)",
+            name=name,
             protocol_version="sim",
             firmware_version=__version__,
             sample_rate_hz=self.rate_hz,
@@ -279,11 +290,12 @@ def create_board(
     *,
     clock: Clock | None = None,
     disturbance: Disturbance | None = None,
+    hardware: RigConfig | None = None,
 ) -> SimBoard:
-    """A simulated board from ``cfg`` (HAL entry point). The sim has no port: passing one is an
-    error."""
+    """A simulated board from ``cfg`` (HAL entry point; ``hardware``: see :class:`SimBoard`). The
+    sim has no port: passing one is an error."""
     if port is not None:
         raise BoardError(
             f"the sim backend has no port (got {port!r}); --port is for the serial and can backends"
         )
-    return SimBoard(cfg, clock=clock, disturbance=disturbance)
+    return SimBoard(cfg, clock=clock, disturbance=disturbance, hardware=hardware)

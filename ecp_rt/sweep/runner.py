@@ -51,8 +51,11 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     try:
         rig = (*spec.rig, ("simulation.noise_seed", float(spec.noise_seed)))
         plant_cfg = rig_config(spec.nominal, rig)
-        controller = build_controller(spec.controller, controller_config(spec.nominal, spec.rig))
-        t, x4, force = simulate(plant_cfg, controller, spec.scenario, spec.duration_s)
+        believed = controller_config(spec.nominal, spec.rig)
+        controller = build_controller(spec.controller, believed)
+        t, x4, force = simulate(
+            plant_cfg, controller, spec.scenario, spec.duration_s, believed.plant.force_scale
+        )
         if not (np.all(np.isfinite(x4)) and np.all(np.isfinite(force))):
             raise FloatingPointError("the run produced a non-finite error or force")
         metrics: RunMetrics | None = run_metrics(t, x4, force, band_m=spec.band_m)
