@@ -61,12 +61,19 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     mode = "fast" if args.fast else "realtime" if args.realtime else "normal"
     default_log = args.log is None and not args.no_log
+    name = getattr(args, "experiment", None)  # `ecp-rt identify run EXPERIMENT`
+    label, duration = args.backend, args.duration
+    if name is not None:
+        from ecp_rt.ident.experiments import experiment
+
+        label = f"identify-{name}-{args.backend}"
+        duration = experiment(name).max_duration_s + 1.0  # the experiment's time limit
     opts = RunOptions(
         backend=args.backend,
         config=args.config,
-        duration_s=args.duration,
+        duration_s=duration,
         rate_hz=args.rate,
-        log_path=str(default_log_path(args.backend)) if default_log else args.log,
+        log_path=str(default_log_path(label)) if default_log else args.log,
         make_log_dir=default_log,
         overwrite=args.overwrite,
         mode=mode,
@@ -74,6 +81,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         port=args.port,
         sim_plant=args.sim_plant,
+        experiment=name,
+        added_mass_kg=getattr(args, "added_mass_kg", 0.0),
         command_line=list(sys.argv),
     )
     status = sys.stderr if (sys.stdout.isatty() and not args.json) else None
@@ -303,7 +312,7 @@ def cmd_zero(args: argparse.Namespace) -> int:
 # ---- parser -----------------------------------------------------------------------------------
 
 
-def _board_options(p: argparse.ArgumentParser, *, sim: bool = True) -> None:
+def board_options(p: argparse.ArgumentParser, *, sim: bool = True) -> None:
     """``--backend``, ``--config`` and ``--port``, the way every command that opens a board takes
     them."""
     if sim:
@@ -330,7 +339,33 @@ def _board_options(p: argparse.ArgumentParser, *, sim: bool = True) -> None:
     )
 
 
-def _sim_plant_option(p: argparse.ArgumentParser) -> None:
+def log_and_mode_options(p: argparse.ArgumentParser, log_label: str, fast_note: str) -> None:
+    """``--log``/``--no-log``/``--overwrite`` and ``--realtime``/``--fast``, for ``run`` and
+    ``identify run``."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--log",
+        metavar="F.mcap",
+        help="write every sample, the events and the metadata to this MCAP file (default: "
+        f"runs/<UTC start>-{log_label}.mcap, a new file each run); an existing file is refused",
+    )
+    g.add_argument("--no-log", action="store_true", help="write no log")
+    p.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real time with SCHED_FIFO/mlockall/CPU pinning from [loop]",
+    )
+    g.add_argument(
+        "--fast",
+        action="store_true",
+        help=f"sim only: virtual clock, faster than real time {fast_note}".strip(),
+    )
+
+
+def sim_plant_option(p: argparse.ArgumentParser) -> None:
+    """``--sim-plant``, for ``run`` and ``identify run``."""
     p.add_argument(
         "--sim-plant",
         metavar="F.toml",
@@ -355,7 +390,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "controller, write the force, log the sample to MCAP. Runs until --duration or "
         "SIGINT/SIGTERM.",
     )
-    _board_options(p)
+    board_options(p)
     p.add_argument(
         "--duration",
         type=_positive_float,
@@ -368,26 +403,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         metavar="HZ",
         help="control and sample rate, overrides loop.rate_hz",
     )
-    g = p.add_mutually_exclusive_group()
-    g.add_argument(
-        "--log",
-        metavar="F.mcap",
-        help="write every sample, the events and the metadata to this MCAP file (default: "
-        "runs/<UTC start>-<backend>.mcap, a new file each run); an existing file is refused",
-    )
-    g.add_argument("--no-log", action="store_true", help="write no log")
-    p.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument(
-        "--realtime",
-        action="store_true",
-        help="real time with SCHED_FIFO/mlockall/CPU pinning from [loop]",
-    )
-    g.add_argument(
-        "--fast",
-        action="store_true",
-        help="sim only: virtual clock, faster than real time (needs --duration)",
-    )
+    log_and_mode_options(p, "<backend>", "(needs --duration)")
     p.add_argument(
         "--controller",
         choices=CONTROLLERS,
@@ -400,7 +416,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         choices=sorted(SCENARIOS),
         help="sim only: external forces (default: unperturbed)",
     )
-    _sim_plant_option(p)
+    sim_plant_option(p)
     p.add_argument(
         "--json", action="store_true", help="print the run summary as one JSON object on stdout"
     )
@@ -419,7 +435,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         epilog="exit codes: 0 reported (also after Ctrl-C with --watch), 2 bad config or "
         "arguments, 5 board unreachable.\n" + _EPILOG_UNITS,
     )
-    _board_options(p)
+    board_options(p)
     p.add_argument(
         "--watch",
         type=_positive_float,
@@ -445,7 +461,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         epilog="exit codes: 0 zeroed, 2 bad config or arguments, 5 board unreachable, refused, or "
         "carts moving.",
     )
-    _board_options(p, sim=False)
+    board_options(p, sim=False)
     p.add_argument(
         "--carts",
         choices=("1", "2", "both"),

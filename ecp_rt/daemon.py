@@ -26,8 +26,11 @@ from typing import IO, Any
 from ecp_rt import __version__
 from ecp_rt.clock import Clock, MonotonicClock, VirtualClock
 from ecp_rt.config import RigConfig, load_config
+from ecp_rt.control import Controller
+from ecp_rt.design import HinfDesign
 from ecp_rt.errors import ConfigError, DesignError, EcpRtError, LogError, UsageError
 from ecp_rt.hal import Board, BoardError, make_board
+from ecp_rt.ident.experiments import ExperimentController, ExperimentDef, experiment
 from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
 from ecp_rt.mcaplog import McapLogger
 from ecp_rt.realtime import RealtimeSetup, apply_realtime
@@ -72,6 +75,8 @@ class RunOptions:
     scenario: str | None = None  # sim only; default "unperturbed"
     port: str | None = None
     sim_plant: str | None = None  # sim only: a TOML of the simulated rig (ecp_rt.simplant)
+    experiment: str | None = None  # an identification experiment instead of the controller
+    added_mass_kg: float = 0.0  # with an experiment: the mass added to cart 1 (sim: simulated)
     command_line: list[str] = field(default_factory=list)
 
 
@@ -115,6 +120,10 @@ def _check_options(opts: RunOptions) -> None:
         raise UsageError(
             f"unknown scenario {opts.scenario!r}; one of {', '.join(sorted(SCENARIOS))}"
         )
+    if opts.added_mass_kg and opts.experiment is None:
+        raise UsageError("--added-mass-kg is for identification experiments")
+    if not (opts.added_mass_kg >= 0.0 and opts.added_mass_kg < 100.0):
+        raise UsageError(f"--added-mass-kg must be in [0, 100) kg, got {opts.added_mass_kg!r}")
     if opts.sim_plant is not None and not sim:
         raise UsageError("--sim-plant is for --backend sim (the rig a simulated board simulates)")
     if sim and opts.port is not None:
@@ -129,17 +138,17 @@ DEFAULT_LOG_DIR = Path("runs")
 
 
 def default_log_path(
-    backend: str, directory: Path = DEFAULT_LOG_DIR, now: datetime | None = None
+    label: str, directory: Path = DEFAULT_LOG_DIR, now: datetime | None = None
 ) -> Path:
-    """Where a run logs when no ``--log`` is given: ``runs/<UTC start>-<backend>.mcap`` (e.g.
-    ``runs/20261215T014502Z-sim.mcap``), with ``-2``, ``-3``, ... when that name is taken, so
-    earlier logs are kept."""
+    """Where a run logs when no ``--log`` is given: ``runs/<UTC start>-<label>.mcap``, the label
+    being the backend (e.g. ``runs/20261215T014502Z-sim.mcap``) or an experiment and the backend,
+    with ``-2``, ``-3``, ... when that name is taken, so earlier logs are kept."""
     stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
-    path = directory / f"{stamp}-{backend}.mcap"
+    path = directory / f"{stamp}-{label}.mcap"
     n = 1
     while path.exists():
         n += 1
-        path = directory / f"{stamp}-{backend}-{n}.mcap"
+        path = directory / f"{stamp}-{label}-{n}.mcap"
     return path
 
 
@@ -165,7 +174,16 @@ def _open_board(
     if opts.backend == "sim":
         disturbance = SCENARIOS[opts.scenario or "unperturbed"].disturbance
         hardware = sim_plant.config if sim_plant is not None else None
-        return make_board("sim", cfg, clock=clock, disturbance=disturbance, hardware=hardware)
+        if opts.added_mass_kg:  # the weights a user would put on cart 1
+            rig = hardware if hardware is not None else cfg
+            extra = {"plant": {"m1": rig.plant.m1 + opts.added_mass_kg}}
+            hardware = rig.with_overrides(extra, "--added-mass-kg")
+        # an experiment begins at rest, cart 1 in the middle of the gap (the paper's initial
+        # state has the spring compressed: both carts would break away at once)
+        x0 = (0.0, 0.0, 0.0, 0.0, 0.0) if opts.experiment is not None else None
+        return make_board(
+            "sim", cfg, clock=clock, disturbance=disturbance, hardware=hardware, x0=x0
+        )
     return make_board(opts.backend, cfg, opts.port)
 
 
@@ -180,7 +198,7 @@ def _run_metadata(
         "backend": opts.backend,
         # that a separate simulated rig was used, and its file's digest: never its values
         "sim_plant_sha256": sim_plant.sha256 if sim_plant is not None else "",
-        "controller": opts.controller,
+        "controller": _controller_name(opts),
         "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else "",
         "rate_hz": repr(cfg.rate_hz),
         "mode": opts.mode,
@@ -198,6 +216,19 @@ def _run_metadata(
         "realtime": json.dumps(rt.as_dict() if rt is not None else None),
         "ecp_rt_version": __version__,
         "started_utc": datetime.now(UTC).isoformat(),
+    }
+
+
+def _controller_name(opts: RunOptions) -> str:
+    return opts.controller if opts.experiment is None else f"identify-{opts.experiment}"
+
+
+def _experiment_metadata(definition: ExperimentDef, opts: RunOptions) -> dict[str, str]:
+    """The ``experiment`` record of an identification run: its definition, the added mass."""
+    return {
+        "name": definition.name,
+        "definition": json.dumps(definition.describe()),
+        "added_mass_kg": repr(opts.added_mass_kg),
     }
 
 
@@ -305,7 +336,14 @@ def _run(
     if opts.rate_hz is not None:
         cfg = cfg.with_overrides({"loop": {"rate_hz": opts.rate_hz}}, "--rate")
     sim_plant = load_sim_plant(opts.sim_plant, cfg) if opts.sim_plant is not None else None
-    controller, design = build_controller(opts.controller, cfg)
+    controller: Controller
+    design: HinfDesign | None = None
+    definition: ExperimentDef | None = None
+    if opts.experiment is not None:
+        definition = experiment(opts.experiment)
+        controller = ExperimentController(definition, cfg, flag.request)
+    else:
+        controller, design = build_controller(opts.controller, cfg)
     signalled = flag.reason()
     if signalled is not None:  # stopped while starting: the board is never touched
         return _summary(
@@ -331,7 +369,10 @@ def _run(
             )
         if logger is not None:
             logger.write_metadata("config", config_metadata(cfg))
-            logger.write_metadata("design", design_metadata(controller, cfg, design))
+            if definition is not None:
+                logger.write_metadata("experiment", _experiment_metadata(definition, opts))
+            else:
+                logger.write_metadata("design", design_metadata(controller, cfg, design))
         if opts.mode != "fast":
             rt = apply_realtime(cfg, scheduling=opts.mode == "realtime")
             for w in rt.warnings:
@@ -420,7 +461,7 @@ def _summary(
         "wall_s": wall,
         "speed_vs_real_time": r.board_time_s / r.wall_s if r.wall_s > 0 else None,
         "backend": opts.backend,
-        "controller": opts.controller,
+        "controller": _controller_name(opts),
         "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else None,
         "mode": opts.mode,
         "rate_hz": rate_hz,

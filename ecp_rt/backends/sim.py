@@ -291,6 +291,7 @@ def create_board(
     clock: Clock | None = None,
     disturbance: Disturbance | None = None,
     hardware: RigConfig | None = None,
+    x0: tuple[float, float, float, float, float] | None = None,
 ) -> SimBoard:
     """A simulated board from ``cfg`` (HAL entry point; ``hardware``: see :class:`SimBoard`). The
     sim has no port: passing one is an error."""
@@ -298,4 +299,4 @@ def create_board(
         raise BoardError(
             f"the sim backend has no port (got {port!r}); --port is for the serial and can backends"
         )
-    return SimBoard(cfg, clock=clock, disturbance=disturbance, hardware=hardware)
+    return SimBoard(cfg, clock=clock, disturbance=disturbance, hardware=hardware, x0=x0)
