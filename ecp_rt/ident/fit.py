@@ -1,0 +1,275 @@
+"""The grey-box, output-error fit of the plant to identification logs (``ecp-rt identify fit``).
+
+Each segment of each log (:mod:`ecp_rt.ident.logs`: it starts with both carts at rest) is simulated
+with the project's own plant (:class:`~ecp_rt.plant.SimulatedPlant`: dead-zone backlash, Coulomb
+and viscous friction, exact steps) from the measured positions, driven by the logged amplifier
+command held over each period, with the rig's force scale and the log's added mass. The residuals
+are the measured minus simulated positions of both carts, in encoder counts;
+``scipy.optimize.least_squares`` (trust-region reflective, bounds, soft-L1 loss) adjusts the ten
+parameters from starting values found by closed forms (:mod:`ecp_rt.ident.starts`).
+
+Uncertainty: the residuals of one segment are strongly correlated in time, so the covariance is
+the cluster-robust (sandwich) estimate with the segments as clusters, and a 95 % interval is
+``t(0.975, segments - 1)`` standard errors. The command's transport delay is the log's (0 samples
+on the sim board, 1 over a link).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.optimize as so
+import scipy.stats as st
+
+from ecp_rt.config import RigConfig
+from ecp_rt.ident.experiments import EXPERIMENTS
+from ecp_rt.ident.logs import ExperimentLog, IdentificationError, Segment
+from ecp_rt.plant import SimulatedPlant
+
+PARAMS = ("m1", "m2", "sigma01", "sigma02", "fc1", "fc2", "k", "c", "ab", "force_scale")
+UNITS = {
+    "m1": "kg",
+    "m2": "kg",
+    "sigma01": "N s/m",
+    "sigma02": "N s/m",
+    "fc1": "N",
+    "fc2": "N",
+    "k": "N/m",
+    "c": "m",
+    "ab": "m",
+    "force_scale": "1",
+}
+_AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a start value)
+LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
+
+
+@dataclass
+class FitResult:
+    """The estimates and how well they are known (SI)."""
+
+    values: dict[str, float]
+    ci95: dict[str, float]  # half-widths of the 95 % intervals
+    correlation: np.ndarray  # (10, 10), in PARAMS order
+    start: dict[str, float]
+    residual_rms_counts: dict[str, float]  # per log path
+    held_out_rms_counts: dict[str, float] = field(default_factory=dict)
+    cost: float = 0.0
+    evaluations: int = 0
+    segments: int = 0
+    wall_s: float = 0.0
+
+    def strong_correlations(self, threshold: float = 0.8) -> list[tuple[str, str, float]]:
+        """Parameter pairs correlated beyond ``threshold``, and always mass vs force scale."""
+        out = []
+        for i, a in enumerate(PARAMS):
+            for j in range(i + 1, len(PARAMS)):
+                b, r = PARAMS[j], float(self.correlation[i, j])
+                if abs(r) >= threshold or {a, b} == {"m1", "force_scale"}:
+                    out.append((a, b, r))
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        """For ``--json``."""
+        return {
+            "values": self.values,
+            "ci95": self.ci95,
+            "units": UNITS,
+            "start": self.start,
+            "correlations": [
+                {"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()
+            ],
+            "residual_rms_counts": self.residual_rms_counts,
+            "held_out_rms_counts": self.held_out_rms_counts,
+            "cost": self.cost,
+            "evaluations": self.evaluations,
+            "segments": self.segments,
+            "wall_s": self.wall_s,
+        }
+
+
+def check_identifiable(logs: list[ExperimentLog]) -> None:
+    """Refuse logs that cannot determine every parameter, naming the parameters and the
+    experiments to add."""
+    covered = {p for log in logs for p in log.identifies}
+    missing = [p for p in PARAMS if p not in covered and p != "force_scale"]
+    if missing:
+        needed = sorted({e.name for e in EXPERIMENTS.values() if set(e.identifies) & set(missing)})
+        raise IdentificationError(
+            f"the logs do not determine {', '.join(missing)}: add "
+            + " and ".join(f"`ecp-rt identify run {n}`" for n in needed)
+        )
+    masses = {log.added_mass_kg for log in logs if "m1" in log.identifies}
+    if len(masses) < 2:
+        raise IdentificationError(
+            "cart 1's mass and the amplifier's force scale cannot be separated from these logs "
+            "(the same force moves m1 / force_scale): add the chirp again with a known mass on "
+            "cart 1, `ecp-rt identify run chirp --added-mass-kg M` (the rig's brass weights)"
+        )
+
+
+def plant_config(base: RigConfig, values: dict[str, float], added_mass_kg: float) -> RigConfig:
+    """The configuration that simulates a log's rig with ``values``: exact dead zone and Coulomb
+    friction, no noise, the added mass on cart 1."""
+    plant = dict(values)
+    plant["m1"] = values["m1"] + added_mass_kg
+    return base.with_overrides(
+        {
+            "plant": plant,
+            "simulation": {
+                "backlash_model": "deadzone",
+                "friction_model": "coulomb",
+                "noise_std_m": 0.0,
+            },
+        },
+        "fit",
+    )
+
+
+def simulate_segment(
+    cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: int
+) -> np.ndarray:
+    """Positions (m) at samples ``start + 1 .. stop - 1`` of ``seg``, simulated from its state."""
+    q1, v1, q2, v2 = seg.x0
+    x0 = (q1 - cfg.qdi, v1, 0.0, q2 - cfg.qdo, v2)
+    plant = SimulatedPlant(cfg, x0=x0)
+    command = log.command
+    n = seg.stop - seg.start - 1
+    out = np.empty((n, 2))
+    step = plant.step
+    for j in range(n):
+        k = seg.start + j - delay
+        step(float(command[k]) if k >= 0 else 0.0)
+        s = plant.state
+        out[j, 0], out[j, 1] = s[0], s[2]
+    return out
+
+
+class _Problem:
+    """The residual function over all logs, in scaled parameters ``x`` (a value divided by its
+    start value; ab in millimetres)."""
+
+    def __init__(self, logs: list[ExperimentLog], start: dict[str, float]) -> None:
+        self.logs = logs
+        self.start = start
+        self.evaluations = 0
+        self.count = 1.0 / logs[0].config.encoder.counts_per_m
+
+    def values(self, x: np.ndarray) -> dict[str, float]:
+        out = {}
+        for p, xi in zip(PARAMS, x, strict=True):
+            out[p] = float(xi) * (_AB_UNIT if p == "ab" else self.start[p])
+        return out
+
+    def scaled(self, values: dict[str, float]) -> np.ndarray:
+        return np.array(
+            [values[p] / (_AB_UNIT if p == "ab" else self.start[p]) for p in PARAMS], dtype=float
+        )
+
+    def residuals_by_segment(self, x: np.ndarray, logs: list[ExperimentLog] | None = None):
+        values = self.values(x)
+        parts = []
+        for log in logs if logs is not None else self.logs:
+            cfg = plant_config(log.config, values, log.added_mass_kg)
+            for seg in log.segments:
+                sim = simulate_segment(cfg, log, seg, log.delay_samples)
+                measured = log.q[seg.start + 1 : seg.stop]
+                parts.append(((measured - sim) / self.count).ravel())
+        self.evaluations += 1
+        return parts
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate(self.residuals_by_segment(x))
+
+
+def bounds(start: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled bounds: each positive parameter within 1/20 to 20 times its start; ab 0 to 50 mm."""
+    lo = np.array([0.0 if p == "ab" else 0.05 for p in PARAMS])
+    hi = np.array([50.0 if p == "ab" else 20.0 for p in PARAMS])
+    del start
+    return lo, hi
+
+
+def fit_logs(
+    logs: list[ExperimentLog],
+    start: dict[str, float],
+    held_out: list[ExperimentLog] | None = None,
+    max_evaluations: int = 60,
+) -> FitResult:
+    """Fit the ten plant parameters to ``logs`` from ``start``; predict ``held_out``."""
+    t0 = time.perf_counter()
+    check_identifiable(logs)
+    for p in PARAMS:
+        if p != "ab" and not start[p] > 0.0:
+            raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
+    problem = _Problem(logs, start)
+    x0 = problem.scaled(start)
+    lo, hi = bounds(start)
+    x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+    sol = so.least_squares(
+        problem.residuals,
+        x0,
+        bounds=(lo, hi),
+        loss="soft_l1",
+        f_scale=LOSS_SCALE_COUNTS,
+        x_scale="jac",
+        max_nfev=max_evaluations,
+        diff_step=1e-4,
+    )
+    values = problem.values(sol.x)
+    parts = problem.residuals_by_segment(sol.x)
+    ci95, corr = _intervals(sol.jac, parts, sol.x, problem)
+    rms = {}
+    offset = 0
+    for log in logs:
+        n = len(log.segments)
+        r = np.concatenate(parts[offset : offset + n])
+        offset += n
+        rms[str(log.path)] = float(np.sqrt(np.mean(r * r)))
+    held = {}
+    for log in held_out or []:
+        r = np.concatenate(problem.residuals_by_segment(sol.x, [log]))
+        held[str(log.path)] = float(np.sqrt(np.mean(r * r)))
+    return FitResult(
+        values=values,
+        ci95=ci95,
+        correlation=corr,
+        start=dict(start),
+        residual_rms_counts=rms,
+        held_out_rms_counts=held,
+        cost=float(sol.cost),
+        evaluations=problem.evaluations,
+        segments=len(parts),
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def _intervals(
+    jac: np.ndarray, parts: list[np.ndarray], x: np.ndarray, problem: _Problem
+) -> tuple[dict[str, float], np.ndarray]:
+    """95 % half-widths and the correlation matrix from the cluster-robust covariance."""
+    J = np.asarray(jac)
+    A = J.T @ J
+    try:
+        Ainv = np.linalg.pinv(A)
+    except np.linalg.LinAlgError:
+        Ainv = np.full_like(A, math.nan)
+    B = np.zeros_like(A)
+    row = 0
+    for r in parts:
+        g = J[row : row + r.size].T @ r
+        B += np.outer(g, g)
+        row += r.size
+    G = len(parts)
+    cov = Ainv @ B @ Ainv * (G / max(G - 1, 1))
+    std_x = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    t = float(st.t.ppf(0.975, max(G - 1, 1)))
+    scale = np.array([_AB_UNIT if p == "ab" else problem.start[p] for p in PARAMS])
+    ci = {p: float(t * s * u) for p, s, u in zip(PARAMS, std_x, scale, strict=True)}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std_x, std_x)
+    del x
+    return ci, np.nan_to_num(corr)
