@@ -232,7 +232,8 @@ def _target_lines(r: Report) -> list[str]:
         "Settling: the last entry into +-0.5 mm over the whole run; margin: 0.5 mm minus the "
         "largest |x4| over the last 5 s. The defaults against the paper's structure "
         "(`PAPER_STRUCTURE` in ecp_rt/config.py: cart 1's set point at the centre of the gap, the "
-        "whole initial error at once, a plain integral, the design for 0.2 N).",
+        "whole initial error at once, a plain integral, the filter's friction at the configured "
+        "levels, the design for 0.2 N).",
         "",
         "| scenario | controller | settling | margin at 20 s | overshoot | peak force | met |",
         "|---|---|---|---|---|---|---|",
