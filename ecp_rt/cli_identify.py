@@ -48,6 +48,63 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+FIT_EPILOG = """\
+The fit simulates every logged experiment with the project's plant from the logged amplifier
+command (its rate, delay and the encoder's quantization as logged), in pieces of 0.25 s that start
+at rest or from the smoothed measured state, and adjusts m1, m2, sigma01, sigma02, fc1, fc2, k,
+c, ab and the force scale with scipy.optimize.least_squares (soft-L1 loss, bounds) from
+closed-form starts. Intervals: 95 %, cluster-robust over the pieces. The logs must determine every
+parameter: the five experiments of `ecp-rt identify plan` and the chirp once more with
+--added-mass-kg (else the mass and the force scale cannot be told apart).
+
+The output is a TOML overlay of [plant] for --config, with the logs' SHA-256, the residuals and
+the intervals as comments. ab is relative to the encoder zero the logs were taken with: do not
+re-zero between identification and control.
+
+exit codes: 0 fitted; 2 a log unfit for identification (not an experiment, unfinished, cut
+short, saturated, carts that never moved, logs of different rigs) or parameters the logs do not
+determine; 4 a log cannot be read or the output not written."""
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    """``ecp-rt identify fit``: the plant's parameters from experiment logs."""
+    from pathlib import Path
+
+    from ecp_rt.errors import OutputError
+    from ecp_rt.ident.fit import PARAMS, UNITS, fit_logs
+    from ecp_rt.ident.logs import check_together, load_experiment_log
+    from ecp_rt.ident.report import overlay_toml, plot_fit
+    from ecp_rt.ident.starts import starting_values
+
+    out = Path(args.output) if args.output else None
+    if out is not None and out.exists() and not args.overwrite:
+        raise OutputError(f"{out} exists; give --overwrite to replace it")
+    logs = [load_experiment_log(p) for p in args.logs]
+    held = [load_experiment_log(p) for p in args.hold_out]
+    check_together(logs + held)
+    result = fit_logs(logs, starting_values(logs), held, max_evaluations=args.max_evaluations)
+    text = overlay_toml(result, logs, held)
+    if out is not None:
+        try:
+            out.write_text(text, encoding="utf-8")
+        except OSError as e:
+            raise OutputError(f"cannot write {out}: {e.strerror or e}") from None
+    plots = [str(p) for p in plot_fit(result, logs + held, args.plot)] if args.plot else []
+    if args.json:
+        _print_json({**result.as_dict(), "output": str(out) if out else None, "plots": plots})
+        return 0
+    if out is None:
+        print(text, end="")
+        return 0
+    for p in PARAMS:
+        v, ci = result.values[p], result.ci95[p]
+        print(f"{p:12s} {v:12.6g} +- {ci:<10.3g} {UNITS[p]}")
+    for path, rms in result.held_out_rms_counts.items():
+        print(f"held out     {path}: {rms:.2f} counts RMS")
+    print(f"wrote {out} ({result.segments} pieces, {result.wall_s:.0f} s)")
+    return 0
+
+
 def add_command(subparsers: argparse._SubParsersAction) -> None:
     """Add ``ecp-rt identify`` with its ``plan`` and ``run`` subcommands."""
     from ecp_rt.cli_daemon import board_options, cmd_run, log_and_mode_options, sim_plant_option
@@ -92,3 +149,33 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "--json", action="store_true", help="print the run summary as one JSON object on stdout"
     )
     q.set_defaults(func=cmd_run, duration=None, rate=None, controller="hinf", scenario=None)
+
+    q = sub.add_parser(
+        "fit",
+        help="fit the plant's parameters to experiment logs; write a --config overlay",
+        epilog=FIT_EPILOG,
+        formatter_class=fmt,
+    )
+    q.add_argument("logs", nargs="+", metavar="LOG", help="identification logs (MCAP)")
+    q.add_argument(
+        "-o", "--output", metavar="F.toml", help="write the overlay here (default: stdout)"
+    )
+    q.add_argument("--overwrite", action="store_true", help="replace the -o file if it exists")
+    q.add_argument(
+        "--hold-out",
+        action="append",
+        default=[],
+        metavar="LOG",
+        help="a log predicted with the fitted parameters but not fitted (cross-validation); "
+        "repeatable",
+    )
+    q.add_argument("--plot", metavar="DIR", help="measured vs simulated, one PNG per log, into DIR")
+    q.add_argument(
+        "--max-evaluations",
+        type=int,
+        default=60,
+        metavar="N",
+        help="solver iterations at most (default 60)",
+    )
+    q.add_argument("--json", action="store_true", help="the estimates and intervals as JSON")
+    q.set_defaults(func=cmd_fit)

@@ -111,9 +111,9 @@ EXPERIMENTS: dict[str, ExperimentDef] = {
         ),
         ExperimentDef(
             "chirp",
-            "a 1.5 N chirp force on cart 1, 4 to 20 Hz in 8 s, about its start (within the gap)",
+            "a 1.5 N chirp force on cart 1, 4 to 12 Hz in 8 s, about its start (within the gap)",
             ("m1", "sigma01", "force_scale"),
-            (Dwell(0.5), Chirp(1.5, 4.0, 20.0, 8.0), Dwell(0.5)),
+            (Dwell(0.5), Chirp(1.5, 4.0, 12.0, 8.0), Dwell(0.5)),
         ),
         ExperimentDef(
             "gap",

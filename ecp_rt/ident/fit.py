@@ -8,10 +8,12 @@ are the measured minus simulated positions of both carts, in encoder counts;
 ``scipy.optimize.least_squares`` (trust-region reflective, bounds, soft-L1 loss) adjusts the ten
 parameters from starting values found by closed forms (:mod:`ecp_rt.ident.starts`).
 
-Uncertainty: the residuals of one segment are strongly correlated in time, so the covariance is
-the cluster-robust (sandwich) estimate with the segments as clusters, and a 95 % interval is
-``t(0.975, segments - 1)`` standard errors. The command's transport delay is the log's (0 samples
-on the sim board, 1 over a link).
+Uncertainty: the residuals of one piece are strongly correlated in time, so the covariance is the
+cluster-robust (sandwich) estimate with the pieces as clusters, and a 95 % interval is
+``t(0.975, pieces - 1)`` standard errors. It covers the encoder's noise and quantization, not
+the bias of the pieces' estimated start states: on the test rigs the true values fall just
+outside it more often than 5 % of the time (docs/commissioning.md). The command's transport
+delay is the log's (0 samples on the sim board, 1 over a link).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ UNITS = {
 }
 _AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a start value)
 LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
+DIFF_STEP = 1e-4  # forward-difference step, relative to the scaled parameter
 
 
 @dataclass
@@ -62,7 +65,7 @@ class FitResult:
     segments: int = 0
     wall_s: float = 0.0
 
-    def strong_correlations(self, threshold: float = 0.8) -> list[tuple[str, str, float]]:
+    def strong_correlations(self, threshold: float = 0.95) -> list[tuple[str, str, float]]:
         """Parameter pairs correlated beyond ``threshold``, and always mass vs force scale."""
         out = []
         for i, a in enumerate(PARAMS):
@@ -79,9 +82,7 @@ class FitResult:
             "ci95": self.ci95,
             "units": UNITS,
             "start": self.start,
-            "correlations": [
-                {"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()
-            ],
+            "correlations": [{"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()],
             "residual_rms_counts": self.residual_rms_counts,
             "held_out_rms_counts": self.held_out_rms_counts,
             "cost": self.cost,
@@ -129,9 +130,7 @@ def plant_config(base: RigConfig, values: dict[str, float], added_mass_kg: float
     )
 
 
-def simulate_segment(
-    cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: int
-) -> np.ndarray:
+def simulate_segment(cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: int) -> np.ndarray:
     """Positions (m) at samples ``start + 1 .. stop - 1`` of ``seg``, simulated from its state."""
     q1, v1, q2, v2 = seg.x0
     x0 = (q1 - cfg.qdi, v1, 0.0, q2 - cfg.qdo, v2)
@@ -148,15 +147,28 @@ def simulate_segment(
     return out
 
 
+CONTACT_PARAMS = frozenset({"m2", "sigma02", "fc2", "k", "c", "ab"})  # act through the backlash
+CONTACT_MARGIN_M = 1e-3  # a piece whose cart 1 came this close to an edge may touch cart 2
+
+
 class _Problem:
-    """The residual function over all logs, in scaled parameters ``x`` (a value divided by its
-    start value; ab in millimetres)."""
+    """The residual function over all pieces of all logs, in scaled parameters ``x`` (a value
+    divided by its start value; ab in millimetres), and its Jacobian by forward differences.
+
+    The Jacobian skips what cannot change: a piece in which cart 2 never moved and cart 1 stayed
+    more than ``CONTACT_MARGIN_M`` inside the gap does not depend on the parameters that act
+    through the backlash (``CONTACT_PARAMS``), so their columns are 0 there without simulating.
+    """
 
     def __init__(self, logs: list[ExperimentLog], start: dict[str, float]) -> None:
         self.logs = logs
         self.start = start
         self.evaluations = 0
         self.count = 1.0 / logs[0].config.encoder.counts_per_m
+        self.pieces = [(log, seg) for log in logs for seg in log.segments]
+        self._x: np.ndarray | None = None
+        self._parts: list[np.ndarray] = []
+        self._contact: list[bool] = []
 
     def values(self, x: np.ndarray) -> dict[str, float]:
         out = {}
@@ -169,20 +181,61 @@ class _Problem:
             [values[p] / (_AB_UNIT if p == "ab" else self.start[p]) for p in PARAMS], dtype=float
         )
 
-    def residuals_by_segment(self, x: np.ndarray, logs: list[ExperimentLog] | None = None):
+    def _configs(self, values: dict[str, float]) -> dict[int, RigConfig]:
+        return {id(log): plant_config(log.config, values, log.added_mass_kg) for log in self.logs}
+
+    def _piece(
+        self, log: ExperimentLog, seg: Segment, values: dict[str, float], cfg: RigConfig
+    ) -> tuple[np.ndarray, bool]:
+        sim = simulate_segment(cfg, log, seg, log.delay_samples)
+        measured = log.q[seg.start + 1 : seg.stop]
+        # the deflection's distance from either contact edge (d = q1 - q2 + ab + c/2, edges +-c/2)
+        half = 0.5 * values["c"]
+        d = sim[:, 0] - sim[:, 1] + values["ab"] + half
+        contact = bool(
+            np.ptp(sim[:, 1]) > 0.0
+            or sim[0, 1] != seg.x0[2]
+            or np.max(np.abs(d)) > half - CONTACT_MARGIN_M
+        )
+        return ((measured - sim) / self.count).ravel(), contact
+
+    def residuals_by_segment(
+        self, x: np.ndarray, logs: list[ExperimentLog] | None = None
+    ) -> list[np.ndarray]:
         values = self.values(x)
-        parts = []
-        for log in logs if logs is not None else self.logs:
-            cfg = plant_config(log.config, values, log.added_mass_kg)
-            for seg in log.segments:
-                sim = simulate_segment(cfg, log, seg, log.delay_samples)
-                measured = log.q[seg.start + 1 : seg.stop]
-                parts.append(((measured - sim) / self.count).ravel())
+        pieces = self.pieces if logs is None else [(lg, sg) for lg in logs for sg in lg.segments]
+        cfgs = {id(lg): plant_config(lg.config, values, lg.added_mass_kg) for lg, _ in pieces}
+        out = [self._piece(log, seg, values, cfgs[id(log)]) for log, seg in pieces]
         self.evaluations += 1
-        return parts
+        if logs is None:
+            self._x, self._parts, self._contact = x.copy(), [r for r, _ in out], [c for _, c in out]
+        return [r for r, _ in out]
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate(self.residuals_by_segment(x))
+
+    def jacobian(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        if self._x is None or not np.array_equal(self._x, x):
+            self.residuals(x)
+        base = self._parts
+        sizes = [r.size for r in base]
+        J = np.zeros((sum(sizes), x.size))
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        for i, name in enumerate(PARAMS):
+            h = DIFF_STEP * max(1.0, abs(float(x[i])))
+            if x[i] + h > hi[i]:
+                h = -h  # at the upper bound: a backward difference
+            xi = x.copy()
+            xi[i] += h
+            values = self.values(xi)
+            cfgs = self._configs(values)
+            for k, (log, seg) in enumerate(self.pieces):
+                if name in CONTACT_PARAMS and not self._contact[k]:
+                    continue
+                r, _ = self._piece(log, seg, values, cfgs[id(log)])
+                J[offsets[k] : offsets[k + 1], i] = (r - base[k]) / h
+        self.evaluations += x.size
+        return J
 
 
 def bounds(start: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
@@ -199,7 +252,8 @@ def fit_logs(
     held_out: list[ExperimentLog] | None = None,
     max_evaluations: int = 60,
 ) -> FitResult:
-    """Fit the ten plant parameters to ``logs`` from ``start``; predict ``held_out``."""
+    """Fit the ten plant parameters to ``logs`` from ``start``; predict ``held_out``.
+    ``max_evaluations``: iterations of the solver at most."""
     t0 = time.perf_counter()
     check_identifiable(logs)
     for p in PARAMS:
@@ -212,16 +266,18 @@ def fit_logs(
     sol = so.least_squares(
         problem.residuals,
         x0,
+        jac=lambda x: problem.jacobian(x, lo, hi),
         bounds=(lo, hi),
         loss="soft_l1",
         f_scale=LOSS_SCALE_COUNTS,
         x_scale="jac",
         max_nfev=max_evaluations,
-        diff_step=1e-4,
+        ftol=1e-6,
+        xtol=1e-6,
     )
     values = problem.values(sol.x)
     parts = problem.residuals_by_segment(sol.x)
-    ci95, corr = _intervals(sol.jac, parts, sol.x, problem)
+    ci95, corr = _intervals(sol.jac, parts, problem)
     rms = {}
     offset = 0
     for log in logs:
@@ -248,9 +304,10 @@ def fit_logs(
 
 
 def _intervals(
-    jac: np.ndarray, parts: list[np.ndarray], x: np.ndarray, problem: _Problem
+    jac: np.ndarray, parts: list[np.ndarray], problem: _Problem
 ) -> tuple[dict[str, float], np.ndarray]:
-    """95 % half-widths and the correlation matrix from the cluster-robust covariance."""
+    """95 % half-widths and the correlation matrix from the cluster-robust covariance (the pieces
+    as clusters)."""
     J = np.asarray(jac)
     A = J.T @ J
     try:
@@ -271,5 +328,4 @@ def _intervals(
     ci = {p: float(t * s * u) for p, s, u in zip(PARAMS, std_x, scale, strict=True)}
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std_x, std_x)
-    del x
     return ci, np.nan_to_num(corr)

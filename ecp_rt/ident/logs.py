@@ -143,12 +143,19 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
         command=command,
         move=move,
         move_kinds=tuple(str(m["move"]) for m in moves),
-        segments=_segments(q, counts, move, [m["move"] == "Dwell" for m in moves], cfg.rate_hz),
+        segments=_segments(
+            q, counts, command, move, [m["move"] == "Dwell" for m in moves], cfg.rate_hz
+        ),
     )
 
 
 def _segments(
-    q: np.ndarray, counts: np.ndarray, move: np.ndarray, is_dwell: list[bool], rate_hz: float
+    q: np.ndarray,
+    counts: np.ndarray,
+    command: np.ndarray,
+    move: np.ndarray,
+    is_dwell: list[bool],
+    rate_hz: float,
 ) -> tuple[Segment, ...]:
     """The fitted pieces of a log.
 
@@ -182,8 +189,18 @@ def _segments(
         out.append(Segment(a, min(b, a + chunk), (rest[0], 0.0, rest[1], 0.0)))
         for c in range(a + chunk, b - 1, chunk):
             v1, v2 = (0.0 if abs(v) < STILL_M_S else float(v) for v in speed[c])
-            out.append(Segment(c, min(b, c + chunk), (smooth[c, 0], v1, smooth[c, 1], v2)))
-    return tuple(seg for seg in out if seg.stop - seg.start > 1)
+            start = (smooth[c, 0], v1, smooth[c, 1], v2)
+            out.append(Segment(c, min(b, c + chunk), start))
+    return tuple(
+        seg for seg in out if seg.stop - seg.start > 1 and _informative(seg, counts, command)
+    )
+
+
+def _informative(seg: Segment, counts: np.ndarray, command: np.ndarray) -> bool:
+    """A piece in which neither cart moved under zero force says nothing: it is left out."""
+    window = slice(seg.start, seg.stop)
+    moved = bool(np.any(np.ptp(counts[window], axis=0) > REST_COUNTS))
+    return moved or bool(np.any(command[window] != 0.0)) or seg.x0[1] != 0.0 or seg.x0[3] != 0.0
 
 
 def check_together(logs: list[ExperimentLog]) -> None:
@@ -196,7 +213,11 @@ def check_together(logs: list[ExperimentLog]) -> None:
             raise _fail(log.path, f"is the same log as {seen[log.sha256]}: give each log once")
         seen[log.sha256] = log.path
         for what, a, b in (
-            ("encoder.counts_per_m", log.config.encoder.counts_per_m, first.config.encoder.counts_per_m),
+            (
+                "encoder.counts_per_m",
+                log.config.encoder.counts_per_m,
+                first.config.encoder.counts_per_m,
+            ),
             ("the sample rate", log.rate_hz, first.rate_hz),
             ("plant.force_scale", log.config.plant.force_scale, first.config.plant.force_scale),
             ("the backend", log.backend, first.backend),

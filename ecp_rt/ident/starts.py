@@ -27,7 +27,6 @@ def _moves(log: ExperimentLog, kind_index: list[int]) -> list[np.ndarray]:
 
 def breakaway_fc1(logs: list[ExperimentLog]) -> float | None:
     """Cart 1's Coulomb level from the break-away ramps (N, as commanded times no scale)."""
-    count = None
     onsets = []
     for log in logs:
         if log.experiment != "breakaway":
@@ -44,7 +43,8 @@ def breakaway_fc1(logs: list[ExperimentLog]) -> float | None:
 
 def gap_edges(logs: list[ExperimentLog], delta_m: float) -> tuple[float, float] | None:
     """``(c, ab)`` from the gap traverses, or None without them."""
-    upper, lower = [], []
+    upper: list[float] = []
+    lower: list[float] = []
     for log in logs:
         if log.experiment != "gap":
             continue

@@ -1,0 +1,83 @@
+"""What a fit produces: the TOML overlay for ``--config`` with its provenance, and the figures of
+measured against simulated positions."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from ecp_rt import __version__
+from ecp_rt.ident.fit import PARAMS, UNITS, FitResult, plant_config, simulate_segment
+from ecp_rt.ident.logs import ExperimentLog
+from ecp_rt.plots import output_dir, pyplot, save_figure
+
+
+def overlay_toml(
+    result: FitResult, logs: list[ExperimentLog], held_out: list[ExperimentLog]
+) -> str:
+    """The ``[plant]`` overlay of the fit: values with units and 95 % intervals as comments, the
+    logs' SHA-256, the residuals and the correlations that matter as a header."""
+    now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    lines = [
+        f"# Identified by `ecp-rt identify fit` (ecp-rt {__version__}) on {now}.",
+        "# Use it as `--config` (merged over the defaults), e.g. `ecp-rt design --config F`.",
+        "# Logs fitted (SHA-256, experiment, added mass, residual RMS in encoder counts):",
+    ]
+    for log in logs:
+        rms = result.residual_rms_counts[str(log.path)]
+        lines.append(
+            f"#   {log.path}  {log.sha256}  {log.experiment}  +{log.added_mass_kg:g} kg  {rms:.2f}"
+        )
+    for log in held_out:
+        rms = result.held_out_rms_counts[str(log.path)]
+        lines.append(
+            f"# Held out (predicted, not fitted): {log.path}  {log.sha256}  {log.experiment}  "
+            f"{rms:.2f} counts RMS"
+        )
+    lines.append(
+        f"# {result.segments} pieces, {result.evaluations} simulations of them all, "
+        f"{result.wall_s:.0f} s; intervals: cluster-robust over the pieces."
+    )
+    pairs = result.strong_correlations()
+    if pairs:
+        lines.append(
+            "# Correlations of the estimates: "
+            + ", ".join(f"{a} ~ {b} {r:+.2f}" for a, b, r in pairs)
+        )
+    lines += ["", "[plant]"]
+    for p in PARAMS:
+        v, ci = result.values[p], result.ci95[p]
+        lines.append(f"{p} = {v:.6g}".ljust(24) + f"# {UNITS[p]}, 95 %: +-{ci:.3g}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_fit(result: FitResult, logs: list[ExperimentLog], out_dir: str | Path) -> list[Path]:
+    """One PNG per log: measured positions of both carts and the fitted model's pieces."""
+    plt = pyplot()
+    out = output_dir(out_dir)
+    paths = []
+    for log in logs:
+        cfg = plant_config(log.config, result.values, log.added_mass_kg)
+        t = np.arange(len(log.q)) / log.rate_hz
+        fig, axes = plt.subplots(2, 1, sharex=True, figsize=(10, 6))
+        for cart, ax in enumerate(axes):
+            ax.plot(t, log.q[:, cart] * 1e3, color="0.6", lw=1.0, label="measured")
+            for k, seg in enumerate(log.segments):
+                sim = simulate_segment(cfg, log, seg, log.delay_samples)
+                ts = t[seg.start + 1 : seg.stop]
+                ax.plot(
+                    ts,
+                    sim[:, cart] * 1e3,
+                    color="C0",
+                    lw=0.8,
+                    label="fitted model" if k == 0 else None,
+                )
+            ax.set_ylabel(f"cart {cart + 1} (mm)")
+            ax.grid(alpha=0.3)
+        axes[0].legend(loc="upper right")
+        axes[0].set_title(f"{log.experiment}: {log.path.name}")
+        axes[-1].set_xlabel("time (s)")
+        paths.append(save_figure(fig, out / f"fit-{log.path.stem}.png"))
+    return paths

@@ -1,0 +1,163 @@
+"""`ecp-rt identify fit` on logs of a rig whose parameters the fit is not told (a sim plant file,
+encoder noise on): the estimates, the overlay, and every way a set of logs can be unfit."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from ecp_rt.cli import main
+from ecp_rt.config import load_config
+
+HIDDEN = {
+    "m1": 1.12,
+    "m2": 1.21,
+    "sigma01": 1.6,
+    "sigma02": 1.9,
+    "fc1": 0.22,
+    "fc2": 0.27,
+    "k": 470.0,
+    "c": 0.0072,
+    "ab": 0.0043,
+    "force_scale": 0.88,
+}
+EXPERIMENTS = ("breakaway", "velocity", "chirp", "gap", "bump")
+
+
+def hidden_rig(path: Path, **changes: float) -> Path:
+    plant = {**HIDDEN, **changes}
+    body = "\n".join(f"{k} = {v!r}" for k, v in plant.items())
+    path.write_text(f"[plant]\n{body}\n[simulation]\nnoise_std_m = 2e-6\nnoise_seed = 7\n")
+    return path
+
+
+def record(tmp: Path, name: str, rig: Path, *extra: str, log: str | None = None) -> Path:
+    out = tmp / (log or f"{name}.mcap")
+    args = ["identify", "run", name, "--fast", "--json", "--log", str(out), "--sim-plant", str(rig)]
+    assert main([*args, *extra]) in (0, 6)
+    return out
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("identify")
+    rig = hidden_rig(tmp / "hidden.toml")
+    out = {name: record(tmp, name, rig) for name in EXPERIMENTS}
+    out["chirp-mass"] = record(tmp, "chirp", rig, "--added-mass-kg", "0.5", log="chirp-mass.mcap")
+    out["held"] = record(tmp, "bump", rig, log="held.mcap")
+    return out
+
+
+def fit(capsys, *args: str) -> tuple[int, str, str]:
+    code = main(["identify", "fit", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.slow
+def test_the_fit_finds_a_rig_it_is_not_told(logs, tmp_path, capsys):
+    """The issue's targets on one hidden rig: masses, k and the force scale within 3 %, viscous
+    and Coulomb friction within 10 % (or 0.02 N), c and a+b within 0.2 mm; intervals for all;
+    the overlay is a working --config; the held-out log is predicted about as well as the fitted
+    ones. (How often the intervals cover the truth is a figure over many rigs:
+    bench/bench_identify.py.)"""
+    out = tmp_path / "rig.toml"
+    fitted = [str(logs[n]) for n in (*EXPERIMENTS, "chirp-mass")]
+    code, text, err = fit(
+        capsys, *fitted, "--hold-out", str(logs["held"]), "-o", str(out), "--json"
+    )
+    assert code == 0, err
+    d = json.loads(text)
+    values, ci = d["values"], d["ci95"]
+    for p in ("m1", "m2", "k", "force_scale"):
+        assert abs(values[p] / HIDDEN[p] - 1) < 0.03, (p, values[p])
+    for p in ("sigma01", "sigma02"):
+        assert abs(values[p] / HIDDEN[p] - 1) < 0.10, (p, values[p])
+    for p in ("fc1", "fc2"):
+        assert abs(values[p] - HIDDEN[p]) < max(0.1 * HIDDEN[p], 0.02), (p, values[p])
+    for p in ("c", "ab"):
+        assert abs(values[p] - HIDDEN[p]) < 2e-4, (p, values[p])
+    assert all(0.0 < ci[p] < abs(HIDDEN[p]) for p in HIDDEN), ci
+    held = d["held_out_rms_counts"][str(logs["held"])]
+    assert held < 3.0 * max(d["residual_rms_counts"].values())
+    overlay = tomllib.loads(out.read_text())
+    assert set(overlay) == {"plant"} and overlay["plant"]["k"] == pytest.approx(values["k"], 1e-5)
+    assert load_config(out).plant.force_scale == pytest.approx(values["force_scale"], 1e-5)
+    for log in fitted:
+        assert log in out.read_text()  # provenance: every log named with its digest
+
+
+def test_without_the_added_mass_the_fit_says_what_to_add(logs, capsys):
+    code, _, err = fit(capsys, *(str(logs[n]) for n in EXPERIMENTS))
+    assert code == 2 and "cannot be separated" in err and "--added-mass-kg" in err
+
+
+def test_without_contact_experiments_the_fit_names_what_is_missing(logs, capsys):
+    code, _, err = fit(capsys, str(logs["breakaway"]), str(logs["chirp"]), str(logs["chirp-mass"]))
+    assert code == 2 and "do not determine" in err
+    assert "identify run gap" in err and "identify run bump" in err
+
+
+def test_a_log_given_twice_is_refused(logs, capsys):
+    code, _, err = fit(capsys, str(logs["chirp"]), str(logs["chirp"]))
+    assert code == 2 and "is the same log as" in err
+
+
+def test_a_controller_run_is_not_an_experiment(tmp_path, capsys):
+    run_log = tmp_path / "run.mcap"
+    assert main(["run", "--fast", "--duration", "0.5", "--log", str(run_log), "--json"]) == 0
+    capsys.readouterr()
+    code, _, err = fit(capsys, str(run_log))
+    assert code == 2 and "not an identification experiment" in err and str(run_log) in err
+
+
+def test_logs_of_different_rigs_are_refused(logs, tmp_path, capsys):
+    other = tmp_path / "other.toml"
+    other.write_text("[encoder]\ncounts_per_m = 200000.0\n")
+    rig = hidden_rig(tmp_path / "hidden.toml")
+    log = record(tmp_path, "gap", rig, "--config", str(other))
+    code, _, err = fit(capsys, str(logs["chirp"]), str(log))
+    assert code == 2 and "encoder.counts_per_m" in err and "different" in err
+
+
+def test_an_unfinished_experiment_is_refused(tmp_path, capsys):
+    near_the_end = tmp_path / "rig.toml"
+    near_the_end.write_text("[setpoint]\nqdo = 0.065\n")
+    rig = hidden_rig(tmp_path / "hidden.toml")
+    log = record(tmp_path, "velocity", rig, "--config", str(near_the_end))
+    code, _, err = fit(capsys, str(log))
+    assert code == 2 and "did not finish" in err
+
+
+def test_a_log_cut_short_is_refused(logs, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    data = logs["gap"].read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    code, _, err = fit(capsys, str(cut))
+    assert code == 2 and "cut short" in err
+
+
+def test_carts_that_never_moved_are_refused(tmp_path, capsys):
+    stuck = hidden_rig(tmp_path / "stuck.toml", fc1=3.0)  # more than the ramps' 2 N
+    log = record(tmp_path, "breakaway", stuck)
+    code, _, err = fit(capsys, str(log))
+    assert code == 2 and "never moved" in err
+
+
+def test_a_saturated_force_is_refused(tmp_path, capsys):
+    weak = tmp_path / "weak.toml"
+    weak.write_text("[actuator]\nforce_limit_n = 1.0\n")
+    rig = hidden_rig(tmp_path / "hidden.toml")
+    log = record(tmp_path, "chirp", rig, "--config", str(weak))
+    code, _, err = fit(capsys, str(log))
+    assert code == 2 and "actuator's limit" in err
+
+
+def test_an_existing_output_is_kept_unless_overwrite(logs, tmp_path, capsys):
+    out = tmp_path / "rig.toml"
+    out.write_text("keep me\n")
+    code, _, err = fit(capsys, str(logs["chirp"]), "-o", str(out))
+    assert code == 4 and "--overwrite" in err and out.read_text() == "keep me\n"
