@@ -28,6 +28,7 @@ import numpy as np
 from ecp_rt.config import load_config
 from ecp_rt.control import FilterCoefficients
 from ecp_rt.design import HinfDesign
+from ecp_rt.errors import UsageError
 from ecp_rt.hal import Units
 from ecp_rt.logread import LogReader, open_log
 from ecp_rt.loop import guard_force
@@ -112,6 +113,13 @@ def replay(
     """
     reader = open_log(path)
     meta = reader.metadata()
+    if "experiment" in meta and controller is None:
+        raise UsageError(
+            f"{path} is an identification experiment "
+            f"({meta['experiment'].get('name', '?')}), not a controller run: there is no "
+            "controller to replay (fit it with `ecp-rt identify fit`, or pass --controller to "
+            "replay one on its measurements)"
+        )
     cfg_log = logged_config(reader)
     run = meta.get("run", {})
     name = controller or run.get("controller")

@@ -129,3 +129,10 @@ def test_a_track_path_ends_at_its_distance_at_rest(distance):
     assert np.all(np.diff(offsets) * np.sign(distance) >= -1e-15)  # monotone
     ctx.t = end + move.settle_s
     assert move.force(ctx) is None
+
+
+def test_replay_of_an_experiment_says_there_is_no_controller(tmp_path, capsys):
+    _, _, log = run(tmp_path, capsys, "chirp")
+    assert main(["replay", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert "identification experiment" in err and "identify fit" in err

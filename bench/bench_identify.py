@@ -1,0 +1,127 @@
+"""Identification on rigs the fit is not told: the figures of the commissioning targets.
+
+For each of ``--rigs`` random rigs (seeded; m1, m2 +-30 %, sigma and Fc +-50 %, k +-30 %, c 5-20
+mm, a+b 3-7 mm, force scale +-20 %, 2 um encoder noise), the experiments of `ecp-rt identify plan`
+run on the sim backend with that rig as a `--sim-plant` file (the chirp twice, once with 0.5 kg
+added), then `identify fit` on the logs. It prints, per parameter, the median and largest error, on
+how many rigs the target holds and on how many the true value lies inside the 95 % interval; then
+the rig time of the experiments and the fit's wall time (median, max). Usage:
+
+    python bench/bench_identify.py --rigs 10 [--seed 1] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ecp_rt.daemon import RunOptions, run_daemon
+from ecp_rt.ident.experiments import EXPERIMENTS
+from ecp_rt.ident.fit import PARAMS, fit_logs
+from ecp_rt.ident.logs import load_experiment_log
+from ecp_rt.ident.starts import starting_values
+
+NOMINAL = {"m1": 1.3, "m2": 1.0, "sigma01": 2.0, "sigma02": 1.5, "fc1": 0.3, "fc2": 0.2, "k": 400.0}
+SPREAD = {"m1": 0.3, "m2": 0.3, "sigma01": 0.5, "sigma02": 0.5, "fc1": 0.5, "fc2": 0.5, "k": 0.3}
+ADDED_MASS_KG = 0.5
+
+
+def target_met(p: str, true: float, fitted: float) -> bool:
+    """The issue's targets: 3 % (masses, k, force scale), 10 % (viscous), 10 % or 0.02 N
+    (Coulomb), 0.2 mm (c, a+b)."""
+    err = abs(fitted - true)
+    if p in ("m1", "m2", "k", "force_scale"):
+        return err <= 0.03 * true
+    if p in ("sigma01", "sigma02"):
+        return err <= 0.10 * true
+    if p in ("fc1", "fc2"):
+        return err <= max(0.10 * true, 0.02)
+    return err <= 2e-4
+
+
+def random_rig(rng: np.random.Generator) -> dict[str, float]:
+    rig = {p: v * (1.0 + SPREAD[p] * rng.uniform(-1.0, 1.0)) for p, v in NOMINAL.items()}
+    rig["c"] = float(rng.uniform(0.005, 0.020))
+    rig["ab"] = float(rng.uniform(0.003, 0.007))
+    rig["force_scale"] = float(1.0 + 0.2 * rng.uniform(-1.0, 1.0))
+    return rig
+
+
+def identify(rig: dict[str, float], tmp: Path, seed: int) -> tuple[dict, float]:
+    hidden = tmp / "rig.toml"
+    body = "\n".join(f"{k} = {v!r}" for k, v in rig.items())
+    hidden.write_text(f"[plant]\n{body}\n[simulation]\nnoise_std_m = 2e-6\nnoise_seed = {seed}\n")
+    runs = [(name, 0.0) for name in EXPERIMENTS] + [("chirp", ADDED_MASS_KG)]
+    paths, rig_time = [], 0.0
+    for i, (name, mass) in enumerate(runs):
+        path = tmp / f"{i}-{name}.mcap"
+        opts = RunOptions(
+            mode="fast",
+            duration_s=EXPERIMENTS[name].max_duration_s + 1.0,
+            experiment=name,
+            added_mass_kg=mass,
+            sim_plant=str(hidden),
+            log_path=str(path),
+        )
+        summary = run_daemon(opts)
+        if summary.exit_code != 0:
+            raise RuntimeError(f"{name}: {summary.data['stop_reason']}")
+        rig_time += summary.data["board_time_s"]
+        paths.append(path)
+    logs = [load_experiment_log(p) for p in paths]
+    result = fit_logs(logs, starting_values(logs))
+    return result.as_dict(), rig_time
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rigs", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", action="store_true", help="one JSON line per rig, then the summary")
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    errors: dict[str, list[float]] = {p: [] for p in PARAMS}
+    met = dict.fromkeys(PARAMS, 0)
+    covered = dict.fromkeys(PARAMS, 0)
+    rig_times, walls = [], []
+    for n in range(args.rigs):
+        rig = random_rig(rng)
+        with tempfile.TemporaryDirectory() as tmp:
+            fitted, rig_time = identify(rig, Path(tmp), seed=n + 1)
+        rig_times.append(rig_time)
+        walls.append(fitted["wall_s"])
+        for p in PARAMS:
+            true, value, ci = rig[p], fitted["values"][p], fitted["ci95"][p]
+            errors[p].append(abs(value - true) / (1.0 if p in ("c", "ab") else true))
+            met[p] += target_met(p, true, value)
+            covered[p] += abs(value - true) <= ci
+        if args.json:
+            print(json.dumps({"rig": rig, "fit": fitted, "rig_time_s": rig_time}), flush=True)
+        else:
+            print(f"rig {n + 1}/{args.rigs}: fit {fitted['wall_s']:.0f} s", flush=True)
+    print(f"\n{args.rigs} rigs (seed {args.seed}); error: relative, c and ab in mm")
+    print(f"{'parameter':12s} {'median err':>11s} {'max err':>9s} {'target':>7s} {'in 95 %':>8s}")
+    for p in PARAMS:
+        e = np.array(errors[p])
+        unit, k = ("mm", 1e3) if p in ("c", "ab") else ("%", 100.0)
+        print(
+            f"{p:12s} {np.median(e) * k:8.3f} {unit:2s} {e.max() * k:6.3f} {unit:2s} "
+            f"{met[p]:3d}/{args.rigs} {covered[p]:4d}/{args.rigs}"
+        )
+    print(
+        f"rig time of the experiments: median {statistics.median(rig_times):.1f} s, "
+        f"max {max(rig_times):.1f} s (target <= 180 s)"
+    )
+    print(
+        f"fit wall time: median {statistics.median(walls):.1f} s, max {max(walls):.1f} s "
+        "(target <= 60 s)"
+    )
+
+
+if __name__ == "__main__":
+    main()
