@@ -5,7 +5,9 @@ mm, a+b 3-7 mm, force scale +-20 %, 2 um encoder noise), the experiments of `ecp
 run on the sim backend with that rig as a `--sim-plant` file (the chirp twice, once with 0.5 kg
 added), then `identify fit` on the logs. It prints, per parameter, the median and largest error, on
 how many rigs the target holds and on how many the true value lies inside the 95 % interval; then
-the rig time of the experiments and the fit's wall time (median, max). Usage:
+the rig time of the experiments and the fit's wall time (median, max); and the closed loop on the
+true rig (both scenarios, 20 s, strict settling): the H-infinity controller designed from the fit
+against one designed from the true parameters. Usage:
 
     python bench/bench_identify.py --rigs 10 [--seed 1] [--json]
 """
@@ -20,11 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ecp_rt.config import load_config
 from ecp_rt.daemon import RunOptions, run_daemon
+from ecp_rt.design import design_from_config
 from ecp_rt.ident.experiments import EXPERIMENTS
 from ecp_rt.ident.fit import PARAMS, fit_logs
 from ecp_rt.ident.logs import load_experiment_log
 from ecp_rt.ident.starts import starting_values
+from ecp_rt.scenarios import make_controller, simulate
+from ecp_rt.sweep.metrics import run_metrics
 
 NOMINAL = {"m1": 1.3, "m2": 1.0, "sigma01": 2.0, "sigma02": 1.5, "fc1": 0.3, "fc2": 0.2, "k": 400.0}
 SPREAD = {"m1": 0.3, "m2": 0.3, "sigma01": 0.5, "sigma02": 0.5, "fc1": 0.5, "fc2": 0.5, "k": 0.3}
@@ -78,6 +84,21 @@ def identify(rig: dict[str, float], tmp: Path, seed: int) -> tuple[dict, float]:
     return result.as_dict(), rig_time
 
 
+def closed_loop_settling(rig: dict[str, float], believed: dict[str, float]) -> list[float | None]:
+    """Strict settling times (s; None: never) of the true ``rig`` under the H-infinity controller
+    designed from the ``believed`` plant, both scenarios."""
+    base = load_config()
+    true_cfg = base.with_overrides({"plant": rig}, "true rig")
+    cfg = base.with_overrides({"plant": believed}, "believed rig")
+    design = design_from_config(cfg)
+    out = []
+    for scenario in ("unperturbed", "perturbed"):
+        controller = make_controller("hinf", cfg, design)
+        t, x4, force = simulate(true_cfg, controller, scenario, 20.0, cfg.plant.force_scale)
+        out.append(run_metrics(t, x4, force).settling_time_s)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rigs", type=int, default=10)
@@ -89,6 +110,8 @@ def main() -> None:
     met = dict.fromkeys(PARAMS, 0)
     covered = dict.fromkeys(PARAMS, 0)
     rig_times, walls = [], []
+    ratios: list[float] = []
+    unsettled = 0
     for n in range(args.rigs):
         rig = random_rig(rng)
         with tempfile.TemporaryDirectory() as tmp:
@@ -100,8 +123,16 @@ def main() -> None:
             errors[p].append(abs(value - true) / (1.0 if p in ("c", "ab") else true))
             met[p] += target_met(p, true, value)
             covered[p] += abs(value - true) <= ci
+        from_fit = closed_loop_settling(rig, fitted["values"])
+        from_truth = closed_loop_settling(rig, rig)
+        for a, b in zip(from_fit, from_truth, strict=True):
+            if a is None or b is None:
+                unsettled += 1
+            else:
+                ratios.append(a / b)
         if args.json:
-            print(json.dumps({"rig": rig, "fit": fitted, "rig_time_s": rig_time}), flush=True)
+            line = {"rig": rig, "fit": fitted, "rig_time_s": rig_time, "settling_s": from_fit}
+            print(json.dumps({**line, "settling_true_design_s": from_truth}), flush=True)
         else:
             print(f"rig {n + 1}/{args.rigs}: fit {fitted['wall_s']:.0f} s", flush=True)
     print(f"\n{args.rigs} rigs (seed {args.seed}); error: relative, c and ab in mm")
@@ -121,6 +152,13 @@ def main() -> None:
         f"fit wall time: median {statistics.median(walls):.1f} s, max {max(walls):.1f} s "
         "(target <= 60 s)"
     )
+    within = sum(1 for r in ratios if abs(r - 1.0) <= 0.10)
+    if ratios:
+        print(
+            "closed loop on the true rig, settling designed from the fit / from the truth: median "
+            f"{statistics.median(ratios):.3f}, range {min(ratios):.3f}-{max(ratios):.3f}; within "
+            f"10 %: {within} of {len(ratios) + unsettled} runs ({unsettled} did not settle)"
+        )
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ecp_rt.cliargs import EPILOG_UNITS
 from ecp_rt.cliargs import print_json as _print_json
@@ -70,28 +71,42 @@ def cmd_fit(args: argparse.Namespace) -> int:
     """``ecp-rt identify fit``: the plant's parameters from experiment logs."""
     from pathlib import Path
 
-    from ecp_rt.errors import OutputError
+    from ecp_rt.errors import OutputError, UsageError
     from ecp_rt.ident.fit import PARAMS, UNITS, fit_logs
     from ecp_rt.ident.logs import check_together, load_experiment_log
-    from ecp_rt.ident.report import overlay_toml, plot_fit
+    from ecp_rt.ident.report import overlay_toml, plot_fit, sweep_toml
     from ecp_rt.ident.starts import starting_values
 
     out = Path(args.output) if args.output else None
-    if out is not None and out.exists() and not args.overwrite:
-        raise OutputError(f"{out} exists; give --overwrite to replace it")
+    sweep = Path(args.sweep) if args.sweep else None
+    if sweep is not None and out is None:
+        raise UsageError("--sweep needs -o: the sweep's controllers use the written overlay")
+    for path in (out, sweep):
+        if path is not None and path.exists() and not args.overwrite:
+            raise OutputError(f"{path} exists; give --overwrite to replace it")
     logs = [load_experiment_log(p) for p in args.logs]
     held = [load_experiment_log(p) for p in args.hold_out]
     check_together(logs + held)
     result = fit_logs(logs, starting_values(logs), held, max_evaluations=args.max_evaluations)
     text = overlay_toml(result, logs, held)
-    if out is not None:
+    writes = [(out, text)] if out is not None else []
+    if sweep is not None and out is not None:
+        writes.append((sweep, sweep_toml(result, out, sweep)))
+    for path, content in writes:
         try:
-            out.write_text(text, encoding="utf-8")
+            path.write_text(content, encoding="utf-8")
         except OSError as e:
-            raise OutputError(f"cannot write {out}: {e.strerror or e}") from None
+            raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
     plots = [str(p) for p in plot_fit(result, logs + held, args.plot)] if args.plot else []
     if args.json:
-        _print_json({**result.as_dict(), "output": str(out) if out else None, "plots": plots})
+        _print_json(
+            {
+                **result.as_dict(),
+                "output": str(out) if out else None,
+                "sweep": str(sweep) if sweep else None,
+                "plots": plots,
+            }
+        )
         return 0
     if out is None:
         print(text, end="")
@@ -99,9 +114,17 @@ def cmd_fit(args: argparse.Namespace) -> int:
     for p in PARAMS:
         v, ci = result.values[p], result.ci95[p]
         print(f"{p:12s} {v:12.6g} +- {ci:<10.3g} {UNITS[p]}")
-    for path, rms in result.held_out_rms_counts.items():
-        print(f"held out     {path}: {rms:.2f} counts RMS")
+    for held_path, rms in result.held_out_rms_counts.items():
+        print(f"held out     {held_path}: {rms:.2f} counts RMS")
     print(f"wrote {out} ({result.segments} pieces, {result.wall_s:.0f} s)")
+    if not result.converged:
+        print(
+            "ecp-rt: warning: the fit stopped at --max-evaluations before converging; rerun "
+            "with a larger limit",
+            file=sys.stderr,
+        )
+    if sweep is not None:
+        print(f"wrote {sweep}: `ecp-rt sweep {sweep}` checks the controller over the intervals")
     return 0
 
 
@@ -170,6 +193,12 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "repeatable",
     )
     q.add_argument("--plot", metavar="DIR", help="measured vs simulated, one PNG per log, into DIR")
+    q.add_argument(
+        "--sweep",
+        metavar="F.toml",
+        help="also write a sweep file over the 95 %% intervals (with -o): `ecp-rt sweep F.toml` "
+        "then runs the controller designed from the overlay on rigs within them",
+    )
     q.add_argument(
         "--max-evaluations",
         type=int,

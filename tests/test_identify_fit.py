@@ -11,6 +11,7 @@ import pytest
 
 from ecp_rt.cli import main
 from ecp_rt.config import load_config
+from ecp_rt.sweep.spec import load_sweep
 
 HIDDEN = {
     "m1": 1.12,
@@ -66,9 +67,9 @@ def test_the_fit_finds_a_rig_it_is_not_told(logs, tmp_path, capsys):
     bench/bench_identify.py.)"""
     out = tmp_path / "rig.toml"
     fitted = [str(logs[n]) for n in (*EXPERIMENTS, "chirp-mass")]
-    code, text, err = fit(
-        capsys, *fitted, "--hold-out", str(logs["held"]), "-o", str(out), "--json"
-    )
+    held = ["--hold-out", str(logs["held"])]
+    sweep = tmp_path / "check.toml"
+    code, text, err = fit(capsys, *fitted, *held, "-o", str(out), "--sweep", str(sweep), "--json")
     assert code == 0, err
     d = json.loads(text)
     values, ci = d["values"], d["ci95"]
@@ -88,6 +89,14 @@ def test_the_fit_finds_a_rig_it_is_not_told(logs, tmp_path, capsys):
     assert load_config(out).plant.force_scale == pytest.approx(values["force_scale"], 1e-5)
     for log in fitted:
         assert log in out.read_text()  # provenance: every log named with its digest
+    # the sweep over the intervals: the overlay's controller on rigs drawn within them
+    check = load_sweep(sweep)
+    assert check.nominal.plant.k == pytest.approx(values["k"], 1e-5)
+    for draw in check.vary:
+        name = str(draw.key).removeprefix("plant.")
+        lo, hi = draw.numbers
+        assert lo <= HIDDEN[name] + ci[name] and hi >= HIDDEN[name] - ci[name]
+        assert hi - lo == pytest.approx(2 * ci[name], rel=1e-4, abs=1e-9)
 
 
 def test_without_the_added_mass_the_fit_says_what_to_add(logs, capsys):

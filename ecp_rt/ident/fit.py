@@ -61,6 +61,7 @@ class FitResult:
     residual_rms_counts: dict[str, float]  # per log path
     held_out_rms_counts: dict[str, float] = field(default_factory=dict)
     cost: float = 0.0
+    converged: bool = True  # False: the solver stopped at its evaluation limit
     evaluations: int = 0
     segments: int = 0
     wall_s: float = 0.0
@@ -86,6 +87,7 @@ class FitResult:
             "residual_rms_counts": self.residual_rms_counts,
             "held_out_rms_counts": self.held_out_rms_counts,
             "cost": self.cost,
+            "converged": self.converged,
             "evaluations": self.evaluations,
             "segments": self.segments,
             "wall_s": self.wall_s,
@@ -297,6 +299,7 @@ def fit_logs(
         residual_rms_counts=rms,
         held_out_rms_counts=held,
         cost=float(sol.cost),
+        converged=bool(sol.status > 0),
         evaluations=problem.evaluations,
         segments=len(parts),
         wall_s=time.perf_counter() - t0,

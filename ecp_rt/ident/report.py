@@ -40,6 +40,11 @@ def overlay_toml(
         f"# {result.segments} pieces, {result.evaluations} simulations of them all, "
         f"{result.wall_s:.0f} s; intervals: cluster-robust over the pieces."
     )
+    if not result.converged:
+        lines.append(
+            "# WARNING: the solver stopped at its evaluation limit before converging; "
+            "rerun with a larger --max-evaluations"
+        )
     pairs = result.strong_correlations()
     if pairs:
         lines.append(
@@ -50,6 +55,36 @@ def overlay_toml(
     for p in PARAMS:
         v, ci = result.values[p], result.ci95[p]
         lines.append(f"{p} = {v:.6g}".ljust(24) + f"# {UNITS[p]}, 95 %: +-{ci:.3g}")
+    return "\n".join(lines) + "\n"
+
+
+SWEEP_RIGS = 200  # rigs of the sweep over the identified intervals
+
+
+def sweep_toml(result: FitResult, overlay: Path, sweep_path: Path) -> str:
+    """A sweep file (`ecp-rt sweep`) over the fit's 95 % intervals: every plant parameter drawn
+    uniformly within its interval, the controllers designed from the overlay, both scenarios."""
+    try:
+        config = overlay.resolve().relative_to(sweep_path.resolve().parent)
+    except ValueError:
+        config = overlay.resolve()
+    lines = [
+        "# Rigs within the 95 % intervals of `ecp-rt identify fit`: is the controller designed",
+        f"# from {overlay.name} safe on all of them? Run: ecp-rt sweep {sweep_path.name} --json",
+        "[sweep]",
+        f"rigs = {SWEEP_RIGS}",
+        "seed = 1",
+        "duration_s = 20.0",
+        'controllers = ["hinf"]',
+        'scenarios = ["unperturbed", "perturbed"]',
+        f'config = "{config}"',
+        "",
+        "[vary]",
+    ]
+    for p in PARAMS:
+        v, ci = result.values[p], result.ci95[p]
+        lo = max(v - ci, 1e-9 if p != "ab" else 0.0)
+        lines.append(f'"plant.{p}" = {{uniform = [{lo:.10g}, {v + ci:.10g}]}}')
     return "\n".join(lines) + "\n"
 
 

@@ -18,6 +18,7 @@ from scipy.signal import savgol_filter
 from ecp_rt.ident.logs import ExperimentLog
 
 _MOVED_COUNTS = 2.5  # a cart that moved more than this from its rest has broken away
+_LEFT_EDGE_M = 2e-3  # a traverse meets the far edge only after cart 1 has gone this far
 
 
 def _moves(log: ExperimentLog, kind_index: list[int]) -> list[np.ndarray]:
@@ -53,12 +54,17 @@ def gap_edges(logs: list[ExperimentLog], delta_m: float) -> tuple[float, float] 
             if at.size < 2:
                 continue
             q = log.q[at]
-            moved = np.nonzero(np.abs(q[:, 1] - q[0, 1]) > _MOVED_COUNTS * count)[0]
-            if not moved.size:
+            way = np.sign(q[-1, 0] - q[0, 0])  # the traverse's direction
+            # the contact: cart 2 pushed the traverse's way once cart 1 has left the edge it
+            # started from (not cart 2 settling from the last traverse)
+            pushed = (q[:, 1] - q[0, 1]) * way > _MOVED_COUNTS * count
+            away = np.abs(q[:, 0] - q[0, 0]) > _LEFT_EDGE_M
+            moved = np.nonzero(pushed & away)[0]
+            if not moved.size or way == 0.0:
                 continue
             i = moved[0]
             d = float(q[i, 0] - q[i, 1])
-            (upper if q[i, 0] > q[0, 0] else lower).append(d)
+            (upper if way > 0 else lower).append(d)
     if not (upper and lower):
         return None
     up, low = float(np.median(upper)), float(np.median(lower))
