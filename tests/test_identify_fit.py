@@ -52,6 +52,13 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
+def record_on(tmp: Path, name: str, config: str) -> Path:
+    """``name`` recorded on the hidden rig with a model configuration of ``config`` (TOML)."""
+    model = tmp / "model.toml"
+    model.write_text(config)
+    return record(tmp, name, hidden_rig(tmp / "hidden.toml"), "--config", str(model))
+
+
 def fit(capsys, *args: str) -> tuple[int, str, str]:
     code = main(["identify", "fit", *args])
     out, err = capsys.readouterr()
@@ -124,19 +131,13 @@ def test_a_controller_run_is_not_an_experiment(tmp_path, capsys):
 
 
 def test_logs_of_different_rigs_are_refused(logs, tmp_path, capsys):
-    other = tmp_path / "other.toml"
-    other.write_text("[encoder]\ncounts_per_m = 200000.0\n")
-    rig = hidden_rig(tmp_path / "hidden.toml")
-    log = record(tmp_path, "gap", rig, "--config", str(other))
+    log = record_on(tmp_path, "gap", "[encoder]\ncounts_per_m = 200000.0\n")
     code, _, err = fit(capsys, str(logs["chirp"]), str(log))
     assert code == 2 and "encoder.counts_per_m" in err and "different" in err
 
 
 def test_an_unfinished_experiment_is_refused(tmp_path, capsys):
-    near_the_end = tmp_path / "rig.toml"
-    near_the_end.write_text("[setpoint]\nqdo = 0.065\n")
-    rig = hidden_rig(tmp_path / "hidden.toml")
-    log = record(tmp_path, "velocity", rig, "--config", str(near_the_end))
+    log = record_on(tmp_path, "velocity", "[setpoint]\nqdo = 0.065\n")  # cart 2 meets the limit
     code, _, err = fit(capsys, str(log))
     assert code == 2 and "did not finish" in err
 
@@ -157,10 +158,7 @@ def test_carts_that_never_moved_are_refused(tmp_path, capsys):
 
 
 def test_a_saturated_force_is_refused(tmp_path, capsys):
-    weak = tmp_path / "weak.toml"
-    weak.write_text("[actuator]\nforce_limit_n = 1.0\n")
-    rig = hidden_rig(tmp_path / "hidden.toml")
-    log = record(tmp_path, "chirp", rig, "--config", str(weak))
+    log = record_on(tmp_path, "chirp", "[actuator]\nforce_limit_n = 1.0\n")
     code, _, err = fit(capsys, str(log))
     assert code == 2 and "actuator's limit" in err
 

@@ -183,8 +183,8 @@ class _Problem:
             [values[p] / (_AB_UNIT if p == "ab" else self.start[p]) for p in PARAMS], dtype=float
         )
 
-    def _configs(self, values: dict[str, float]) -> dict[int, RigConfig]:
-        return {id(log): plant_config(log.config, values, log.added_mass_kg) for log in self.logs}
+    def _configs(self, values: dict[str, float], logs: list[ExperimentLog]) -> dict[int, RigConfig]:
+        return {id(log): plant_config(log.config, values, log.added_mass_kg) for log in logs}
 
     def _piece(
         self, log: ExperimentLog, seg: Segment, values: dict[str, float], cfg: RigConfig
@@ -206,7 +206,7 @@ class _Problem:
     ) -> list[np.ndarray]:
         values = self.values(x)
         pieces = self.pieces if logs is None else [(lg, sg) for lg in logs for sg in lg.segments]
-        cfgs = {id(lg): plant_config(lg.config, values, lg.added_mass_kg) for lg, _ in pieces}
+        cfgs = self._configs(values, logs if logs is not None else self.logs)
         out = [self._piece(log, seg, values, cfgs[id(log)]) for log, seg in pieces]
         self.evaluations += 1
         if logs is None:
@@ -230,7 +230,7 @@ class _Problem:
             xi = x.copy()
             xi[i] += h
             values = self.values(xi)
-            cfgs = self._configs(values)
+            cfgs = self._configs(values, self.logs)
             for k, (log, seg) in enumerate(self.pieces):
                 if name in CONTACT_PARAMS and not self._contact[k]:
                     continue
@@ -240,11 +240,10 @@ class _Problem:
         return J
 
 
-def bounds(start: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+def bounds() -> tuple[np.ndarray, np.ndarray]:
     """Scaled bounds: each positive parameter within 1/20 to 20 times its start; ab 0 to 50 mm."""
     lo = np.array([0.0 if p == "ab" else 0.05 for p in PARAMS])
     hi = np.array([50.0 if p == "ab" else 20.0 for p in PARAMS])
-    del start
     return lo, hi
 
 
@@ -263,7 +262,7 @@ def fit_logs(
             raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
     problem = _Problem(logs, start)
     x0 = problem.scaled(start)
-    lo, hi = bounds(start)
+    lo, hi = bounds()
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
     sol = so.least_squares(
         problem.residuals,

@@ -12,6 +12,8 @@ fit astray; what no closed form gives starts at the logged configuration's (nomi
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 from scipy.signal import savgol_filter
 
@@ -26,19 +28,27 @@ def _moves(log: ExperimentLog, kind_index: list[int]) -> list[np.ndarray]:
     return [np.nonzero(log.move == i)[0] for i in kind_index]
 
 
+def _experiment_moves(
+    logs: list[ExperimentLog], experiment: str, kind: str
+) -> Iterator[tuple[ExperimentLog, float, np.ndarray]]:
+    """``(log, one encoder count in m, sample indices)`` of every move of ``kind`` (two samples
+    or more) in the logs of ``experiment``."""
+    for log in logs:
+        if log.experiment != experiment:
+            continue
+        count = 1.0 / log.config.encoder.counts_per_m
+        for at in _moves(log, log.move_indices(kind)):
+            if at.size >= 2:
+                yield log, count, at
+
+
 def breakaway_fc1(logs: list[ExperimentLog]) -> float | None:
     """Cart 1's Coulomb level from the break-away ramps (N, as commanded times no scale)."""
     onsets = []
-    for log in logs:
-        if log.experiment != "breakaway":
-            continue
-        count = 1.0 / log.config.encoder.counts_per_m
-        for at in _moves(log, log.move_indices("BreakAway")):
-            if at.size < 2:
-                continue
-            moved = np.nonzero(np.abs(log.q[at, 0] - log.q[at[0], 0]) > _MOVED_COUNTS * count)[0]
-            if moved.size and at[moved[0]] > 0:
-                onsets.append(abs(float(log.command[at[moved[0]] - 1])))
+    for log, count, at in _experiment_moves(logs, "breakaway", "BreakAway"):
+        moved = np.nonzero(np.abs(log.q[at, 0] - log.q[at[0], 0]) > _MOVED_COUNTS * count)[0]
+        if moved.size and at[moved[0]] > 0:
+            onsets.append(abs(float(log.command[at[moved[0]] - 1])))
     return float(np.median(onsets)) if onsets else None
 
 
@@ -46,25 +56,19 @@ def gap_edges(logs: list[ExperimentLog], delta_m: float) -> tuple[float, float] 
     """``(c, ab)`` from the gap traverses, or None without them."""
     upper: list[float] = []
     lower: list[float] = []
-    for log in logs:
-        if log.experiment != "gap":
+    for log, count, at in _experiment_moves(logs, "gap", "Track"):
+        q = log.q[at]
+        way = np.sign(q[-1, 0] - q[0, 0])  # the traverse's direction
+        # the contact: cart 2 pushed the traverse's way once cart 1 has left the edge it
+        # started from (not cart 2 settling from the last traverse)
+        pushed = (q[:, 1] - q[0, 1]) * way > _MOVED_COUNTS * count
+        away = np.abs(q[:, 0] - q[0, 0]) > _LEFT_EDGE_M
+        moved = np.nonzero(pushed & away)[0]
+        if not moved.size or way == 0.0:
             continue
-        count = 1.0 / log.config.encoder.counts_per_m
-        for at in _moves(log, log.move_indices("Track")):
-            if at.size < 2:
-                continue
-            q = log.q[at]
-            way = np.sign(q[-1, 0] - q[0, 0])  # the traverse's direction
-            # the contact: cart 2 pushed the traverse's way once cart 1 has left the edge it
-            # started from (not cart 2 settling from the last traverse)
-            pushed = (q[:, 1] - q[0, 1]) * way > _MOVED_COUNTS * count
-            away = np.abs(q[:, 0] - q[0, 0]) > _LEFT_EDGE_M
-            moved = np.nonzero(pushed & away)[0]
-            if not moved.size or way == 0.0:
-                continue
-            i = moved[0]
-            d = float(q[i, 0] - q[i, 1])
-            (upper if way > 0 else lower).append(d)
+        i = moved[0]
+        d = float(q[i, 0] - q[i, 1])
+        (upper if way > 0 else lower).append(d)
     if not (upper and lower):
         return None
     up, low = float(np.median(upper)), float(np.median(lower))
