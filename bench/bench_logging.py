@@ -75,6 +75,7 @@ def realistic_run(seconds: float = 60.0, seed: int = 1) -> list[Sample]:
                 n,
                 (c1, c2),
                 qm,
+                (qdi, qdo),
                 tuple(xi),
                 tau_d,
                 u,

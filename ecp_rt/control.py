@@ -57,6 +57,8 @@ class ControlOutput(NamedTuple):
         float, float, float, float, float
     ]  # state estimate the control law used (error coordinates);
     # x3 is the measured integral of x4 when controller.integral = "measured", else the filter's xi3
+    ref: tuple[float, float] = (math.nan, math.nan)
+    # m, the set points of cart 1 and cart 2 this step regulated to (NaN: the controller has none)
 
 
 class Controller(Protocol):
@@ -344,7 +346,14 @@ class HinfController:
             if f2 or f5:
                 nxt = [v + b2 * f2 + b5 * f5 for v, b2, b5 in zip(nxt, g2, g5)]
         self._xi = nxt
-        return ControlOutput(tau_cmd, tau, tau_d, tau_cmd - tau_d, (x1, x2, x3u, x4, x5))
+        return ControlOutput(
+            tau_cmd,
+            tau,
+            tau_d,
+            tau_cmd - tau_d,
+            (x1, x2, x3u, x4, x5),
+            (self.qdi + shift + ref.offset, self.qdo + ref.offset),
+        )
 
 
 class PIController:
@@ -374,7 +383,9 @@ class PIController:
         # integrate unless saturated and winding further
         if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
             self._integral = integral + e4 * self._dt
-        return ControlOutput(tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0))
+        return ControlOutput(
+            tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0), (math.nan, self.qdo)
+        )
 
 
 class PIDController:
@@ -415,4 +426,6 @@ class PIDController:
         tau = _clip(tau_cmd, self.force_limit)
         if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
             self._integral = integral + e4 * self._dt
-        return ControlOutput(tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, self._v))
+        return ControlOutput(
+            tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, self._v), (math.nan, self.qdo)
+        )

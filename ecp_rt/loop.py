@@ -54,6 +54,7 @@ if TYPE_CHECKING:
 
 _U32 = 0xFFFFFFFF
 _NAN = math.nan
+_NAN2 = (_NAN, _NAN)
 _NAN5 = (_NAN, _NAN, _NAN, _NAN, _NAN)
 # 1 us bins up to 100 ms; longer values land in the last bin (the maximum is exact)
 _HIST_BINS = 100_000
@@ -446,6 +447,7 @@ class ControlLoop:
                             s.seq,
                             s.counts,
                             (q1, q2),
+                            out.ref,
                             out.xi,
                             out.tau_d,
                             out.u,
@@ -598,6 +600,7 @@ class ControlLoop:
                     s.seq,
                     s.counts,
                     q,
+                    _NAN2,
                     _NAN5,
                     _NAN,
                     _NAN,

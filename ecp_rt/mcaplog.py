@@ -5,15 +5,21 @@ about a microsecond and never blocks); a writer thread drains the queue into a c
 zstd-compressed MCAP file. A full queue drops the sample, counts it and reports the count as a
 ``drop`` event in the log, so a loss is never silent.
 
-Channels (both self-describing, Foxglove plots them):
+Channels (all self-describing; Foxglove plots and browses them):
 
 - ``/sample``: schema ``ecp_rt/msg/Sample`` (``ros2msg``), encoding ``cdr`` (little-endian,
   hand-packed with :mod:`struct`); one message per loop tick, see :data:`SAMPLE_MSGDEF`.
   Times, positions and forces are float64, so a replay sees the exact logged values.
-- ``/event``: JSON with a JSON Schema: ``{"t_host_s": float, "kind": str, "detail": "<json>"}``.
+- ``/event``: JSON with a JSON Schema: ``{"t_host_s": float, "kind": str, "detail": {...}}``,
+  the detail a JSON object whose fields can be browsed.
+- ``/log``: the same events as ``foxglove.Log`` (JSON), for Foxglove's Log panel: a level (info,
+  warning for overruns and losses, error for faults) and a one-line message.
+- ``/status``: the board's status bits by name, ``{"t_host_s", "seq", "bits", "names",
+  "<BIT>": bool, ...}``, once at the first sample and at every change.
 
-Message ``log_time`` is the host monotonic time of the sample in ns (``publish_time`` equals it);
-the ``recording`` metadata record pairs that clock with the wall clock at open.
+Message ``log_time`` (and ``publish_time``) is UTC in ns: the wall clock at open plus the host
+monotonic time since. The monotonic time ``t_host_s`` and the board time ``t_board_s`` stay fields
+of every message; the ``recording`` metadata record holds the pairing.
 
 Durability: chunks are sized for ``max_loss_s`` of samples at ``rate_hz`` and the file is flushed
 to the OS after every drain, so a process killed with SIGKILL leaves a file that
@@ -43,11 +49,15 @@ from mcap.writer import CompressionType, Writer
 
 from ecp_rt import __version__
 from ecp_rt.errors import LogError
+from ecp_rt.hal import Status
 from ecp_rt.sample import SAMPLE_MSGDEF, SAMPLE_SCHEMA_NAME, SAMPLE_STRUCT, Sample, pack_sample
 
 SAMPLE_TOPIC = "/sample"
 EVENT_TOPIC = "/event"
+LOG_TOPIC = "/log"
+STATUS_TOPIC = "/status"
 EVENT_SCHEMA_NAME = "ecp_rt.Event"
+STATUS_SCHEMA_NAME = "ecp_rt.Status"
 
 EVENT_JSON_SCHEMA = {
     "title": EVENT_SCHEMA_NAME,
@@ -56,9 +66,49 @@ EVENT_JSON_SCHEMA = {
     "properties": {
         "t_host_s": {"type": "number", "description": "host monotonic time [s]"},
         "kind": {"type": "string"},
-        "detail": {"type": "string", "description": "JSON object with the event's details"},
+        "detail": {"type": "object", "description": "the event's details"},
     },
     "required": ["t_host_s", "kind", "detail"],
+}
+
+# foxglove.Log of the Foxglove schemas (JSON encoding): what Foxglove's Log panel shows.
+FOXGLOVE_LOG_JSON_SCHEMA = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        },
+        "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": {"type": "integer"},
+    },
+}
+LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
+# Events worth more than "info" in the Log panel; every other kind is info.
+EVENT_LOG_LEVELS = {
+    "fault": LOG_ERROR,
+    "overrun": LOG_WARNING,
+    "drop": LOG_WARNING,
+    "seq_gap": LOG_WARNING,
+    "refused": LOG_WARNING,
+}
+
+STATUS_JSON_SCHEMA = {
+    "title": STATUS_SCHEMA_NAME,
+    "description": "The board's status bits by name, at the first sample and at every change",
+    "type": "object",
+    "properties": {
+        "t_host_s": {"type": "number", "description": "host monotonic time [s]"},
+        "seq": {"type": "integer", "description": "board sequence number of the sample"},
+        "bits": {"type": "integer"},
+        "names": {"type": "array", "items": {"type": "string"}},
+        **{bit.name: {"type": "boolean"} for bit in Status if bit.name},
+    },
 }
 
 # Bytes one sample adds to a chunk before compression: record opcode + length (9), message
@@ -66,6 +116,7 @@ EVENT_JSON_SCHEMA = {
 SAMPLE_RECORD_BYTES = 9 + 22 + SAMPLE_STRUCT.size
 
 _U32 = 0xFFFFFFFF
+_KNOWN_STATUS_BITS = sum(int(bit) for bit in Status)
 # Longest stretch the writer works without releasing the GIL when it catches up on a backlog
 # (a steady 1 kHz drain is ~0.2 ms and releases it by waiting). Without it the loop thread could
 # wait for the GIL up to the interpreter's switch interval, 5 ms.
@@ -109,7 +160,7 @@ class LogStats:
 class _Event(NamedTuple):
     t_host_s: float
     kind: str
-    detail: str
+    detail: str  # a JSON object, encoded
 
 
 class _Metadata(NamedTuple):
@@ -214,17 +265,30 @@ class McapLogger:
                 EVENT_SCHEMA_NAME, "jsonschema", json.dumps(EVENT_JSON_SCHEMA).encode()
             )
             self._event_ch = self._writer.register_channel(EVENT_TOPIC, "json", eid)
+            lid = self._writer.register_schema(
+                "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_JSON_SCHEMA).encode()
+            )
+            self._log_ch = self._writer.register_channel(LOG_TOPIC, "json", lid)
+            stid = self._writer.register_schema(
+                STATUS_SCHEMA_NAME, "jsonschema", json.dumps(STATUS_JSON_SCHEMA).encode()
+            )
+            self._status_ch = self._writer.register_channel(STATUS_TOPIC, "json", stid)
             self._file.flush()
         except OSError as e:
             with contextlib.suppress(OSError):
                 self._file.close()
             raise LogError(f"cannot write log file {self.path}: {e.strerror or e}") from None
+        t_host_at_open, utc_ns_at_open = clock(), time.time_ns()
+        # log_time = t_host_s in ns + this: UTC, advancing with the host's monotonic time
+        self._utc_offset_ns = utc_ns_at_open - round(t_host_at_open * 1e9)
+        self._status: int | None = None  # the status bits of the last sample written
         self.write_metadata(
             "recording",
             {
-                "log_time": "t_host_s of the message [ns]",
-                "opened_utc": datetime.now(UTC).isoformat(),
-                "t_host_s_at_open": repr(clock()),
+                "log_time": "UTC [ns]: utc_ns_at_open + (t_host_s - t_host_s_at_open) [ns]",
+                "opened_utc": datetime.fromtimestamp(utc_ns_at_open / 1e9, UTC).isoformat(),
+                "utc_ns_at_open": str(utc_ns_at_open),
+                "t_host_s_at_open": repr(t_host_at_open),
                 "rate_hz": repr(float(rate_hz)),
                 "chunk_size_bytes": str(self.chunk_size),
                 "sample_encoding": f"{SAMPLE_SCHEMA_NAME} ros2msg/cdr",
@@ -358,6 +422,7 @@ class McapLogger:
         """Write what is queued now (not what arrives meanwhile: flushes and reports stay
         timely)."""
         queue, writer, sample_ch = self._queue, self._writer, self._sample_ch
+        offset = self._utc_offset_ns
         clock = time.perf_counter
         release_at = clock() + _GIL_HOLD_S
         for n in range(1, len(queue) + 1):
@@ -369,7 +434,7 @@ class McapLogger:
             if isinstance(item, Sample):
                 try:
                     data = pack_sample(item)
-                    t_ns = int(item.t_host_s * 1e9)
+                    t_ns = int(item.t_host_s * 1e9) + offset
                     if not 0 <= t_ns < 1 << 64:
                         raise ValueError(f"t_host_s={item.t_host_s!r} out of range")
                 except (struct.error, TypeError, ValueError, IndexError, OverflowError) as e:
@@ -378,16 +443,47 @@ class McapLogger:
                     continue
                 writer.add_message(sample_ch, t_ns, data, t_ns, item.seq & _U32)
                 self._written += 1
+                if item.status != self._status:
+                    self._write_status(item, t_ns)
             elif isinstance(item, _Event):
                 self._write_event(item)
             else:
                 writer.add_metadata(item.name, item.data)
 
     def _write_event(self, ev: _Event) -> None:
-        t_ns = int(ev.t_host_s * 1e9)
-        data = json.dumps({"t_host_s": ev.t_host_s, "kind": ev.kind, "detail": ev.detail}).encode()
-        self._writer.add_message(self._event_ch, t_ns, data, t_ns, self._events_written & _U32)
+        t_ns = int(ev.t_host_s * 1e9) + self._utc_offset_ns
+        head = json.dumps({"t_host_s": ev.t_host_s, "kind": ev.kind})
+        data = f'{head[:-1]}, "detail": {ev.detail}}}'.encode()
+        seq = self._events_written & _U32
+        self._writer.add_message(self._event_ch, t_ns, data, t_ns, seq)
+        sec, nsec = divmod(t_ns, 1_000_000_000)
+        line = {
+            "timestamp": {"sec": sec, "nsec": nsec},
+            "level": EVENT_LOG_LEVELS.get(ev.kind, LOG_INFO),
+            "message": f"{ev.kind}: {ev.detail}",
+            "name": "ecp-rt",
+            "file": "",
+            "line": 0,
+        }
+        self._writer.add_message(self._log_ch, t_ns, json.dumps(line).encode(), t_ns, seq)
         self._events_written += 1
+
+    def _write_status(self, s: Sample, t_ns: int) -> None:
+        """A ``/status`` message for sample ``s``, whose status bits differ from the last one's."""
+        bits = int(s.status)
+        self._status = bits
+        named = {bit.name: bool(bits & bit) for bit in Status if bit.name}
+        unknown = bits & ~_KNOWN_STATUS_BITS
+        msg = {
+            "t_host_s": s.t_host_s,
+            "seq": s.seq & _U32,
+            "bits": bits,
+            "names": [name for name, on in named.items() if on]
+            + ([f"unknown 0x{unknown:x}"] if unknown else []),
+            **named,
+        }
+        data = json.dumps(msg).encode()
+        self._writer.add_message(self._status_ch, t_ns, data, t_ns, s.seq & _U32)
 
     def _report_losses(self, final: bool) -> None:
         """Log new drops and rejected samples as events; at the end, one event with the totals."""
@@ -413,7 +509,9 @@ class McapLogger:
 
 __all__ = [
     "EVENT_TOPIC",
+    "LOG_TOPIC",
     "SAMPLE_TOPIC",
+    "STATUS_TOPIC",
     "LogStats",
     "McapLogger",
     "encode_array",

@@ -12,6 +12,8 @@ import struct
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, Union
 
+from ecp_rt.hal import Status
+
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
@@ -38,6 +40,8 @@ float64 t_board_s     # board sample clock [s]
 uint32 seq            # board sequence number
 int32[2] counts       # encoder counts of cart 1 and cart 2
 float64[2] q_m        # measured positions of cart 1 and cart 2 [m]
+float64[2] r_m        # set points of cart 1 and cart 2 at this tick [m] (NaN: none)
+float64[2] e_m        # measured errors q_m - r_m of cart 1 and cart 2 [m]
 float64[5] xi         # filter state x1..x5 [m, m/s, m s, m, m/s]
 float64 tau_d_n       # regulator force tau_d [N]
 float64 u_n           # attenuator force u [N]
@@ -45,15 +49,19 @@ float64 tau_cmd_n     # commanded force tau_d + u [N]
 float64 tau_n         # saturated force sent to the board [N]
 float32 lateness_us   # lateness of the tick against its deadline [us]
 float32 compute_us    # compute time of the tick [us]
-uint32 status         # board status bits
+uint32 status         # board status bits, named below
 """
+SAMPLE_MSGDEF += "".join(f"uint32 STATUS_{bit.name}={int(bit)}\n" for bit in Status)
 
 # CDR little-endian: 4-byte encapsulation header, then the fields aligned to their own size
-# relative to the end of the header (4 pad bytes after counts align q_m to 8). 132-byte payload.
+# relative to the end of the header (4 pad bytes after counts align q_m to 8). 164-byte payload.
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
-SAMPLE_STRUCT = struct.Struct("<4sddI2i4x2d5d4d2fI")
+SAMPLE_STRUCT = struct.Struct("<4sddI2i4x2d2d2d5d4d2fI")
+# Logs of ecp-rt 0.x before the set points were logged: no r_m, e_m (read with r_m = NaN).
+SAMPLE_STRUCT_V1 = struct.Struct("<4sddI2i4x2d5d4d2fI")
 
 _U32 = 0xFFFFFFFF
+_NO_SETPOINT = (float("nan"), float("nan"))
 
 
 class Sample(NamedTuple):
@@ -74,6 +82,9 @@ class Sample(NamedTuple):
     """Encoder counts of cart 1 and cart 2 (2 values)."""
     q_m: FloatVector
     """Measured positions of cart 1 and cart 2 [m] (2 values)."""
+    r_m: FloatVector
+    """Set points of cart 1 and cart 2 at this tick [m] (2 values; NaN where the controller sets
+    none). The log also holds the errors ``q_m - r_m`` (``e_m``), computed when it is written."""
     xi: FloatVector
     """Filter state x1..x5 (5 values)."""
     tau_d_n: float
@@ -91,10 +102,15 @@ class Sample(NamedTuple):
     status: int
     """Board status bits."""
 
+    @property
+    def e_m(self) -> tuple[float, float]:
+        """Measured errors ``q_m - r_m`` of cart 1 and cart 2 [m]."""
+        return (self.q_m[0] - self.r_m[0], self.q_m[1] - self.r_m[1])
+
 
 def pack_sample(s: Sample) -> bytes:
     """Encode a sample as one CDR (little-endian) message of the ``ecp_rt/msg/Sample`` schema."""
-    c, q, x = s.counts, s.q_m, s.xi
+    c, q, r, x = s.counts, s.q_m, s.r_m, s.xi
     return SAMPLE_STRUCT.pack(
         CDR_LE_HEADER,
         s.t_host_s,
@@ -104,6 +120,10 @@ def pack_sample(s: Sample) -> bytes:
         c[1],
         q[0],
         q[1],
+        r[0],
+        r[1],
+        q[0] - r[0],
+        q[1] - r[1],
         x[0],
         x[1],
         x[2],
@@ -120,11 +140,16 @@ def pack_sample(s: Sample) -> bytes:
 
 
 def unpack_sample(data: bytes) -> Sample:
-    """Decode one ``ecp_rt/msg/Sample`` CDR message (the inverse of :func:`pack_sample`)."""
-    if len(data) != SAMPLE_STRUCT.size or data[:2] != CDR_LE_HEADER[:2]:
-        raise ValueError(f"not an ecp_rt/msg/Sample CDR little-endian message ({len(data)} bytes)")
-    v = SAMPLE_STRUCT.unpack(data)
-    return Sample(v[1], v[2], v[3], v[4:6], v[6:8], v[8:13], *v[13:])
+    """Decode one ``ecp_rt/msg/Sample`` CDR message (the inverse of :func:`pack_sample`); a
+    message of the older layout without set points reads with ``r_m`` NaN."""
+    if data[:2] == CDR_LE_HEADER[:2]:
+        if len(data) == SAMPLE_STRUCT.size:
+            v = SAMPLE_STRUCT.unpack(data)
+            return Sample(v[1], v[2], v[3], v[4:6], v[6:8], v[8:10], v[12:17], *v[17:])
+        if len(data) == SAMPLE_STRUCT_V1.size:
+            v = SAMPLE_STRUCT_V1.unpack(data)
+            return Sample(v[1], v[2], v[3], v[4:6], v[6:8], _NO_SETPOINT, v[8:13], *v[13:])
+    raise ValueError(f"not an ecp_rt/msg/Sample CDR little-endian message ({len(data)} bytes)")
 
 
 class SampleLog(Protocol):

@@ -80,6 +80,13 @@ def check_log(path: Path, summary: dict) -> None:
     ctl = samples[: summary["control_ticks"]]
     assert all(s.status & Status.ENABLED for s in ctl[1:])
     assert all(math.isfinite(s.tau_cmd_n) for s in ctl)
+    # the set points the controller regulated to, and the errors to them, are in every sample
+    cfg = logged_config(r)
+    ramp = math.ceil(cfg.controller.setpoint_ramp_s * cfg.rate_hz)
+    assert all(s.r_m[1] == cfg.qdo for s in ctl[ramp:])  # the soft start ends on the set point
+    assert all(abs(s.r_m[0] - s.r_m[1] - (cfg.qdi - cfg.qdo)) <= cfg.plant.c for s in ctl)
+    assert all(s.e_m == (s.q_m[0] - s.r_m[0], s.q_m[1] - s.r_m[1]) for s in ctl)
+    assert all(math.isnan(v) for v in samples[-1].r_m)  # the controller did not run on it
     last = samples[-1]
     assert last.tau_n == 0.0 and not last.status & Status.ENABLED
     meta = r.metadata()

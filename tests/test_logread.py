@@ -32,6 +32,7 @@ def make_sample(i: int) -> Sample:
         i,
         c,
         (c[0] / 226600, c[1] / 226600),
+        (0.001 * math.sin(i * 1e-3), 0.02),
         (
             math.sin(i * 1e-3) / 3,
             math.cos(i * 1e-3) / 7,

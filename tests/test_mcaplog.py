@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 import random
+import struct
 import time
 from pathlib import Path
 
@@ -14,7 +16,7 @@ from mcap.reader import make_reader
 from ecp_rt.errors import EcpRtError, LogError
 from ecp_rt.logread import decode_array, open_log
 from ecp_rt.mcaplog import SAMPLE_RECORD_BYTES, McapLogger, encode_array
-from ecp_rt.sample import SAMPLE_STRUCT, Sample, pack_sample, unpack_sample
+from ecp_rt.sample import SAMPLE_STRUCT, SAMPLE_STRUCT_V1, Sample, pack_sample, unpack_sample
 
 COUNTS_PER_M = 226_600.0
 
@@ -29,6 +31,7 @@ def make_sample(i: int, rng: random.Random | None = None) -> Sample:
         seq=i,
         counts=c,
         q_m=(c[0] / COUNTS_PER_M, c[1] / COUNTS_PER_M),
+        r_m=(rng.uniform(-0.01, 0.01), 0.02),
         xi=tuple(rng.uniform(-1, 1) * 10.0 ** rng.randint(-6, 2) for _ in range(5)),
         tau_d_n=rng.uniform(-1, 1),
         u_n=rng.uniform(-10, 10),
@@ -43,11 +46,31 @@ def make_sample(i: int, rng: random.Random | None = None) -> Sample:
 def test_sample_cdr_layout_round_trips_exactly() -> None:
     s = make_sample(5)
     data = pack_sample(s)
-    assert len(data) == SAMPLE_STRUCT.size == 4 + 132
+    assert len(data) == SAMPLE_STRUCT.size == 4 + 164
     assert data[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation
     assert unpack_sample(data) == s
     # numpy arrays are accepted for the vector fields
     assert unpack_sample(pack_sample(s._replace(xi=np.array(s.xi), counts=np.array(s.counts)))) == s
+    # the errors to the set points are in the message, and read back as e_m
+    e_m = struct.unpack_from("<2d", data, 4 + 64)
+    assert e_m == s.e_m == (s.q_m[0] - s.r_m[0], s.q_m[1] - s.r_m[1])
+
+
+def test_a_sample_without_set_points_logs_nan() -> None:
+    s = make_sample(6)._replace(r_m=(math.nan, 0.02))
+    back = unpack_sample(pack_sample(s))
+    assert math.isnan(back.r_m[0]) and math.isnan(back.e_m[0]) and back.r_m[1] == 0.02
+
+
+def test_samples_of_the_layout_before_set_points_read_with_nan_set_points() -> None:
+    s = make_sample(7)
+    old = SAMPLE_STRUCT_V1.pack(
+        b"\x00\x01\x00\x00", s.t_host_s, s.t_board_s, s.seq, *s.counts, *s.q_m, *s.xi,
+        s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n, s.lateness_us, s.compute_us, s.status,
+    )  # fmt: skip
+    back = unpack_sample(old)
+    assert all(math.isnan(v) for v in back.r_m)
+    assert back._replace(r_m=s.r_m) == s
 
 
 def test_independent_ros2msg_cdr_decoder_agrees(tmp_path: Path) -> None:
@@ -94,7 +117,7 @@ def test_round_trip_samples_events_metadata(tmp_path: Path) -> None:
     assert meta["config"]["toml"].endswith('name = "rig \u00e9"\n')
     assert np.array_equal(decode_array(meta["design"]["P"]), P)
     assert {"ecp_rt", "python", "numpy"} <= meta["versions"].keys()
-    assert meta["recording"]["log_time"].startswith("t_host_s")
+    assert meta["recording"]["log_time"].startswith("UTC [ns]")
     events = list(r.events())
     assert [e.kind for e in events] == ["enable", "fault", "shutdown"]
     assert events[0].t_host_s == 999.5 and events[0].detail == {"by": "test"}
@@ -126,13 +149,51 @@ def test_one_message_per_sample_no_loss_at_normal_rate(tmp_path: Path) -> None:
     assert summary is not None and summary.statistics is not None
     topics = {c.id: c.topic for c in summary.channels.values()}
     counts = {topics[k]: v for k, v in summary.statistics.channel_message_counts.items()}
-    assert counts == {"/sample": n}  # no drop event either
+    # no drop event either (make_sample's status bits change every sample: a /status each)
+    assert counts == {"/sample": n, "/status": n}
     assert summary.statistics.chunk_count >= n // 260  # chunks of at most ~0.25 s at 1 kHz
     r = open_log(path)
     assert [s.seq for s in r.samples()] == list(range(n))
+    # log_time is UTC: the wall clock at open plus the monotonic time since, in ns
+    rec = r.metadata()["recording"]
+    offset = int(rec["utc_ns_at_open"]) - round(float(rec["t_host_s_at_open"]) * 1e9)
     assert [m.log_time for m in _messages(path, "/sample")] == [
-        int(make_sample(i).t_host_s * 1e9) for i in range(n)
+        int(make_sample(i).t_host_s * 1e9) + offset for i in range(n)
     ]
+    assert abs(int(rec["utc_ns_at_open"]) - time.time_ns()) < 60e9
+
+
+def test_events_are_browsable_json_and_foxglove_log_lines(tmp_path: Path) -> None:
+    path = tmp_path / "events.mcap"
+    with McapLogger(path) as log:
+        log.log_event("enable", {"rate_hz": 500.0}, t_host_s=10.0)
+        log.log_event("fault", {"kind": "travel", "nested": {"a": [1, 2]}}, t_host_s=11.0)
+    (enable, fault) = [json.loads(m.data) for m in _messages(path, "/event")]
+    assert enable == {"t_host_s": 10.0, "kind": "enable", "detail": {"rate_hz": 500.0}}
+    assert fault["detail"]["nested"] == {"a": [1, 2]}  # an object, not a string inside JSON
+    lines = [json.loads(m.data) for m in _messages(path, "/log")]
+    assert [(x["level"], x["message"].split(":")[0]) for x in lines] == [
+        (2, "enable"),
+        (4, "fault"),
+    ]
+    times = [m.log_time for m in _messages(path, "/log")]
+    assert [x["timestamp"]["sec"] * 10**9 + x["timestamp"]["nsec"] for x in lines] == times
+    assert times == [m.log_time for m in _messages(path, "/event")]
+    assert times[1] - times[0] == 10**9
+
+
+def test_status_bits_by_name_at_the_first_sample_and_every_change(tmp_path: Path) -> None:
+    path = tmp_path / "status.mcap"
+    bits = [0, 1, 1, 1 | 0x10, 1, 1 << 30]
+    with McapLogger(path) as log:
+        for i, b in enumerate(bits):
+            log.log_sample(make_sample(i)._replace(status=b))
+    msgs = [json.loads(m.data) for m in _messages(path, "/status")]
+    changes = [(0, 0), (1, 1), (3, 0x11), (4, 1), (5, 1 << 30)]
+    assert [(m["seq"], m["bits"]) for m in msgs] == changes
+    assert msgs[2]["names"] == ["ENABLED", "FORCE_CLAMPED"]
+    assert msgs[2]["ENABLED"] and msgs[2]["FORCE_CLAMPED"] and not msgs[2]["ESTOP"]
+    assert msgs[4]["names"] == ["unknown 0x40000000"]  # never silently dropped
 
 
 def _messages(path: Path, topic: str) -> list:
