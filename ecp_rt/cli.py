@@ -451,10 +451,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the merged configuration as JSON")
     p.set_defaults(func=cmd_config)
     from ecp_rt.cli_daemon import add_commands
+    from ecp_rt.cli_export import add_command as add_export
     from ecp_rt.cli_identify import add_command as add_identify
     from ecp_rt.cli_sweep import add_command as add_sweep
 
     add_commands(sub)
+    add_export(sub)
     add_sweep(sub)
     add_identify(sub)
     return parser

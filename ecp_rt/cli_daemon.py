@@ -1,5 +1,5 @@
-"""The daemon's commands: ``ecp-rt run | status | zero | replay | plot | export`` (added to
-``ecp-rt`` by :func:`add_commands`)."""
+"""The daemon's commands: ``ecp-rt run | status | zero | replay | plot`` (added to ``ecp-rt`` by
+:func:`add_commands`)."""
 
 from __future__ import annotations
 
@@ -195,7 +195,7 @@ def _plot_replay(res: Any, out_dir: str) -> list[Path]:
     return plot_runs(runs, out_dir, f"{Path(res.log_path).stem}_replay")
 
 
-# ---- plot and export --------------------------------------------------------------------------
+# ---- plot --------------------------------------------------------------------------------------
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -231,23 +231,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
         )
     for f in files:
         print(f)
-    return 0
-
-
-def cmd_export(args: argparse.Namespace) -> int:
-    """``ecp-rt export``: a run log's samples as CSV."""
-    from ecp_rt.logread import open_log, to_csv
-
-    reader = open_log(args.log)
-    cut = f" (the log was cut short: {reader.summary.problem})" if reader.truncated else ""
-    if args.out == "-":
-        n = to_csv(reader, sys.stdout)
-        if cut or n == 0:
-            print(f"ecp-rt: note: exported {n} rows{cut}", file=sys.stderr)
-        return 0
-    out = Path(args.out) if args.out else Path(args.log).with_suffix(".csv")
-    n = to_csv(reader, out)
-    print(f"wrote {n} rows to {out}{cut}")
     return 0
 
 
@@ -376,8 +359,7 @@ def sim_plant_option(p: argparse.ArgumentParser) -> None:
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``run``, ``status``, ``zero``, ``replay``, ``plot`` and ``export`` subcommands to
-    ``ecp-rt``."""
+    """Add the ``run``, ``status``, ``zero``, ``replay`` and ``plot`` subcommands to ``ecp-rt``."""
     fmt = argparse.RawDescriptionHelpFormatter
 
     p = subparsers.add_parser(
@@ -521,22 +503,3 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="directory for the PNG files (created if needed)",
     )
     p.set_defaults(func=cmd_plot)
-
-    p = subparsers.add_parser(
-        "export",
-        help="export a run log's samples (CSV for spreadsheets)",
-        formatter_class=fmt,
-        description="One CSV row per logged sample, a header with units, floats at full precision.",
-        epilog="exit codes: 0 written, 4 log unreadable or output not writable.",
-    )
-    p.add_argument("log", metavar="F.mcap", help="run log")
-    p.add_argument(
-        "--csv", action="store_true", required=True, help="CSV output (the one format for now)"
-    )
-    p.add_argument(
-        "-o",
-        "--out",
-        metavar="OUT",
-        help="output file, '-' for stdout (default: the log's name with .csv)",
-    )
-    p.set_defaults(func=cmd_export)
