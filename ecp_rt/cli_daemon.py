@@ -44,6 +44,15 @@ after the next sample is due is an overrun; loop.max_consecutive_overruns in a r
 SIGINT (Ctrl-C) and SIGTERM stop cleanly: zero force, amplifier disabled, log finished. So does
 every other way out. A live status line goes to stderr when stdout is a terminal (not with --json).
 
+references (--reference, cart 2's path as offsets from setpoint.qdo; SI units, named in the keys;
+it starts when the soft start, controller.setpoint_ramp_s, ends; checked against the travel and
+the force limit before the board is opened):
+  step:size_m=0.01,dwell_s=2,reps=3[,rise_s=0.2]   to size, dwell, back, dwell; reps times
+  ramp:size_m=0.01,speed_m_s=0.02,dwell_s=1,reps=2  to size at speed, dwell, back, dwell
+  sine:amplitude_m=0.005,freq_hz=0.5,cycles=5
+  chirp:amplitude_m=0.005,f0_hz=0.2,f1_hz=2,duration_s=20
+  pwl:file=path.csv                                  rows of time_s, offset_m, from time 0
+
 exit codes:
 {codes}
 
@@ -83,6 +92,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         sim_plant=args.sim_plant,
         experiment=name,
         added_mass_kg=getattr(args, "added_mass_kg", 0.0),
+        reference=getattr(args, "reference", None),
         command_line=list(sys.argv),
     )
     status = sys.stderr if (sys.stdout.isatty() and not args.json) else None
@@ -399,6 +409,11 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="sim only: external forces (default: unperturbed)",
     )
     sim_plant_option(p)
+    p.add_argument(
+        "--reference",
+        metavar="SPEC",
+        help="cart 2 follows this reference trajectory (step, ramp, sine, chirp, pwl: see below)",
+    )
     p.add_argument(
         "--json", action="store_true", help="print the run summary as one JSON object on stdout"
     )

@@ -43,7 +43,7 @@ from ecp_rt.config import ControllerSection, RigConfig
 from ecp_rt.design import HinfDesign
 from ecp_rt.errors import DesignError
 from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
-from ecp_rt.reference import PathPoint, SoftStart
+from ecp_rt.reference import AT_REST, Later, Path, PathPoint, SoftStart
 
 
 class ControlOutput(NamedTuple):
@@ -73,6 +73,10 @@ class Controller(Protocol):
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Consume one sample of measured positions (m) and return the force for the coming
         period."""
+
+    def set_reference(self, reference: Path | None) -> None:
+        """Follow ``reference`` (cart 2's offsets from its set point, a trajectory) from the next
+        step on; None holds the set point."""
 
 
 def _clip(v: float, limit: float) -> float:
@@ -225,11 +229,28 @@ class HinfController:
         self._reset_on_crossing = self._measured_integral and ctl.integral_reset_on_crossing
         self._sigma1, self._sigma2 = plant.sigma01, plant.sigma02
         self._dt = 1.0 / self.rate_hz
+        self._reference: Path | None = None
+        self._reference_start_s = 0.0
         self.reset()
+
+    def set_reference(self, reference: Path | None) -> None:
+        """Follow ``reference`` (cart 2's offsets from its set point) from the next step on, or
+        from the end of the soft start if that is later; None holds the set point. A reference
+        replaced mid-path is left at once (the new one starts from offset 0)."""
+        self._reference = reference
+        self._reference_start_s = max(self._n * self._dt, self._ramp_s)
+        if not self._init_pending:
+            self._follow(self._soft)
+
+    def _follow(self, soft: SoftStart) -> None:
+        """The path to regulate to: the soft start, then the reference if there is one."""
+        self._soft = soft
+        ref = self._reference
+        self._path: Path = soft if ref is None else Later(soft, ref, self._reference_start_s)
 
     def reset(self) -> None:
         """Filter state back to xi(0) = 0 (or to the first measurement, see controller.filter_init),
-        integral emptied."""
+        integral emptied; the reference starts again after the soft start."""
         self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._integral = 0.0
         self._init_pending = True
@@ -237,8 +258,9 @@ class HinfController:
         self._shift = 0.0  # cart 1's set point offset from the centre now (m)
         self._crossing = SoftStart(0.0, 0.0)  # the set point's path across the gap
         self._crossing_n = 0
-        self._path = SoftStart(0.0, 0.0)  # set at the first sample
         self._n = 0  # samples since the first
+        self._reference_start_s = self._ramp_s
+        self._follow(SoftStart(0.0, 0.0))  # the soft start is set at the first sample
         self._last_e4 = 0.0
 
     def _contact_shift(self, e4: float, ref: PathPoint) -> float:
@@ -284,7 +306,7 @@ class HinfController:
         """Force for the coming period from the positions measured now; then advance the filter one
         period."""
         if self._init_pending:  # the soft start begins where cart 2 is
-            self._path = SoftStart(y2 - self.qdo, self._ramp_s)
+            self._follow(SoftStart(y2 - self.qdo, self._ramp_s))
         ref = self._path.at(self._n * self._dt)
         self._n += 1
         e4 = y2 - self.qdo - ref.offset
@@ -356,27 +378,62 @@ class HinfController:
         )
 
 
-class PIController:
+class _Cart2Baseline:
+    """What the baselines share: cart 2's set point and reference, the rate, the force limit."""
+
+    def __init__(self, name: str, cfg: RigConfig, rate_hz: float | None) -> None:
+        self.name = name
+        self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
+        self.qdo = cfg.qdo
+        self.force_limit = cfg.force_limit_n
+        self._dt = 1.0 / self.rate_hz
+        self._reference: Path = _HOLD
+        self._reference_start_s = 0.0
+        self._n = 0
+
+    def set_reference(self, reference: Path | None) -> None:
+        """Follow ``reference`` (cart 2's offsets from its set point) from the next step on; None
+        holds the set point."""
+        self._reference = _HOLD if reference is None else reference
+        self._reference_start_s = self._n * self._dt
+
+    def _target(self) -> float:
+        """Cart 2's set point for this step (m); advances the step count."""
+        r = self.qdo + self._reference.at(self._n * self._dt - self._reference_start_s).offset
+        self._n += 1
+        return r
+
+
+class _Hold:
+    """The path of a set point held: at rest at offset 0."""
+
+    def at(self, t: float) -> PathPoint:
+        """Offset 0, at rest."""
+        return AT_REST
+
+
+_HOLD = _Hold()
+
+
+class PIController(_Cart2Baseline):
     """The paper's PI baseline (section 4.4): ``tau = -kp x4 - ki int x4``, positions only, no
     filter."""
 
     def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
-        self.name = "pi-paper"
-        self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
+        super().__init__("pi-paper", cfg, rate_hz)
         self.kp, self.ki = cfg.pi.kp, cfg.pi.ki
-        self.qdo = cfg.qdo
-        self.force_limit = cfg.force_limit_n
-        self._dt = 1.0 / self.rate_hz
         self.reset()
 
     def reset(self) -> None:
-        """Empty the integrator."""
+        """Empty the integrator; the reference starts again."""
         self._integral = 0.0
+        self._n = 0
 
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Force from the measured cart-2 error; the integrator is advanced after use (rectangle
         rule)."""
-        e4 = y2 - self.qdo
+        r2 = self._target()
+        e4 = y2 - r2
         integral = self._integral
         tau_cmd = -self.kp * e4 - self.ki * integral
         tau = _clip(tau_cmd, self.force_limit)
@@ -384,39 +441,38 @@ class PIController:
         if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
             self._integral = integral + e4 * self._dt
         return ControlOutput(
-            tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0), (math.nan, self.qdo)
+            tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, 0.0), (math.nan, r2)
         )
 
 
-class PIDController:
+class PIDController(_Cart2Baseline):
     """A tuned PID on cart 2's measured position, the lab's usual baseline.
 
-    ``tau = -(kp e + ki int e + kd v)`` with ``e = y2 - qdo``; ``v`` is cart 2's velocity from the
-    position difference through a first-order low-pass at ``pid.velocity_filter_hz`` (no
-    derivative kick: it acts on the measurement only). Anti-windup: the integral stops while the
-    force saturates and the error would wind it further. The force limit is the actuator's.
+    ``tau = -(kp e + ki int e + kd v)`` with ``e = y2 - r2`` (cart 2's set point, with its
+    reference); ``v`` is cart 2's velocity from the position difference through a first-order
+    low-pass at ``pid.velocity_filter_hz`` (no derivative kick: it acts on the measurement only).
+    Anti-windup: the integral stops while the force saturates and the error would wind it further.
+    The force limit is the actuator's.
     """
 
     def __init__(self, cfg: RigConfig, rate_hz: float | None = None) -> None:
-        self.name = "pid"
-        self.rate_hz = float(rate_hz if rate_hz is not None else cfg.rate_hz)
+        super().__init__("pid", cfg, rate_hz)
         pid = cfg.pid
         self.kp, self.ki, self.kd = pid.kp, pid.ki, pid.kd
-        self.qdo = cfg.qdo
-        self.force_limit = cfg.force_limit_n
-        self._dt = 1.0 / self.rate_hz
         self._alpha = math.exp(-2.0 * math.pi * pid.velocity_filter_hz * self._dt)
         self.reset()
 
     def reset(self) -> None:
-        """Empty the integrator and forget the previous sample."""
+        """Empty the integrator and forget the previous sample; the reference starts again."""
         self._integral = 0.0
         self._v = 0.0
         self._last: float | None = None
+        self._n = 0
 
     def step(self, y1: float, y2: float) -> ControlOutput:
         """Force from the measured cart-2 position; integral and velocity advanced after use."""
-        e4 = y2 - self.qdo
+        r2 = self._target()
+        e4 = y2 - r2
         if self._last is not None:
             raw = (y2 - self._last) / self._dt
             self._v = self._alpha * self._v + (1.0 - self._alpha) * raw
@@ -427,5 +483,5 @@ class PIDController:
         if tau == tau_cmd or (tau_cmd > 0) != (e4 < 0):
             self._integral = integral + e4 * self._dt
         return ControlOutput(
-            tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, self._v), (math.nan, self.qdo)
+            tau_cmd, tau, tau_cmd, 0.0, (0.0, 0.0, integral, e4, self._v), (math.nan, r2)
         )

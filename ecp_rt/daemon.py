@@ -38,6 +38,7 @@ from ecp_rt.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.scenarios import SCENARIOS
 from ecp_rt.simplant import SimPlant, load_sim_plant
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason, install_signal_handlers
+from ecp_rt.trajectory import Trajectory, check_reference, parse_reference
 
 MODES = ("normal", "realtime", "fast")
 EXIT_SAFETY_STOP = 6
@@ -77,6 +78,7 @@ class RunOptions:
     sim_plant: str | None = None  # sim only: a TOML of the simulated rig (ecp_rt.simplant)
     experiment: str | None = None  # an identification experiment instead of the controller
     added_mass_kg: float = 0.0  # with an experiment: the mass added to cart 1 (sim: simulated)
+    reference: str | None = None  # cart 2's reference trajectory (ecp_rt.trajectory's form)
     command_line: list[str] = field(default_factory=list)
 
 
@@ -120,6 +122,8 @@ def _check_options(opts: RunOptions) -> None:
         raise UsageError(
             f"unknown scenario {opts.scenario!r}; one of {', '.join(sorted(SCENARIOS))}"
         )
+    if opts.reference is not None and opts.experiment is not None:
+        raise UsageError("--reference is for the controllers; an experiment runs its own moves")
     if opts.added_mass_kg and opts.experiment is None:
         raise UsageError("--added-mass-kg is for identification experiments")
     if not (opts.added_mass_kg >= 0.0 and opts.added_mass_kg < 100.0):
@@ -339,11 +343,16 @@ def _run(
     controller: Controller
     design: HinfDesign | None = None
     definition: ExperimentDef | None = None
+    trajectory: Trajectory | None = None
     if opts.experiment is not None:
         definition = experiment(opts.experiment)
         controller = ExperimentController(definition, cfg, flag.request)
     else:
         controller, design = build_controller(opts.controller, cfg)
+        if opts.reference is not None:
+            trajectory = parse_reference(opts.reference)
+            check_reference(trajectory, cfg)
+            controller.set_reference(trajectory)
     signalled = flag.reason()
     if signalled is not None:  # stopped while starting: the board is never touched
         return _summary(
@@ -372,7 +381,9 @@ def _run(
             if definition is not None:
                 logger.write_metadata("experiment", _experiment_metadata(definition, opts))
             else:
-                logger.write_metadata("design", design_metadata(controller, cfg, design))
+                logger.write_metadata(
+                    "design", design_metadata(controller, cfg, design, trajectory)
+                )
         if opts.mode != "fast":
             rt = apply_realtime(cfg, scheduling=opts.mode == "realtime")
             for w in rt.warnings:

@@ -4,11 +4,13 @@
 first sample to its set point (``controller.setpoint_ramp_s``): a minimum-jerk (quintic) path, so
 position, velocity and acceleration are continuous and start and end at rest. The controller
 regulates the error to the moving reference and feeds its acceleration and viscous force forward.
+:class:`Later` adds a second path (a reference trajectory of :mod:`ecp_rt.trajectory`) begun at a
+later time.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 
 class PathPoint(NamedTuple):
@@ -21,6 +23,13 @@ class PathPoint(NamedTuple):
 
 
 AT_REST = PathPoint(0.0, 0.0, 0.0)
+
+
+class Path(Protocol):
+    """A path of offsets in time."""
+
+    def at(self, t: float) -> PathPoint:
+        """The offset, velocity and acceleration ``t`` s after the path's time 0."""
 
 
 def minimum_jerk(tau: float) -> tuple[float, float, float]:
@@ -58,3 +67,17 @@ class SoftStart:
         s, ds, dds = minimum_jerk(t / T)
         o = self.start_offset
         return PathPoint(o * (1.0 - s), -o * ds / T, -o * dds / (T * T))
+
+
+class Later:
+    """``first`` plus ``then`` begun ``start_s`` later (``then`` at rest before it)."""
+
+    def __init__(self, first: Path, then: Path, start_s: float) -> None:
+        self.first, self.then, self.start_s = first, then, float(start_s)
+
+    def at(self, t: float) -> PathPoint:
+        """The sum of both paths at ``t``."""
+        a, b = self.first.at(t), self.then.at(t - self.start_s)
+        return PathPoint(
+            a.offset + b.offset, a.velocity + b.velocity, a.acceleration + b.acceleration
+        )

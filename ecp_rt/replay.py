@@ -32,7 +32,13 @@ from ecp_rt.errors import UsageError
 from ecp_rt.hal import Units
 from ecp_rt.logread import LogReader, open_log
 from ecp_rt.loop import guard_force
-from ecp_rt.runlog import build_controller, coefficients_from_log, design_from_log, logged_config
+from ecp_rt.runlog import (
+    build_controller,
+    coefficients_from_log,
+    design_from_log,
+    logged_config,
+    reference_from_log,
+)
 from ecp_rt.scenarios import uses_design
 
 
@@ -155,6 +161,7 @@ def replay(
             cfg = cfg.with_overrides({"loop": {"rate_hz": cfg_log.rate_hz}}, "logged rate")
         design_source = "recomputed" if uses_design(name) else "none"
     ctl, _ = build_controller(name, cfg, design, coefficients)
+    ctl.set_reference(reference_from_log(meta.get("design", {}), str(reader.path)))
     units = Units(cfg_log)  # the counts are the logged rig's: its encoder scale converts them
     n_ctl = _control_ticks(reader)
     step, to_m = ctl.step, units.counts_to_m

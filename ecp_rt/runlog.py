@@ -20,6 +20,7 @@ from ecp_rt.errors import DesignError, LogError, UsageError
 from ecp_rt.logread import LogReader, decode_array
 from ecp_rt.mcaplog import encode_array
 from ecp_rt.scenarios import CONTROLLERS, canonical_name, make_controller, uses_design
+from ecp_rt.trajectory import Trajectory, reference_from_spec
 
 __all__ = [
     "build_controller",
@@ -63,15 +64,22 @@ def build_controller(
 
 
 def design_metadata(
-    controller: Controller, cfg: RigConfig, design: HinfDesign | None
+    controller: Controller,
+    cfg: RigConfig,
+    design: HinfDesign | None,
+    reference: Trajectory | None = None,
 ) -> dict[str, str]:
     """The ``design`` metadata record: everything replay needs to rebuild the controller exactly.
 
     For the H-infinity controllers this includes the discretized filter the run stepped on
     (``Phi``, ``Gamma``, ``GammaL``, ``K_total`` at ``filter_rate_hz``), so that replay does not
-    depend on recomputing a matrix exponential bit for bit.
+    depend on recomputing a matrix exponential bit for bit. ``reference`` is the trajectory the
+    controller followed from its start (its spec as JSON; empty: none).
     """
-    meta = {"controller": controller.name}
+    meta = {
+        "controller": controller.name,
+        "reference": "" if reference is None else json.dumps(reference.spec()),
+    }
     if design is None or not isinstance(controller, HinfController):
         meta.update({"kp": encode_array(cfg.pi.kp), "ki": encode_array(cfg.pi.ki)})
         return meta
@@ -103,6 +111,17 @@ def design_metadata(
     for mat in ("Phi", "Gamma", "GammaL", "K_total"):
         meta[mat] = encode_array(getattr(c, mat))
     return meta
+
+
+def reference_from_log(meta: dict[str, str], where: str = "log") -> Trajectory | None:
+    """The reference trajectory a run followed from its start (its ``design`` record), or None."""
+    text = meta.get("reference", "")
+    if not text:
+        return None
+    try:
+        return reference_from_spec(json.loads(text))
+    except (json.JSONDecodeError, UsageError, TypeError, AttributeError) as e:
+        raise LogError(f"{where}: the logged reference cannot be read ({e})") from None
 
 
 def logged_config(reader: LogReader) -> RigConfig:

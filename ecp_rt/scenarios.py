@@ -104,6 +104,7 @@ class Trace:
     u: np.ndarray  # N
     transmitted: np.ndarray  # N, dead-zone force T of the plant
     transmitted_smooth: np.ndarray  # N, the smooth model's T at the same deflection (paper Fig. 5)
+    ref: np.ndarray  # (n, 2) set points of cart 1 and cart 2 the controller regulated to (m)
 
 
 def run_closed_loop(
@@ -132,13 +133,14 @@ def run_closed_loop(
     r = np.array(rows).reshape(-1, 8)
     xi = np.array([o.xi for o in out]).reshape(-1, 5)
     f = np.array([(o.tau_cmd, o.tau, o.tau_d, o.u) for o in out]).reshape(-1, 4)
+    ref = np.array([o.ref for o in out], dtype=float).reshape(-1, 2)
     # the smooth law's force at the same deflection d = x1 - x4, for Fig. 5 (off the
     # simulation loop)
     p = cfg.plant
     h = smooth_eta_scale(p.c, cfg.design.smooth_backlash)
     smooth = np.array([smooth_force(d, p.k, h) for d in r[:, 1] - r[:, 3]])
     return Trace(
-        r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], smooth
+        r[:, 0], r[:, 1:5], r[:, 5:7], xi, f[:, 0], f[:, 1], f[:, 2], f[:, 3], r[:, 7], smooth, ref
     )
 
 

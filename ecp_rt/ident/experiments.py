@@ -20,6 +20,7 @@ from ecp_rt.config import RigConfig
 from ecp_rt.control import ControlOutput
 from ecp_rt.errors import UsageError
 from ecp_rt.ident.moves import BreakAway, Chirp, Dwell, Move, MoveContext, Track
+from ecp_rt.reference import Path
 from ecp_rt.stop import StopKind, StopReason
 
 TRAVEL_MARGIN_M = 0.01  # room kept from each travel limit by an experiment's plan
@@ -199,6 +200,13 @@ class ExperimentController:
             )
             return False
         return True
+
+    def set_reference(self, reference: Path | None) -> None:
+        """Refused: an experiment moves cart 1 through its own moves, never along a reference."""
+        if reference is not None:
+            raise UsageError(
+                f"experiment {self.definition.name!r} runs its own moves; it takes no reference"
+            )
 
     def _output(self, tau: float) -> ControlOutput:
         return ControlOutput(tau, tau, tau, 0.0, (0.0, self._v1, float(self._index), 0.0, 0.0))
