@@ -25,6 +25,7 @@ from ecp_rt.sweep.engine import execute
 from ecp_rt.sweep.metrics import run_metrics
 from ecp_rt.sweep.spec import Sweep
 from ecp_rt.sweep.table import SUCCESS_WITHIN_S, summary
+from ecp_rt.tracking import AFTER_S, STEP_BAND_M, tracking_table
 
 PAPER_LAMBDA = (0.01, 0.1, 0.01)  # the paper's lambda1, lambda2, lambda3
 PAPER_HINF = "hinf, paper's structure"  # hinf with PAPER_STRUCTURE over the configuration
@@ -55,6 +56,7 @@ class Report:
     robustness: dict | None = None  # the summary of the population sweep, if one was run
     robustness_command: str = ""
     targets: dict[tuple[str, str], dict] | None = None  # strict 20 s metrics, hinf both ways
+    tracking: list[dict] | None = None  # reference tracking (ecp_rt.tracking.tracking_table)
 
 
 def paper_design_model(cfg: RigConfig) -> DesignModel:
@@ -131,7 +133,8 @@ def build_report(
         robustness["sweep"]["wall_s"] += paper_summary["sweep"]["wall_s"]
         robustness["sweep"]["finished_runs"] += paper_summary["sweep"]["finished_runs"]
         robustness["sweep"]["failed_runs"] += paper_summary["sweep"]["failed_runs"]
-    return Report(design, runs, fit, cfg.source, robustness, population_command, targets)
+    tracking = tracking_table(cfg)
+    return Report(design, runs, fit, cfg.source, robustness, population_command, targets, tracking)
 
 
 def _fmt(v: float | None, unit: str, scale: float = 1.0, digits: int = 2) -> str:
@@ -201,6 +204,7 @@ def to_markdown(r: Report, command: str = "ecp-rt report") -> str:
         "",
         *_target_lines(r),
         *_robustness_lines(r),
+        *_tracking_lines(r),
         "## Transmitted force (Fig. 5)",
         "",
         "Along the unperturbed hinf run, RMS of the plant's dead-zone force and RMS difference of "
@@ -343,6 +347,33 @@ def _comparison_lines(by: dict) -> list[str]:
     return [*lines, ""] if lines else []
 
 
+def _tracking_lines(r: Report) -> list[str]:
+    if not r.tracking:
+        return []
+    lines = [
+        "## Reference tracking (from rest on the set points)",
+        "",
+        "Cart 2 follows a reference (`ecp-rt run --reference SPEC`), simulated on the configured "
+        "rig from rest on the set points, over the soft start, the reference and "
+        f"{AFTER_S:g} s more. Errors are the true cart 2 position against the set point the "
+        "controller regulated to, over the reference's span; the lag is the delay of the best "
+        "match of cart 2's path to the reference's (cross-correlation); a step is reached when "
+        f"cart 2 is within {STEP_BAND_M * 1e3:g} mm of it at the end of its dwell.",
+        "",
+        "| reference | controller | RMS error | max error | lag | peak force | steps reached |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in r.tracking:
+        reached = row["steps_reached"]
+        lines.append(
+            f"| {row['reference']} (`{row['spec']}`) | {row['controller']} | "
+            f"{row['rms_error_m'] * 1e3:.2f} mm | {row['max_error_m'] * 1e3:.2f} mm | "
+            f"{row['lag_s'] * 1e3:.0f} ms | {row['peak_force_n']:.2f} N | "
+            f"{'-' if reached is None else f'{reached[0]} of {reached[1]}'} |"
+        )
+    return [*lines, ""]
+
+
 def to_json(r: Report) -> dict:
     """The report as JSON-ready data."""
     return {
@@ -354,4 +385,5 @@ def to_json(r: Report) -> dict:
         "targets": [
             {"scenario": s, "controller": c, **m} for (s, c), m in (r.targets or {}).items()
         ],
+        "tracking": r.tracking,
     }

@@ -205,6 +205,12 @@ def test_report_markdown_lists_paper_simulation_and_population(capsys, tmp_path)
     targets = [line for line in strict.splitlines() if line.startswith("| ")]
     assert len(targets) == 1 + 4  # the header, both scenarios for both hinf structures
     assert targets[1].startswith("| unperturbed | hinf | ") and targets[1].endswith("| yes |")
+    tracking = text.split("## Reference tracking (from rest on the set points)")[1].split("## ")[0]
+    rows = [line for line in tracking.splitlines() if line.startswith("| ")][1:]
+    assert len(rows) == 2 * 3  # both references under hinf, hinf-nominal and pid
+    assert rows[0].startswith(
+        "| step sequence (`step:size_m=0.01,dwell_s=3,reps=2,rise_s=0.3`) | hinf |"
+    )
 
 
 def test_sim_human_output_is_a_table_with_units(capsys):

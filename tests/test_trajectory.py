@@ -17,6 +17,7 @@ from ecp_rt.errors import UsageError
 from ecp_rt.logread import open_log
 from ecp_rt.replay import replay
 from ecp_rt.scenarios import SCENARIOS, make_controller, run_closed_loop
+from ecp_rt.tracking import lag_s, tracking_metrics
 from ecp_rt.trajectory import (
     FORCE_SHARE,
     check_reference,
@@ -198,10 +199,9 @@ def test_the_h_infinity_controller_follows_a_sinusoid() -> None:
     late = (tr.t > start + 2.0) & (tr.t < start + 8.0)  # whole cycles after the first
     x = tr.x[late, 2]  # cart 2's offset from qdo
     r = tr.ref[late, 1] - cfg.qdo
-    lag_ticks = max(range(500), key=lambda k: float(np.dot(x[k:], r[: r.size - k])) / (r.size - k))
-    lag_s = lag_ticks / cfg.rate_hz
+    lag = lag_s(x, r, cfg.rate_hz)
     gain = (x.max() - x.min()) / (r.max() - r.min())
-    assert 0.0 < lag_s < 0.25 * 2.0, lag_s  # behind the path, by less than a quarter period
+    assert 0.0 < lag < 0.25 * 2.0, lag  # behind the path, by less than a quarter period
     assert 0.7 < gain < 1.3, gain  # cart 2 swings about as far as the path
 
 
@@ -243,3 +243,19 @@ def test_a_reference_that_leaves_the_travel_never_opens_the_board(
     err = capsys.readouterr().err
     assert code == 2 and "outside the travel" in err and "nothing was moved" in err
     assert not log.exists()
+
+
+def test_lag_is_the_delay_of_the_best_match() -> None:
+    rate = 1000.0
+    t = np.arange(4000) / rate
+    r = np.sin(2 * np.pi * 0.5 * t)
+    assert lag_s(np.sin(2 * np.pi * 0.5 * (t - 0.123)), r, rate) == pytest.approx(0.123)
+    assert lag_s(r, r, rate) == 0.0
+
+
+def test_tracking_metrics_of_a_step_sequence() -> None:
+    cfg = load_config(None)
+    m = tracking_metrics(cfg, "hinf", step(0.01, 3.0, reps=2, rise_s=0.3))
+    assert m["steps_reached"] == [4, 4]  # every step ends within 0.5 mm (see the test above)
+    assert 0.0 < m["rms_error_m"] < m["max_error_m"] <= 0.01 + 1e-3
+    assert 0.0 < m["peak_force_n"] <= cfg.force_limit_n
