@@ -8,21 +8,19 @@ record by record up to the last complete chunk and reported with ``truncated=Tru
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, NamedTuple
+from typing import Any, NamedTuple
 
 from mcap.exceptions import UnsupportedCompressionError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from ecp_rt.errors import LogError, OutputError
+from ecp_rt.errors import LogError
 from ecp_rt.mcaplog import EVENT_TOPIC, SAMPLE_TOPIC
 from ecp_rt.sample import SAMPLE_SCHEMA_NAME, Sample, unpack_sample
 
@@ -222,71 +220,4 @@ def _decode_event(data: bytes) -> Event:
     )
 
 
-# ---- CSV export -------------------------------------------------------------------------------
-
-CSV_COLUMNS = (
-    "t_host [s]",
-    "t_board [s]",
-    "seq",
-    "counts_1 [count]",
-    "counts_2 [count]",
-    "q_m_1 [m]",
-    "q_m_2 [m]",
-    "r_1 [m]",
-    "r_2 [m]",
-    "e_1 [m]",
-    "e_2 [m]",
-    "xi_1 [m]",
-    "xi_2 [m/s]",
-    "xi_3 [m s]",
-    "xi_4 [m]",
-    "xi_5 [m/s]",
-    "tau_d [N]",
-    "u [N]",
-    "tau_cmd [N]",
-    "tau [N]",
-    "lateness [us]",
-    "compute [us]",
-    "status",
-)
-
-
-def _num(x: float) -> str:
-    return repr(float(x)) if math.isfinite(x) else str(x)
-
-
-def to_csv(reader: LogReader, out: str | os.PathLike[str] | IO[str]) -> int:
-    """Write one CSV row per sample (header with units; counts and xi expanded into columns).
-
-    Floats are written with full precision (they read back bit for bit). ``out`` is a path or a
-    text stream. Returns the number of rows written.
-    """
-    if isinstance(out, (str, os.PathLike)):
-        try:
-            with open(out, "w", newline="") as f:
-                return to_csv(reader, f)
-        except OSError as e:
-            raise OutputError(f"cannot write CSV file {out}: {e.strerror or e}") from None
-    w = csv.writer(out, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
-    n = 0
-    for s in reader.samples():
-        w.writerow(
-            (
-                _num(s.t_host_s),
-                _num(s.t_board_s),
-                s.seq,
-                s.counts[0],
-                s.counts[1],
-                *(_num(v) for v in (*s.q_m, *s.r_m, *s.e_m, *s.xi)),
-                *(_num(v) for v in (s.tau_d_n, s.u_n, s.tau_cmd_n, s.tau_n)),
-                _num(s.lateness_us),
-                _num(s.compute_us),
-                s.status,
-            )
-        )
-        n += 1
-    return n
-
-
-__all__ = ["CSV_COLUMNS", "Event", "LogReader", "LogSummary", "decode_array", "open_log", "to_csv"]
+__all__ = ["Event", "LogReader", "LogSummary", "decode_array", "open_log"]

@@ -484,7 +484,7 @@ def test_log_cut_short_is_read_up_to_the_cut(
     d = json.loads(capsys.readouterr().out)
     assert d["truncated"] and d["samples"] > 0 and d["max_abs_force_diff_n"] == 0.0
     assert main(["export", str(cut), "--csv", "-o", str(tmp_path / "cut.csv")]) == 0
-    assert "(the log was cut short: unreadable after byte" in capsys.readouterr().out
+    assert "(the log was cut short: unreadable after byte" in capsys.readouterr().err
     for size in (20, 100):  # the magic and part of the header; the header and a schema
         cut.write_bytes(data[:size])
         for cmd in (["replay"], ["plot", "-o", str(tmp_path / "fig")]):

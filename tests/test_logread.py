@@ -1,4 +1,5 @@
-"""MCAP run-log reader: clear errors, truncated files (cut, damaged, SIGKILL), CSV export."""
+"""MCAP run-log reader: clear errors, truncated files (cut, damaged, SIGKILL); the CSV writer of
+:mod:`ecp_rt.export` on its logs."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ from pathlib import Path
 import pytest
 
 from ecp_rt.errors import EcpRtError, LogError, OutputError
-from ecp_rt.logread import CSV_COLUMNS, open_log, to_csv
+from ecp_rt.export import CSV_COLUMNS, to_csv
+from ecp_rt.logread import open_log
 from ecp_rt.mcaplog import McapLogger
 from ecp_rt.sample import Sample
 
