@@ -453,12 +453,14 @@ def build_parser() -> argparse.ArgumentParser:
     from ecp_rt.cli_daemon import add_commands
     from ecp_rt.cli_export import add_command as add_export
     from ecp_rt.cli_identify import add_command as add_identify
+    from ecp_rt.cli_service import add_commands as add_service
     from ecp_rt.cli_sweep import add_command as add_sweep
 
     add_commands(sub)
     add_export(sub)
     add_sweep(sub)
     add_identify(sub)
+    add_service(sub)
     return parser
 
 

@@ -78,6 +78,9 @@ class Controller(Protocol):
         """Follow ``reference`` (cart 2's offsets from its set point, a trajectory) from the next
         step on; None holds the set point."""
 
+    def reference_offset(self) -> float:
+        """Cart 2's reference offset from its set point at the next step (m)."""
+
 
 def _clip(v: float, limit: float) -> float:
     return limit if v > limit else -limit if v < -limit else v
@@ -242,6 +245,11 @@ class HinfController:
         if not self._init_pending:
             self._follow(self._soft)
 
+    def reference_offset(self) -> float:
+        """Cart 2's reference offset from its set point at the next step (m), soft start
+        included."""
+        return self._path.at(self._n * self._dt).offset
+
     def _follow(self, soft: SoftStart) -> None:
         """The path to regulate to: the soft start, then the reference if there is one."""
         self._soft = soft
@@ -396,6 +404,10 @@ class _Cart2Baseline:
         holds the set point."""
         self._reference = _HOLD if reference is None else reference
         self._reference_start_s = self._n * self._dt
+
+    def reference_offset(self) -> float:
+        """Cart 2's reference offset from its set point at the next step (m)."""
+        return self._reference.at(self._n * self._dt - self._reference_start_s).offset
 
     def _target(self) -> float:
         """Cart 2's set point for this step (m); advances the step count."""

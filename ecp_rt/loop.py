@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from ecp_rt.clock import Clock
+from ecp_rt.commands import LoopCommands
 from ecp_rt.config import RigConfig
 from ecp_rt.hal import Board, BoardError, BoardSample, Status
 from ecp_rt.realtime import LatencyHistogram
@@ -148,6 +149,8 @@ class ControlLoop:
         logger: where every sample and event goes (None: no log).
         stop_flag: polled once per tick; install ``stop_flag.on_signal`` as the signal handler.
         on_status: called about every 50th of a second of loop time (see :data:`StatusCallback`).
+        commands: changes queued from other threads (:class:`~ecp_rt.commands.LoopCommands`),
+            applied just before the controller step of the next good sample, each logged.
         wait_for_log: never drop log samples: wait (wall time) when the writer falls behind. For
             virtual-clock runs, where waiting costs nothing; a real-time run never waits on the log.
     """
@@ -163,8 +166,10 @@ class ControlLoop:
         stop_flag: StopFlag | None = None,
         on_status: StatusCallback | None = None,
         wait_for_log: bool = False,
+        commands: LoopCommands | None = None,
     ) -> None:
         self.board = board
+        self.commands = commands if commands is not None else LoopCommands()
         self.controller = controller
         self.settings = settings
         self.clock = clock
@@ -335,6 +340,7 @@ class ControlLoop:
         logger = self.logger
         log = logger.log_sample if logger is not None else None
         flag = self.stop_flag
+        changes = self.commands.pending
         period, timeout = self.period, st.link_timeout_s
         fault_mask, enabled_bit = int(Status.faults()), int(Status.ENABLED)
         link_bit, switch_bit, travel_bit = (
@@ -431,6 +437,8 @@ class ControlLoop:
                     self._log_idle(s, t, late, (q1, q2))
                     return problem
                 # ---- control
+                if changes:  # queued from another thread: applied at this cycle boundary
+                    self.commands.apply_all(self.controller, self._event)
                 out = step(q1, q2)
                 tau = out.tau
                 finite = tau - tau == 0.0  # neither NaN nor infinite

@@ -12,6 +12,8 @@ point, the side of the gap). The kinds, as ECP's Executive defines its trajector
 - ``sine``: ``amplitude_m * sin(2 pi freq_hz t)`` for ``cycles`` whole periods.
 - ``chirp``: ``amplitude_m * sin(phase)``, the frequency swept linearly from ``f0_hz`` to
   ``f1_hz`` over ``duration_s``.
+- ``move``: from ``start_m`` to ``size_m`` along a minimum-jerk path over ``rise_s``, then held
+  (how the service moves a set point while running).
 - ``pwl``: straight lines between the points of a CSV file of ``time_s, offset_m`` rows (times
   from 0, increasing).
 
@@ -127,6 +129,20 @@ def step(size_m: float, dwell_s: float, reps: int = 1, rise_s: float = 0.0) -> T
     return Trajectory("step", params, 2.0 * dwell * reps, 0.0, at)
 
 
+def move(size_m: float, rise_s: float, start_m: float = 0.0) -> Trajectory:
+    """From ``start_m`` to ``size_m`` (offsets) along a minimum-jerk path over ``rise_s`` (0: a
+    jump), then held there."""
+    size, rise = _finite("size_m", size_m), _nonnegative("rise_s", rise_s)
+    start = _finite("start_m", start_m)
+
+    def at(t: float) -> PathPoint:
+        p = _move(size - start, t, rise)
+        return PathPoint(start + p.offset, p.velocity, p.acceleration)
+
+    params = {"size_m": size, "rise_s": rise, "start_m": start}
+    return Trajectory("move", params, rise, size, at)
+
+
 def ramp(size_m: float, speed_m_s: float, dwell_s: float, reps: int = 1) -> Trajectory:
     """ECP's ramp: to ``size_m`` at ``speed_m_s``, dwell, back at that speed, dwell; ``reps``
     times."""
@@ -238,6 +254,7 @@ def load_pwl(path: str | Path) -> Trajectory:
 
 _KINDS: dict[str, Callable[..., Trajectory]] = {
     "step": step,
+    "move": move,
     "ramp": ramp,
     "sine": sine,
     "chirp": chirp,
@@ -376,6 +393,7 @@ __all__ = [
     "chirp",
     "feedforward_force_n",
     "load_pwl",
+    "move",
     "parse_reference",
     "pwl",
     "ramp",

@@ -518,3 +518,26 @@ def test_enable_grace_comes_from_the_config() -> None:
 
     cfg = load_config().with_overrides({"loop": {"enable_grace_s": 0.25}})
     assert LoopSettings.from_config(cfg).enable_grace_s == 0.25
+
+
+def test_queued_changes_are_applied_at_a_cycle_boundary_and_logged() -> None:
+    from ecp_rt.commands import LoopCommands
+    from ecp_rt.trajectory import move
+
+    commands = LoopCommands()
+    pid = PIController(CFG)
+    seen: list[int] = []
+
+    def before(n: int) -> None:
+        if n == 100:  # queued from "another thread" in the middle of the run
+            commands.put("setpoint", {"to": 0.004}, lambda c: c.set_reference(move(0.004, 0.0)))
+        seen.append(n)
+
+    ctl = Counting(pid, before=before)
+    lp, _, _, log, _ = make(0.5, controller=ctl, commands=commands)
+    ctl.set_reference = pid.set_reference  # type: ignore[attr-defined]
+    lp.run()
+    r2 = [s.r_m[1] for s in log.samples[: lp.control_ticks]]
+    # queued during step 100: applied before step 101, never within a step
+    assert r2[100] == CFG.qdo and r2[101] == CFG.qdo + 0.004 and r2[-1] == CFG.qdo + 0.004
+    assert [k for k, _ in log.events].count("setpoint") == 1 and not commands.pending

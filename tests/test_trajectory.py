@@ -23,6 +23,7 @@ from ecp_rt.trajectory import (
     check_reference,
     chirp,
     feedforward_force_n,
+    move,
     parse_reference,
     pwl,
     ramp,
@@ -38,6 +39,7 @@ ALL = {
     "sine": sine(0.005, 0.5, cycles=2),
     "chirp": chirp(0.004, 0.2, 2.0, 6.0),
     "pwl": pwl([(0, 0), (1, 0.01), (2, 0.01), (3.5, -0.005)]),
+    "move": move(0.01, 0.5, start_m=-0.002),
 }
 
 
@@ -89,6 +91,9 @@ def test_shapes_as_ecp_defines_them() -> None:
     )
     p = pwl([(0, 0), (2, 0.01)])
     assert p.at(1.0) == (0.005, 0.005, 0.0)
+    m = move(0.01, 0.5, start_m=-0.002)  # from -2 mm to +10 mm in 0.5 s, then held
+    assert m.at(0.0).offset == -0.002 and m.at(0.25).offset == pytest.approx(0.004)
+    assert m.at(10.0) == (0.01, 0.0, 0.0) and m.duration_s == 0.5
 
 
 def test_the_command_line_form_and_the_logged_spec_give_the_same_path(tmp_path: Path) -> None:

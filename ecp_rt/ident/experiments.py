@@ -208,6 +208,10 @@ class ExperimentController:
                 f"experiment {self.definition.name!r} runs its own moves; it takes no reference"
             )
 
+    def reference_offset(self) -> float:
+        """0: an experiment has no reference."""
+        return 0.0
+
     def _output(self, tau: float) -> ControlOutput:
         return ControlOutput(tau, tau, tau, 0.0, (0.0, self._v1, float(self._index), 0.0, 0.0))
 

@@ -1,0 +1,458 @@
+"""``ecp-rt serve``: the daemon as a long-running service that owns the board link.
+
+States (as ros2_control's lifecycle): ``idle`` (link up, amplifier disabled, samples read and
+shown by ``status``), ``armed`` (a start was accepted: the experiment's controller and log are
+being built), ``running`` (the control loop runs an experiment: a controller, a reference, a log),
+``fault`` (a safety stop, a lost link or an e-stop; latched until ``clear``). An experiment's end,
+whatever its reason, returns to ``idle`` or ``fault``: it never ends the service. Each experiment
+logs to its own MCAP file, named by its UTC start time, never overwriting, with the request that
+started it.
+
+Threads: the main thread owns the board and runs the loop; the control socket's I/O thread calls
+:meth:`Service.handle`, which only checks a request and queues it (for the main thread while idle,
+for the loop's next cycle boundary while running, :class:`~ecp_rt.commands.LoopCommands`), or
+answers from the last snapshot. Nothing on the request path waits on the loop.
+
+What may change when (as QUARC's tunable online / offline / not tunable): the set point and the
+reference online (while running); the controller and its gains between experiments; the plant
+model never while running.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from ecp_rt.clock import MonotonicClock
+from ecp_rt.commands import LoopCommands
+from ecp_rt.config import RigConfig, load_config
+from ecp_rt.control import Controller
+from ecp_rt.errors import EcpRtError
+from ecp_rt.hal import Board, BoardError, make_board
+from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
+from ecp_rt.mcaplog import McapLogger
+from ecp_rt.runlog import build_controller, config_metadata, design_metadata
+from ecp_rt.scenarios import CONTROLLERS
+from ecp_rt.service.socket_server import ProtocolError, Reply
+from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
+from ecp_rt.trajectory import Trajectory, check_reference, move, parse_reference
+
+IDLE, ARMED, RUNNING, FAULT = "idle", "armed", "running", "fault"
+COMMANDS = ("status", "start", "stop", "estop", "clear", "set", "reference", "controller", "wait")
+# Keys ``set`` changes: online ones while running; offline ones only between experiments.
+ONLINE_KEYS = ("setpoint.qdo",)
+OFFLINE_SECTIONS = ("controller", "pid", "pi", "design", "loop", "safety", "setpoint")
+NEVER_WHILE_RUNNING = ("plant",)
+IDLE_READ_TIMEOUT_S = 0.1
+
+
+@dataclass
+class ServiceOptions:
+    """What ``ecp-rt serve`` was asked to do."""
+
+    backend: str = "sim"
+    config: str | None = None
+    port: str | None = None
+    log_dir: Path = field(default_factory=lambda: Path("runs"))
+
+
+@dataclass
+class _Start:
+    controller: str
+    reference: Trajectory | None
+    duration_s: float | None
+    request: dict[str, Any]
+
+
+class Service:
+    """The service's state, its main loop (:meth:`serve_forever`) and the request handler."""
+
+    def __init__(self, options: ServiceOptions, stop: StopFlag | None = None) -> None:
+        self.options = options
+        self.cfg: RigConfig = load_config(options.config)
+        self.controller_name = "hinf"
+        self.reference: Trajectory | None = None
+        self.state = IDLE
+        self.fault: str | None = None
+        self.last_result: dict[str, Any] | None = None
+        self.experiments = 0
+        self.log_path: str | None = None
+        self.snapshot: dict[str, Any] = {}
+        self.stop_service = stop if stop is not None else StopFlag()
+        self._main: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._commands = LoopCommands()
+        self._run_flag: StopFlag | None = None
+        self._pending_start: _Start | None = None
+        self._estop = False
+        self._board: Board | None = None
+        self._clock = MonotonicClock()
+        self._started = time.monotonic()
+        self._lock = threading.Lock()  # guards state changes between the two threads
+
+    # ---- the main thread -----------------------------------------------------------------------
+
+    def serve_forever(self, on_ready: Callable[[], None] | None = None) -> None:
+        """Open the board, then read it while idle and run experiments as they are started, until
+        the service is stopped (SIGTERM, SIGINT); the board is closed on every way out."""
+        try:
+            self._open_board()
+            if on_ready is not None:
+                on_ready()
+            while self.stop_service.value is None:
+                self._drain_main()
+                if self.state == ARMED:
+                    self._run_experiment()
+                else:
+                    self._idle_read()
+        finally:
+            if self._board is not None:
+                self._board.close()  # zero force and disabled
+
+    def _open_board(self) -> None:
+        o = self.options
+        board = (
+            make_board(o.backend, self.cfg, o.port, clock=self._clock)
+            if o.backend == "sim"
+            else (make_board(o.backend, self.cfg, o.port))
+        )
+        info = board.open()
+        self._board = board
+        self.snapshot = {"board": info.name, "firmware": info.firmware_version}
+
+    def _drain_main(self) -> None:
+        while True:
+            try:
+                job = self._main.get_nowait()
+            except queue.Empty:
+                return
+            job()
+
+    def _idle_read(self) -> None:
+        board = self._board
+        if board is None:  # the link was lost: wait for clear
+            time.sleep(IDLE_READ_TIMEOUT_S)
+            return
+        try:
+            s = board.read_sample(IDLE_READ_TIMEOUT_S)
+        except (BoardError, OSError) as e:
+            self._latch(f"the board link failed while idle: {e}")
+            self._close_board()
+            return
+        if s is None:
+            self._latch("no sample from the board while idle (link lost)")
+            self._close_board()
+            return
+        q1, q2 = board.units.counts_to_m(s.counts)
+        self.snapshot = {
+            **self.snapshot,
+            "seq": s.seq,
+            "counts": list(s.counts),
+            "q_m": [q1, q2],
+            "status_bits": s.status,
+        }
+
+    def _close_board(self) -> None:
+        if self._board is not None:
+            self._board.close()
+            self._board = None
+
+    def _latch(self, reason: str) -> None:
+        with self._lock:
+            self.state, self.fault = FAULT, reason
+
+    def on_signal(self, signum: int, frame: object = None) -> None:
+        """Signal handler (SIGTERM, SIGINT): end the experiment safely, then the service."""
+        self.stop_service.on_signal(signum)
+        flag = self._run_flag
+        if flag is not None:
+            flag.on_signal(signum)
+
+    def _on_loop_status(
+        self, ticks: int, t_board_s: float, error_m: float, tau: float, late: float, overruns: int
+    ) -> None:
+        self.snapshot = {
+            **self.snapshot,
+            "control_ticks": ticks,
+            "t_board_s": t_board_s,
+            "error_m": error_m,
+            "force_n": tau,
+            "lateness_us": late * 1e6,
+            "overruns": overruns,
+        }
+
+    def _run_experiment(self) -> None:
+        start = self._pending_start
+        assert start is not None
+        cfg = self.cfg
+        board = self._board
+        assert board is not None
+        flag = StopFlag()
+        self._run_flag, self._estop = flag, False
+        logger: McapLogger | None = None
+        result: LoopResult | None = None
+        try:
+            controller, design = build_controller(start.controller, cfg)
+            if start.reference is not None:
+                controller.set_reference(start.reference)
+            logger = self._open_log(cfg, start)
+            logger.write_metadata("config", config_metadata(cfg))
+            logger.write_metadata(
+                "design", design_metadata(controller, cfg, design, start.reference)
+            )
+            logger.write_metadata("run", self._run_metadata(cfg, start, controller))
+            self._commands = LoopCommands()
+            loop = ControlLoop(
+                board,
+                controller,
+                LoopSettings.from_config(cfg, start.duration_s),
+                clock=self._clock,
+                logger=logger,
+                stop_flag=flag,
+                on_status=self._on_loop_status,
+                commands=self._commands,
+            )
+            with self._lock:
+                self.state = RUNNING
+            result = loop.run()
+        except EcpRtError as e:
+            self._finish(None, f"the experiment could not start: {e}")
+            return
+        finally:
+            if logger is not None:
+                logger.close()
+            self._run_flag = None
+        self._finish(result, None)
+
+    def _finish(self, result: LoopResult | None, problem: str | None) -> None:
+        summary: dict[str, Any] = {"log_path": self.log_path, "error": problem}
+        fault = problem
+        if result is not None:
+            stop = result.stop
+            summary.update(
+                stop_kind=stop.kind.value,
+                stop_reason=str(stop),
+                control_ticks=result.control_ticks,
+                overruns=result.overruns,
+                board_disabled=result.board_disabled,
+                lateness_us=result.lateness_us,
+            )
+            if self._estop:
+                fault = "e-stop requested over the control socket; clear to go on"
+            elif stop.kind in SAFETY_STOPS or stop.kind in (StopKind.LINK, StopKind.ERROR):
+                fault = f"the experiment ended with a safety stop: {stop}"
+            if stop.kind == StopKind.LINK:
+                self._close_board()
+        with self._lock:
+            self.last_result = summary
+            self.state, self.fault = (FAULT, fault) if fault else (IDLE, None)
+
+    def _open_log(self, cfg: RigConfig, start: _Start) -> McapLogger:
+        directory = self.options.log_dir
+        directory.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+        path = directory / f"{stamp}-serve-{self.options.backend}.mcap"
+        self.log_path = str(path)
+        return McapLogger(path, rate_hz=cfg.rate_hz, clock=self._clock.now)
+
+    def _run_metadata(
+        self, cfg: RigConfig, start: _Start, controller: Controller
+    ) -> dict[str, str]:
+        return {
+            "backend": self.options.backend,
+            "controller": controller.name,
+            "rate_hz": repr(cfg.rate_hz),
+            "mode": "serve",
+            "duration_s": "" if start.duration_s is None else repr(start.duration_s),
+            "command_line": json.dumps(start.request),
+            "config_source": cfg.source,
+            "started_utc": datetime.now(UTC).isoformat(),
+        }
+
+    # ---- the control socket's thread -------------------------------------------------------------
+
+    def handle(self, cmd: str, args: dict[str, Any]) -> Reply | Callable[[], Reply | None]:
+        """One request from the control socket: checked here, applied by the main thread or the
+        loop; a refused one raises :class:`ProtocolError` and changes nothing."""
+        handler = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
+        if handler is None:
+            raise ProtocolError(
+                "unknown_command", f"unknown command {cmd!r}; one of {', '.join(COMMANDS)}"
+            )
+        try:
+            return handler(args)  # type: ignore[no-any-return]
+        except EcpRtError as e:
+            raise ProtocolError("bad_argument", str(e)) from None
+
+    def status(self) -> Reply:
+        """The service's state as the ``status`` command reports it."""
+        return {
+            "state": self.state,
+            "fault": self.fault,
+            "controller": self.controller_name,
+            "reference": None if self.reference is None else self.reference.spec(),
+            "experiments": self.experiments,
+            "log_path": self.log_path,
+            "last_result": self.last_result,
+            "uptime_s": time.monotonic() - self._started,
+            **self.snapshot,
+        }
+
+    def _cmd_status(self, args: dict[str, Any]) -> Reply:
+        return self.status()
+
+    def _wrong_state(self, what: str, allowed: str) -> ProtocolError:
+        return ProtocolError(
+            "wrong_state", f"cannot {what} while {self.state}: only while {allowed}"
+        )
+
+    def _cmd_start(self, args: dict[str, Any]) -> Reply:
+        controller = str(args.get("controller", self.controller_name))
+        if controller not in CONTROLLERS:
+            raise ProtocolError(
+                "bad_argument",
+                f"unknown controller {controller!r}; one of {', '.join(CONTROLLERS)}",
+            )
+        duration = args.get("duration_s")
+        if duration is not None and not (isinstance(duration, (int, float)) and duration > 0):
+            raise ProtocolError("bad_argument", f"duration_s must be > 0 s, got {duration!r}")
+        reference = self.reference
+        if "reference" in args:
+            reference = parse_reference(str(args["reference"]))
+        if reference is not None:
+            check_reference(reference, self.cfg)
+        with self._lock:
+            if self.state != IDLE:
+                raise self._wrong_state("start", IDLE)
+            self._pending_start = _Start(controller, reference, duration, {"cmd": "start", **args})
+            self.state = ARMED
+            self.experiments += 1
+        return {"state": ARMED, "experiment": self.experiments}
+
+    def _cmd_stop(self, args: dict[str, Any]) -> Reply:
+        flag = self._run_flag
+        if self.state != RUNNING or flag is None:
+            raise self._wrong_state("stop", RUNNING)
+        flag.request(StopReason(StopKind.REQUEST, "stop requested over the control socket"))
+        return {"state": self.state}
+
+    def _cmd_estop(self, args: dict[str, Any]) -> Reply:
+        flag = self._run_flag
+        if flag is not None:
+            self._estop = True
+            flag.request(StopReason(StopKind.REQUEST, "e-stop requested over the control socket"))
+        else:
+            self._main.put(self._estop_idle)
+        return {"state": self.state}
+
+    def _estop_idle(self) -> None:
+        if self._board is not None:
+            self._board.estop()
+        self._latch("e-stop requested over the control socket; clear to go on")
+
+    def _cmd_clear(self, args: dict[str, Any]) -> Reply:
+        if self.state != FAULT:
+            raise self._wrong_state("clear", FAULT)
+        self._main.put(self._clear)
+        return {"state": self.state, "clearing": True}
+
+    def _clear(self) -> None:
+        try:  # a lost board is opened again; an open one's latched bits clear at the next enable
+            if self._board is None:
+                self._open_board()
+        except (EcpRtError, OSError) as e:
+            self._latch(f"clear failed: the board cannot be reopened: {e}")
+            return
+        with self._lock:
+            self.state, self.fault = IDLE, None
+
+    def _cmd_controller(self, args: dict[str, Any]) -> Reply:
+        name = str(args.get("name", ""))
+        if name not in CONTROLLERS:
+            raise ProtocolError(
+                "bad_argument", f"unknown controller {name!r}; one of {', '.join(CONTROLLERS)}"
+            )
+        if self.state in (ARMED, RUNNING):
+            raise self._wrong_state("change the controller", "idle or fault (between experiments)")
+        self.controller_name = name
+        return {"controller": name}
+
+    def _cmd_reference(self, args: dict[str, Any]) -> Reply:
+        spec = args.get("spec")
+        trajectory = None if spec in (None, "", "none") else parse_reference(str(spec))
+        if trajectory is not None:
+            check_reference(trajectory, self.cfg)
+        if self.state == RUNNING:
+            detail = {"reference": None if trajectory is None else trajectory.spec()}
+            self._commands.put("reference", detail, lambda c: c.set_reference(trajectory))
+        elif self.state == ARMED:
+            raise self._wrong_state("change the reference", "idle, fault or running")
+        self.reference = trajectory
+        return {
+            "reference": detail_of(trajectory),
+            "applied": "online" if self.state == RUNNING else "next experiment",
+        }
+
+    def _cmd_set(self, args: dict[str, Any]) -> Reply:
+        key, value = str(args.get("key", "")), args.get("value")
+        section, _, name = key.partition(".")
+        if not name:
+            raise ProtocolError(
+                "bad_argument", f"set takes KEY=VALUE with KEY as section.name, got {key!r}"
+            )
+        running = self.state in (ARMED, RUNNING)
+        if running and key not in ONLINE_KEYS:
+            tunable = ", ".join(ONLINE_KEYS)
+            when = (
+                "never while running" if section in NEVER_WHILE_RUNNING else "between experiments"
+            )
+            raise ProtocolError(
+                "wrong_state",
+                f"{key} is not tunable online ({when}); online: {tunable}. Stop the experiment "
+                "first.",
+            )
+        cfg = self.cfg.with_overrides({section: {name: value}}, f"set {key}")  # checks key, value
+        if key == "setpoint.qdo" and running:
+            return self._move_setpoint(cfg)
+        self.cfg = cfg
+        return {"key": key, "value": value, "applied": "next experiment"}
+
+    def _move_setpoint(self, cfg: RigConfig) -> Reply:
+        """A set point change while running: the reference moves from where it is to the new set
+        point along a minimum-jerk path over controller.setpoint_ramp_s (at least 0.2 s)."""
+        if self.state != RUNNING:
+            raise self._wrong_state("move the set point", RUNNING)
+        offset = cfg.qdo - self.cfg.qdo  # from the experiment's configured set point
+        rise = max(0.2, self.cfg.controller.setpoint_ramp_s)
+        check_reference(move(offset, rise), self.cfg)  # its start is where the reference is now
+
+        def change(c: Controller) -> None:
+            c.set_reference(move(offset, rise, c.reference_offset()))
+
+        self._commands.put("setpoint", {"setpoint.qdo": cfg.qdo, "rise_s": rise}, change)
+        return {"key": "setpoint.qdo", "value": cfg.qdo, "applied": "online"}
+
+    def _cmd_wait(self, args: dict[str, Any]) -> Reply | Callable[[], Reply | None]:
+        timeout = float(args.get("timeout_s", math.inf))
+        deadline = time.monotonic() + timeout
+
+        def poll() -> Reply | None:
+            if self.state not in (ARMED, RUNNING):
+                return {"state": self.state, "fault": self.fault, "last_result": self.last_result}
+            if time.monotonic() > deadline:
+                return {"state": self.state, "timed_out": True}
+            return None
+
+        return poll
+
+
+def detail_of(trajectory: Trajectory | None) -> dict[str, Any] | None:
+    """A trajectory's spec, or None."""
+    return None if trajectory is None else trajectory.spec()

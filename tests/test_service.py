@@ -1,0 +1,170 @@
+"""`ecp-rt serve` as a real process on the sim backend, driven over its control socket with
+`ecp-rt ctl` and raw requests: start, a set point moved mid-run, a reference, stop, start again,
+e-stop, clear, refusals in the wrong state; every experiment in its own log; SIGTERM ends it."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from ecp_rt.cli_service import send_request
+from ecp_rt.config import load_config
+from ecp_rt.logread import open_log
+
+# a loaded shared VM misses deadlines now and then: these tests are about the service, not timing
+TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n[board]\nwatchdog_timeout_s = 0.5\n"
+
+
+def ctl(sock: Path, *args: str) -> tuple[int, dict]:
+    p = subprocess.run(
+        [sys.executable, "-m", "ecp_rt.cli", "ctl", *args, "--socket", str(sock), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    return p.returncode, json.loads(p.stdout) if p.stdout else {"stderr": p.stderr}
+
+
+def request(sock: Path, cmd: str, **args) -> dict:
+    return send_request(sock, cmd, args, 30.0)
+
+
+def wait_for_state(sock: Path, state: str, timeout_s: float = 20.0) -> dict:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        status = request(sock, "status")["result"]
+        if status["state"] == state:
+            return status
+        time.sleep(0.05)
+    raise AssertionError(f"never {state}: {status}")
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> Iterator[tuple[Path, Path, subprocess.Popen]]:
+    short = Path(tempfile.mkdtemp(dir="/tmp", prefix="ecp-"))  # AF_UNIX paths are short
+    sock = short / "ctl.sock"
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text(TOLERANT)
+    logs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(sock), "--config", str(cfg),
+         "--log-dir", str(logs)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    end = time.monotonic() + 30
+    while not sock.exists() and time.monotonic() < end and proc.poll() is None:
+        time.sleep(0.05)
+    assert sock.exists(), proc.stderr.read() if proc.poll() is not None else "no socket"
+    wait_for_state(sock, "idle")
+    yield sock, logs, proc
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+
+
+@pytest.mark.slow
+def test_a_service_runs_experiments_one_after_another(service) -> None:
+    sock, logs, proc = service
+    code, reply = ctl(sock, "status")
+    assert code == 0 and reply["result"]["state"] == "idle" and len(reply["result"]["q_m"]) == 2
+    # refused in the wrong state, nothing changed
+    code, reply = ctl(sock, "stop")
+    assert (
+        code == 2
+        and reply["error"]["code"] == "wrong_state"
+        and "only while running" in (reply["error"]["message"])
+    )
+    code, reply = ctl(sock, "clear")
+    assert code == 2 and reply["error"]["code"] == "wrong_state"
+    # an experiment; the set point moved while it runs
+    cfg = load_config(None)
+    code, reply = ctl(sock, "start", "--duration", "30")
+    assert code == 0 and reply["result"]["state"] == "armed"
+    wait_for_state(sock, "running")
+    time.sleep(1.5)
+    new = cfg.qdo + 0.005
+    code, reply = ctl(sock, "set", f"setpoint.qdo={new}")
+    assert code == 0 and reply["result"]["applied"] == "online"
+    code, reply = ctl(sock, "set", "plant.m1=2.0")  # the model never while running
+    assert code == 2 and "never while running" in reply["error"]["message"]
+    code, reply = ctl(sock, "set", "controller.lambda1=0.02")
+    assert code == 2 and "between experiments" in reply["error"]["message"]
+    code, reply = ctl(sock, "controller", "pid")
+    assert code == 2 and reply["error"]["code"] == "wrong_state"
+    code, reply = ctl(sock, "start")
+    assert code == 2 and reply["error"]["code"] == "wrong_state"
+    time.sleep(2.0)
+    code, reply = ctl(sock, "stop")
+    assert code == 0
+    code, reply = ctl(sock, "wait", "--timeout", "20")
+    assert code == 0 and reply["result"]["state"] == "idle"
+    first = reply["result"]["last_result"]
+    assert first["stop_kind"] == "request" and first["board_disabled"] is True
+    # a second experiment with a reference, in its own log
+    code, reply = ctl(sock, "controller", "pid")
+    assert code == 0
+    code, reply = ctl(
+        sock, "start", "--duration", "2", "--reference", "step:size_m=0.005,dwell_s=0.5"
+    )
+    assert code == 0
+    code, reply = ctl(sock, "wait", "--timeout", "30")
+    second = reply["result"]["last_result"]
+    assert second["stop_kind"] == "duration" and second["log_path"] != first["log_path"]
+    # the logs: the request that started each, the online change as an event, the set point moved
+    r = open_log(first["log_path"])
+    assert json.loads(r.metadata()["run"]["command_line"])["cmd"] == "start"
+    events = [e for e in r.events() if e.kind == "setpoint"]
+    assert len(events) == 1 and events[0].detail["setpoint.qdo"] == pytest.approx(new)
+    samples = [s for s in r.samples() if not math.isnan(s.r_m[1])]
+    assert samples[-1].r_m[1] == pytest.approx(new) and samples[0].r_m[1] != pytest.approx(new)
+    r2 = open_log(second["log_path"])
+    assert r2.metadata()["design"]["controller"] == "pid"
+    assert json.loads(r2.metadata()["design"]["reference"])["kind"] == "step"
+    assert sorted(p.name for p in logs.iterdir()) == sorted(
+        Path(x["log_path"]).name for x in (first, second)
+    )
+    # e-stop latches a fault until clear; the service stays up
+    code, reply = ctl(sock, "start", "--duration", "30")
+    wait_for_state(sock, "running")
+    code, reply = ctl(sock, "estop")
+    assert code == 0
+    status = wait_for_state(sock, "fault")
+    assert "e-stop" in status["fault"] and status["last_result"]["board_disabled"] is True
+    code, reply = ctl(sock, "start")
+    assert code == 2 and "while fault" in reply["error"]["message"]
+    code, reply = ctl(sock, "clear")
+    assert code == 0
+    wait_for_state(sock, "idle")
+    # SIGTERM: the service ends cleanly
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 0
+    assert not sock.exists()
+
+
+def test_ctl_without_a_service_says_so(tmp_path: Path) -> None:
+    code, reply = ctl(tmp_path / "none.sock", "status")
+    assert code == 5 and "is `ecp-rt serve` running" in reply["stderr"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["set", "nokey"], "ctl set takes KEY=VALUE"),
+        (["controller"], "ctl controller takes NAME"),
+        (["status", "extra"], "takes no argument"),
+    ],
+)
+def test_ctl_bad_arguments(tmp_path: Path, args: list[str], message: str) -> None:
+    code, reply = ctl(tmp_path / "none.sock", *args)
+    assert code == 2 and message in reply["stderr"]
