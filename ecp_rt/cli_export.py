@@ -64,8 +64,8 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "export",
         help="export a run log's samples (CSV, Parquet, MATLAB .mat, ECP raw data)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Write one row per logged sample in a format spreadsheets, data frames, "
-        "MATLAB or ECP lab scripts read.",
+        description="Write one row per logged sample in a format that spreadsheets, data "
+        "frames,\nMATLAB or ECP lab scripts read.",
         epilog=EPILOG,
     )
     p.add_argument("log", metavar="F.mcap", help="run log")

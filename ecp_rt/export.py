@@ -1,8 +1,8 @@
 """A run log's samples written in the formats other tools read: CSV, Parquet, MATLAB v5, ECP.
 
 Every format holds one row (or one element of each column) per logged sample, in log order. The
-signals and their units are :data:`COLUMNS`; all are SI except counts, times in us and the
-status bits. The text formats and Parquet stream the log in batches; ``.mat`` builds one float64
+signals and their units are :data:`COLUMNS`; all are SI but the counts, lateness and compute time
+(us) and the status bits. The text formats and Parquet stream the log; ``.mat`` builds one float64
 array per signal (8 bytes a sample each, about 0.66 GB for an hour at 1 kHz), because
 :func:`scipy.io.savemat` writes whole arrays.
 
@@ -103,25 +103,9 @@ BATCH_ROWS = 65536  # samples per Parquet row group and per .mat fill step
 
 
 def _row(s: Sample) -> tuple[float | int, ...]:
-    """A sample's values in the order of :data:`COLUMNS`."""
-    return (
-        s.t_host_s,
-        s.t_board_s,
-        s.seq,
-        s.counts[0],
-        s.counts[1],
-        *s.q_m,
-        *s.r_m,
-        *s.e_m,
-        *s.xi,
-        s.tau_d_n,
-        s.u_n,
-        s.tau_cmd_n,
-        s.tau_n,
-        s.lateness_us,
-        s.compute_us,
-        s.status,
-    )
+    """A sample's values in the order of :data:`COLUMNS` (``s[:3]``: the times and seq,
+    ``s[7:]``: the forces, timings and status)."""
+    return (*s[:3], *s.counts, *s.q_m, *s.r_m, *s.e_m, *s.xi, *s[7:])
 
 
 def _num(x: float) -> str:
@@ -229,9 +213,10 @@ def to_ecp(
     - ``Encoder 1 Pos``, ``Encoder 2 Pos`` [encoder counts]: the logged counts of cart 1 and 2,
       as ECP reports positions.
     - ``Control Effort`` [N]: the force sent to the board (``tau``), four decimals. ECP
-      Executive writes its control effort in volts (the amplifier's input); ecp-rt commands the
-      board in newtons and has no volts calibration, so a script that converts the effort from
-      volts must not apply that gain to this column.
+      Executive writes its control effort in volts, the amplifier's input (the same lab's
+      ``maelab.m`` models it "measured in voltage"); ecp-rt commands the board in newtons and
+      has no volts calibration, so a script that converts the effort from volts must not apply
+      that gain to this column.
 
     ``out`` is a path (refused if it exists unless ``overwrite``) or a text stream (written with
     CR LF as given). Raises :class:`LogError` if the log has no configuration (its encoder scale

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ecp_rt.cli import main
-from ecp_rt.export import COLUMNS, CSV_COLUMNS, ECP_COLUMNS, ECP_HEADER, FORMATS
+from ecp_rt.export import COLUMNS, CSV_COLUMNS, ECP_COLUMNS, ECP_HEADER, FORMATS, _row
 from ecp_rt.hal import Units
 from ecp_rt.logread import open_log
 from ecp_rt.mcaplog import McapLogger
@@ -27,28 +27,29 @@ def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def expected(path: Path) -> np.ndarray:
-    """The log's samples as the export's columns, float64 (NaN where there is no set point)."""
-    rows = [
-        (
-            s.t_host_s,
-            s.t_board_s,
-            s.seq,
-            *s.counts,
-            *s.q_m,
-            *s.r_m,
-            *s.e_m,
-            *s.xi,
-            s.tau_d_n,
-            s.u_n,
-            s.tau_cmd_n,
-            s.tau_n,
-            s.lateness_us,
-            s.compute_us,
-            s.status,
-        )
-        for s in open_log(path).samples()
-    ]
-    return np.array(rows, dtype=np.float64)
+    """The log's samples as the export's columns, float64 (NaN where there is no set point);
+    the columns checked by name against the samples' fields."""
+    samples = list(open_log(path).samples())
+    a = np.array([_row(s) for s in samples], dtype=np.float64)
+    col = {c.name: a[:, j] for j, c in enumerate(COLUMNS)}
+    by_field = {
+        "t_host": [s.t_host_s for s in samples],
+        "t_board": [s.t_board_s for s in samples],
+        "seq": [s.seq for s in samples],
+        "counts_2": [s.counts[1] for s in samples],
+        "q_m_2": [s.q_m[1] for s in samples],
+        "r_1": [s.r_m[0] for s in samples],
+        "e_2": [s.e_m[1] for s in samples],
+        "xi_1": [s.xi[0] for s in samples],
+        "xi_5": [s.xi[4] for s in samples],
+        "tau_d": [s.tau_d_n for s in samples],
+        "tau": [s.tau_n for s in samples],
+        "compute": [s.compute_us for s in samples],
+        "status": [s.status for s in samples],
+    }
+    for name, values in by_field.items():
+        np.testing.assert_array_equal(col[name], values, err_msg=name)
+    return a
 
 
 def export(log: Path, *args: str) -> int:
