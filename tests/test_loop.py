@@ -541,3 +541,10 @@ def test_queued_changes_are_applied_at_a_cycle_boundary_and_logged() -> None:
     # queued during step 100: applied before step 101, never within a step
     assert r2[100] == CFG.qdo and r2[101] == CFG.qdo + 0.004 and r2[-1] == CFG.qdo + 0.004
     assert [k for k, _ in log.events].count("setpoint") == 1 and not commands.pending
+
+
+def make_sample_like(i: int) -> Sample:
+    """A plain sample with sequence number ``i`` (for loggers' stand-ins)."""
+    nan = math.nan
+    return Sample(i * PERIOD, i * PERIOD, i, (0, 0), (0.0, 0.0), (nan, nan), (0.0,) * 5,
+                  0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1)  # fmt: skip

@@ -168,3 +168,36 @@ def test_ctl_without_a_service_says_so(tmp_path: Path) -> None:
 def test_ctl_bad_arguments(tmp_path: Path, args: list[str], message: str) -> None:
     code, reply = ctl(tmp_path / "none.sock", *args)
     assert code == 2 and message in reply["stderr"]
+
+
+class ListSink:
+    def __init__(self) -> None:
+        self.samples: list = []
+        self.events: list = []
+        self.states: list = []
+
+    def sample(self, s) -> None:
+        self.samples.append(s)
+
+    def event(self, kind: str, detail: dict) -> None:
+        self.events.append((kind, detail))
+
+    def state(self, status: dict) -> None:
+        self.states.append(status["state"])
+
+
+def test_the_tee_logs_everything_and_passes_on_every_nth_sample_and_all_events() -> None:
+    from ecp_rt.service.telemetry import TelemetryTee, decimation_for
+    from tests.test_loop import ListLogger, make_sample_like
+
+    assert decimation_for(1000.0, 100.0) == 10 and decimation_for(500.0, 1000.0) == 1
+    with pytest.raises(ValueError, match="must be > 0 Hz"):
+        decimation_for(1000.0, 0.0)
+    log, sink = ListLogger(), ListSink()
+    tee = TelemetryTee(log, [sink], 10)
+    for i in range(95):
+        tee.log_sample(make_sample_like(i))
+    tee.log_event("setpoint", {"setpoint.qdo": 0.02})
+    assert len(log.samples) == 95 and [s.seq for s in sink.samples] == list(range(9, 95, 10))
+    assert log.events == sink.events == [("setpoint", {"setpoint.qdo": 0.02})]
+    assert tee.written == 95 and tee.error is None

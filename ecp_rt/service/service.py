@@ -25,7 +25,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -40,8 +40,10 @@ from ecp_rt.hal import Board, BoardError, make_board
 from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
 from ecp_rt.mcaplog import McapLogger
 from ecp_rt.runlog import build_controller, config_metadata, design_metadata
+from ecp_rt.sample import SampleLog
 from ecp_rt.scenarios import CONTROLLERS
 from ecp_rt.service.socket_server import ProtocolError, Reply
+from ecp_rt.service.telemetry import Telemetry, TelemetryTee, decimation_for, idle_sample
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 from ecp_rt.trajectory import Trajectory, check_reference, move, parse_reference
 
@@ -62,6 +64,7 @@ class ServiceOptions:
     config: str | None = None
     port: str | None = None
     log_dir: Path = field(default_factory=lambda: Path("runs"))
+    telemetry_hz: float = 100.0  # samples per second to the live viewers (the log keeps all)
 
 
 @dataclass
@@ -75,8 +78,14 @@ class _Start:
 class Service:
     """The service's state, its main loop (:meth:`serve_forever`) and the request handler."""
 
-    def __init__(self, options: ServiceOptions, stop: StopFlag | None = None) -> None:
+    def __init__(
+        self,
+        options: ServiceOptions,
+        stop: StopFlag | None = None,
+        telemetry: Sequence[Telemetry] = (),
+    ) -> None:
         self.options = options
+        self._sinks = tuple(telemetry)
         self.cfg: RigConfig = load_config(options.config)
         self.controller_name = "hinf"
         self.reference: Trajectory | None = None
@@ -96,6 +105,8 @@ class Service:
         self._clock = MonotonicClock()
         self._started = time.monotonic()
         self._lock = threading.Lock()  # guards state changes between the two threads
+        self._decimation = decimation_for(self.cfg.rate_hz, options.telemetry_hz)
+        self._idle_n = 0
 
     # ---- the main thread -----------------------------------------------------------------------
 
@@ -151,6 +162,12 @@ class Service:
             self._close_board()
             return
         q1, q2 = board.units.counts_to_m(s.counts)
+        self._idle_n += 1
+        if self._sinks and self._idle_n >= self._decimation:
+            self._idle_n = 0
+            sample = idle_sample(s, self._clock.now(), board.units)
+            for sink in self._sinks:
+                sink.sample(sample)
         self.snapshot = {
             **self.snapshot,
             "seq": s.seq,
@@ -164,9 +181,20 @@ class Service:
             self._board.close()
             self._board = None
 
+    def _set_state(self, state: str, fault: str | None, *, locked: bool = False) -> None:
+        """Change state (and the fault's reason) and tell the telemetry."""
+        if locked:
+            self.state, self.fault = state, fault
+        else:
+            with self._lock:
+                self.state, self.fault = state, fault
+        if self._sinks:
+            status = self.status()
+            for sink in self._sinks:
+                sink.state(status)
+
     def _latch(self, reason: str) -> None:
-        with self._lock:
-            self.state, self.fault = FAULT, reason
+        self._set_state(FAULT, reason)
 
     def on_signal(self, signum: int, frame: object = None) -> None:
         """Signal handler (SIGTERM, SIGINT): end the experiment safely, then the service."""
@@ -203,6 +231,10 @@ class Service:
             if start.reference is not None:
                 controller.set_reference(start.reference)
             logger = self._open_log(cfg, start)
+            self._decimation = decimation_for(cfg.rate_hz, self.options.telemetry_hz)
+            sink: SampleLog = (
+                TelemetryTee(logger, self._sinks, self._decimation) if self._sinks else logger
+            )
             logger.write_metadata("config", config_metadata(cfg))
             logger.write_metadata(
                 "design", design_metadata(controller, cfg, design, start.reference)
@@ -214,13 +246,12 @@ class Service:
                 controller,
                 LoopSettings.from_config(cfg, start.duration_s),
                 clock=self._clock,
-                logger=logger,
+                logger=sink,
                 stop_flag=flag,
                 on_status=self._on_loop_status,
                 commands=self._commands,
             )
-            with self._lock:
-                self.state = RUNNING
+            self._set_state(RUNNING, None)
             result = loop.run()
         except EcpRtError as e:
             self._finish(None, f"the experiment could not start: {e}")
@@ -250,9 +281,8 @@ class Service:
                 fault = f"the experiment ended with a safety stop: {stop}"
             if stop.kind == StopKind.LINK:
                 self._close_board()
-        with self._lock:
-            self.last_result = summary
-            self.state, self.fault = (FAULT, fault) if fault else (IDLE, None)
+        self.last_result = summary
+        self._set_state(FAULT if fault else IDLE, fault)
 
     def _open_log(self, cfg: RigConfig, start: _Start) -> McapLogger:
         directory = self.options.log_dir
@@ -332,8 +362,8 @@ class Service:
             if self.state != IDLE:
                 raise self._wrong_state("start", IDLE)
             self._pending_start = _Start(controller, reference, duration, {"cmd": "start", **args})
-            self.state = ARMED
             self.experiments += 1
+            self._set_state(ARMED, None, locked=True)
         return {"state": ARMED, "experiment": self.experiments}
 
     def _cmd_stop(self, args: dict[str, Any]) -> Reply:
@@ -370,8 +400,7 @@ class Service:
         except (EcpRtError, OSError) as e:
             self._latch(f"clear failed: the board cannot be reopened: {e}")
             return
-        with self._lock:
-            self.state, self.fault = IDLE, None
+        self._set_state(IDLE, None)
 
     def _cmd_controller(self, args: dict[str, Any]) -> Reply:
         name = str(args.get("name", ""))
