@@ -1,0 +1,1 @@
+"""The long-running ecp-rt service: its state machine, loop and local control interface."""
