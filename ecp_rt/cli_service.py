@@ -26,28 +26,39 @@ class ServiceUnreachable(EcpRtError):
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """``ecp-rt serve``: run the service until SIGTERM or SIGINT."""
+    from ecp_rt.realtime import apply_realtime
     from ecp_rt.service.service import Service, ServiceOptions
     from ecp_rt.service.socket_server import ControlServer
+    from ecp_rt.service.systemd import Notifier, say
 
     opts = ServiceOptions(
         backend=args.backend, config=args.config, port=args.port, log_dir=Path(args.log_dir)
     )
     service = Service(opts)
+    notifier = Notifier()
     old = {sig: signal.signal(sig, service.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    path = Path(args.socket) if args.socket else None
-    server = ControlServer(path or _default_socket(), service.handle)
+    path = Path(args.socket) if args.socket else _default_socket()
+    server = ControlServer(path, service.handle, group=args.socket_group)
+    rt = apply_realtime(service.cfg, scheduling=args.realtime)
+    for warning in rt.warnings:
+        say("warning", warning)
     try:
         server.start()
 
         def ready() -> None:
-            print(f"ecp-rt serve: ready, control socket {server.path}", file=sys.stderr)
+            line = f"ready: {args.backend} board, idle; control socket {server.path}"
+            say("info", line)
+            notifier.ready(line)
 
-        service.serve_forever(on_ready=ready)
+        service.serve_forever(on_ready=ready, heartbeat=notifier.heartbeat)
     finally:
+        notifier.stopping()
         server.close()
+        rt.restore()
         for sig, handler in old.items():
             signal.signal(sig, handler)
-    print("ecp-rt serve: stopped", file=sys.stderr)
+        notifier.close()
+    say("info", "stopped (amplifier disabled, board closed)")
     return 0
 
 
@@ -173,6 +184,17 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "--socket",
         metavar="PATH",
         help="control socket (default $XDG_RUNTIME_DIR/ecp-rt/ctl.sock, else /run/ecp-rt/ctl.sock)",
+    )
+    p.add_argument(
+        "--socket-group",
+        metavar="GROUP",
+        help="the control socket's group (mode 0660: its members may move the rig; default: the "
+        "service's own group)",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real-time scheduling and memory locking for the loop, as `ecp-rt run --realtime`",
     )
     p.add_argument(
         "--log-dir",

@@ -4,6 +4,7 @@ e-stop, clear, refusals in the wrong state; every experiment in its own log; SIG
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -201,3 +202,93 @@ def test_the_tee_logs_everything_and_passes_on_every_nth_sample_and_all_events()
     assert len(log.samples) == 95 and [s.seq for s in sink.samples] == list(range(9, 95, 10))
     assert log.events == sink.events == [("setpoint", {"setpoint.qdo": 0.02})]
     assert tee.written == 95 and tee.error is None
+
+
+def test_the_notifier_speaks_sd_notify_and_paces_the_watchdog(tmp_path: Path) -> None:
+    import os
+    import socket as socket_module
+
+    from ecp_rt.service.systemd import Notifier
+
+    assert not Notifier({}).enabled and Notifier({}).ready("x") is False  # not under systemd
+    short = Path(tempfile.mkdtemp(dir="/tmp", prefix="ecp-"))
+    listen = socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_DGRAM)
+    listen.bind(str(short / "notify"))
+    listen.settimeout(2.0)
+    env = {"NOTIFY_SOCKET": str(short / "notify"), "WATCHDOG_USEC": "200000"}
+    n = Notifier(env)
+    assert n.enabled and n.watchdog_s == 0.2
+    assert n.ready("up") and listen.recv(4096) == b"READY=1\nSTATUS=up"
+    n.heartbeat()
+    n.heartbeat()  # within half the interval: not sent again
+    assert listen.recv(4096) == b"WATCHDOG=1"
+    time.sleep(0.11)
+    n.heartbeat()
+    assert listen.recv(4096) == b"WATCHDOG=1"
+    assert n.stopping() and listen.recv(4096) == b"STOPPING=1\nSTATUS=stopping"
+    other = Notifier({**env, "WATCHDOG_PID": str(os.getpid() + 1)})
+    assert other.watchdog_s is None  # the watchdog is another process's
+    abstract = Notifier({"NOTIFY_SOCKET": "@ecp-rt-test"})
+    assert abstract.address == "\0ecp-rt-test"
+    for x in (n, other, abstract):
+        x.close()
+
+
+@pytest.mark.slow
+def test_serve_under_systemd_notifies_ready_watchdog_stopping(tmp_path: Path) -> None:
+    import os
+    import socket as socket_module
+
+    short = Path(tempfile.mkdtemp(dir="/tmp", prefix="ecp-"))
+    listen = socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_DGRAM)
+    listen.bind(str(short / "notify"))
+    listen.settimeout(20.0)
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text(TOLERANT)
+    env = {**os.environ, "NOTIFY_SOCKET": str(short / "notify"), "WATCHDOG_USEC": "400000",
+           "JOURNAL_STREAM": "8:1234"}  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(short / "ctl.sock"),
+         "--config", str(cfg), "--log-dir", str(tmp_path / "runs")],
+        env=env, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        first = listen.recv(4096).decode()
+        assert first.startswith("READY=1\nSTATUS=ready: sim board, idle; control socket ")
+        sock = short / "ctl.sock"
+        request(sock, "start", duration_s=2.0)
+        t0 = time.monotonic()
+        pings = 0
+        while time.monotonic() - t0 < 2.5:  # idle, then running: the pings go on
+            pings += listen.recv(4096) == b"WATCHDOG=1"
+        assert pings >= 8  # every ~0.2 s
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    rest = []
+    with contextlib.suppress(TimeoutError):
+        listen.settimeout(0.5)
+        while True:
+            rest.append(listen.recv(4096))
+    assert rest[-1] == b"STOPPING=1\nSTATUS=stopping"
+    lines = proc.stderr.read().splitlines()
+    assert lines and all(
+        line.startswith(("<6>ecp-rt serve: ", "<4>ecp-rt serve: ")) for line in lines
+    )
+    assert any("experiment 1 running" in line for line in lines)
+
+
+def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
+    import shutil
+
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed here")
+    unit = (Path(__file__).parents[1] / "docs" / "systemd" / "ecp-rt.service").read_text()
+    exe = Path(sys.executable).parent / "ecp-rt"
+    assert "/opt/ecp-rt/.venv/bin/ecp-rt serve" in unit
+    assert "Type=notify" in unit and "WatchdogSec=" in unit and "LimitRTPRIO=" in unit
+    local = tmp_path / "ecp-rt.service"  # the same unit, with this machine's ecp-rt
+    local.write_text(unit.replace("/opt/ecp-rt/.venv/bin/ecp-rt", str(exe)))
+    p = subprocess.run([analyze, "verify", str(local)], capture_output=True, text=True)
+    assert p.returncode == 0 and not p.stderr.strip() and not p.stdout.strip(), p.stderr

@@ -43,6 +43,7 @@ from ecp_rt.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.sample import SampleLog
 from ecp_rt.scenarios import CONTROLLERS
 from ecp_rt.service.socket_server import ProtocolError, Reply
+from ecp_rt.service.systemd import say
 from ecp_rt.service.telemetry import Telemetry, TelemetryTee, decimation_for, idle_sample
 from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 from ecp_rt.trajectory import Trajectory, check_reference, move, parse_reference
@@ -100,6 +101,7 @@ class Service:
         self._commands = LoopCommands()
         self._run_flag: StopFlag | None = None
         self._pending_start: _Start | None = None
+        self._heartbeat: Callable[[], None] | None = None
         self._estop = False
         self._board: Board | None = None
         self._clock = MonotonicClock()
@@ -110,14 +112,23 @@ class Service:
 
     # ---- the main thread -----------------------------------------------------------------------
 
-    def serve_forever(self, on_ready: Callable[[], None] | None = None) -> None:
+    def serve_forever(
+        self,
+        on_ready: Callable[[], None] | None = None,
+        heartbeat: Callable[[], None] | None = None,
+    ) -> None:
         """Open the board, then read it while idle and run experiments as they are started, until
-        the service is stopped (SIGTERM, SIGINT); the board is closed on every way out."""
+        the service is stopped (SIGTERM, SIGINT); the board is closed on every way out.
+        ``heartbeat`` is called while idle and from the loop's status ticks while running (the
+        systemd watchdog): it stops when either hangs."""
+        self._heartbeat = heartbeat
         try:
             self._open_board()
             if on_ready is not None:
                 on_ready()
             while self.stop_service.value is None:
+                if heartbeat is not None:
+                    heartbeat()
                 self._drain_main()
                 if self.state == ARMED:
                     self._run_experiment()
@@ -194,6 +205,7 @@ class Service:
                 sink.state(status)
 
     def _latch(self, reason: str) -> None:
+        say("error", f"fault: {reason}")
         self._set_state(FAULT, reason)
 
     def on_signal(self, signum: int, frame: object = None) -> None:
@@ -206,6 +218,8 @@ class Service:
     def _on_loop_status(
         self, ticks: int, t_board_s: float, error_m: float, tau: float, late: float, overruns: int
     ) -> None:
+        if self._heartbeat is not None:
+            self._heartbeat()
         self.snapshot = {
             **self.snapshot,
             "control_ticks": ticks,
@@ -252,6 +266,8 @@ class Service:
                 commands=self._commands,
             )
             self._set_state(RUNNING, None)
+            n, name = self.experiments, controller.name
+            say("info", f"experiment {n} running: {name}, log {self.log_path}")
             result = loop.run()
         except EcpRtError as e:
             self._finish(None, f"the experiment could not start: {e}")
@@ -282,6 +298,10 @@ class Service:
             if stop.kind == StopKind.LINK:
                 self._close_board()
         self.last_result = summary
+        end = summary.get("stop_reason") or problem
+        say("error" if fault else "info", f"experiment {self.experiments} ended: {end}")
+        if fault:
+            say("error", f"fault latched until clear: {fault}")
         self._set_state(FAULT if fault else IDLE, fault)
 
     def _open_log(self, cfg: RigConfig, start: _Start) -> McapLogger:
