@@ -23,8 +23,10 @@ from __future__ import annotations
 import json
 import math
 import queue
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -35,7 +37,7 @@ from ecp_rt.clock import MonotonicClock
 from ecp_rt.commands import LoopCommands
 from ecp_rt.config import RigConfig, load_config
 from ecp_rt.control import Controller
-from ecp_rt.errors import EcpRtError
+from ecp_rt.errors import EcpRtError, LogError
 from ecp_rt.hal import Board, BoardError, make_board
 from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
 from ecp_rt.mcaplog import McapLogger
@@ -240,6 +242,7 @@ class Service:
         self._run_flag, self._estop = flag, False
         logger: McapLogger | None = None
         result: LoopResult | None = None
+        problem: str | None = None
         try:
             controller, design = build_controller(start.controller, cfg)
             if start.reference is not None:
@@ -270,16 +273,28 @@ class Service:
             say("info", f"experiment {n} running: {name}, log {self.log_path}")
             result = loop.run()
         except EcpRtError as e:
-            self._finish(None, f"the experiment could not start: {e}")
-            return
+            problem = f"the experiment could not start: {e}"
+        except Exception as e:  # a bug: the loop has shut down safely; the service stays up
+            traceback.print_exc(file=sys.stderr)
+            problem = f"internal error in the experiment: {type(e).__name__}: {e}"
         finally:
-            if logger is not None:
-                logger.close()
+            log = self._close_log(logger)
             self._run_flag = None
-        self._finish(result, None)
+        self._finish(result, problem, log)
 
-    def _finish(self, result: LoopResult | None, problem: str | None) -> None:
-        summary: dict[str, Any] = {"log_path": self.log_path, "error": problem}
+    def _close_log(self, logger: McapLogger | None) -> dict[str, Any]:
+        """Finish the experiment's log; what it wrote, and its error (a failed log is reported,
+        it does not end the service)."""
+        if logger is None:
+            return {}
+        try:
+            stats = logger.close()
+        except LogError as e:
+            return {"log_error": str(e), "log_dropped": logger.dropped}
+        return {"log_written": stats.samples_written, "log_dropped": stats.samples_dropped}
+
+    def _finish(self, result: LoopResult | None, problem: str | None, log: dict[str, Any]) -> None:
+        summary: dict[str, Any] = {"log_path": self.log_path, "error": problem, **log}
         fault = problem
         if result is not None:
             stop = result.stop
