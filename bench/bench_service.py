@@ -1,0 +1,225 @@
+"""Benchmark of `ecp-rt serve`: does the control socket (or a viewer) disturb the loop?
+
+    python bench/bench_service.py [--duration 20] [--runs 3] [--realtime] [--json]
+
+One `ecp-rt serve --backend sim` process (logging on, the relaxed overrun policy of
+bench/relaxed.toml so every overrun is counted); experiments of ``--duration`` s at 1 kHz started
+over its socket, under each condition in turn, interleaved over ``--runs`` rounds:
+
+- ``idle``: nobody talks to the service while the experiment runs;
+- ``status 100 Hz``: a client sends `status` 100 times a second and reads each reply;
+- ``bad clients``: every second 100 clients connect at once and each sends a request (a quarter
+  of them malformed JSON, an unknown command or an oversized line), and one client sends 200
+  requests a second and never reads its replies;
+- ``viewer``: a Foxglove WebSocket client (``foxglove.sdk.v1``) subscribed to the decimated
+  samples, when the service was started with ``--foxglove`` (skipped without that support).
+
+Before each experiment, bench/timer_floor.c measures the machine's floor for as long at the same
+rate (SCHED_FIFO with ``--realtime``). Figures are medians over the rounds: lateness p50/p99/max,
+overruns, log samples dropped; each condition is judged as bench_loop's runs are: lateness p99 <=
+the floor's p99 + 100 us, overruns <= 2x the floor's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from machine_floor import c_timer_floor, judge, median_floor
+
+RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
+MARGIN_US = 100.0
+
+
+def request(sock: Path, cmd: str, **args: Any) -> dict[str, Any]:
+    """One request and its reply."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(60)
+        s.connect(str(sock))
+        s.sendall((json.dumps({"v": 1, "cmd": cmd, "args": args}) + "\n").encode())
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    reply: dict[str, Any] = json.loads(data)
+    return reply
+
+
+@contextlib.contextmanager
+def status_polling(sock: Path, hz: float = 100.0) -> Iterator[dict[str, int]]:
+    """A client polling `status` at ``hz`` over one connection while the block runs."""
+    stop = threading.Event()
+    counts = {"replies": 0}
+
+    def poll() -> None:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(sock))
+            f = s.makefile("rwb")
+            next_t = time.monotonic()
+            while not stop.is_set():
+                f.write(b'{"v": 1, "cmd": "status"}\n')
+                f.flush()
+                if json.loads(f.readline()).get("ok"):
+                    counts["replies"] += 1
+                next_t += 1.0 / hz
+                time.sleep(max(0.0, next_t - time.monotonic()))
+
+    t = threading.Thread(target=poll, daemon=True)
+    t.start()
+    try:
+        yield counts
+    finally:
+        stop.set()
+        t.join(5)
+
+
+@contextlib.contextmanager
+def bad_clients(sock: Path) -> Iterator[dict[str, int]]:
+    """100 clients at once, malformed and oversized requests, and a client that never reads."""
+    stop = threading.Event()
+    counts = {"replies": 0, "errors": 0}
+    silent = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    silent.connect(str(sock))
+    silent.setblocking(False)
+
+    def crowd() -> None:
+        while not stop.is_set():
+            conns = []
+            for _ in range(100):
+                c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                c.connect(str(sock))
+                conns.append(c)
+            garbage = [b"{not json\n", b'{"v": 1, "cmd": "launch"}\n', b"x" * 70000 + b"\n"]
+            for i, c in enumerate(conns):
+                c.sendall(garbage[i % 3] if i % 4 == 0 else b'{"v": 1, "cmd": "status"}\n')
+            for c in conns:
+                c.settimeout(10)
+                with contextlib.suppress(OSError, ValueError):
+                    reply = json.loads(c.makefile("rb").readline())
+                    counts["replies" if reply.get("ok") else "errors"] += 1
+                c.close()
+            with contextlib.suppress(BlockingIOError, OSError):
+                silent.send(b'{"v": 1, "cmd": "status"}\n' * 200)  # never reads the replies
+            stop.wait(1.0)
+
+    t = threading.Thread(target=crowd, daemon=True)
+    t.start()
+    try:
+        yield counts
+    finally:
+        stop.set()
+        t.join(30)
+        silent.close()
+
+
+@contextlib.contextmanager
+def nothing(sock: Path) -> Iterator[dict[str, int]]:
+    """No client at all."""
+    yield {}
+
+
+def experiment(
+    sock: Path, seconds: float, load: Callable[[Path], contextlib.AbstractContextManager]
+) -> dict[str, Any]:
+    """One experiment of ``seconds`` under ``load``; the service's result for it."""
+    reply = request(sock, "start", duration_s=seconds)
+    assert reply["ok"], reply
+    while request(sock, "status")["result"]["state"] != "running":
+        time.sleep(0.02)
+    with load(sock) as counts:
+        result = request(sock, "wait", timeout_s=seconds + 30)["result"]
+    last = result["last_result"]
+    assert last["stop_kind"] == "duration", last
+    return {**last, "client": counts}
+
+
+def start_service(tmp: Path, realtime: bool) -> tuple[subprocess.Popen, Path]:
+    cfg = tmp / "bench.toml"
+    cfg.write_text(RELAXED)
+    sock = tmp / "ctl.sock"
+    cmd = [sys.executable, "-m", "ecp_rt.cli", "serve", "--config", str(cfg), "--socket", str(sock),
+           "--log-dir", str(tmp / "runs"), *(["--realtime"] if realtime else [])]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
+            if request(sock, "status")["result"]["state"] == "idle":
+                return proc, sock
+        time.sleep(0.1)
+    proc.kill()
+    raise SystemExit("ecp-rt serve did not come up")
+
+
+CONDITIONS = {"idle": nothing, "status 100 Hz": status_polling, "bad clients": bad_clients}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--duration", type=float, default=20.0, help="s per experiment (default 20)")
+    ap.add_argument("--runs", type=int, default=3, help="rounds of all conditions (default 3)")
+    ap.add_argument("--realtime", action="store_true", help="serve --realtime, floor with FIFO")
+    ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="ecp-bench-", dir="/tmp"))
+    proc, sock = start_service(tmp, a.realtime)
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONDITIONS}
+    floors: list[dict[str, Any] | None] = []
+    try:
+        for _ in range(a.runs):
+            for name, load in CONDITIONS.items():
+                floors.append(c_timer_floor(a.duration, a.realtime, tmp))
+                runs[name].append(experiment(sock, a.duration, load))
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+    floor = median_floor(floors)
+    out: dict[str, Any] = {
+        "duration_s": a.duration,
+        "runs": a.runs,
+        "floor": floor,
+        "cpus": os.cpu_count(),
+    }
+    for name, rs in runs.items():
+        med = {k: statistics.median(r["lateness_us"][k] for r in rs) for k in ("p50", "p99", "max")}
+        overruns = statistics.median(r["overruns"] for r in rs)
+        dropped = max(r.get("log_dropped", 0) for r in rs)
+        verdict = judge(name, med["p99"], overruns, floor, MARGIN_US)
+        out[name] = {"lateness_us": med, "overruns": overruns, "log_dropped_max": dropped,
+                     "client": rs[-1]["client"], "judged": verdict}  # fmt: skip
+    if a.json:
+        print(json.dumps(out, indent=2))
+        return
+    f = floor or {}
+    nan = float("nan")
+    print(
+        f"machine floor (bench/timer_floor.c, {a.duration:g} s at 1 kHz, medians of "
+        f"{len(floors)}): p50 {f.get('p50', nan):.0f} us, p99 {f.get('p99', nan):.0f} us, "
+        f"max {f.get('max', nan):.0f} us, overruns {f.get('overruns', nan):g}"
+    )
+    for name in runs:
+        r = out[name]
+        lat = r["lateness_us"]
+        print(f"{name:>14}: lateness p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max "
+              f"{lat['max']:.0f} us; overruns {r['overruns']:g}; log dropped {r['log_dropped_max']}"
+              f"; client {r['client']}")  # fmt: skip
+    for name in runs:
+        print(out[name]["judged"]["line"])
+
+
+if __name__ == "__main__":
+    main()
