@@ -49,16 +49,18 @@ def wait_for_state(sock: Path, state: str, timeout_s: float = 20.0) -> dict:
     raise AssertionError(f"never {state}: {status}")
 
 
-@pytest.fixture
-def service(tmp_path: Path) -> Iterator[tuple[Path, Path, subprocess.Popen]]:
+def start_serve(
+    tmp_path: Path, *extra: str, config: str = TOLERANT
+) -> tuple[Path, Path, subprocess.Popen]:
+    """`ecp-rt serve` in a subprocess, once idle: its socket, its log directory, the process."""
     short = Path(tempfile.mkdtemp(dir="/tmp", prefix="ecp-"))  # AF_UNIX paths are short
     sock = short / "ctl.sock"
-    cfg = tmp_path / "tolerant.toml"
-    cfg.write_text(TOLERANT)
+    cfg = tmp_path / "serve.toml"
+    cfg.write_text(config)
     logs = tmp_path / "runs"
     proc = subprocess.Popen(
         [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(sock), "--config", str(cfg),
-         "--log-dir", str(logs)],
+         "--log-dir", str(logs), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -68,10 +70,21 @@ def service(tmp_path: Path) -> Iterator[tuple[Path, Path, subprocess.Popen]]:
         time.sleep(0.05)
     assert sock.exists(), proc.stderr.read() if proc.poll() is not None else "no socket"
     wait_for_state(sock, "idle")
-    yield sock, logs, proc
+    return sock, logs, proc
+
+
+def stop_serve(proc: subprocess.Popen) -> int:
+    """SIGTERM, then its exit code."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=30)
+    return proc.wait(timeout=30)
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> Iterator[tuple[Path, Path, subprocess.Popen]]:
+    sock, logs, proc = start_serve(tmp_path)
+    yield sock, logs, proc
+    stop_serve(proc)
 
 
 @pytest.mark.slow

@@ -272,6 +272,8 @@ class Service:
             n, name = self.experiments, controller.name
             say("info", f"experiment {n} running: {name}, log {self.log_path}")
             result = loop.run()
+            if self._estop:  # the loop has stopped and disabled; the board latches its e-stop too
+                board.estop()
         except EcpRtError as e:
             problem = f"the experiment could not start: {e}"
         except Exception as e:  # a bug: the loop has shut down safely; the service stays up
