@@ -32,9 +32,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from ecp_rt.service.systemd import Notifier, say
 
     opts = ServiceOptions(
-        backend=args.backend, config=args.config, port=args.port, log_dir=Path(args.log_dir)
+        backend=args.backend,
+        config=args.config,
+        port=args.port,
+        log_dir=Path(args.log_dir),
+        telemetry_hz=args.telemetry_rate,
     )
-    service = Service(opts)
+    bridge = None
+    if args.foxglove is not None:
+        from ecp_rt.service.foxglove_bridge import FoxgloveBridge, parse_listen
+
+        bridge = FoxgloveBridge(*parse_listen(args.foxglove))
+    service = Service(opts, telemetry=[bridge] if bridge is not None else [])
     notifier = Notifier()
     old = {sig: signal.signal(sig, service.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     path = Path(args.socket) if args.socket else _default_socket()
@@ -44,6 +53,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         say("warning", warning)
     try:
         server.start()
+        if bridge is not None:
+            bridge.start(service, lambda: service.cfg.qdo)
+            say("info", f"Foxglove WebSocket on {bridge.url} (Foxglove: Open connection)")
 
         def ready() -> None:
             line = f"ready: {args.backend} board, idle; control socket {server.path}"
@@ -54,6 +66,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     finally:
         notifier.stopping()
         server.close()
+        if bridge is not None:
+            bridge.close()
         rt.restore()
         for sig, handler in old.items():
             signal.signal(sig, handler)
@@ -163,6 +177,7 @@ def cmd_ctl(args: argparse.Namespace) -> int:
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add ``serve`` and ``ctl`` to ``ecp-rt``."""
     from ecp_rt.cli_daemon import board_options
+    from ecp_rt.cliargs import positive_float
     from ecp_rt.service.service import COMMANDS as SERVICE_COMMANDS
 
     fmt = argparse.RawDescriptionHelpFormatter
@@ -201,6 +216,19 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         default="runs",
         metavar="DIR",
         help="where each experiment's MCAP log goes, named by its UTC start (default runs)",
+    )
+    p.add_argument(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        help="serve the Foxglove WebSocket protocol (live plots, parameters, start/stop) on PORT "
+        "of 127.0.0.1, or of HOST if given (off by default)",
+    )
+    p.add_argument(
+        "--telemetry-rate",
+        type=positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="samples per second to live viewers (default 100; the MCAP log keeps all)",
     )
     p.set_defaults(func=cmd_serve)
 
