@@ -10,6 +10,8 @@ import asyncio
 import itertools
 import json
 import math
+import os
+import select
 import signal
 import socket
 import struct
@@ -266,30 +268,37 @@ def test_the_bridge_in_process_answers_parameters_and_services_and_drops_oldest(
     assert ("start", {"duration_s": 3}) in fake.requests and ("stop", {}) in fake.requests
 
 
+def read_stderr_until(proc: subprocess.Popen, text: str, timeout_s: float = 30.0) -> str:
+    """What the process wrote to stderr up to and including ``text``."""
+    seen, end = b"", time.monotonic() + timeout_s
+    while text.encode() not in seen:
+        left = end - time.monotonic()
+        assert left > 0 and proc.poll() is None, seen.decode(errors="replace")
+        if select.select([proc.stderr], [], [], left)[0]:
+            seen += os.read(proc.stderr.fileno(), 65536)
+    return seen.decode()
+
+
 @pytest.fixture
 def foxglove_service(tmp_path: Path) -> Iterator[tuple[Path, Path, int, Path]]:
     short = Path(tempfile.mkdtemp(dir="/tmp", prefix="ecp-"))  # AF_UNIX paths are short
-    sock, port = short / "ctl.sock", free_port()
-    cfg = tmp_path / "tolerant.toml"
+    sock, port, cfg, logs = short / "ctl.sock", free_port(), tmp_path / "t.toml", tmp_path / "runs"
     cfg.write_text(TOLERANT)
-    logs = tmp_path / "runs"
     proc = subprocess.Popen(
         [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(sock), "--config", str(cfg),
          "--log-dir", str(logs), "--foxglove", str(port), "--telemetry-rate", "100"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
-    end = time.monotonic() + 30
-    while not sock.exists() and time.monotonic() < end and proc.poll() is None:
-        time.sleep(0.05)
-    assert sock.exists(), proc.stderr.read() if proc.poll() is not None else "no socket"
-    wait_for_state(sock, "idle")
-    yield sock, logs, port, cfg
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+    try:
+        said = read_stderr_until(proc, "ready:")
+        assert f"Foxglove WebSocket on ws://127.0.0.1:{port}" in said
+        wait_for_state(sock, "idle")
+        yield sock, logs, port, cfg
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0
-    assert "Foxglove WebSocket on ws://127.0.0.1:" in proc.stderr.read()
+        proc.stderr.close()
 
 
 @pytest.mark.slow
