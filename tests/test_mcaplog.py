@@ -139,7 +139,7 @@ def test_one_message_per_sample_no_loss_at_normal_rate(tmp_path: Path) -> None:
     n = 1200
     with McapLogger(path, queue_size=256) as log:  # a small queue still suffices when paced
         for i in range(n):
-            log.log_sample(make_sample(i))
+            log.log_sample(make_sample(i)._replace(status=1))  # a run's steady status bits
             if i % 20 == 19:
                 time.sleep(0.002)  # ~10 kHz, ten times the loop rate
         assert log.dropped == 0
@@ -149,8 +149,7 @@ def test_one_message_per_sample_no_loss_at_normal_rate(tmp_path: Path) -> None:
     assert summary is not None and summary.statistics is not None
     topics = {c.id: c.topic for c in summary.channels.values()}
     counts = {topics[k]: v for k, v in summary.statistics.channel_message_counts.items()}
-    # no drop event either (make_sample's status bits change every sample: a /status each)
-    assert counts == {"/sample": n, "/status": n}
+    assert counts == {"/sample": n, "/status": 1}  # no drop event either
     assert summary.statistics.chunk_count >= n // 260  # chunks of at most ~0.25 s at 1 kHz
     r = open_log(path)
     assert [s.seq for s in r.samples()] == list(range(n))
