@@ -11,8 +11,11 @@ over its socket, under each condition in turn, interleaved over ``--runs`` round
 - ``bad clients``: every second 100 clients connect at once and each sends a request (a quarter
   of them malformed JSON, an unknown command or an oversized line), and one client sends 200
   requests a second and never reads its replies;
-- ``viewer``: a Foxglove WebSocket client (``foxglove.sdk.v1``) subscribed to the decimated
-  samples, when the service was started with ``--foxglove`` (skipped without that support).
+- ``viewer``: a Foxglove WebSocket client (``foxglove.sdk.v1``) subscribed to every channel
+  (the decimated samples, events, log, state).
+
+The service runs with ``--foxglove`` throughout (as a lab would run it), so the conditions
+differ only in who is connected.
 
 Before each experiment, bench/timer_floor.c measures the machine's floor for as long at the same
 rate (SCHED_FIFO with ``--realtime``). Figures are medians over the rounds: lateness p50/p99/max,
@@ -42,6 +45,7 @@ from machine_floor import c_timer_floor, judge, median_floor
 
 RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
 MARGIN_US = 100.0
+FOXGLOVE_PORT = 18765
 
 
 def request(sock: Path, cmd: str, **args: Any) -> dict[str, Any]:
@@ -128,6 +132,43 @@ def bad_clients(sock: Path) -> Iterator[dict[str, int]]:
 
 
 @contextlib.contextmanager
+def viewer(sock: Path) -> Iterator[dict[str, int]]:
+    """A Foxglove WebSocket client subscribed to every advertised channel, counting messages."""
+    import asyncio
+
+    import websockets
+
+    counts = {"messages": 0}
+    stop = threading.Event()
+    connected = threading.Event()
+
+    async def view() -> None:
+        url = f"ws://127.0.0.1:{FOXGLOVE_PORT}"
+        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
+            channels: list[int] = []
+            while not channels:
+                msg = json.loads(await ws.recv())
+                if msg.get("op") == "advertise":
+                    channels = [c["id"] for c in msg["channels"]]
+            subs = [{"id": i, "channelId": c} for i, c in enumerate(channels)]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            connected.set()
+            while not stop.is_set():
+                with contextlib.suppress(TimeoutError):
+                    frame = await asyncio.wait_for(ws.recv(), 0.2)
+                    counts["messages"] += isinstance(frame, bytes)
+
+    t = threading.Thread(target=lambda: asyncio.run(view()), daemon=True)
+    t.start()
+    connected.wait(10)
+    try:
+        yield counts
+    finally:
+        stop.set()
+        t.join(10)
+
+
+@contextlib.contextmanager
 def nothing(sock: Path) -> Iterator[dict[str, int]]:
     """No client at all."""
     yield {}
@@ -153,7 +194,8 @@ def start_service(tmp: Path, realtime: bool) -> tuple[subprocess.Popen, Path]:
     cfg.write_text(RELAXED)
     sock = tmp / "ctl.sock"
     cmd = [sys.executable, "-m", "ecp_rt.cli", "serve", "--config", str(cfg), "--socket", str(sock),
-           "--log-dir", str(tmp / "runs"), *(["--realtime"] if realtime else [])]  # fmt: skip
+           "--log-dir", str(tmp / "runs"), "--foxglove", str(FOXGLOVE_PORT),
+           *(["--realtime"] if realtime else [])]  # fmt: skip
     proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
     end = time.monotonic() + 60
     while time.monotonic() < end:
@@ -165,7 +207,12 @@ def start_service(tmp: Path, realtime: bool) -> tuple[subprocess.Popen, Path]:
     raise SystemExit("ecp-rt serve did not come up")
 
 
-CONDITIONS = {"idle": nothing, "status 100 Hz": status_polling, "bad clients": bad_clients}
+CONDITIONS = {
+    "idle": nothing,
+    "status 100 Hz": status_polling,
+    "viewer": viewer,
+    "bad clients": bad_clients,
+}
 
 
 def main() -> None:

@@ -438,7 +438,7 @@ class ControlLoop:
                     return problem
                 # ---- control
                 if changes:  # queued from another thread: applied at this cycle boundary
-                    self.commands.apply_all(self.controller, self._event)
+                    self.commands.apply_all(self.controller, self._event, s.seq)
                 out = step(q1, q2)
                 tau = out.tau
                 finite = tau - tau == 0.0  # neither NaN nor infinite

@@ -28,7 +28,7 @@ import numpy as np
 from ecp_rt.config import load_config
 from ecp_rt.control import FilterCoefficients
 from ecp_rt.design import HinfDesign
-from ecp_rt.errors import UsageError
+from ecp_rt.errors import LogError, UsageError
 from ecp_rt.hal import Units
 from ecp_rt.logread import LogReader, open_log
 from ecp_rt.loop import guard_force
@@ -40,6 +40,7 @@ from ecp_rt.runlog import (
     reference_from_log,
 )
 from ecp_rt.scenarios import uses_design
+from ecp_rt.trajectory import Trajectory, reference_from_spec
 
 
 @dataclass
@@ -94,6 +95,23 @@ class ReplayResult:
             "notes",
         )
         return {"exact": self.exact, **{k: getattr(self, k) for k in keys}}
+
+
+def _online_changes(reader: LogReader) -> dict[int, list[Trajectory]]:
+    """The references set while the experiment ran (``ecp-rt serve``: its set point moved, a
+    reference changed), by the seq of the sample before whose step the loop applied them."""
+    changes: dict[int, list[Trajectory]] = {}
+    for ev in reader.events():
+        spec = ev.detail.get("applied_reference")
+        if spec is None or "seq" not in ev.detail:
+            continue
+        try:
+            reference = reference_from_spec(spec)
+        except (UsageError, TypeError, AttributeError) as e:
+            where = f"{reader.path}: a logged {ev.kind} event"
+            raise LogError(f"{where} cannot be read ({e})") from None
+        changes.setdefault(int(ev.detail["seq"]), []).append(reference)
+    return changes
 
 
 def _control_ticks(reader: LogReader) -> int | None:
@@ -170,12 +188,15 @@ def replay(
     max_t: float | None = None
     peak_log = peak_rep = 0.0
     rows: list[tuple[float, ...]] = []
+    changes = _online_changes(reader)
     for s in reader.samples():
         if n_ctl is not None:
             if n >= n_ctl:
                 break
         elif all(math.isnan(v) for v in s.xi):
             continue
+        for reference in changes.pop(s.seq, ()):  # changed online (serve) before this step
+            ctl.set_reference(reference)
         c = s.counts
         q1, q2 = to_m((c[0], c[1]))
         if (q1, q2) != tuple(s.q_m):

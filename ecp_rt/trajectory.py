@@ -30,7 +30,7 @@ import csv
 import json
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,19 +56,21 @@ class Trajectory:
     duration_s: float
     end_offset: float  # m, held after the end
     _at: Callable[[float], PathPoint]
+    base_m: float = 0.0  # m, added to every offset from the start on (a set point moved online)
 
     def at(self, t: float) -> PathPoint:
-        """The offset, velocity and acceleration ``t`` s after the start (at rest before it,
-        holding ``end_offset`` after it)."""
+        """The offset, velocity and acceleration ``t`` s after the start (at rest at 0 before it,
+        holding ``end_offset`` after it), plus ``base_m``."""
         if t < 0.0:
             return AT_REST
-        if t >= self.duration_s:
-            return PathPoint(self.end_offset, 0.0, 0.0)
-        return self._at(t)
+        p = PathPoint(self.end_offset, 0.0, 0.0) if t >= self.duration_s else self._at(t)
+        return p._replace(offset=p.offset + self.base_m) if self.base_m else p
 
     def spec(self) -> dict[str, Any]:
-        """The JSON-able form: ``{"kind": ..., **params}`` (what the log records)."""
-        return {"kind": self.kind, **self.params}
+        """The JSON-able form: ``{"kind": ..., **params}`` (what the log records), with
+        ``base_m`` when it is not 0."""
+        base = {"base_m": self.base_m} if self.base_m else {}
+        return {"kind": self.kind, **self.params, **base}
 
     def describe(self) -> str:
         """One line for messages: ``step size_m=0.01 dwell_s=2 reps=3``."""
@@ -76,6 +78,8 @@ class Trajectory:
             parts = [f"{len(self.params['points'])} points"]
         else:
             parts = [f"{k}={v:g}" for k, v in self.params.items()]
+        if self.base_m:
+            parts.append(f"base_m={self.base_m:g}")
         return " ".join([self.kind, *parts])
 
 
@@ -271,6 +275,11 @@ def reference_from_spec(spec: Mapping[str, Any]) -> Trajectory:
     """A trajectory from its :meth:`Trajectory.spec` (as logged, or a TOML/JSON table)."""
     params = dict(spec)
     kind = params.pop("kind", None)
+    base = params.pop("base_m", 0.0)
+    if not (isinstance(base, int | float) and math.isfinite(base)):
+        raise UsageError(f"reference: base_m must be a finite number, got {base!r}")
+    if base:
+        return replace(reference_from_spec(params | {"kind": kind}), base_m=float(base))
     if kind == "pwl":
         if set(params) != {"points"}:
             raise UsageError("reference: a pwl spec has exactly one key, 'points'")

@@ -202,7 +202,8 @@ class FakeService:
         self.requests: list[tuple[str, dict]] = []
         self.qdo = 0.01
 
-    def handle(self, cmd: str, args: dict[str, Any]) -> dict[str, Any]:
+    def handle(self, cmd: str, args: dict[str, Any], source: str = "") -> dict[str, Any]:
+        assert source == "Foxglove"  # so the log says where a stop came from
         self.requests.append((cmd, args))
         if cmd == "set" and not (-0.03 < args["value"] < 0.03):
             raise ProtocolError("bad_argument", f"setpoint.qdo={args['value']} is out of travel")

@@ -20,6 +20,7 @@ import pytest
 from ecp_rt.cli_service import send_request
 from ecp_rt.config import load_config
 from ecp_rt.logread import open_log
+from ecp_rt.replay import replay
 
 # a loaded shared VM misses deadlines now and then: these tests are about the service, not timing
 TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n[board]\nwatchdog_timeout_s = 0.5\n"
@@ -118,7 +119,11 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     assert code == 2 and reply["error"]["code"] == "wrong_state"
     code, reply = ctl(sock, "start")
     assert code == 2 and reply["error"]["code"] == "wrong_state"
-    time.sleep(2.0)
+    time.sleep(1.0)
+    # a reference given while running starts from the set point as it is now (moved above)
+    code, reply = ctl(sock, "reference", "step:size_m=0.003,dwell_s=0.4")
+    assert code == 0 and reply["result"]["applied"] == "online"
+    time.sleep(1.5)
     code, reply = ctl(sock, "stop")
     assert code == 0
     code, reply = ctl(sock, "wait", "--timeout", "20")
@@ -140,8 +145,15 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     assert json.loads(r.metadata()["run"]["command_line"])["cmd"] == "start"
     events = [e for e in r.events() if e.kind == "setpoint"]
     assert len(events) == 1 and events[0].detail["setpoint.qdo"] == pytest.approx(new)
+    (online,) = [e for e in r.events() if e.kind == "reference"]
+    assert online.detail["applied_reference"]["base_m"] == pytest.approx(0.005)
+    assert online.detail["seq"] > events[0].detail["seq"]
     samples = [s for s in r.samples() if not math.isnan(s.r_m[1])]
     assert samples[-1].r_m[1] == pytest.approx(new) and samples[0].r_m[1] != pytest.approx(new)
+    assert max(s.r_m[1] for s in samples) == pytest.approx(new + 0.003)  # the step, from there
+    # replay applies the online changes at the steps the loop applied them: exactly
+    rep = replay(first["log_path"])
+    assert rep.max_abs_force_diff_n == 0.0 and rep.samples == first["control_ticks"]
     r2 = open_log(second["log_path"])
     assert r2.metadata()["design"]["controller"] == "pid"
     assert json.loads(r2.metadata()["design"]["reference"])["kind"] == "step"

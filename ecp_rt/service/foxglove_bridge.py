@@ -67,6 +67,7 @@ STATE_TOPIC = "/state"
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 SUBPROTOCOL = "foxglove.sdk.v1"
+SOURCE = "Foxglove"  # where its stops and e-stops came from, in the log
 SERVICES = ("start", "stop", "estop", "clear")
 TUNABLE = ("setpoint.qdo", "reference")  # the parameters a viewer may set
 READ_ONLY = ("state", "fault", "controller", "experiments", "log_path")
@@ -152,7 +153,7 @@ _REPLY_SCHEMA = {
 class Controlled(Protocol):
     """What the bridge needs of the service (:class:`~ecp_rt.service.service.Service`)."""
 
-    def handle(self, cmd: str, args: dict[str, Any]) -> Any:
+    def handle(self, cmd: str, args: dict[str, Any], source: str = ...) -> Any:
         """Check a request and queue it; raise ProtocolError for a refused one."""
 
     def status(self) -> dict[str, Any]:
@@ -344,11 +345,11 @@ class FoxgloveBridge:
         if name == "setpoint.qdo":
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ProtocolError("bad_argument", f"setpoint.qdo takes metres, got {value!r}")
-            result = service.handle("set", {"key": name, "value": float(value)})
+            result = service.handle("set", {"key": name, "value": float(value)}, SOURCE)
             new: Any = float(result.get("value", value))
         elif name == "reference":
             text = "" if value is None else str(value).strip()
-            service.handle("reference", {"spec": text or None})
+            service.handle("reference", {"spec": text or None}, SOURCE)
             new = text
         elif name in READ_ONLY:
             raise ProtocolError("read_only", f"{name} is read-only (the service's state)")
@@ -375,7 +376,7 @@ class FoxgloveBridge:
                 raise ProtocolError("bad_request", "the request must be a JSON object")
             if request.service_name != "start":
                 args = {}
-            result = service.handle(request.service_name, args)
+            result = service.handle(request.service_name, args, SOURCE)
             reply = {"ok": True, "result": result if isinstance(result, dict) else {}}
         except ProtocolError as e:
             self._refused(f"service {request.service_name}", e.code, e.message)

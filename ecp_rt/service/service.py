@@ -28,7 +28,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -103,8 +103,10 @@ class Service:
         self._commands = LoopCommands()
         self._run_flag: StopFlag | None = None
         self._pending_start: _Start | None = None
+        self._running_cfg = self.cfg  # the configuration of the experiment running
         self._heartbeat: Callable[[], None] | None = None
         self._estop = False
+        self._estop_source = "the control socket"
         self._board: Board | None = None
         self._clock = MonotonicClock()
         self._started = time.monotonic()
@@ -235,7 +237,7 @@ class Service:
     def _run_experiment(self) -> None:
         start = self._pending_start
         assert start is not None
-        cfg = self.cfg
+        cfg = self._running_cfg = self.cfg
         board = self._board
         assert board is not None
         flag = StopFlag()
@@ -309,7 +311,7 @@ class Service:
                 lateness_us=result.lateness_us,
             )
             if self._estop:
-                fault = "e-stop requested over the control socket; clear to go on"
+                fault = f"e-stop requested over {self._estop_source}; clear to go on"
             elif stop.kind in SAFETY_STOPS or stop.kind in (StopKind.LINK, StopKind.ERROR):
                 fault = f"the experiment ended with a safety stop: {stop}"
             if stop.kind == StopKind.LINK:
@@ -345,16 +347,19 @@ class Service:
 
     # ---- the control socket's thread -------------------------------------------------------------
 
-    def handle(self, cmd: str, args: dict[str, Any]) -> Reply | Callable[[], Reply | None]:
-        """One request from the control socket: checked here, applied by the main thread or the
-        loop; a refused one raises :class:`ProtocolError` and changes nothing."""
+    def handle(
+        self, cmd: str, args: dict[str, Any], source: str = "the control socket"
+    ) -> Reply | Callable[[], Reply | None]:
+        """One request (from the control socket, or ``source``: Foxglove): checked here, applied
+        by the main thread or the loop; a refused one raises :class:`ProtocolError` and changes
+        nothing. ``source`` names where a stop or e-stop came from, in the log."""
         handler = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
         if handler is None:
             raise ProtocolError(
                 "unknown_command", f"unknown command {cmd!r}; one of {', '.join(COMMANDS)}"
             )
         try:
-            return handler(args)  # type: ignore[no-any-return]
+            return handler(args, source)  # type: ignore[no-any-return]
         except EcpRtError as e:
             raise ProtocolError("bad_argument", str(e)) from None
 
@@ -364,6 +369,7 @@ class Service:
             "state": self.state,
             "fault": self.fault,
             "controller": self.controller_name,
+            "setpoint_qdo_m": self.cfg.qdo,
             "reference": None if self.reference is None else self.reference.spec(),
             "experiments": self.experiments,
             "log_path": self.log_path,
@@ -372,7 +378,7 @@ class Service:
             **self.snapshot,
         }
 
-    def _cmd_status(self, args: dict[str, Any]) -> Reply:
+    def _cmd_status(self, args: dict[str, Any], source: str) -> Reply:
         return self.status()
 
     def _wrong_state(self, what: str, allowed: str) -> ProtocolError:
@@ -380,7 +386,7 @@ class Service:
             "wrong_state", f"cannot {what} while {self.state}: only while {allowed}"
         )
 
-    def _cmd_start(self, args: dict[str, Any]) -> Reply:
+    def _cmd_start(self, args: dict[str, Any], source: str) -> Reply:
         controller = str(args.get("controller", self.controller_name))
         if controller not in CONTROLLERS:
             raise ProtocolError(
@@ -403,18 +409,19 @@ class Service:
             self._set_state(ARMED, None, locked=True)
         return {"state": ARMED, "experiment": self.experiments}
 
-    def _cmd_stop(self, args: dict[str, Any]) -> Reply:
+    def _cmd_stop(self, args: dict[str, Any], source: str) -> Reply:
         flag = self._run_flag
         if self.state != RUNNING or flag is None:
             raise self._wrong_state("stop", RUNNING)
-        flag.request(StopReason(StopKind.REQUEST, "stop requested over the control socket"))
+        flag.request(StopReason(StopKind.REQUEST, f"stop requested over {source}"))
         return {"state": self.state}
 
-    def _cmd_estop(self, args: dict[str, Any]) -> Reply:
+    def _cmd_estop(self, args: dict[str, Any], source: str) -> Reply:
         flag = self._run_flag
+        self._estop_source = source
         if flag is not None:
             self._estop = True
-            flag.request(StopReason(StopKind.REQUEST, "e-stop requested over the control socket"))
+            flag.request(StopReason(StopKind.REQUEST, f"e-stop requested over {source}"))
         else:
             self._main.put(self._estop_idle)
         return {"state": self.state}
@@ -422,9 +429,9 @@ class Service:
     def _estop_idle(self) -> None:
         if self._board is not None:
             self._board.estop()
-        self._latch("e-stop requested over the control socket; clear to go on")
+        self._latch(f"e-stop requested over {self._estop_source}; clear to go on")
 
-    def _cmd_clear(self, args: dict[str, Any]) -> Reply:
+    def _cmd_clear(self, args: dict[str, Any], source: str) -> Reply:
         if self.state != FAULT:
             raise self._wrong_state("clear", FAULT)
         self._main.put(self._clear)
@@ -439,7 +446,7 @@ class Service:
             return
         self._set_state(IDLE, None)
 
-    def _cmd_controller(self, args: dict[str, Any]) -> Reply:
+    def _cmd_controller(self, args: dict[str, Any], source: str) -> Reply:
         name = str(args.get("name", ""))
         if name not in CONTROLLERS:
             raise ProtocolError(
@@ -450,23 +457,41 @@ class Service:
         self.controller_name = name
         return {"controller": name}
 
-    def _cmd_reference(self, args: dict[str, Any]) -> Reply:
+    def _cmd_reference(self, args: dict[str, Any], source: str) -> Reply:
         spec = args.get("spec")
         trajectory = None if spec in (None, "", "none") else parse_reference(str(spec))
-        if trajectory is not None:
-            check_reference(trajectory, self.cfg)
-        if self.state == RUNNING:
-            detail = {"reference": None if trajectory is None else trajectory.spec()}
-            self._commands.put("reference", detail, lambda c: c.set_reference(trajectory))
-        elif self.state == ARMED:
+        if self.state == ARMED:
             raise self._wrong_state("change the reference", "idle, fault or running")
+        if self.state != RUNNING:
+            if trajectory is not None:
+                check_reference(trajectory, self.cfg)
+            self.reference = trajectory
+            return {"reference": detail_of(trajectory), "applied": "next experiment"}
+        running = self._running_cfg
+        base = self.cfg.qdo - running.qdo  # offsets from the set point as it is now
+        change: Callable[[Controller], dict[str, Any]]
+        if trajectory is None:  # back to the set point from wherever the reference is
+            change = self._move_to(base)
+        else:
+            online = replace(trajectory, base_m=base) if base else trajectory
+            check_reference(online, running)
+            change = _set_reference(online)
+        self._commands.put("reference", {"reference": detail_of(trajectory)}, change)
         self.reference = trajectory
-        return {
-            "reference": detail_of(trajectory),
-            "applied": "online" if self.state == RUNNING else "next experiment",
-        }
+        return {"reference": detail_of(trajectory), "applied": "online"}
 
-    def _cmd_set(self, args: dict[str, Any]) -> Reply:
+    def _move_to(self, offset: float) -> Callable[[Controller], dict[str, Any]]:
+        """The change that moves the running experiment's reference from where it is to
+        ``offset`` (from its configured set point), over controller.setpoint_ramp_s (at least
+        0.2 s), then holds it there."""
+        rise = max(0.2, self._running_cfg.controller.setpoint_ramp_s)
+
+        def change(c: Controller) -> dict[str, Any]:
+            return _set_reference(move(offset, rise, c.reference_offset()))(c)
+
+        return change
+
+    def _cmd_set(self, args: dict[str, Any], source: str) -> Reply:
         key, value = str(args.get("key", "")), args.get("value")
         section, _, name = key.partition(".")
         if not name:
@@ -492,20 +517,18 @@ class Service:
 
     def _move_setpoint(self, cfg: RigConfig) -> Reply:
         """A set point change while running: the reference moves from where it is to the new set
-        point along a minimum-jerk path over controller.setpoint_ramp_s (at least 0.2 s)."""
+        point along a minimum-jerk path (:meth:`_move_to`). The next experiment starts with the
+        new set point too."""
         if self.state != RUNNING:
             raise self._wrong_state("move the set point", RUNNING)
-        offset = cfg.qdo - self.cfg.qdo  # from the experiment's configured set point
-        rise = max(0.2, self.cfg.controller.setpoint_ramp_s)
-        check_reference(move(offset, rise), self.cfg)  # its start is where the reference is now
-
-        def change(c: Controller) -> None:
-            c.set_reference(move(offset, rise, c.reference_offset()))
-
-        self._commands.put("setpoint", {"setpoint.qdo": cfg.qdo, "rise_s": rise}, change)
+        running = self._running_cfg
+        offset = cfg.qdo - running.qdo  # from the running experiment's configured set point
+        check_reference(move(offset, 0.2), running)  # its start is where the reference is now
+        self._commands.put("setpoint", {"setpoint.qdo": cfg.qdo}, self._move_to(offset))
+        self.cfg = cfg
         return {"key": "setpoint.qdo", "value": cfg.qdo, "applied": "online"}
 
-    def _cmd_wait(self, args: dict[str, Any]) -> Reply | Callable[[], Reply | None]:
+    def _cmd_wait(self, args: dict[str, Any], source: str) -> Reply | Callable[[], Reply | None]:
         timeout = float(args.get("timeout_s", math.inf))
         deadline = time.monotonic() + timeout
 
@@ -517,6 +540,17 @@ class Service:
             return None
 
         return poll
+
+
+def _set_reference(trajectory: Trajectory) -> Callable[[Controller], dict[str, Any]]:
+    """The change that makes the controller follow ``trajectory``; it returns the reference's
+    spec for the log (``applied_reference``), which replay applies at the same step."""
+
+    def change(c: Controller) -> dict[str, Any]:
+        c.set_reference(trajectory)
+        return {"applied_reference": trajectory.spec()}
+
+    return change
 
 
 def detail_of(trajectory: Trajectory | None) -> dict[str, Any] | None:
