@@ -60,6 +60,7 @@ class FitResult:
     start: dict[str, float]
     residual_rms_counts: dict[str, float]  # per log path
     held_out_rms_counts: dict[str, float] = field(default_factory=dict)
+    delay_samples: dict[str, int] = field(default_factory=dict)  # per log path: the command's delay
     cost: float = 0.0
     converged: bool = True  # False: the solver stopped at its evaluation limit
     evaluations: int = 0
@@ -86,6 +87,7 @@ class FitResult:
             "correlations": [{"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()],
             "residual_rms_counts": self.residual_rms_counts,
             "held_out_rms_counts": self.held_out_rms_counts,
+            "delay_samples": self.delay_samples,
             "cost": self.cost,
             "converged": self.converged,
             "evaluations": self.evaluations,
@@ -297,6 +299,7 @@ def fit_logs(
         start=dict(start),
         residual_rms_counts=rms,
         held_out_rms_counts=held,
+        delay_samples={str(log.path): log.delay_samples for log in [*logs, *(held_out or [])]},
         cost=float(sol.cost),
         converged=bool(sol.status > 0),
         evaluations=problem.evaluations,

@@ -6,6 +6,10 @@ Every way a log can be unfit for the fit is an :class:`IdentificationError` nami
 what is wrong (exit 2): not an identification experiment, an experiment that did not finish, a cut
 short file, a force at the actuator's limit (the delivered force is then not known), carts that
 never moved, and logs that disagree (a different rig, the same log twice).
+
+Over a link the board applies a command from its next tick and holds the newest one it has
+(docs/hil.md); a command the host wrote after that tick (an overrun) took effect later or, coalesced
+behind a newer sample, never: the fit's command is the one the board held (:func:`board_command`).
 """
 
 from __future__ import annotations
@@ -77,7 +81,7 @@ class ExperimentLog:
     def delay_samples(self) -> int:
         """Periods between a command's sample and the period it acts over: 0 on the sim board,
         1 over a link (the board consumes a command at the next tick; docs/hil.md)."""
-        return 0 if self.backend == "sim" else 1
+        return _delay_samples(self.backend)
 
     @property
     def samples(self) -> int:
@@ -85,8 +89,33 @@ class ExperimentLog:
         return sum(s.stop - s.start for s in self.segments)
 
 
+def _delay_samples(backend: str) -> int:
+    return 0 if backend == "sim" else 1
+
+
 def _fail(path: Path, what: str) -> IdentificationError:
     return IdentificationError(f"{path}: {what}")
+
+
+def board_command(command: np.ndarray, written_us: np.ndarray, period_us: float) -> np.ndarray:
+    """The command a board on a link held over each period, in the log's order: element ``n`` acts
+    over the period after sample ``n + 1`` (one sample of delay).
+
+    The command answering sample ``n`` was written ``written_us[n]`` (the tick's lateness plus its
+    compute time) after the sample's deadline; the board takes the newest command it has at each
+    tick, so it acts from the first tick after it was written,
+    ``n + max(1, ceil(written / period))``, until a newer one does. On time (``written <= period``)
+    that is tick ``n + 1``: the command as logged. A command written later took effect later, or
+    never (superseded, or coalesced by the driver behind a newer sample): the board held the
+    previous one.
+    """
+    n = len(command)
+    late = np.ceil(np.nan_to_num(np.asarray(written_us, dtype=float)) / period_us)
+    effective = np.arange(n) + np.maximum(1, late).astype(np.int64)
+    newest = np.full(n + 2, -1, dtype=np.int64)  # the newest command in effect from each tick
+    np.maximum.at(newest, np.minimum(effective, n + 1), np.arange(n))
+    newest = np.maximum.accumulate(newest)[1 : n + 1]  # at ticks 1 .. n
+    return np.where(newest >= 0, command[np.maximum(newest, 0)], 0.0)
 
 
 def load_experiment_log(path: str | Path) -> ExperimentLog:
@@ -115,6 +144,10 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
     tau = np.nan_to_num(tau)  # samples the loop did not control: zero force went out
     limit = cfg.force_limit_n
     command = np.clip(tau / cfg.plant.force_scale, -limit, limit)
+    backend = meta.get("run", {}).get("backend", "")
+    if _delay_samples(backend):
+        written = np.array([s.lateness_us + s.compute_us for s in samples], dtype=float)
+        command = board_command(command, written, 1e6 / cfg.rate_hz)
     saturated = int(np.count_nonzero(np.abs(command) >= limit * (1.0 - 1e-9)))
     if saturated:
         raise _fail(
@@ -138,7 +171,7 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
         identifies=tuple(definition["identifies"]),
         added_mass_kg=float(meta["experiment"]["added_mass_kg"]),
         config=cfg,
-        backend=meta.get("run", {}).get("backend", ""),
+        backend=backend,
         q=q,
         command=command,
         move=move,
