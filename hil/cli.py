@@ -75,6 +75,10 @@ def _read_control(rig: VirtualRig) -> None:
 def cmd_serve(args: argparse.Namespace) -> int:
     """``ecp-hil serve``: the virtual rig on a pseudo-terminal until SIGINT/SIGTERM."""
     cfg = load_config(args.config)
+    if args.added_mass_kg:  # the brass weights on cart 1 (``ecp-rt identify run --added-mass-kg``)
+        cfg = cfg.with_overrides(
+            {"plant": {"m1": cfg.plant.m1 + args.added_mass_kg}}, "--added-mass-kg"
+        )
     faults = FaultSettings(
         args.drop,
         args.corrupt,
@@ -119,6 +123,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             "counts": list(rig.core.counts),
             "counts_per_m": list(rig.board.counts_per_m),
             "switches_m": list(rig.switches_m),
+            "added_mass_kg": args.added_mass_kg,
             "faults": faults.as_dict(),
             "t_board_s": rig.t_board_s,
             "sample": rig.sample - 1,
@@ -247,6 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         metavar=("LO", "HI"),
         help="limit switch positions (m); default 1 cm beyond safety.travel_min_m/travel_max_m",
+    )
+    g.add_argument(
+        "--added-mass-kg",
+        type=_nonnegative,
+        default=0.0,
+        metavar="KG",
+        help="mass added to cart 1 beyond plant.m1: the rig's brass weights, for `ecp-rt identify "
+        "run chirp --added-mass-kg KG` (default 0)",
     )
     g.add_argument(
         "--realtime",
