@@ -39,7 +39,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     reader = open_log(args.log)
     if args.out == "-":
         try:
-            n = export(reader, fmt, sys.stdout)
+            n = export(reader, fmt, sys.stdout, every=args.every)
             sys.stdout.flush()
         except BrokenPipeError:  # the reader stopped early (`| head`): no traceback, no note
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -48,12 +48,22 @@ def cmd_export(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else Path(args.log).with_suffix(FORMATS[fmt])
         if out.exists() and out.samefile(args.log):
             raise OutputError(f"{out} is the log itself; give another output with -o")
-        n = export(reader, fmt, out, overwrite=args.overwrite)
+        n = export(reader, fmt, out, overwrite=args.overwrite, every=args.every)
         print(f"wrote {n} rows to {out}")
     if reader.truncated or n == 0:
         cut = f" (the log was cut short: {reader.summary.problem})" if reader.truncated else ""
         print(f"ecp-rt: note: exported {n} rows{cut}", file=sys.stderr)
     return 0
+
+
+def _whole_from_one(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 1, got {text!r}")
+    return n
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -87,4 +97,12 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         + ", ".join(f"{ext} ({fmt})" for fmt, ext in FORMATS.items()),
     )
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument(
+        "--every",
+        type=_whole_from_one,
+        default=1,
+        metavar="N",
+        help="keep every N-th sample, from the first (as ECP Executive's sampling setting; "
+        "readecp.m reads at most 15000 rows: --every 5 keeps 75 s of a 1 kHz run)",
+    )
     p.set_defaults(func=cmd_export)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import itertools
 import json
 import math
 import os
@@ -139,36 +140,49 @@ def _output(
         raise
 
 
+def _samples(reader: LogReader, every: int) -> Iterator[Sample]:
+    """The log's samples, every ``every``-th from the first (ECP Executive's "every N")."""
+    if not (isinstance(every, int) and every >= 1):
+        raise ValueError(f"every must be a whole number >= 1, got {every!r}")
+    return itertools.islice(reader.samples(), 0, None, every)
+
+
 def _to_text(
     reader: LogReader,
     out: str | os.PathLike[str] | IO[str],
-    write: Callable[[LogReader, IO[str]], int],
+    write: Callable[[Iterator[Sample], IO[str]], int],
     what: str,
     overwrite: bool,
+    every: int,
 ) -> int:
+    samples = _samples(reader, every)
     if isinstance(out, (str, os.PathLike)):
         with _output(out, overwrite=overwrite, binary=False, what=what) as f:
-            return write(reader, f)
-    return write(reader, out)
+            return write(samples, f)
+    return write(samples, out)
 
 
 # ---- CSV ----------------------------------------------------------------------------------------
 
 
 def to_csv(
-    reader: LogReader, out: str | os.PathLike[str] | IO[str], *, overwrite: bool = False
+    reader: LogReader,
+    out: str | os.PathLike[str] | IO[str],
+    *,
+    overwrite: bool = False,
+    every: int = 1,
 ) -> int:
-    """Write one CSV row per sample: the header :data:`CSV_COLUMNS` (units in brackets), floats at
-    full precision (they read back bit for bit). ``out`` is a path (refused if it exists unless
-    ``overwrite``) or a text stream. Returns the number of rows written."""
-    return _to_text(reader, out, _write_csv, "CSV", overwrite)
+    """Write one CSV row per sample (every ``every``-th): the header :data:`CSV_COLUMNS` (units
+    in brackets), floats at full precision (they read back bit for bit). ``out`` is a path
+    (refused if it exists unless ``overwrite``) or a text stream. Returns the rows written."""
+    return _to_text(reader, out, _write_csv, "CSV", overwrite, every)
 
 
-def _write_csv(reader: LogReader, out: IO[str]) -> int:
+def _write_csv(samples: Iterator[Sample], out: IO[str]) -> int:
     w = csv.writer(out, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
     n = 0
-    for s in reader.samples():
+    for s in samples:
         w.writerow([str(v) if c.integer else _num(v) for c, v in zip(COLUMNS, _row(s))])
         n += 1
     return n
@@ -183,7 +197,11 @@ ECP_NEWLINE = "\r\n"  # ECP Executive is a Windows program; readecp.m splits lin
 
 
 def to_ecp(
-    reader: LogReader, out: str | os.PathLike[str] | IO[str], *, overwrite: bool = False
+    reader: LogReader,
+    out: str | os.PathLike[str] | IO[str],
+    *,
+    overwrite: bool = False,
+    every: int = 1,
 ) -> int:
     """Write the samples in the layout of ECP Executive's "Export Raw Data" text file.
 
@@ -229,19 +247,19 @@ def to_ecp(
     units = Units(cfg)
     decimals = max(3, math.ceil(math.log10(cfg.rate_hz)))
 
-    def write(reader: LogReader, f: IO[str]) -> int:
-        return _write_ecp(reader, f, units, decimals)
+    def write(samples: Iterator[Sample], f: IO[str]) -> int:
+        return _write_ecp(samples, f, units, decimals)
 
-    return _to_text(reader, out, write, "ECP", overwrite)
+    return _to_text(reader, out, write, "ECP", overwrite, every)
 
 
-def _write_ecp(reader: LogReader, out: IO[str], units: Any, decimals: int) -> int:
+def _write_ecp(samples: Iterator[Sample], out: IO[str], units: Any, decimals: int) -> int:
     out.write(ECP_HEADER + ECP_NEWLINE + ECP_NEWLINE)
     width = 5 + decimals  # "%9.3f" without its separating space, wider with more decimals
     held: str | None = None  # a row is written once the next shows it is not the last
     seq0 = t0 = None
     n = 0
-    for s in reader.samples():
+    for s in samples:
         if seq0 is None or t0 is None:
             seq0, t0 = s.seq, s.t_board_s
         r2 = s.r_m[1]
@@ -261,14 +279,14 @@ def _write_ecp(reader: LogReader, out: IO[str], units: Any, decimals: int) -> in
 # ---- Parquet -------------------------------------------------------------------------------------
 
 
-def _blocks(reader: LogReader, rows: int = BATCH_ROWS) -> Iterator[Any]:
+def _blocks(reader: LogReader, every: int, rows: int = BATCH_ROWS) -> Iterator[Any]:
     """The samples as float64 arrays of up to ``rows`` rows and one column per :data:`COLUMNS`
     (the integers, all below 2**53, exact), each array new."""
     import numpy as np
 
     block = np.empty((rows, len(COLUMNS)), dtype=np.float64)
     i = 0
-    for s in reader.samples():
+    for s in _samples(reader, every):
         block[i] = _row(s)
         i += 1
         if i == rows:
@@ -286,7 +304,9 @@ def _metadata_json(reader: LogReader) -> dict[str, str]:
     }
 
 
-def to_parquet(reader: LogReader, path: str | os.PathLike[str], *, overwrite: bool = False) -> int:
+def to_parquet(
+    reader: LogReader, path: str | os.PathLike[str], *, overwrite: bool = False, every: int = 1
+) -> int:
     """Write one Parquet row per sample (zstd, one row group per :data:`BATCH_ROWS` samples),
     the columns named :data:`CSV_COLUMNS`; each field carries its ``unit`` and ``description``,
     the file the log's metadata records (``ecp-rt.<record>``: JSON), ``ecp-rt.source`` (the log)
@@ -314,7 +334,7 @@ def to_parquet(reader: LogReader, path: str | os.PathLike[str], *, overwrite: bo
         _output(path, overwrite=overwrite, binary=True, what="Parquet") as f,
         pq.ParquetWriter(f, schema, compression="zstd") as w,
     ):
-        for block in _blocks(reader):
+        for block in _blocks(reader, every):
             arrays = [
                 pa.array(block[:, j].astype(np.int64) if c.integer else block[:, j])
                 for j, c in enumerate(COLUMNS)
@@ -333,7 +353,9 @@ def _mat_name(name: str) -> str:
     return (ident if ident[:1].isalpha() else f"x{ident}")[:63]
 
 
-def to_mat(reader: LogReader, path: str | os.PathLike[str], *, overwrite: bool = False) -> int:
+def to_mat(
+    reader: LogReader, path: str | os.PathLike[str], *, overwrite: bool = False, every: int = 1
+) -> int:
     """Write a MATLAB v5 ``.mat`` file: one N x 1 double per signal of :data:`COLUMNS` (named
     ``t_host``, ``counts_1``, ...), the structs ``units`` and ``description`` (signal ->
     string; dimensionless signals have unit ``1``), and ``metadata``: a struct of the log's
@@ -341,9 +363,10 @@ def to_mat(reader: LogReader, path: str | os.PathLike[str], *, overwrite: bool =
     import numpy as np
     from scipy.io import savemat
 
-    cols = np.empty((len(COLUMNS), reader.summary.samples), dtype=np.float64)
+    rows = -(-reader.summary.samples // every)
+    cols = np.empty((len(COLUMNS), rows), dtype=np.float64)
     n = 0
-    for block in _blocks(reader):
+    for block in _blocks(reader, every):
         if n + len(block) > cols.shape[1]:  # more than the scan counted: grow
             cols = np.concatenate([cols, np.empty((len(COLUMNS), len(block)))], axis=1)
         cols[:, n : n + len(block)] = block.T
@@ -369,9 +392,11 @@ def export(
     out: str | os.PathLike[str] | IO[str],
     *,
     overwrite: bool = False,
+    every: int = 1,
 ) -> int:
-    """Write ``reader``'s samples to ``out`` in format ``fmt`` (a key of :data:`FORMATS`; a text
-    stream only for :data:`TEXT_FORMATS`). Returns the number of samples written."""
+    """Write ``reader``'s samples (every ``every``-th) to ``out`` in format ``fmt`` (a key of
+    :data:`FORMATS`; a text stream only for :data:`TEXT_FORMATS`). Returns the number of samples
+    written."""
     from ecp_rt.errors import UsageError
 
     if fmt not in FORMATS:
@@ -379,8 +404,8 @@ def export(
     if not isinstance(out, (str, os.PathLike)) and fmt not in TEXT_FORMATS:
         raise UsageError(f"the {fmt} format is binary: give an output file, not a stream")
     if fmt == "csv":
-        return to_csv(reader, out, overwrite=overwrite)
+        return to_csv(reader, out, overwrite=overwrite, every=every)
     if fmt == "ecp":
-        return to_ecp(reader, out, overwrite=overwrite)
+        return to_ecp(reader, out, overwrite=overwrite, every=every)
     assert isinstance(out, (str, os.PathLike))
-    return (to_mat if fmt == "mat" else to_parquet)(reader, out, overwrite=overwrite)
+    return (to_mat if fmt == "mat" else to_parquet)(reader, out, overwrite=overwrite, every=every)

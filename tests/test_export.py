@@ -255,3 +255,27 @@ def test_bad_input_is_one_clear_line(
             main(["export", str(log), *args])
         assert e.value.code == 2
     assert "invalid choice: 'hdf5'" in capsys.readouterr().err
+
+
+def test_every_nth_sample_in_every_format(log: Path, tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+    from scipy.io import loadmat
+
+    want = expected(log)[::7]  # the first sample, then every 7th
+    seq = COLUMNS.index(next(c for c in COLUMNS if c.name == "seq"))
+    for fmt in FORMATS:
+        out = tmp_path / f"every.{fmt}"
+        assert export(log, "--format", fmt, "-o", str(out), "--every", "7") == 0
+        if fmt == "csv":
+            got = np.array([[float(v) for v in r] for r in list(csv.reader(out.open()))[1:]])
+            np.testing.assert_array_equal(got, want)
+        elif fmt == "parquet":
+            assert pq.read_table(out).column("seq").to_pylist() == want[:, seq].tolist()
+        elif fmt == "mat":
+            np.testing.assert_array_equal(loadmat(out)["seq"][:, 0], want[:, seq])
+        else:  # ECP: the sample numbers keep their gaps, so that Sample * Ts is still the time
+            rows = out.read_text().splitlines()[2:]
+            samples = [int(r.strip("[ ").split()[0]) for r in rows]
+            assert samples == [int(v - want[0, seq]) for v in want[:, seq]]
+    with pytest.raises(SystemExit):
+        main(["export", str(log), "--every", "0"])
