@@ -317,3 +317,49 @@ def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
     local.write_text(unit.replace("/opt/ecp-rt/.venv/bin/ecp-rt", str(exe)))
     p = subprocess.run([analyze, "verify", str(local)], capture_output=True, text=True)
     assert p.returncode == 0 and not p.stderr.strip() and not p.stdout.strip(), p.stderr
+
+
+@pytest.mark.slow
+def test_bad_clients_get_clear_errors_and_the_run_loses_nothing(service) -> None:
+    import socket as socket_module
+
+    sock, _, _ = service
+
+    def exchange(data: bytes) -> list[dict]:
+        with socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_STREAM) as c:
+            c.settimeout(10)
+            c.connect(str(sock))
+            c.sendall(data)
+            c.shutdown(socket_module.SHUT_WR)
+            return [json.loads(line) for line in c.makefile("rb")]
+
+    assert ctl(sock, "start", "--duration", "4")[0] == 0
+    wait_for_state(sock, "running")
+    silent = socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_STREAM)
+    silent.connect(str(sock))  # connects, sends, never reads
+    silent.sendall(b'{"v": 1, "cmd": "status"}\n' * 500)
+    codes = [r["error"]["code"] for r in exchange(b"{not json\n")]
+    codes += [r["error"]["code"] for r in exchange(b'{"v": 1, "cmd": "launch"}\n')]
+    codes += [r["error"]["code"] for r in exchange(b'{"v": 9, "cmd": "status"}\n')]
+    codes += [r["error"]["code"] for r in exchange(b"x" * 70000 + b"\n")]
+    codes += [r["error"]["code"] for r in exchange(b'{"v": 1, "cmd": "start"}\n')]
+    assert codes == ["bad_json", "unknown_command", "bad_version", "line_too_long", "wrong_state"]
+    crowd = []
+    for _ in range(100):  # 100 clients at once
+        c = socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_STREAM)
+        c.connect(str(sock))
+        c.sendall(b'{"v": 1, "id": 5, "cmd": "status"}\n')
+        crowd.append(c)
+    replies = []
+    for c in crowd:
+        c.settimeout(10)
+        replies.append(json.loads(c.makefile("rb").readline()))
+        c.close()
+    assert all(r["ok"] and r["id"] == 5 and r["result"]["state"] == "running" for r in replies)
+    result = request(sock, "wait", timeout_s=30)["result"]["last_result"]
+    silent.close()
+    assert result["stop_kind"] == "duration" and result["control_ticks"] == 4000
+    samples = list(open_log(result["log_path"]).samples())
+    # every sample logged (the control ticks and the reads of the shutdown), none dropped
+    assert result["log_dropped"] == 0 and result["log_written"] == len(samples) > 4000
+    assert [s.seq for s in samples] == list(range(samples[0].seq, samples[0].seq + len(samples)))

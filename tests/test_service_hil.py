@@ -5,12 +5,15 @@ next experiment works."""
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
 import pytest
 from hil_support import RELAXED, Rig
 
+from ecp_rt.config import load_config
+from ecp_rt.logread import open_log
 from tests.test_service import ctl, start_serve, stop_serve, wait_for_state
 
 TIMEOUTS = RELAXED.replace("link_timeout_s = 0.25", "link_timeout_s = 0.1")
@@ -38,12 +41,25 @@ def test_board_loss_mid_experiment_leaves_the_service_up(tmp_path: Path) -> None
             code, reply = ctl(sock, "clear")  # opens the board again
             assert code == 0
             wait_for_state(sock, "idle")
-            code, reply = ctl(sock, "start", "--duration", "1.5")
+            code, reply = ctl(sock, "start", "--duration", "30")
             assert code == 0
+            wait_for_state(sock, "running")
+            time.sleep(1.0)
+            new = load_config(None).qdo + 0.004  # the set point moved online, over the link
+            assert ctl(sock, "set", f"setpoint.qdo={new}")[0] == 0
+            time.sleep(2.0)
+            assert ctl(sock, "stop")[0] == 0
             code, reply = ctl(sock, "wait", "--timeout", "30")
             second = reply["result"]["last_result"]
-            assert second["stop_kind"] == "duration" and second["board_disabled"] is True
-            assert second["control_ticks"] >= 1400 and reply["result"]["state"] == "idle"
+            assert second["stop_kind"] == "request" and second["board_disabled"] is True
+            assert reply["result"]["state"] == "idle" and second["log_dropped"] == 0
+            log = open_log(second["log_path"])
+            assert [e.detail["setpoint.qdo"] for e in log.events() if e.kind == "setpoint"] == [
+                pytest.approx(new)
+            ]
+            driven = [s for s in log.samples() if not math.isnan(s.r_m[1])]
+            assert driven[-1].r_m[1] == pytest.approx(new)
+            assert abs(driven[-1].q_m[1] - new) < 1e-3  # cart 2 went there
             assert rig.named("disable")[-1]["force_n"] == 0.0
             # an e-stop reaches the board (it latches it) and latches the service's fault
             code, reply = ctl(sock, "start", "--duration", "30", "--reference",
