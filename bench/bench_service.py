@@ -43,6 +43,8 @@ from typing import Any
 
 from machine_floor import c_timer_floor, judge, median_floor
 
+from ecp_rt.cli_service import ServiceUnreachable, send_request
+
 RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
 MARGIN_US = 100.0
 FOXGLOVE_PORT = 18765
@@ -50,27 +52,33 @@ FOXGLOVE_PORT = 18765
 
 def request(sock: Path, cmd: str, **args: Any) -> dict[str, Any]:
     """One request and its reply."""
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(60)
-        s.connect(str(sock))
-        s.sendall((json.dumps({"v": 1, "cmd": cmd, "args": args}) + "\n").encode())
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            data += chunk
-    reply: dict[str, Any] = json.loads(data)
-    return reply
+    return send_request(sock, cmd, args, 60.0)
+
+
+@contextlib.contextmanager
+def in_background(
+    work: Callable[[threading.Event], None], ready: threading.Event | None = None
+) -> Iterator[None]:
+    """Run ``work(stop)`` on a thread while the block runs (after ``ready``, if given, is set);
+    then set ``stop`` and join it."""
+    stop = threading.Event()
+    t = threading.Thread(target=work, args=(stop,), daemon=True)
+    t.start()
+    if ready is not None:
+        ready.wait(10)
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join(30)
 
 
 @contextlib.contextmanager
 def status_polling(sock: Path, hz: float = 100.0) -> Iterator[dict[str, int]]:
     """A client polling `status` at ``hz`` over one connection while the block runs."""
-    stop = threading.Event()
     counts = {"replies": 0}
 
-    def poll() -> None:
+    def poll(stop: threading.Event) -> None:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
             s.connect(str(sock))
             f = s.makefile("rwb")
@@ -83,25 +91,19 @@ def status_polling(sock: Path, hz: float = 100.0) -> Iterator[dict[str, int]]:
                 next_t += 1.0 / hz
                 time.sleep(max(0.0, next_t - time.monotonic()))
 
-    t = threading.Thread(target=poll, daemon=True)
-    t.start()
-    try:
+    with in_background(poll):
         yield counts
-    finally:
-        stop.set()
-        t.join(5)
 
 
 @contextlib.contextmanager
 def bad_clients(sock: Path) -> Iterator[dict[str, int]]:
     """100 clients at once, malformed and oversized requests, and a client that never reads."""
-    stop = threading.Event()
     counts = {"replies": 0, "errors": 0}
     silent = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     silent.connect(str(sock))
     silent.setblocking(False)
 
-    def crowd() -> None:
+    def crowd(stop: threading.Event) -> None:
         while not stop.is_set():
             conns = []
             for _ in range(100):
@@ -121,14 +123,8 @@ def bad_clients(sock: Path) -> Iterator[dict[str, int]]:
                 silent.send(b'{"v": 1, "cmd": "status"}\n' * 200)  # never reads the replies
             stop.wait(1.0)
 
-    t = threading.Thread(target=crowd, daemon=True)
-    t.start()
-    try:
+    with silent, in_background(crowd):
         yield counts
-    finally:
-        stop.set()
-        t.join(30)
-        silent.close()
 
 
 @contextlib.contextmanager
@@ -139,10 +135,9 @@ def viewer(sock: Path) -> Iterator[dict[str, int]]:
     import websockets
 
     counts = {"messages": 0}
-    stop = threading.Event()
     connected = threading.Event()
 
-    async def view() -> None:
+    async def view(stop: threading.Event) -> None:
         url = f"ws://127.0.0.1:{FOXGLOVE_PORT}"
         async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
             channels: list[int] = []
@@ -158,14 +153,8 @@ def viewer(sock: Path) -> Iterator[dict[str, int]]:
                     frame = await asyncio.wait_for(ws.recv(), 0.2)
                     counts["messages"] += isinstance(frame, bytes)
 
-    t = threading.Thread(target=lambda: asyncio.run(view()), daemon=True)
-    t.start()
-    connected.wait(10)
-    try:
+    with in_background(lambda stop: asyncio.run(view(stop)), ready=connected):
         yield counts
-    finally:
-        stop.set()
-        t.join(10)
 
 
 @contextlib.contextmanager
@@ -196,15 +185,15 @@ def start_service(tmp: Path, realtime: bool) -> tuple[subprocess.Popen, Path]:
     cmd = [sys.executable, "-m", "ecp_rt.cli", "serve", "--config", str(cfg), "--socket", str(sock),
            "--log-dir", str(tmp / "runs"), "--foxglove", str(FOXGLOVE_PORT),
            *(["--realtime"] if realtime else [])]  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     end = time.monotonic() + 60
-    while time.monotonic() < end:
-        with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
+    while time.monotonic() < end and proc.poll() is None:
+        with contextlib.suppress(ServiceUnreachable, json.JSONDecodeError, KeyError):
             if request(sock, "status")["result"]["state"] == "idle":
                 return proc, sock
         time.sleep(0.1)
     proc.kill()
-    raise SystemExit("ecp-rt serve did not come up")
+    raise SystemExit(f"ecp-rt serve did not come up: {proc.communicate()[1].strip()}")
 
 
 CONDITIONS = {
