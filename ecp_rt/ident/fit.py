@@ -48,6 +48,7 @@ UNITS = {
 _AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a start value)
 LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
 DIFF_STEP = 1e-4  # forward-difference step, relative to the scaled parameter
+COARSE_STRIDE = 3  # the first stage of the fit uses every this-many-th piece
 
 
 @dataclass
@@ -164,12 +165,14 @@ class _Problem:
     through the backlash (``CONTACT_PARAMS``), so their columns are 0 there without simulating.
     """
 
-    def __init__(self, logs: list[ExperimentLog], start: dict[str, float]) -> None:
+    def __init__(
+        self, logs: list[ExperimentLog], start: dict[str, float], stride: int = 1
+    ) -> None:
         self.logs = logs
         self.start = start
         self.evaluations = 0
         self.count = 1.0 / logs[0].config.encoder.counts_per_m
-        self.pieces = [(log, seg) for log in logs for seg in log.segments]
+        self.pieces = [(log, seg) for log in logs for seg in log.segments][::stride]
         self._x: np.ndarray | None = None
         self._parts: list[np.ndarray] = []
         self._contact: list[bool] = []
@@ -242,6 +245,24 @@ class _Problem:
         return J
 
 
+def _solve(
+    problem: _Problem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_evaluations: int
+) -> Any:
+    """Robust least squares of ``problem`` from ``x0`` within the bounds."""
+    return so.least_squares(
+        problem.residuals,
+        x0,
+        jac=lambda x: problem.jacobian(x, lo, hi),
+        bounds=(lo, hi),
+        loss="soft_l1",
+        f_scale=LOSS_SCALE_COUNTS,
+        x_scale="jac",
+        max_nfev=max_evaluations,
+        ftol=1e-6,
+        xtol=1e-6,
+    )
+
+
 def bounds() -> tuple[np.ndarray, np.ndarray]:
     """Scaled bounds: each positive parameter within 1/20 to 20 times its start; ab 0 to 50 mm."""
     lo = np.array([0.0 if p == "ab" else 0.05 for p in PARAMS])
@@ -263,21 +284,14 @@ def fit_logs(
         if p != "ab" and not start[p] > 0.0:
             raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
     problem = _Problem(logs, start)
-    x0 = problem.scaled(start)
     lo, hi = bounds()
-    x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
-    sol = so.least_squares(
-        problem.residuals,
-        x0,
-        jac=lambda x: problem.jacobian(x, lo, hi),
-        bounds=(lo, hi),
-        loss="soft_l1",
-        f_scale=LOSS_SCALE_COUNTS,
-        x_scale="jac",
-        max_nfev=max_evaluations,
-        ftol=1e-6,
-        xtol=1e-6,
-    )
+    x0 = np.clip(problem.scaled(start), lo + 1e-9, hi - 1e-9)
+    # first on every COARSE_STRIDE-th piece (a third of the simulation per evaluation), then on
+    # all of them from there: the long way from the closed-form starts is walked cheaply
+    coarse = _Problem(logs, start, stride=COARSE_STRIDE)
+    x1 = _solve(coarse, x0, lo, hi, max_evaluations).x
+    sol = _solve(problem, x1, lo, hi, max_evaluations)
+    problem.evaluations += round(coarse.evaluations / COARSE_STRIDE)  # in full-data units
     values = problem.values(sol.x)
     parts = problem.residuals_by_segment(sol.x)
     ci95, corr = _intervals(sol.jac, parts, problem)
