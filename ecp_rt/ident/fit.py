@@ -165,9 +165,7 @@ class _Problem:
     through the backlash (``CONTACT_PARAMS``), so their columns are 0 there without simulating.
     """
 
-    def __init__(
-        self, logs: list[ExperimentLog], start: dict[str, float], stride: int = 1
-    ) -> None:
+    def __init__(self, logs: list[ExperimentLog], start: dict[str, float], stride: int = 1) -> None:
         self.logs = logs
         self.start = start
         self.evaluations = 0
