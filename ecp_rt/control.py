@@ -79,7 +79,8 @@ class Controller(Protocol):
         step on; None holds the set point."""
 
     def reference_offset(self) -> float:
-        """Cart 2's reference offset from its set point at the next step (m)."""
+        """Cart 2's reference offset from its set point at the next step (m): where a reference
+        set now must start to go on without a jump."""
 
 
 def _clip(v: float, limit: float) -> float:
@@ -246,9 +247,13 @@ class HinfController:
             self._follow(self._soft)
 
     def reference_offset(self) -> float:
-        """Cart 2's reference offset from its set point at the next step (m), soft start
-        included."""
-        return self._path.at(self._n * self._dt).offset
+        """The reference's offset from cart 2's set point (m, the soft start's not included) when
+        one set now would begin (:meth:`set_reference`): where a new one must start to go on
+        without a jump."""
+        ref = self._reference
+        if ref is None:
+            return 0.0
+        return ref.at(max(self._n * self._dt, self._ramp_s) - self._reference_start_s).offset
 
     def _follow(self, soft: SoftStart) -> None:
         """The path to regulate to: the soft start, then the reference if there is one."""

@@ -264,3 +264,23 @@ def test_tracking_metrics_of_a_step_sequence() -> None:
     assert m["steps_reached"] == [4, 4]  # every step ends within 0.5 mm (see the test above)
     assert 0.0 < m["rms_error_m"] < m["max_error_m"] <= 0.01 + 1e-3
     assert 0.0 < m["peak_force_n"] <= cfg.force_limit_n
+
+
+def test_a_reference_set_from_where_the_old_one_is_goes_on_without_a_jump() -> None:
+    cfg = load_config(None)
+    ramp = round(cfg.controller.setpoint_ramp_s * cfg.rate_hz)
+    for when in (ramp // 10, ramp + 700):  # within the soft start, and while a sine runs
+        ctl = make_controller("hinf", cfg)
+        ctl.set_reference(sine(0.005, 0.5, cycles=3))
+        r2 = []
+        for n in range(ramp + 2000):
+            if n == when:
+                ctl.set_reference(move(0.004, 0.3, ctl.reference_offset()))
+            r2.append(ctl.step(cfg.qdi, cfg.qdo - 0.02).ref[1])
+        steps = np.abs(np.diff(r2))
+        # no step of the set point larger than the sine's own (2 pi f A / rate) or the soft start's
+        assert steps.max() < 2 * math.pi * 0.5 * 0.005 / cfg.rate_hz * 1.5 + 1e-4, (
+            when,
+            steps.max(),
+        )
+        assert r2[-1] == pytest.approx(cfg.qdo + 0.004)
