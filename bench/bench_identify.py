@@ -9,7 +9,7 @@ the rig time of the experiments and the fit's wall time (median, max); and the c
 true rig (both scenarios, 20 s, strict settling): the H-infinity controller designed from the fit
 against one designed from the true parameters. Usage:
 
-    python bench/bench_identify.py --rigs 10 [--seed 1] [--json]
+    python bench/bench_identify.py --rigs 10 [--seed 1] [--added-mass-kg 0.5] [--json]
 """
 
 from __future__ import annotations
@@ -58,11 +58,13 @@ def random_rig(rng: np.random.Generator) -> dict[str, float]:
     return rig
 
 
-def identify(rig: dict[str, float], tmp: Path, seed: int) -> tuple[dict, float]:
+def identify(
+    rig: dict[str, float], tmp: Path, seed: int, added_mass_kg: float = ADDED_MASS_KG
+) -> tuple[dict, float]:
     hidden = tmp / "rig.toml"
     body = "\n".join(f"{k} = {v!r}" for k, v in rig.items())
     hidden.write_text(f"[plant]\n{body}\n[simulation]\nnoise_std_m = 2e-6\nnoise_seed = {seed}\n")
-    runs = [(name, 0.0) for name in EXPERIMENTS] + [("chirp", ADDED_MASS_KG)]
+    runs = [(name, 0.0) for name in EXPERIMENTS] + [("chirp", added_mass_kg)]
     paths, rig_time = [], 0.0
     for i, (name, mass) in enumerate(runs):
         path = tmp / f"{i}-{name}.mcap"
@@ -104,6 +106,12 @@ def main() -> None:
     ap.add_argument("--rigs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="one JSON line per rig, then the summary")
+    ap.add_argument(
+        "--added-mass-kg",
+        type=float,
+        default=ADDED_MASS_KG,
+        help=f"the mass on cart 1 for the second chirp (default {ADDED_MASS_KG:g} kg)",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     errors: dict[str, list[float]] = {p: [] for p in PARAMS}
@@ -115,7 +123,9 @@ def main() -> None:
     for n in range(args.rigs):
         rig = random_rig(rng)
         with tempfile.TemporaryDirectory() as tmp:
-            fitted, rig_time = identify(rig, Path(tmp), seed=n + 1)
+            fitted, rig_time = identify(
+                rig, Path(tmp), seed=n + 1, added_mass_kg=args.added_mass_kg
+            )
         rig_times.append(rig_time)
         walls.append(fitted["wall_s"])
         for p in PARAMS:
@@ -135,7 +145,10 @@ def main() -> None:
             print(json.dumps({**line, "settling_true_design_s": from_truth}), flush=True)
         else:
             print(f"rig {n + 1}/{args.rigs}: fit {fitted['wall_s']:.0f} s", flush=True)
-    print(f"\n{args.rigs} rigs (seed {args.seed}); error: relative, c and ab in mm")
+    print(
+        f"\n{args.rigs} rigs (seed {args.seed}, {args.added_mass_kg:g} kg added for the second "
+        "chirp); error: relative, c and ab in mm"
+    )
     print(f"{'parameter':12s} {'median err':>11s} {'max err':>9s} {'target':>7s} {'in 95 %':>8s}")
     for p in PARAMS:
         e = np.array(errors[p])
