@@ -117,6 +117,7 @@ def main() -> None:
     errors: dict[str, list[float]] = {p: [] for p in PARAMS}
     met = dict.fromkeys(PARAMS, 0)
     covered = dict.fromkeys(PARAMS, 0)
+    beyond: dict[str, list[float]] = {p: [] for p in PARAMS}  # |error| / 95 % half-width
     rig_times, walls = [], []
     ratios: list[float] = []
     unsettled = 0
@@ -133,6 +134,7 @@ def main() -> None:
             errors[p].append(abs(value - true) / (1.0 if p in ("c", "ab") else true))
             met[p] += target_met(p, true, value)
             covered[p] += abs(value - true) <= ci
+            beyond[p].append(abs(value - true) / ci if ci > 0 else float("inf"))
         from_fit = closed_loop_settling(rig, fitted["values"])
         from_truth = closed_loop_settling(rig, rig)
         for a, b in zip(from_fit, from_truth, strict=True):
@@ -149,13 +151,16 @@ def main() -> None:
         f"\n{args.rigs} rigs (seed {args.seed}, {args.added_mass_kg:g} kg added for the second "
         "chirp); error: relative, c and ab in mm"
     )
-    print(f"{'parameter':12s} {'median err':>11s} {'max err':>9s} {'target':>7s} {'in 95 %':>8s}")
+    print(
+        f"{'parameter':12s} {'median err':>11s} {'max err':>9s} {'target':>7s} {'in 95 %':>8s} "
+        f"{'max err/CI':>10s}"
+    )
     for p in PARAMS:
         e = np.array(errors[p])
         unit, k = ("mm", 1e3) if p in ("c", "ab") else ("%", 100.0)
         print(
             f"{p:12s} {np.median(e) * k:8.3f} {unit:2s} {e.max() * k:6.3f} {unit:2s} "
-            f"{met[p]:3d}/{args.rigs} {covered[p]:4d}/{args.rigs}"
+            f"{met[p]:3d}/{args.rigs} {covered[p]:4d}/{args.rigs} {max(beyond[p]):10.2f}"
         )
     print(
         f"rig time of the experiments: median {statistics.median(rig_times):.1f} s, "
