@@ -43,7 +43,7 @@ from ecp_rt.config import ControllerSection, RigConfig
 from ecp_rt.design import HinfDesign
 from ecp_rt.errors import DesignError
 from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
-from ecp_rt.reference import AT_REST, Later, Path, PathPoint, SoftStart
+from ecp_rt.reference import Later, Path, PathPoint, SoftStart
 
 
 class ControlOutput(NamedTuple):
@@ -421,15 +421,7 @@ class _Cart2Baseline:
         return r
 
 
-class _Hold:
-    """The path of a set point held: at rest at offset 0."""
-
-    def at(self, t: float) -> PathPoint:
-        """Offset 0, at rest."""
-        return AT_REST
-
-
-_HOLD = _Hold()
+_HOLD = SoftStart(0.0, 0.0)  # the path of a set point held: at rest at offset 0
 
 
 class PIController(_Cart2Baseline):

@@ -97,11 +97,16 @@ class ReplayResult:
         return {"exact": self.exact, **{k: getattr(self, k) for k in keys}}
 
 
-def _online_changes(reader: LogReader) -> dict[int, list[Trajectory]]:
-    """The references set while the experiment ran (``ecp-rt serve``: its set point moved, a
-    reference changed), by the seq of the sample before whose step the loop applied them."""
+def _from_events(reader: LogReader) -> tuple[int | None, dict[int, list[Trajectory]]]:
+    """From one pass over the log's events: the control ticks its ``shutdown`` event counted
+    (None without one), and the references set while the experiment ran (``ecp-rt serve``: its
+    set point moved, a reference changed) by the seq of the sample before whose step the loop
+    applied them."""
+    ticks: int | None = None
     changes: dict[int, list[Trajectory]] = {}
     for ev in reader.events():
+        if ev.kind == "shutdown" and "control_ticks" in ev.detail:
+            ticks = int(ev.detail["control_ticks"])
         spec = ev.detail.get("applied_reference")
         if spec is None or "seq" not in ev.detail:
             continue
@@ -111,15 +116,7 @@ def _online_changes(reader: LogReader) -> dict[int, list[Trajectory]]:
             where = f"{reader.path}: a logged {ev.kind} event"
             raise LogError(f"{where} cannot be read ({e})") from None
         changes.setdefault(int(ev.detail["seq"]), []).append(reference)
-    return changes
-
-
-def _control_ticks(reader: LogReader) -> int | None:
-    n = None
-    for ev in reader.events():
-        if ev.kind == "shutdown" and "control_ticks" in ev.detail:
-            n = int(ev.detail["control_ticks"])
-    return n
+    return ticks, changes
 
 
 def replay(
@@ -181,14 +178,13 @@ def replay(
     ctl, _ = build_controller(name, cfg, design, coefficients)
     ctl.set_reference(reference_from_log(meta.get("design", {}), str(reader.path)))
     units = Units(cfg_log)  # the counts are the logged rig's: its encoder scale converts them
-    n_ctl = _control_ticks(reader)
+    n_ctl, changes = _from_events(reader)
     step, to_m = ctl.step, units.counts_to_m
     n = mismatches = 0
     max_diff = sum_abs = sum_sq = 0.0
     max_t: float | None = None
     peak_log = peak_rep = 0.0
     rows: list[tuple[float, ...]] = []
-    changes = _online_changes(reader)
     for s in reader.samples():
         if n_ctl is not None:
             if n >= n_ctl:

@@ -337,30 +337,36 @@ def parse_reference(text: str) -> Trajectory:
     return reference_from_spec(values)
 
 
+def _sampled(trajectory: Trajectory, rate_hz: float) -> list[PathPoint]:
+    """The path at ``rate_hz`` from its start to its end (the end included)."""
+    n = max(1, math.ceil(trajectory.duration_s * rate_hz))
+    points = [trajectory.at(i / rate_hz) for i in range(n + 1)]
+    return [*points, trajectory.at(trajectory.duration_s)]
+
+
+def _reach(points: list[PathPoint]) -> tuple[float, float]:
+    return min(0.0, *(p.offset for p in points)), max(0.0, *(p.offset for p in points))
+
+
+def _feedforward(points: list[PathPoint], cfg: RigConfig) -> float:
+    p = cfg.plant
+    mass, viscous, coulomb = p.m1 + p.m2, p.sigma01 + p.sigma02, p.fc1 + p.fc2
+    return max(
+        abs(mass * r.acceleration + viscous * r.velocity) + (coulomb if r.velocity else 0.0)
+        for r in points
+    )
+
+
 def reach_m(trajectory: Trajectory, rate_hz: float) -> tuple[float, float]:
     """The lowest and highest offsets of the path, sampled at ``rate_hz`` (and its end)."""
-    n = max(1, math.ceil(trajectory.duration_s * rate_hz))
-    offsets = [trajectory.at(i / rate_hz).offset for i in range(n + 1)]
-    offsets.append(trajectory.at(trajectory.duration_s).offset)
-    return min(0.0, *offsets), max(0.0, *offsets)
+    return _reach(_sampled(trajectory, rate_hz))
 
 
 def feedforward_force_n(trajectory: Trajectory, cfg: RigConfig) -> float:
     """The largest force the path itself needs, ``(m1 + m2) a + (sigma1 + sigma2) v`` plus both
     Coulomb levels while it moves, sampled at the control rate. A true step (``rise_s = 0``) has
     no finite one: 0 is returned for its jumps (the feedback alone moves the carts)."""
-    p = cfg.plant
-    mass, viscous = p.m1 + p.m2, p.sigma01 + p.sigma02
-    rate = cfg.rate_hz
-    n = max(1, math.ceil(trajectory.duration_s * rate))
-    peak = 0.0
-    for i in range(n + 1):
-        r = trajectory.at(i / rate)
-        f = abs(mass * r.acceleration + viscous * r.velocity)
-        if r.velocity:
-            f += p.fc1 + p.fc2
-        peak = max(peak, f)
-    return peak
+    return _feedforward(_sampled(trajectory, cfg.rate_hz), cfg)
 
 
 def check_reference(trajectory: Trajectory, cfg: RigConfig, *, qdo: float | None = None) -> None:
@@ -369,7 +375,8 @@ def check_reference(trajectory: Trajectory, cfg: RigConfig, *, qdo: float | None
     ``FORCE_SHARE`` of the force limit. ``qdo`` is cart 2's set point it starts from (default the
     configured one)."""
     qdo = cfg.qdo if qdo is None else qdo
-    lo, hi = reach_m(trajectory, cfg.rate_hz)
+    points = _sampled(trajectory, cfg.rate_hz)  # once, for both checks
+    lo, hi = _reach(points)
     s = cfg.safety
     tmin, tmax = s.travel_min_m + TRAVEL_MARGIN_M, s.travel_max_m - TRAVEL_MARGIN_M
     cart1 = (qdo - cfg.qdo) + cfg.qdi  # cart 1's centre set point when cart 2's is at qdo
@@ -385,7 +392,7 @@ def check_reference(trajectory: Trajectory, cfg: RigConfig, *, qdo: float | None
                 f"{TRAVEL_MARGIN_M * 1e3:g} mm margin [{tmin:+.4f}, {tmax:+.4f}] m; nothing was "
                 "moved. Lower the size or amplitude, or move setpoint.qdo."
             )
-    need, limit = feedforward_force_n(trajectory, cfg), cfg.force_limit_n
+    need, limit = _feedforward(points, cfg), cfg.force_limit_n
     if need > FORCE_SHARE * limit:
         raise UsageError(
             f"reference {trajectory.describe()} needs {need:.2f} N to follow (inertia, viscous "

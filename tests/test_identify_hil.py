@@ -115,6 +115,11 @@ def test_the_fit_finds_the_virtual_rig_over_the_serial_link(tmp_path: Path) -> N
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     values = d["values"]
+    # the figures docs/commissioning.md quotes (shown with pytest -s)
+    errors = {p: values[p] / HIDDEN[p] - 1 for p in HIDDEN if p not in ("c", "ab")}
+    print("\nerrors:", ", ".join(f"{p} {e:+.2%}" for p, e in errors.items()), end="; ")
+    print(", ".join(f"{p} {(values[p] - HIDDEN[p]) * 1e3:+.3f} mm" for p in ("c", "ab")), end="; ")
+    print(f"fit {d['wall_s']:.0f} s")
     assert d["delay_samples"] == {str(log): 1 for log in logs}
     for p in ("m1", "m2", "k", "force_scale"):
         assert abs(values[p] / HIDDEN[p] - 1) < 0.03, (p, values[p], d)

@@ -37,6 +37,7 @@ from ecp_rt.clock import MonotonicClock
 from ecp_rt.commands import LoopCommands
 from ecp_rt.config import RigConfig, load_config
 from ecp_rt.control import Controller
+from ecp_rt.daemon import default_log_path
 from ecp_rt.errors import EcpRtError, LogError
 from ecp_rt.hal import Board, BoardError, make_board
 from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
@@ -144,11 +145,8 @@ class Service:
 
     def _open_board(self) -> None:
         o = self.options
-        board = (
-            make_board(o.backend, self.cfg, o.port, clock=self._clock)
-            if o.backend == "sim"
-            else (make_board(o.backend, self.cfg, o.port))
-        )
+        sim = {"clock": self._clock} if o.backend == "sim" else {}  # its samples on our clock
+        board = make_board(o.backend, self.cfg, o.port, **sim)
         info = board.open()
         self._board = board
         self.snapshot = {"board": info.name, "firmware": info.firmware_version}
@@ -326,8 +324,7 @@ class Service:
     def _open_log(self, cfg: RigConfig, start: _Start) -> McapLogger:
         directory = self.options.log_dir
         directory.mkdir(parents=True, exist_ok=True)
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-        path = directory / f"{stamp}-serve-{self.options.backend}.mcap"
+        path = default_log_path(f"serve-{self.options.backend}", directory)
         self.log_path = str(path)
         return McapLogger(path, rate_hz=cfg.rate_hz, clock=self._clock.now)
 
