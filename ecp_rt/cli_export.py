@@ -56,18 +56,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _whole_from_one(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be a whole number from 1, got {text!r}")
-    return n
-
-
 def add_command(subparsers: argparse._SubParsersAction) -> None:
     """Add ``ecp-rt export``."""
+    from ecp_rt.cliargs import positive_int
     from ecp_rt.export import FORMATS
 
     p = subparsers.add_parser(
@@ -99,7 +90,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument(
         "--every",
-        type=_whole_from_one,
+        type=positive_int,
         default=1,
         metavar="N",
         help="keep every N-th sample, from the first (as ECP Executive's sampling setting; "

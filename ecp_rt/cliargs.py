@@ -62,3 +62,14 @@ def print_json(obj: Any) -> None:
     """One indented strict-JSON object on stdout."""
     json.dump(jsonable(obj), sys.stdout, indent=2, allow_nan=False)
     sys.stdout.write("\n")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number from 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 1, got {text!r}")
+    return n

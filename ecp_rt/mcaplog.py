@@ -98,6 +98,13 @@ EVENT_LOG_LEVELS = {
     "refused": LOG_WARNING,
 }
 
+
+def event_log_line(kind: str, detail_json: str) -> tuple[int, str]:
+    """An event's foxglove.Log level and message (``kind: {detail}``), for the log and the live
+    view alike."""
+    return EVENT_LOG_LEVELS.get(kind, LOG_INFO), f"{kind}: {detail_json}"
+
+
 STATUS_JSON_SCHEMA = {
     "title": STATUS_SCHEMA_NAME,
     "description": "The board's status bits by name, at the first sample and at every change",
@@ -457,10 +464,11 @@ class McapLogger:
         seq = self._events_written & _U32
         self._writer.add_message(self._event_ch, t_ns, data, t_ns, seq)
         sec, nsec = divmod(t_ns, 1_000_000_000)
+        level, message = event_log_line(ev.kind, ev.detail)
         line = {
             "timestamp": {"sec": sec, "nsec": nsec},
-            "level": EVENT_LOG_LEVELS.get(ev.kind, LOG_INFO),
-            "message": f"{ev.kind}: {ev.detail}",
+            "level": level,
+            "message": message,
             "name": "ecp-rt",
             "file": "",
             "line": 0,

@@ -205,7 +205,7 @@ class ListSink:
     def sample(self, s) -> None:
         self.samples.append(s)
 
-    def event(self, kind: str, detail: dict) -> None:
+    def event(self, kind: str, detail: dict, t_host_s: float | None = None) -> None:
         self.events.append((kind, detail))
 
     def state(self, status: dict) -> None:

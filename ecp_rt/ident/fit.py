@@ -27,24 +27,13 @@ import numpy as np
 import scipy.optimize as so
 import scipy.stats as st
 
-from ecp_rt.config import RigConfig
+from ecp_rt.config import RigConfig, unit_of
 from ecp_rt.ident.experiments import EXPERIMENTS
 from ecp_rt.ident.logs import ExperimentLog, IdentificationError, Segment
 from ecp_rt.plant import SimulatedPlant
 
 PARAMS = ("m1", "m2", "sigma01", "sigma02", "fc1", "fc2", "k", "c", "ab", "force_scale")
-UNITS = {
-    "m1": "kg",
-    "m2": "kg",
-    "sigma01": "N s/m",
-    "sigma02": "N s/m",
-    "fc1": "N",
-    "fc2": "N",
-    "k": "N/m",
-    "c": "m",
-    "ab": "m",
-    "force_scale": "1",
-}
+UNITS = {p: unit_of("plant", p) for p in PARAMS}
 _AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a start value)
 LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
 DIFF_STEP = 1e-4  # forward-difference step, relative to the scaled parameter
@@ -219,7 +208,7 @@ class _Problem:
     def residuals(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate(self.residuals_by_segment(x))
 
-    def jacobian(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def jacobian(self, x: np.ndarray, hi: np.ndarray) -> np.ndarray:
         if self._x is None or not np.array_equal(self._x, x):
             self.residuals(x)
         base = self._parts
@@ -250,7 +239,7 @@ def _solve(
     return so.least_squares(
         problem.residuals,
         x0,
-        jac=lambda x: problem.jacobian(x, lo, hi),
+        jac=lambda x: problem.jacobian(x, hi),
         bounds=(lo, hi),
         loss="soft_l1",
         f_scale=LOSS_SCALE_COUNTS,

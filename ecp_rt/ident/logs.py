@@ -24,6 +24,7 @@ from scipy.signal import savgol_filter
 
 from ecp_rt.config import RigConfig
 from ecp_rt.errors import EcpRtError
+from ecp_rt.hal import Units
 from ecp_rt.logread import open_log
 from ecp_rt.runlog import logged_config
 
@@ -139,11 +140,11 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
         raise _fail(path, f"the experiment did not finish ({why}); run it again")
     samples = list(reader.samples())
     q = np.array([s.q_m for s in samples], dtype=float)
-    tau = np.array([s.tau_n for s in samples], dtype=float)
     move = np.array([s.xi[2] for s in samples], dtype=float)
-    tau = np.nan_to_num(tau)  # samples the loop did not control: zero force went out
+    # the amplifier's command, as the HAL made it (NaN: the loop did not control, 0 went out)
+    safe_force = Units(cfg).safe_force
+    command = np.array([safe_force(s.tau_n) for s in samples], dtype=float)
     limit = cfg.force_limit_n
-    command = np.clip(tau / cfg.plant.force_scale, -limit, limit)
     backend = meta.get("run", {}).get("backend", "")
     if _delay_samples(backend):
         written = np.array([s.lateness_us + s.compute_us for s in samples], dtype=float)
@@ -156,7 +157,7 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
             "force delivered there is not known; raise actuator.force_limit_n (the experiments "
             "stay within 5 N) and run it again",
         )
-    counts = np.rint(q * cfg.encoder.counts_per_m)
+    counts = np.array([s.counts for s in samples], dtype=float)
     if np.ptp(counts[:, 0]) <= MIN_MOTION_COUNTS:
         raise _fail(
             path,
@@ -166,7 +167,7 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
     moves = definition["moves"]
     return ExperimentLog(
         path=path,
-        sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
+        sha256=_sha256(path),
         experiment=str(definition["name"]),
         identifies=tuple(definition["identifies"]),
         added_mass_kg=float(meta["experiment"]["added_mass_kg"]),
@@ -261,3 +262,9 @@ def check_together(logs: list[ExperimentLog]) -> None:
                     f"was taken with {what} = {a}, {first.path} with {b}: logs of different "
                     "rigs or set-ups cannot be fitted together",
                 )
+
+
+def _sha256(path: Path) -> str:
+    """The file's SHA-256, read in chunks."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()

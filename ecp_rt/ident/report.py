@@ -96,11 +96,11 @@ def plot_fit(result: FitResult, logs: list[ExperimentLog], out_dir: str | Path) 
     for log in logs:
         cfg = plant_config(log.config, result.values, log.added_mass_kg)
         t = np.arange(len(log.q)) / log.rate_hz
+        sims = [simulate_segment(cfg, log, seg, log.delay_samples) for seg in log.segments]
         fig, axes = plt.subplots(2, 1, sharex=True, figsize=(10, 6))
         for cart, ax in enumerate(axes):
             ax.plot(t, log.q[:, cart] * 1e3, color="0.6", lw=1.0, label="measured")
-            for k, seg in enumerate(log.segments):
-                sim = simulate_segment(cfg, log, seg, log.delay_samples)
+            for k, (seg, sim) in enumerate(zip(log.segments, sims, strict=True)):
                 ts = t[seg.start + 1 : seg.stop]
                 ax.plot(
                     ts,

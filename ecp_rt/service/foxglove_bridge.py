@@ -52,13 +52,13 @@ from ecp_rt.cliargs import jsonable
 from ecp_rt.errors import UsageError
 from ecp_rt.mcaplog import (
     EVENT_JSON_SCHEMA,
-    EVENT_LOG_LEVELS,
     EVENT_TOPIC,
     LOG_ERROR,
     LOG_INFO,
     LOG_TOPIC,
     LOG_WARNING,
     SAMPLE_TOPIC,
+    event_log_line,
 )
 from ecp_rt.sample import Sample
 from ecp_rt.service.socket_server import ProtocolError
@@ -85,8 +85,8 @@ SAMPLE_FIELDS: tuple[tuple[str, str, str, Callable[[Sample], Any]], ...] = (
     ("q2_m", "number", "position of cart 2 [m]", lambda s: s.q_m[1]),
     ("r1_m", "number", "set point of cart 1 [m] (null: none)", lambda s: s.r_m[0]),
     ("r2_m", "number", "set point of cart 2 [m] (null: none)", lambda s: s.r_m[1]),
-    ("e1_m", "number", "error q1 - r1 [m]", lambda s: s.q_m[0] - s.r_m[0]),
-    ("e2_m", "number", "error q2 - r2 [m]", lambda s: s.q_m[1] - s.r_m[1]),
+    ("e1_m", "number", "error q1 - r1 [m]", lambda s: s.e_m[0]),
+    ("e2_m", "number", "error q2 - r2 [m]", lambda s: s.e_m[1]),
     *(
         (f"xi{i + 1}", "number", f"filter state x{i + 1}", lambda s, i=i: s.xi[i])
         for i in range(5)
@@ -243,9 +243,11 @@ class FoxgloveBridge:
             self.samples_dropped += 1
         self._samples.append(sample)
 
-    def event(self, kind: str, detail: dict[str, Any]) -> None:
-        """Queue a run event for ``/event`` and ``/log``."""
-        self._put(("event", (time.monotonic(), kind, detail)))
+    def event(self, kind: str, detail: dict[str, Any], t_host_s: float | None = None) -> None:
+        """Queue a run event for ``/event`` and ``/log`` (at the loop's ``t_host_s``, as in the
+        MCAP log; None: now)."""
+        t = time.monotonic() if t_host_s is None else t_host_s
+        self._put(("event", (t, kind, detail)))
 
     def state(self, status: dict[str, Any]) -> None:
         """Queue the service's status for ``/state`` and the read-only parameters."""
@@ -399,9 +401,10 @@ class FoxgloveBridge:
 
     def _drain(self) -> None:
         samples, other = self._samples, self._other
+        live = self._sample_ch.has_sinks()  # once per drain
         while samples:
             s = samples.popleft()
-            if self._sample_ch.has_sinks():
+            if live:
                 self._sample_ch.log(sample_message(s))
                 self.samples_published += 1
         while other:
@@ -421,8 +424,7 @@ class FoxgloveBridge:
     def _publish_event(self, t_host_s: float, kind: str, detail: dict[str, Any]) -> None:
         detail = jsonable(detail)
         self._event_ch.log({"t_host_s": t_host_s, "kind": kind, "detail": detail})
-        text = json.dumps(detail, default=str, sort_keys=True)
-        self._log(EVENT_LOG_LEVELS.get(kind, LOG_INFO), f"{kind}: {text}")
+        self._log(*event_log_line(kind, json.dumps(detail, default=str, sort_keys=True)))
 
     def _publish_state(self, status: dict[str, Any]) -> None:
         telemetry = {

@@ -178,7 +178,7 @@ class Service:
         self._idle_n += 1
         if self._sinks and self._idle_n >= self._decimation:
             self._idle_n = 0
-            sample = idle_sample(s, self._clock.now(), board.units)
+            sample = idle_sample(s, self._clock.now(), (q1, q2))
             for sink in self._sinks:
                 sink.sample(sample)
         self.snapshot = {

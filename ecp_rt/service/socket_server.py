@@ -39,6 +39,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, TypeAlias
 
+from ecp_rt.cliargs import jsonable
+
 PROTOCOL_VERSION = 1
 MAX_LINE_BYTES = 65536
 
@@ -161,23 +163,12 @@ def _json_kind(value: Any) -> str:
     return "array" if isinstance(value, list) else "object"
 
 
-def _finite(value: Any) -> Any:
-    """``value`` with every NaN or infinite float replaced by None (strict JSON has neither)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
 def _encode(message: dict[str, Any]) -> bytes:
     """One reply line; raises TypeError or ValueError for what JSON cannot carry."""
     try:
         text = json.dumps(message, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
     except ValueError:  # a NaN or an infinity: sent as null
-        text = json.dumps(_finite(message), separators=(",", ":"), ensure_ascii=False)
+        text = json.dumps(jsonable(message), separators=(",", ":"), ensure_ascii=False)
     return text.encode("utf-8") + b"\n"
 
 

@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
-from ecp_rt.hal import BoardSample, Units
+from ecp_rt.hal import BoardSample
 from ecp_rt.sample import Sample, SampleLog
 
 _NAN2 = (math.nan, math.nan)
@@ -25,8 +25,9 @@ class Telemetry(Protocol):
     def sample(self, sample: Sample) -> None:
         """A sample (decimated); called on the loop's thread while running: only enqueue."""
 
-    def event(self, kind: str, detail: dict[str, Any]) -> None:
-        """A run event (enable, overrun, fault, setpoint, ...)."""
+    def event(self, kind: str, detail: dict[str, Any], t_host_s: float | None = None) -> None:
+        """A run event (enable, overrun, fault, setpoint, ...) at host time ``t_host_s`` (None:
+        now)."""
 
     def state(self, status: dict[str, Any]) -> None:
         """The service's status after a change of state."""
@@ -61,8 +62,9 @@ class TelemetryTee:
     ) -> None:
         """Log the event and pass it on."""
         self._log.log_event(kind, detail, t_host_s=t_host_s)
+        d = dict(detail or {})
         for sink in self._sinks:
-            sink.event(kind, dict(detail or {}))
+            sink.event(kind, d, t_host_s)
 
     @property
     def written(self) -> int:
@@ -75,9 +77,9 @@ class TelemetryTee:
         return self._log.error
 
 
-def idle_sample(s: BoardSample, t_host_s: float, units: Units) -> Sample:
-    """A board sample read while idle, as a :class:`Sample` (no controller: its fields NaN)."""
-    q = units.counts_to_m(s.counts)
+def idle_sample(s: BoardSample, t_host_s: float, q: tuple[float, float]) -> Sample:
+    """A board sample read while idle (positions ``q``, m), as a :class:`Sample` (no controller:
+    its fields NaN)."""
     nan = math.nan
     return Sample(
         t_host_s, s.t_board_s, s.seq, s.counts, q, _NAN2, _NAN5, nan, nan, nan, 0.0, 0.0, 0.0,
