@@ -119,6 +119,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
             F, (lambda v: None if 0 < v <= 1 else "must be in (0, 1] (a fraction of c/2)",)
         ),
         "contact_crossing_s": Key(F, (_nonnegative,)),
+        "contact_learn_edges": Key("bool"),
         "setpoint_ramp_s": Key(F, (_nonnegative,)),
         "integral_deadband_m": Key(F, (_nonnegative,)),
         "integral_reset_on_crossing": Key("bool"),
@@ -332,6 +333,7 @@ class ControllerSection:
     contact_hysteresis_m: float
     contact_fraction: float
     contact_crossing_s: float
+    contact_learn_edges: bool
     setpoint_ramp_s: float
     integral_deadband_m: float
     integral_reset_on_crossing: bool

@@ -40,6 +40,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from ecp_rt.config import ControllerSection, RigConfig
+from ecp_rt.contact_edges import ContactEdges, EdgeLearning
 from ecp_rt.design import HinfDesign
 from ecp_rt.errors import DesignError
 from ecp_rt.model import deadzone_force, smooth_eta_scale, smooth_force
@@ -225,7 +226,13 @@ class HinfController:
         self._measured_integral = ctl.integral == "measured"
         self._init_from_measurement = ctl.filter_init == "measurement"
         self._seek_contact = ctl.cart1_setpoint == "contact"
-        self._half_gap = 0.5 * plant.c * ctl.contact_fraction  # the contact set point's offset
+        self._fraction = ctl.contact_fraction
+        self._believed_half_gap = 0.5 * plant.c
+        centre = cfg.qdi - cfg.qdo  # the believed centre of the gap, as a deflection y1 - y2
+        self._edges = ContactEdges(
+            centre - 0.5 * plant.c, centre + 0.5 * plant.c, plant.fc2 / plant.k, EdgeLearning()
+        )
+        self._learn_edges = self._seek_contact and ctl.contact_learn_edges
         self._hysteresis = ctl.contact_hysteresis_m
         self._crossing_s = ctl.contact_crossing_s
         self._ramp_s = ctl.setpoint_ramp_s
@@ -275,15 +282,30 @@ class HinfController:
         self._reference_start_s = self._ramp_s
         self._follow(SoftStart(0.0, 0.0))  # the soft start is set at the first sample
         self._last_e4 = 0.0
+        self._edges.reset()
 
-    def _contact_shift(self, e4: float, ref: PathPoint) -> float:
+    def _target_shift(self, side: float) -> float:
+        """Cart 1's set point on ``side`` (+1, -1; 0 parks it) as an offset from the believed
+        centre of the gap: ``side * contact_fraction * c/2``, but never nearer to an edge learned
+        from cart 2's starts (``controller.contact_learn_edges``) than ``1 - contact_fraction`` of
+        the learned half-gap. With the believed edges the limit is the offset itself; on a rig
+        whose gap is smaller than configured it keeps cart 1 off the spring."""
+        edges = self._edges
+        centre = self.qdi - self.qdo
+        inside = (1.0 - self._fraction) * edges.half_gap
+        point = centre + side * self._fraction * self._believed_half_gap
+        return min(max(point, edges.lower + inside), edges.upper - inside) - centre
+
+    def _contact_shift(self, e4: float, ref: PathPoint, learned: bool) -> float:
         """With ``cart1_setpoint = "contact"``: cart 1's set point offset from the centre of the
-        gap, ``side * contact_fraction * c/2``. The side (+1, -1) is the one from which cart 1
+        gap, :meth:`_target_shift` of the side. The side (+1, -1) is the one from which cart 1
         pushes cart 2: at the first sample, toward the set point; while the reference moves, along
         it; else from the sign of cart 2's error ``e4`` (to the reference), with hysteresis.
         Within the integral's dead band cart 1 parks at the centre (side 0), off the spring, and
         the integral is emptied: no force is needed to hold cart 2, and a disturbance on cart 1
-        does not reach it. A change of side moves the set point along a
+        does not reach it. It stays parked until cart 2 is the hysteresis beyond the dead band
+        (encoder noise at the dead band's edge must not make it hop). A change of side, or of the
+        side's set point when an edge has just been ``learned``, moves the set point along a
         minimum-jerk path in ``contact_crossing_s``, and the filter's x1 with it.
         """
         side = self._side
@@ -291,20 +313,21 @@ class HinfController:
             new = 1.0 if e4 + ref.offset <= 0.0 else -1.0
         elif ref.velocity:
             new = 1.0 if ref.velocity > 0.0 else -1.0
-        elif abs(e4) <= self._deadband:
+        elif abs(e4) <= self._deadband + (self._hysteresis if side == 0.0 else 0.0):
             new = 0.0
             self._integral = 0.0
         elif abs(e4) > self._hysteresis:
             new = 1.0 if e4 < 0.0 else -1.0
         else:
             new = side
+        target = self._target_shift(new)
         if self._n == 1:  # the filter starts in the coordinates of its first side
-            self._side, self._shift = new, new * self._half_gap
-        elif new != side:
+            self._side, self._shift = new, target
+        elif new != side or learned:
             self._side = new
-            self._crossing = SoftStart(self._shift - new * self._half_gap, self._crossing_s)
+            self._crossing = SoftStart(self._shift - target, self._crossing_s)
             self._crossing_n = 0
-        shift = new * self._half_gap + self._crossing.at(self._crossing_n * self._dt).offset
+        shift = target + self._crossing.at(self._crossing_n * self._dt).offset
         self._crossing_n += 1
         self._xi[0] -= shift - self._shift
         self._shift = shift
@@ -323,7 +346,8 @@ class HinfController:
         ref = self._path.at(self._n * self._dt)
         self._n += 1
         e4 = y2 - self.qdo - ref.offset
-        shift = self._contact_shift(e4, ref) if self._seek_contact else 0.0
+        learned = self._learn_edges and self._edges.observe(y1, y2)
+        shift = self._contact_shift(e4, ref, learned) if self._seek_contact else 0.0
         e1 = y1 - self.qdi - shift - ref.offset
         if self._init_pending:
             self._init_pending = False

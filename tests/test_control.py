@@ -8,6 +8,8 @@ import scipy.signal as sig
 from ecp_rt.config import PAPER_STRUCTURE, load_config
 from ecp_rt.control import HinfController, PIController, zoh_discretize
 from ecp_rt.design import design_from_config
+from ecp_rt.sweep.runner import run_one
+from ecp_rt.sweep.spec import RunSpec
 
 
 @pytest.fixture(scope="module")
@@ -290,3 +292,44 @@ def test_with_a_soft_start_cart_1_starts_on_the_side_from_which_it_pushes(cfg, s
     )
     ctrl.step(cfg.qdi + start, cfg.qdo + start)
     assert ctrl._side == side
+
+
+def test_learned_edges_keep_cart_1_off_the_spring_of_a_gap_smaller_than_configured():
+    """A rig of the population sweep with two thirds of the configured gap (a + b kept), under the
+    paper's perturbation: with the believed edges cart 1's set point on the far side lies inside
+    the spring and the carts never settle; with the edges learned from cart 2's starts they do."""
+    rig = (
+        ("plant.fc1", 0.162),
+        ("plant.fc2", 0.117),
+        ("plant.m1", 1.495),
+        ("plant.m2", 0.949),
+        ("plant.sigma01", 1.68),
+        ("plant.sigma02", 1.49),
+        ("plant.k", 455.0),
+        ("plant.c", 0.0067),
+        ("start.x4", 0.028),
+        ("start.gap", 0.08),
+    )
+    rows = {}
+    for learn in (False, True):
+        nominal = load_config().with_overrides({"controller": {"contact_learn_edges": learn}}).data
+        spec = RunSpec(0, 0, "hinf", "perturbed", 20.0, 5e-4, nominal, rig, 1)
+        rows[learn] = run_one(spec)
+    assert rows[False]["settling_time_s"] is None and rows[False]["residual_p2p_m"] > 2e-3
+    assert rows[True]["settling_time_s"] < 10.0 and rows[True]["residual_p2p_m"] < 2e-4
+
+
+def test_a_parked_cart_1_stays_parked_at_the_dead_bands_edge(cfg):
+    """Cart 2 resting just past the dead band, with encoder noise across its edge: cart 1 stays
+    at the centre until cart 2 is the hysteresis beyond it."""
+    ctrl, contact = contact_controller(cfg)
+    ctl = contact.controller
+    ctrl.step(cfg.qdi, cfg.qdo - 0.01)
+    ctrl.step(cfg.qdi, cfg.qdo - 0.5 * ctl.integral_deadband_m)
+    assert ctrl._side == 0.0
+    for i in range(200):
+        wobble = (0.8 if i % 2 else 1.2) * ctl.integral_deadband_m
+        ctrl.step(cfg.qdi, cfg.qdo - wobble)
+        assert ctrl._side == 0.0
+    ctrl.step(cfg.qdi, cfg.qdo - 1.01 * (ctl.integral_deadband_m + ctl.contact_hysteresis_m))
+    assert ctrl._side == 1.0
