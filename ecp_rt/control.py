@@ -288,11 +288,13 @@ class HinfController:
         """Cart 1's set point on ``side`` (+1, -1; 0 parks it) as an offset from the believed
         centre of the gap: ``side * contact_fraction * c/2``, but never nearer to an edge learned
         from cart 2's starts (``controller.contact_learn_edges``) than ``1 - contact_fraction`` of
-        the learned half-gap. With the believed edges the limit is the offset itself; on a rig
-        whose gap is smaller than configured it keeps cart 1 off the spring."""
+        the learned half-gap or of the believed one, whichever is smaller. With the believed edges
+        the limit is the offset itself; on a rig whose gap is smaller than configured it keeps
+        cart 1 off the spring, and a larger gap learned on one side leaves the other side's set
+        point where it was."""
         edges = self._edges
         centre = self.qdi - self.qdo
-        inside = (1.0 - self._fraction) * edges.half_gap
+        inside = (1.0 - self._fraction) * min(edges.half_gap, self._believed_half_gap)
         point = centre + side * self._fraction * self._believed_half_gap
         return min(max(point, edges.lower + inside), edges.upper - inside) - centre
 
