@@ -333,3 +333,21 @@ def test_a_parked_cart_1_stays_parked_at_the_dead_bands_edge(cfg):
         assert ctrl._side == 0.0
     ctrl.step(cfg.qdi, cfg.qdo - 1.01 * (ctl.integral_deadband_m + ctl.contact_hysteresis_m))
     assert ctrl._side == 1.0
+
+
+def test_learned_edges_only_ever_pull_cart_1s_set_point_in_from_the_spring():
+    ctrl, contact = contact_controller(load_config())
+    f, half = contact.controller.contact_fraction, 0.5 * contact.plant.c
+    believed = {side: ctrl._target_shift(side) for side in (1.0, -1.0, 0.0)}
+    assert believed == pytest.approx({1.0: f * half, -1.0: -f * half, 0.0: 0.0})
+    edges = ctrl._edges
+    edges.lower -= 0.006  # a larger gap, learned on the far side: nothing moves
+    assert {side: ctrl._target_shift(side) for side in believed} == pytest.approx(believed)
+    edges.lower += 0.006 + 0.004  # a gap of 6 mm instead of 10: the far side's set point moves in
+    learned_half = edges.half_gap
+    far = ctrl._target_shift(-1.0) + (ctrl.qdi - ctrl.qdo)
+    assert far == pytest.approx(edges.lower + (1.0 - f) * learned_half)
+    assert edges.lower < far < edges.upper
+    assert ctrl._target_shift(1.0) == pytest.approx(believed[1.0])  # the near side stays
+    parked = ctrl._target_shift(0.0) + (ctrl.qdi - ctrl.qdo)
+    assert edges.lower < parked < edges.upper
