@@ -14,6 +14,7 @@ encoder's noise, a start that stops at once) teaches nothing.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -38,13 +39,16 @@ class ContactEdges:
             raise ValueError(f"the lower edge {lower_m} m must lie below the upper {upper_m} m")
         self._believed = (lower_m, upper_m)
         self._breakaway = breakaway_m
-        self._cfg = learning
+        self._tolerance = learning.tolerance_m
+        # the hot path's thresholds as plain attributes (observe runs every control period)
+        self._band, self._rest_samples = learning.rest_band_m, learning.rest_samples
+        self._confirm_m, self._confirm_samples = learning.confirm_m, learning.confirm_samples
         self.reset()
 
     def reset(self) -> None:
         """Back to the believed edges, nothing seen."""
         self.lower, self.upper = self._believed
-        self._anchor: float | None = None  # cart 2's resting position
+        self._anchor = math.nan  # cart 2's resting position (NaN: none yet)
         self._rested = 0  # samples cart 2 has been within rest_band_m of the anchor
         self._start: tuple[float, float, float] | None = None  # (direction, y1, deflection)
         self._since_start = 0
@@ -61,23 +65,19 @@ class ContactEdges:
 
     def observe(self, y1: float, y2: float) -> bool:
         """Take one sample of the positions (m); True when an edge has just been learned."""
-        cfg = self._cfg
-        if self._anchor is None:
-            self._anchor = y2
-            return False
         moved = y2 - self._anchor
         if self._start is not None:
             direction, y1_start, deflection = self._start
             self._since_start += 1
-            if moved * direction >= cfg.confirm_m and (y1 - y1_start) * direction > 0.0:
+            if moved * direction >= self._confirm_m and (y1 - y1_start) * direction > 0.0:
                 self._restart(y2)
                 return self._learn(direction, deflection)
-            if moved * direction < 0.0 or self._since_start >= cfg.confirm_samples:
+            if moved * direction < 0.0 or self._since_start >= self._confirm_samples:
                 self._restart(y2)
             return False
-        if abs(moved) <= cfg.rest_band_m:
+        if -self._band <= moved <= self._band:
             self._rested += 1
-        elif self._rested >= cfg.rest_samples:
+        elif self._rested >= self._rest_samples:
             self._start = (1.0 if moved > 0.0 else -1.0, y1, y1 - y2)
             self._since_start = 0
         else:
@@ -91,7 +91,7 @@ class ContactEdges:
         edge = deflection - direction * self._breakaway
         lower_b, upper_b = self._believed
         believed = upper_b if direction > 0.0 else lower_b
-        if abs(edge - believed) > self._cfg.tolerance_m:
+        if abs(edge - believed) > self._tolerance:
             return False
         if direction > 0.0:
             if edge <= self.lower:

@@ -283,6 +283,11 @@ class HinfController:
         self._follow(SoftStart(0.0, 0.0))  # the soft start is set at the first sample
         self._last_e4 = 0.0
         self._edges.reset()
+        self._targets = self._target_shifts()
+
+    def _target_shifts(self) -> dict[float, float]:
+        """:meth:`_target_shift` of each side, for the current edges."""
+        return {side: self._target_shift(side) for side in (1.0, -1.0, 0.0)}
 
     def _target_shift(self, side: float) -> float:
         """Cart 1's set point on ``side`` (+1, -1; 0 parks it) as an offset from the believed
@@ -322,7 +327,9 @@ class HinfController:
             new = 1.0 if e4 < 0.0 else -1.0
         else:
             new = side
-        target = self._target_shift(new)
+        if learned:
+            self._targets = self._target_shifts()
+        target = self._targets[new]
         if self._n == 1:  # the filter starts in the coordinates of its first side
             self._side, self._shift = new, target
         elif new != side or learned:
