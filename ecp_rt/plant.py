@@ -460,6 +460,13 @@ class SimulatedPlant:
         mode = (r, kk, kr, s1, s2, st1, st2, f)
         if not self._calm(qi, vi, qo, vo, w11, w12, mode):
             return False
+        if st1 and st2:  # nothing moves while both stay stuck: exactly static at both ends
+            we11, we12 = dist(t0 + dt - 0.5 * h)
+            if not self._calm(qi, vi, qo, vo, we11, we12, mode):
+                return False
+            self._evmode = (ev1, s1, ev2, s2, r, f1, w12)
+            self._w_last = (we11, we12)
+            return True
         spring = kk * off - kr  # the contact force's constant part
         u1 = f - fc1 * s1 - spring
         u2 = spring - fc2 * s2
