@@ -118,3 +118,20 @@ def test_a_mode_too_fast_for_the_period_is_left_to_the_sub_steps() -> None:
     assert not ExactModes(1.0, 1.0, 1.0, 1.0, 4e5, 1e-3, None).resolves_contact
     stiff = BASE.with_overrides({"plant": {"k": 4e5}})
     assert SimulatedPlant(stiff)._exact is None
+
+
+def test_carts_held_by_friction_under_the_disturbance_stay_exactly_where_they_are() -> None:
+    """The paper's 0.2 N perturbation on a cart 1 whose Coulomb level is 0.3 N, no command, both
+    carts at rest in the gap: every period leaves the state bit for bit unchanged, with the exact
+    steps (which skip the propagator there) and with the located sub-steps."""
+    cfg = BASE.with_overrides({"initial": {"x0": [0.0, 0.0, 0.0, 0.0, 0.0]}}, "at rest")
+    assert SCENARIOS["perturbed"].disturbance is not None
+    for exact in (True, False):
+        plant = SimulatedPlant(cfg, disturbance=SCENARIOS["perturbed"].disturbance)
+        if not exact:
+            plant._exact = None
+        start = plant.state
+        for _ in range(2000):
+            plant.step(0.0)
+            assert plant.state == start
+        assert plant.event_count == 0
