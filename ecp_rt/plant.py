@@ -460,7 +460,7 @@ class SimulatedPlant:
         mode = (r, kk, kr, s1, s2, st1, st2, f)
         if not self._calm(qi, vi, qo, vo, w11, w12, mode):
             return False
-        if st1 and st2:  # nothing moves while both stay stuck: exactly static at both ends
+        if st1 and st2 and dist is not None:  # both stay stuck: exactly static at both ends
             we11, we12 = dist(t0 + dt - 0.5 * h)
             if not self._calm(qi, vi, qo, vo, we11, we12, mode):
                 return False
