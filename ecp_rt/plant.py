@@ -460,33 +460,29 @@ class SimulatedPlant:
         mode = (r, kk, kr, s1, s2, st1, st2, f)
         if not self._calm(qi, vi, qo, vo, w11, w12, mode):
             return False
-        if st1 and st2 and dist is not None:  # both stay stuck: exactly static at both ends
-            we11, we12 = dist(t0 + dt - 0.5 * h)
-            if not self._calm(qi, vi, qo, vo, we11, we12, mode):
-                return False
-            self._evmode = (ev1, s1, ev2, s2, r, f1, w12)
-            self._w_last = (we11, we12)
-            return True
-        spring = kk * off - kr  # the contact force's constant part
-        u1 = f - fc1 * s1 - spring
-        u2 = spring - fc2 * s2
-        if dist is not None:
-            omega = self._exact_omega
-            sn, cs = math.sin(omega * t0), math.cos(omega * t0)
+        if st1 and st2:  # both stay stuck: the state stays exactly where it is
+            nqi, nvi, nqo, nvo = qi, vi, qo, vo
         else:
-            sn = cs = 0.0
-        # in (dq, vi, qo, vo), dq = qi - qo; qo's column of P is the unit vector
-        row_dq, row_vi, row_qo, row_vo = self._exact.rows(st1, st2, r != 0)
-        a0, a1, a3, a4, a5, a6, a7 = row_dq
-        b0, b1, b3, b4, b5, b6, b7 = row_vi
-        c0, c1, c3, c4, c5, c6, c7 = row_qo
-        e0, e1, e3, e4, e5, e6, e7 = row_vo
-        dq = qi - qo
-        ndq = a0 * dq + a1 * vi + a3 * vo + a4 * u1 + a5 * u2 + a6 * sn + a7 * cs
-        nvi = b0 * dq + b1 * vi + b3 * vo + b4 * u1 + b5 * u2 + b6 * sn + b7 * cs
-        nqo = qo + (c0 * dq + c1 * vi + c3 * vo + c4 * u1 + c5 * u2 + c6 * sn + c7 * cs)
-        nvo = e0 * dq + e1 * vi + e3 * vo + e4 * u1 + e5 * u2 + e6 * sn + e7 * cs
-        nqi = nqo + ndq
+            spring = kk * off - kr  # the contact force's constant part
+            u1 = f - fc1 * s1 - spring
+            u2 = spring - fc2 * s2
+            if dist is not None:
+                omega = self._exact_omega
+                sn, cs = math.sin(omega * t0), math.cos(omega * t0)
+            else:
+                sn = cs = 0.0
+            # in (dq, vi, qo, vo), dq = qi - qo; qo's column of P is the unit vector
+            row_dq, row_vi, row_qo, row_vo = self._exact.rows(st1, st2, r != 0)
+            a0, a1, a3, a4, a5, a6, a7 = row_dq
+            b0, b1, b3, b4, b5, b6, b7 = row_vi
+            c0, c1, c3, c4, c5, c6, c7 = row_qo
+            e0, e1, e3, e4, e5, e6, e7 = row_vo
+            dq = qi - qo
+            ndq = a0 * dq + a1 * vi + a3 * vo + a4 * u1 + a5 * u2 + a6 * sn + a7 * cs
+            nvi = b0 * dq + b1 * vi + b3 * vo + b4 * u1 + b5 * u2 + b6 * sn + b7 * cs
+            nqo = qo + (c0 * dq + c1 * vi + c3 * vo + c4 * u1 + c5 * u2 + c6 * sn + c7 * cs)
+            nvo = e0 * dq + e1 * vi + e3 * vo + e4 * u1 + e5 * u2 + e6 * sn + e7 * cs
+            nqi = nqo + ndq
         we11, we12 = dist(t0 + dt - 0.5 * h) if dist is not None else (0.0, 0.0)
         if not self._calm(nqi, nvi, nqo, nvo, we11, we12, mode):
             return False
