@@ -8,19 +8,25 @@ are the measured minus simulated positions of both carts, in encoder counts;
 ``scipy.optimize.least_squares`` (trust-region reflective, bounds, soft-L1 loss) adjusts the ten
 parameters from starting values found by closed forms (:mod:`ecp_rt.ident.starts`).
 
+A piece that does not start at rest starts from the smoothed measured state, whose velocities are
+estimates with errors of the order of 0.1 mm/s; over a quarter of a second such an error moves a
+free cart by several counts, more than any parameter of interest. The fit therefore disregards
+each such piece's residuals along the directions in which its start velocities move them (the
+piece's start-velocity sensitivities, by central differences at the start of each stage of the
+fit; separable least squares, the start velocities eliminated), so the estimates do not inherit
+the smoother's errors.
+
 Uncertainty: the residuals of one piece are strongly correlated in time, so the covariance is the
 cluster-robust (sandwich) estimate with the pieces as clusters, and a 95 % interval is
-``t(0.975, pieces - 1)`` standard errors. It covers the encoder's noise and quantization, not
-the bias of the pieces' estimated start states: on the test rigs the true values fall just
-outside it more often than 5 % of the time (docs/commissioning.md). The command's transport
-delay is the log's (0 samples on the sim board, 1 over a link).
+``t(0.975, pieces - 1)`` standard errors. The command's transport delay is the log's (0 samples
+on the sim board, 1 over a link).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -38,6 +44,7 @@ _AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a st
 LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
 DIFF_STEP = 1e-4  # forward-difference step, relative to the scaled parameter
 COARSE_STRIDE = 3  # the first stage of the fit uses every this-many-th piece
+START_SPEED_STEP_M_S = 2e-4  # step of the start-velocity sensitivities (the smoother's error)
 
 
 @dataclass
@@ -141,6 +148,30 @@ def simulate_segment(cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: in
     return out
 
 
+def start_speed_basis(
+    cfg: RigConfig, log: ExperimentLog, seg: Segment, count_m: float
+) -> np.ndarray | None:
+    """Orthonormal columns spanning how the residuals of a piece (in counts, as
+    :class:`_Problem` orders them) move with its start velocities, or None for a piece that
+    starts at rest (its velocities are known)."""
+    if seg.from_rest:
+        return None
+    h = START_SPEED_STEP_M_S
+    columns = []
+    for i in (1, 3):  # v1, v2 in the segment's state
+        up, down = list(seg.x0), list(seg.x0)
+        up[i] += h
+        down[i] -= h
+        sim_up = simulate_segment(cfg, log, replace(seg, x0=tuple(up)), log.delay_samples)
+        sim_down = simulate_segment(cfg, log, replace(seg, x0=tuple(down)), log.delay_samples)
+        columns.append(((sim_down - sim_up) / (2.0 * h * count_m)).ravel())  # of measured - sim
+    u, sv, _ = np.linalg.svd(np.column_stack(columns), full_matrices=False)
+    t = np.arange(1, seg.stop - seg.start) / log.rate_hz
+    free_drift = math.sqrt(float(np.sum(t * t))) / count_m  # a free cart's column's norm
+    keep = sv > 1e-3 * free_drift
+    return u[:, keep] if keep.any() else None
+
+
 CONTACT_PARAMS = frozenset({"m2", "sigma02", "fc2", "k", "c", "ab"})  # act through the backlash
 CONTACT_MARGIN_M = 1e-3  # a piece whose cart 1 came this close to an edge may touch cart 2
 
@@ -152,6 +183,10 @@ class _Problem:
     The Jacobian skips what cannot change: a piece in which cart 2 never moved and cart 1 stayed
     more than ``CONTACT_MARGIN_M`` inside the gap does not depend on the parameters that act
     through the backlash (``CONTACT_PARAMS``), so their columns are 0 there without simulating.
+
+    Each piece's residuals are projected off its start-velocity directions
+    (:func:`start_speed_basis`), computed by :meth:`fix_projection` at given parameters and held
+    while the solver runs (a fixed linear map, so the Jacobian's differences see it too).
     """
 
     def __init__(self, logs: list[ExperimentLog], start: dict[str, float], stride: int = 1) -> None:
@@ -163,6 +198,17 @@ class _Problem:
         self._x: np.ndarray | None = None
         self._parts: list[np.ndarray] = []
         self._contact: list[bool] = []
+        self._bases: dict[tuple[int, int], np.ndarray | None] = {}
+
+    def fix_projection(self, x: np.ndarray, logs: list[ExperimentLog] | None = None) -> None:
+        """Compute the pieces' start-velocity directions at ``x`` (all pieces of ``logs``, or the
+        problem's own)."""
+        values = self.values(x)
+        pieces = self.pieces if logs is None else [(lg, sg) for lg in logs for sg in lg.segments]
+        cfgs = self._configs(values, logs if logs is not None else self.logs)
+        for log, seg in pieces:
+            basis = start_speed_basis(cfgs[id(log)], log, seg, self.count)
+            self._bases[(id(log), seg.start)] = basis
 
     def values(self, x: np.ndarray) -> dict[str, float]:
         out = {}
@@ -191,7 +237,11 @@ class _Problem:
             or sim[0, 1] != seg.x0[2]
             or np.max(np.abs(d)) > half - CONTACT_MARGIN_M
         )
-        return ((measured - sim) / self.count).ravel(), contact
+        r = ((measured - sim) / self.count).ravel()
+        basis = self._bases[(id(log), seg.start)]
+        if basis is not None:
+            r = r - basis @ (basis.T @ r)
+        return r, contact
 
     def residuals_by_segment(
         self, x: np.ndarray, logs: list[ExperimentLog] | None = None
@@ -276,7 +326,9 @@ def fit_logs(
     # first on every COARSE_STRIDE-th piece (a third of the simulation per evaluation), then on
     # all of them from there: the long way from the closed-form starts is walked cheaply
     coarse = _Problem(logs, start, stride=COARSE_STRIDE)
+    coarse.fix_projection(x0)
     x1 = _solve(coarse, x0, lo, hi, max_evaluations).x
+    problem.fix_projection(x1)
     sol = _solve(problem, x1, lo, hi, max_evaluations)
     problem.evaluations += round(coarse.evaluations / COARSE_STRIDE)  # in full-data units
     values = problem.values(sol.x)
@@ -291,6 +343,7 @@ def fit_logs(
         rms[str(log.path)] = float(np.sqrt(np.mean(r * r)))
     held = {}
     for log in held_out or []:
+        problem.fix_projection(sol.x, [log])
         r = np.concatenate(problem.residuals_by_segment(sol.x, [log]))
         held[str(log.path)] = float(np.sqrt(np.mean(r * r)))
     return FitResult(

@@ -45,11 +45,14 @@ class IdentificationError(EcpRtError):
 @dataclass(frozen=True)
 class Segment:
     """Samples ``start`` to ``stop`` (exclusive) of a log, simulated from the state ``x0`` at
-    ``start``: positions and velocities (m, m/s) of cart 1 and cart 2."""
+    ``start``: positions and velocities (m, m/s) of cart 1 and cart 2. ``from_rest``: both carts
+    were at rest before ``start`` (the velocities are known to be 0); otherwise ``x0`` is the
+    smoothed measured state, and its velocities are estimates."""
 
     start: int
     stop: int
     x0: tuple[float, float, float, float]  # q1, v1, q2, v2
+    from_rest: bool = False
 
 
 @dataclass
@@ -220,7 +223,7 @@ def _segments(
     out = []
     for a, b in zip(starts, [*starts[1:], last], strict=True):
         rest = q[a - REST_SAMPLES : a + 1].mean(axis=0)
-        out.append(Segment(a, min(b, a + chunk), (rest[0], 0.0, rest[1], 0.0)))
+        out.append(Segment(a, min(b, a + chunk), (rest[0], 0.0, rest[1], 0.0), from_rest=True))
         for c in range(a + chunk, b - 1, chunk):
             v1, v2 = (0.0 if abs(v) < STILL_M_S else float(v) for v in speed[c])
             start = (smooth[c, 0], v1, smooth[c, 1], v2)
