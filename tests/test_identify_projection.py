@@ -1,0 +1,82 @@
+"""The fit's elimination of the pieces' start velocities: a piece started from a wrong velocity
+estimate leaves (almost) nothing after the projection, and a wrong parameter still shows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ecp_rt.config import load_config
+from ecp_rt.ident.fit import PARAMS, plant_config, simulate_segment, start_speed_basis
+from ecp_rt.ident.logs import ExperimentLog, Segment
+
+SAMPLES = 250  # one piece (CHUNK_S at 1 kHz)
+
+
+def _log_of(cfg, command: np.ndarray, x0: tuple[float, float, float, float]) -> ExperimentLog:
+    """A log whose one piece is the true plant's response to ``command`` from ``x0``."""
+    n = len(command)
+    true_piece = Segment(0, n, x0)
+    draft = ExperimentLog(
+        path=Path("synthetic.mcap"),
+        sha256="0" * 64,
+        experiment="chirp",
+        identifies=("m1",),
+        added_mass_kg=0.0,
+        config=cfg,
+        backend="sim",
+        q=np.zeros((n, 2)),
+        command=command,
+        move=np.zeros(n),
+        move_kinds=("Chirp",),
+        segments=(true_piece,),
+    )
+    q = np.empty((n, 2))
+    q[0] = (x0[0], x0[2])
+    q[1:] = simulate_segment(cfg, draft, true_piece, 0)
+    draft.q = q
+    return draft
+
+
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(r * r)))
+
+
+def test_a_wrong_start_velocity_is_projected_out_and_a_wrong_mass_is_not():
+    base = load_config()
+    values = {p: float(getattr(base.plant, p)) for p in PARAMS}
+    cfg = plant_config(base, values, 0.0)
+    t = np.arange(SAMPLES) / cfg.rate_hz
+    command = 1.5 * np.sin(2.0 * np.pi * 8.0 * t)  # cart 1 oscillates well inside the gap
+    x0 = (cfg.qdi, 0.01, cfg.qdo, 0.0)  # cart 1 moving, cart 2 at rest
+    log = _log_of(cfg, command, x0)
+    assert np.ptp(log.q[:, 1]) == 0.0  # cart 1 stays clear of cart 2
+    count = 1.0 / cfg.encoder.counts_per_m
+    measured = log.q[1:]
+
+    wrong = Segment(0, SAMPLES, (x0[0], x0[1] + 3e-4, x0[2], x0[3]))  # the smoother's error
+    basis = start_speed_basis(cfg, log, wrong, count)
+    assert basis is not None and basis.shape[0] == 2 * (SAMPLES - 1)
+    assert np.allclose(basis.T @ basis, np.eye(basis.shape[1]))
+    raw = ((measured - simulate_segment(cfg, log, wrong, 0)) / count).ravel()
+    projected = raw - basis @ (basis.T @ raw)
+    assert _rms(raw) > 2.0  # counts: the wrong start speed alone would dominate the fit
+    assert _rms(projected) < 0.02 * _rms(raw)
+
+    heavier = plant_config(base, {**values, "m1": 1.03 * values["m1"]}, 0.0)
+    right_start = Segment(0, SAMPLES, x0)
+    off = ((measured - simulate_segment(heavier, log, right_start, 0)) / count).ravel()
+    kept = off - basis @ (basis.T @ off)
+    # over a piece, part of a mass error looks like a start velocity (the forced response's drift);
+    # its oscillation does not, and stays for the fit
+    assert _rms(kept) > 0.2 * _rms(off) > 0.0
+
+
+def test_a_piece_from_rest_keeps_all_its_residuals():
+    base = load_config()
+    cfg = plant_config(base, {p: float(getattr(base.plant, p)) for p in PARAMS}, 0.0)
+    x0 = (cfg.qdi, 0.0, cfg.qdo, 0.0)
+    log = _log_of(cfg, np.full(SAMPLES, 0.5), x0)
+    rest = Segment(0, SAMPLES, x0, from_rest=True)
+    assert start_speed_basis(cfg, log, rest, 1.0 / cfg.encoder.counts_per_m) is None
