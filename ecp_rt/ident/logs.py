@@ -32,7 +32,6 @@ REST_SAMPLES = 50  # both encoders steady this long before a segment: the carts 
 REST_COUNTS = 3  # ... each within this many counts (encoder noise)
 CHUNK_S = 0.25  # segments are cut into pieces of at most this long, each from the measured state
 SMOOTHING_SAMPLES = 25  # Savitzky-Golay window (quartic) of the state at a piece's start
-STILL_M_S = 2e-3  # a cart slower than this at a piece's start is taken at rest
 MIN_MOTION_COUNTS = 5  # cart 1 must have moved more than this over the experiment
 
 
@@ -200,10 +199,9 @@ def _segments(
     rest (each encoder within ``REST_COUNTS`` over the ``REST_SAMPLES`` before: encoder noise
     allowed), from the mean positions of that window, and runs to the next such start. Each
     stretch is cut into pieces of ``CHUNK_S``; a later piece starts from the smoothed measured
-    state (a quartic Savitzky-Golay filter: it follows the chirp's oscillation), a cart slower
-    than ``STILL_M_S`` at rest. Short pieces keep the
-    output error from growing with the friction's mismatch over a whole move (multiple
-    shooting).
+    state (a quartic Savitzky-Golay filter: it follows the chirp's oscillation; the fit
+    eliminates the errors of its velocities). Short pieces keep the output error from growing
+    with the friction's mismatch over a whole move (multiple shooting).
     """
     valid = ~np.isnan(move)
     starts = []
@@ -225,8 +223,7 @@ def _segments(
         rest = q[a - REST_SAMPLES : a + 1].mean(axis=0)
         out.append(Segment(a, min(b, a + chunk), (rest[0], 0.0, rest[1], 0.0), from_rest=True))
         for c in range(a + chunk, b - 1, chunk):
-            v1, v2 = (0.0 if abs(v) < STILL_M_S else float(v) for v in speed[c])
-            start = (smooth[c, 0], v1, smooth[c, 1], v2)
+            start = (smooth[c, 0], float(speed[c, 0]), smooth[c, 1], float(speed[c, 1]))
             out.append(Segment(c, min(b, c + chunk), start))
     return tuple(
         seg for seg in out if seg.stop - seg.start > 1 and _informative(seg, counts, command)
@@ -237,7 +234,7 @@ def _informative(seg: Segment, counts: np.ndarray, command: np.ndarray) -> bool:
     """A piece in which neither cart moved under zero force says nothing: it is left out."""
     window = slice(seg.start, seg.stop)
     moved = bool(np.any(np.ptp(counts[window], axis=0) > REST_COUNTS))
-    return moved or bool(np.any(command[window] != 0.0)) or seg.x0[1] != 0.0 or seg.x0[3] != 0.0
+    return moved or bool(np.any(command[window] != 0.0))
 
 
 def check_together(logs: list[ExperimentLog]) -> None:
