@@ -54,9 +54,9 @@ The fit simulates every logged experiment with the project's plant from the logg
 command (its rate, delay and the encoder's quantization as logged), in pieces of 0.25 s that start
 at rest or from the smoothed measured state, and adjusts m1, m2, sigma01, sigma02, fc1, fc2, k,
 c, ab and the force scale with scipy.optimize.least_squares (soft-L1 loss, bounds) from
-closed-form starts. Intervals: 95 %, cluster-robust over the pieces. The logs must determine every
-parameter: the five experiments of `ecp-rt identify plan` and the chirp once more with
---added-mass-kg (else the mass and the force scale cannot be told apart).
+closed-form starts. Intervals: 95 %, cluster jackknife over the pieces. The logs must
+determine every parameter: the five experiments of `ecp-rt identify plan` and the chirp once more
+with --added-mass-kg (else the mass and the force scale cannot be told apart).
 
 The output is a TOML overlay of [plant] for --config, with the logs' SHA-256, the residuals and
 the intervals as comments. ab is relative to the encoder zero the logs were taken with: do not

@@ -16,10 +16,15 @@ piece's start-velocity sensitivities, by central differences at the start of eac
 fit; separable least squares, the start velocities eliminated), so the estimates do not inherit
 the smoother's errors.
 
-Uncertainty: the residuals of one piece are strongly correlated in time, so the covariance is the
-cluster-robust (sandwich) estimate with the pieces as clusters, and a 95 % interval is
-``t(0.975, pieces - 1)`` standard errors. The command's transport delay is the log's (0 samples
-on the sim board, 1 over a link).
+Uncertainty: the residuals of one piece are correlated in time (its start state's error runs
+through all of them), those of different pieces are not (no sample is a residual of one piece and
+part of another's start). The covariance is therefore the cluster jackknife with the pieces as
+clusters (CR3): each piece's influence is how far the estimates move when it is left out, one
+Gauss-Newton step ``(A - A_g)^-1 g_g``, and the covariance is ``(G-1)/G`` times the sum of the
+influences' outer products. Unlike the plain sandwich it does not understate the spread of a
+parameter that rests on a few pieces (the added-mass chirp's, the contact edges'). A 95 % interval
+is ``t(0.975, pieces - 1)`` standard errors. The command's transport delay is the log's (0
+samples on the sim board, 1 over a link).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ _AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a st
 LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
 DIFF_STEP = 1e-4  # forward-difference step, relative to the scaled parameter
 COARSE_STRIDE = 3  # the first stage of the fit uses every this-many-th piece
+LEVERAGE_MARGIN = 1e-9  # a piece whose leverage is within this of 1 alone determines a parameter
 START_SPEED_STEP_M_S = 2e-4  # step of the start-velocity sensitivities (the smoother's error)
 
 
@@ -334,6 +340,13 @@ def fit_logs(
     values = problem.values(sol.x)
     parts = problem.residuals_by_segment(sol.x)
     ci95, corr = _intervals(sol.jac, parts, problem)
+    unknown = [p for p in PARAMS if not math.isfinite(ci95[p])]
+    if unknown:
+        raise IdentificationError(
+            f"the uncertainty of {', '.join(unknown)} cannot be estimated: a single piece of the "
+            "logs determines it (without it the rest do not); run the experiments that "
+            "identify it again and fit all the logs together"
+        )
     rms = {}
     offset = 0
     for log in logs:
@@ -365,23 +378,33 @@ def fit_logs(
 def _intervals(
     jac: np.ndarray, parts: list[np.ndarray], problem: _Problem
 ) -> tuple[dict[str, float], np.ndarray]:
-    """95 % half-widths and the correlation matrix from the cluster-robust covariance (the pieces
-    as clusters)."""
+    """95 % half-widths and the correlation matrix from the cluster jackknife over the pieces
+    (module docstring). The parameters that a single piece determines (without it the rest do
+    not) get NaN intervals: the caller refuses them."""
     J = np.asarray(jac)
     A = J.T @ J
-    try:
-        Ainv = np.linalg.pinv(A)
-    except np.linalg.LinAlgError:
-        Ainv = np.full_like(A, math.nan)
-    B = np.zeros_like(A)
-    row = 0
-    for r in parts:
-        g = J[row : row + r.size].T @ r
-        B += np.outer(g, g)
-        row += r.size
     G = len(parts)
-    cov = Ainv @ B @ Ainv * (G / max(G - 1, 1))
-    std_x = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    influence = np.zeros((G, A.shape[0]))
+    alone = np.zeros(A.shape[0], dtype=bool)  # parameters that a single piece determines
+    row = 0
+    for k, r in enumerate(parts):
+        Jg = J[row : row + r.size]
+        row += r.size
+        Ag = Jg.T @ Jg
+        try:
+            # the piece's leverage: 1 along a direction of the parameters that only it determines
+            leverage, directions = np.linalg.eig(np.linalg.solve(A, Ag))
+        except np.linalg.LinAlgError:  # A singular: no piece determines anything for sure
+            alone[:] = True
+            break
+        top = int(np.argmax(leverage.real))
+        if leverage.real[top] >= 1.0 - LEVERAGE_MARGIN:
+            weight = np.abs(directions[:, top].real)
+            alone |= weight > 0.1 * weight.max()
+        else:
+            influence[k] = np.linalg.solve(A - Ag, Jg.T @ r)
+    cov = influence.T @ influence * ((G - 1) / max(G, 1))
+    std_x = np.where(alone, math.nan, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     t = float(st.t.ppf(0.975, max(G - 1, 1)))
     scale = np.array([_AB_UNIT if p == "ab" else problem.start[p] for p in PARAMS])
     ci = {p: float(t * s * u) for p, s, u in zip(PARAMS, std_x, scale, strict=True)}

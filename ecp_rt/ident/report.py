@@ -38,7 +38,7 @@ def overlay_toml(
         )
     lines.append(
         f"# {result.segments} pieces, {result.evaluations} simulations of them all, "
-        f"{result.wall_s:.0f} s; intervals: cluster-robust over the pieces."
+        f"{result.wall_s:.0f} s; intervals: cluster jackknife over the pieces."
     )
     if not result.converged:
         lines.append(

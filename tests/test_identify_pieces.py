@@ -1,14 +1,23 @@
-"""The fit's elimination of the pieces' start velocities: a piece started from a wrong velocity
-estimate leaves (almost) nothing after the projection, and a wrong parameter still shows."""
+"""The fit's treatment of its pieces: the elimination of their start velocities (a piece started
+from a wrong velocity estimate leaves almost nothing after the projection, a wrong parameter still
+shows) and the intervals, the jackknife over the pieces."""
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
+import scipy.stats as stats
 
 from ecp_rt.config import load_config
-from ecp_rt.ident.fit import PARAMS, plant_config, simulate_segment, start_speed_basis
+from ecp_rt.ident.fit import (
+    PARAMS,
+    _intervals,
+    plant_config,
+    simulate_segment,
+    start_speed_basis,
+)
 from ecp_rt.ident.logs import ExperimentLog, Segment
 
 SAMPLES = 250  # one piece (CHUNK_S at 1 kHz)
@@ -80,3 +89,43 @@ def test_a_piece_from_rest_keeps_all_its_residuals():
     log = _log_of(cfg, np.full(SAMPLES, 0.5), x0)
     rest = Segment(0, SAMPLES, x0, from_rest=True)
     assert start_speed_basis(cfg, log, rest, 1.0 / cfg.encoder.counts_per_m) is None
+
+
+class _Scales:
+    """What the interval code needs of a problem: the parameters' scales (1: unscaled)."""
+
+    start = dict.fromkeys(PARAMS, 1.0)
+
+
+def test_the_intervals_are_the_jackknife_over_the_pieces():
+    """For a linear problem one Gauss-Newton step is the exact leave-one-piece-out estimate, so the
+    intervals must equal those of the explicit refits without each piece."""
+    rng = np.random.default_rng(3)
+    sizes = rng.integers(20, 60, size=15)
+    J = rng.normal(size=(int(sizes.sum()), len(PARAMS)))
+    J[: sizes[0], 0] *= 30.0  # the first piece carries much of parameter 0: a high leverage
+    y = J @ rng.normal(size=len(PARAMS)) + rng.normal(size=J.shape[0])
+    theta = np.linalg.lstsq(J, y, rcond=None)[0]
+    r = y - J @ theta
+    edges = np.concatenate([[0], np.cumsum(sizes)])
+    parts = [r[a:b] for a, b in itertools.pairwise(edges)]
+    left_out = []
+    for a, b in itertools.pairwise(edges):
+        keep = np.r_[0:a, b : J.shape[0]]
+        left_out.append(np.linalg.lstsq(J[keep], y[keep], rcond=None)[0])
+    G = len(sizes)
+    spread = np.sqrt((G - 1) / G * np.sum((np.array(left_out) - theta) ** 2, axis=0))
+    ci, corr = _intervals(J, parts, _Scales())  # type: ignore[arg-type]
+    t = stats.t.ppf(0.975, G - 1)
+    units = np.array([1e-3 if p == "ab" else 1.0 for p in PARAMS])
+    assert np.allclose([ci[p] for p in PARAMS], t * spread * units, rtol=1e-8)
+    assert np.allclose(np.diag(corr), 1.0)
+
+
+def test_a_parameter_that_rests_on_one_piece_has_no_interval():
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(200, len(PARAMS)))
+    J[40:, 0] = 0.0  # only the first piece (40 rows) sees parameter 0
+    r = rng.normal(size=200)
+    ci, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
+    assert np.isnan(ci["m1"]) and all(np.isfinite(ci[p]) for p in PARAMS[1:])
