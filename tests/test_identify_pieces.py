@@ -99,7 +99,8 @@ class _Scales:
 
 def test_the_intervals_are_the_jackknife_over_the_pieces():
     """For a linear problem one Gauss-Newton step is the exact leave-one-piece-out estimate, so the
-    intervals must equal those of the explicit refits without each piece."""
+    intervals must equal those of the explicit refits without each piece, with the t quantile of
+    the effective number of pieces."""
     rng = np.random.default_rng(3)
     sizes = rng.integers(20, 60, size=15)
     J = rng.normal(size=(int(sizes.sum()), len(PARAMS)))
@@ -115,8 +116,11 @@ def test_the_intervals_are_the_jackknife_over_the_pieces():
         left_out.append(np.linalg.lstsq(J[keep], y[keep], rcond=None)[0])
     G = len(sizes)
     spread = np.sqrt((G - 1) / G * np.sum((np.array(left_out) - theta) ** 2, axis=0))
-    ci, corr = _intervals(J, parts, _Scales())  # type: ignore[arg-type]
-    t = stats.t.ppf(0.975, G - 1)
+    ci, effective, corr = _intervals(J, parts, _Scales())  # type: ignore[arg-type]
+    influence_squared = (np.array(left_out) - theta) ** 2
+    kish = influence_squared.sum(0) ** 2 / (influence_squared**2).sum(0)
+    assert np.allclose([effective[p] for p in PARAMS], kish) and np.all(kish < G)
+    t = stats.t.ppf(0.975, np.maximum(kish - 1.0, 1.0))
     units = np.array([1e-3 if p == "ab" else 1.0 for p in PARAMS])
     assert np.allclose([ci[p] for p in PARAMS], t * spread * units, rtol=1e-8)
     assert np.allclose(np.diag(corr), 1.0)
@@ -127,5 +131,5 @@ def test_a_parameter_that_rests_on_one_piece_has_no_interval():
     J = rng.normal(size=(200, len(PARAMS)))
     J[40:, 0] = 0.0  # only the first piece (40 rows) sees parameter 0
     r = rng.normal(size=200)
-    ci, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
+    ci, _, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
     assert np.isnan(ci["m1"]) and all(np.isfinite(ci[p]) for p in PARAMS[1:])

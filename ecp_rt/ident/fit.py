@@ -22,9 +22,12 @@ part of another's start). The covariance is therefore the cluster jackknife with
 clusters (CR3): each piece's influence is how far the estimates move when it is left out, one
 Gauss-Newton step ``(A - A_g)^-1 g_g``, and the covariance is ``(G-1)/G`` times the sum of the
 influences' outer products. Unlike the plain sandwich it does not understate the spread of a
-parameter that rests on a few pieces (the added-mass chirp's, the contact edges'). A 95 % interval
-is ``t(0.975, pieces - 1)`` standard errors. The command's transport delay is the log's (0
-samples on the sim board, 1 over a link).
+parameter that rests on a few pieces (the added-mass chirp's, the contact edges'). Few pieces
+also make the variance estimate itself uncertain, so a 95 % interval is ``t(0.975, G* - 1)``
+standard errors with ``G*`` the parameter's effective number of pieces, ``(sum c_g)^2 / sum
+c_g^2`` over the pieces' squared influences ``c_g`` (``G`` when all weigh alike, 1 when one piece
+carries it all). The command's transport delay is the log's (0 samples on the sim board, 1 over
+a link).
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ class FitResult:
 
     values: dict[str, float]
     ci95: dict[str, float]  # half-widths of the 95 % intervals
+    effective_pieces: dict[str, float]  # G*: the pieces each interval effectively rests on
     correlation: np.ndarray  # (10, 10), in PARAMS order
     start: dict[str, float]
     residual_rms_counts: dict[str, float]  # per log path
@@ -85,6 +89,7 @@ class FitResult:
         return {
             "values": self.values,
             "ci95": self.ci95,
+            "effective_pieces": self.effective_pieces,
             "units": UNITS,
             "start": self.start,
             "correlations": [{"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()],
@@ -163,13 +168,13 @@ def start_speed_basis(
     if seg.from_rest:
         return None
     h = START_SPEED_STEP_M_S
+    q1, v1, q2, v2 = seg.x0
     columns = []
-    for i in (1, 3):  # v1, v2 in the segment's state
-        up, down = list(seg.x0), list(seg.x0)
-        up[i] += h
-        down[i] -= h
-        sim_up = simulate_segment(cfg, log, replace(seg, x0=tuple(up)), log.delay_samples)
-        sim_down = simulate_segment(cfg, log, replace(seg, x0=tuple(down)), log.delay_samples)
+    for dv1, dv2 in ((h, 0.0), (0.0, h)):
+        up = replace(seg, x0=(q1, v1 + dv1, q2, v2 + dv2))
+        down = replace(seg, x0=(q1, v1 - dv1, q2, v2 - dv2))
+        sim_up = simulate_segment(cfg, log, up, log.delay_samples)
+        sim_down = simulate_segment(cfg, log, down, log.delay_samples)
         columns.append(((sim_down - sim_up) / (2.0 * h * count_m)).ravel())  # of measured - sim
     u, sv, _ = np.linalg.svd(np.column_stack(columns), full_matrices=False)
     t = np.arange(1, seg.stop - seg.start) / log.rate_hz
@@ -339,7 +344,7 @@ def fit_logs(
     problem.evaluations += round(coarse.evaluations / COARSE_STRIDE)  # in full-data units
     values = problem.values(sol.x)
     parts = problem.residuals_by_segment(sol.x)
-    ci95, corr = _intervals(sol.jac, parts, problem)
+    ci95, effective, corr = _intervals(sol.jac, parts, problem)
     unknown = [p for p in PARAMS if not math.isfinite(ci95[p])]
     if unknown:
         raise IdentificationError(
@@ -362,6 +367,7 @@ def fit_logs(
     return FitResult(
         values=values,
         ci95=ci95,
+        effective_pieces=effective,
         correlation=corr,
         start=dict(start),
         residual_rms_counts=rms,
@@ -377,10 +383,10 @@ def fit_logs(
 
 def _intervals(
     jac: np.ndarray, parts: list[np.ndarray], problem: _Problem
-) -> tuple[dict[str, float], np.ndarray]:
-    """95 % half-widths and the correlation matrix from the cluster jackknife over the pieces
-    (module docstring). The parameters that a single piece determines (without it the rest do
-    not) get NaN intervals: the caller refuses them."""
+) -> tuple[dict[str, float], dict[str, float], np.ndarray]:
+    """95 % half-widths, the effective numbers of pieces and the correlation matrix from the
+    cluster jackknife over the pieces (module docstring). The parameters that a single piece
+    determines (without it the rest do not) get NaN intervals: the caller refuses them."""
     J = np.asarray(jac)
     A = J.T @ J
     G = len(parts)
@@ -405,9 +411,14 @@ def _intervals(
             influence[k] = np.linalg.solve(A - Ag, Jg.T @ r)
     cov = influence.T @ influence * ((G - 1) / max(G, 1))
     std_x = np.where(alone, math.nan, np.sqrt(np.maximum(np.diag(cov), 0.0)))
-    t = float(st.t.ppf(0.975, max(G - 1, 1)))
+    squares = influence * influence
+    with np.errstate(invalid="ignore", divide="ignore"):
+        effective = squares.sum(axis=0) ** 2 / (squares * squares).sum(axis=0)
+    effective = np.clip(np.nan_to_num(effective, nan=1.0), 1.0, G)
+    t = st.t.ppf(0.975, np.maximum(effective - 1.0, 1.0))
     scale = np.array([_AB_UNIT if p == "ab" else problem.start[p] for p in PARAMS])
-    ci = {p: float(t * s * u) for p, s, u in zip(PARAMS, std_x, scale, strict=True)}
+    ci = {p: float(ti * s * u) for p, ti, s, u in zip(PARAMS, t, std_x, scale, strict=True)}
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std_x, std_x)
-    return ci, np.nan_to_num(corr)
+    pieces = {p: float(g) for p, g in zip(PARAMS, effective, strict=True)}
+    return ci, pieces, np.nan_to_num(corr)

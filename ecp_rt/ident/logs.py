@@ -201,7 +201,10 @@ def _segments(
     stretch is cut into pieces of ``CHUNK_S``; a later piece starts from the smoothed measured
     state (a quartic Savitzky-Golay filter: it follows the chirp's oscillation; the fit
     eliminates the errors of its velocities). Short pieces keep the output error from growing
-    with the friction's mismatch over a whole move (multiple shooting).
+    with the friction's mismatch over a whole move (multiple shooting). A piece ends short of the
+    samples the next piece's start state is estimated from (its smoothing window, or the rest
+    window of the next stretch), so that no sample is both a residual of one piece and part of
+    another's start: the pieces' errors are then independent, as the fit's intervals assume.
     """
     valid = ~np.isnan(move)
     starts = []
@@ -219,12 +222,17 @@ def _segments(
     smooth = savgol_filter(q, SMOOTHING_SAMPLES, 4, axis=0)
     speed = savgol_filter(q, SMOOTHING_SAMPLES, 4, deriv=1, delta=dt, axis=0)
     out = []
-    for a, b in zip(starts, [*starts[1:], last], strict=True):
+    half = SMOOTHING_SAMPLES // 2
+    ends = [*(s - REST_SAMPLES for s in starts[1:]), last]  # short of the next rest window
+    for a, b in zip(starts, ends, strict=True):
         rest = q[a - REST_SAMPLES : a + 1].mean(axis=0)
-        out.append(Segment(a, min(b, a + chunk), (rest[0], 0.0, rest[1], 0.0), from_rest=True))
-        for c in range(a + chunk, b - 1, chunk):
-            start = (smooth[c, 0], float(speed[c, 0]), smooth[c, 1], float(speed[c, 1]))
-            out.append(Segment(c, min(b, c + chunk), start))
+        cuts = list(range(a + chunk, b - 1, chunk))
+        stops = [c - half for c in cuts] + [b]  # short of the next piece's smoothing window
+        state = (rest[0], 0.0, rest[1], 0.0)
+        out.append(Segment(a, max(a, stops[0]), state, from_rest=True))
+        for c, stop in zip(cuts, stops[1:], strict=True):
+            state = (smooth[c, 0], float(speed[c, 0]), smooth[c, 1], float(speed[c, 1]))
+            out.append(Segment(c, stop, state))
     return tuple(
         seg for seg in out if seg.stop - seg.start > 1 and _informative(seg, counts, command)
     )
