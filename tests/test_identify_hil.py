@@ -119,7 +119,9 @@ def test_the_fit_finds_the_virtual_rig_over_the_serial_link(tmp_path: Path) -> N
     errors = {p: values[p] / HIDDEN[p] - 1 for p in HIDDEN if p not in ("c", "ab")}
     print("\nerrors:", ", ".join(f"{p} {e:+.2%}" for p, e in errors.items()), end="; ")
     print(", ".join(f"{p} {(values[p] - HIDDEN[p]) * 1e3:+.3f} mm" for p in ("c", "ab")), end="; ")
-    print(f"fit {d['wall_s']:.0f} s")
+    print(f"fit {d['wall_s']:.0f} s, {d['evaluations']} evaluations")
+    ratio = {p: abs(values[p] - HIDDEN[p]) / d["ci95"][p] for p in HIDDEN}
+    print("error / 95 % half-width:", ", ".join(f"{p} {x:.2f}" for p, x in ratio.items()))
     assert d["delay_samples"] == {str(log): 1 for log in logs}
     for p in ("m1", "m2", "k", "force_scale"):
         assert abs(values[p] / HIDDEN[p] - 1) < 0.03, (p, values[p], d)
