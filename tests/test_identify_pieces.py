@@ -8,13 +8,16 @@ import itertools
 from pathlib import Path
 
 import numpy as np
+import scipy.optimize as so
 import scipy.stats as stats
 
 from ecp_rt.config import load_config
 from ecp_rt.ident.fit import (
+    LOSS_SCALE_COUNTS,
     PARAMS,
     _intervals,
     plant_config,
+    robust_residuals,
     simulate_segment,
     start_speed_basis,
 )
@@ -105,7 +108,8 @@ def test_the_intervals_are_the_jackknife_over_the_pieces():
     sizes = rng.integers(20, 60, size=15)
     J = rng.normal(size=(int(sizes.sum()), len(PARAMS)))
     J[: sizes[0], 0] *= 30.0  # the first piece carries much of parameter 0: a high leverage
-    y = J @ rng.normal(size=len(PARAMS)) + rng.normal(size=J.shape[0])
+    # residuals far inside the soft-L1 loss's linear range: the loss changes nothing there
+    y = J @ rng.normal(size=len(PARAMS)) + 1e-3 * rng.normal(size=J.shape[0])
     theta = np.linalg.lstsq(J, y, rcond=None)[0]
     r = y - J @ theta
     edges = np.concatenate([[0], np.cumsum(sizes)])
@@ -122,7 +126,7 @@ def test_the_intervals_are_the_jackknife_over_the_pieces():
     assert np.allclose([effective[p] for p in PARAMS], kish) and np.all(kish < G)
     t = stats.t.ppf(0.975, np.maximum(kish - 1.0, 1.0))
     units = np.array([1e-3 if p == "ab" else 1.0 for p in PARAMS])
-    assert np.allclose([ci[p] for p in PARAMS], t * spread * units, rtol=1e-8)
+    assert np.allclose([ci[p] for p in PARAMS], t * spread * units, rtol=1e-6)
     assert np.allclose(np.diag(corr), 1.0)
 
 
@@ -133,3 +137,25 @@ def test_a_parameter_that_rests_on_one_piece_has_no_interval():
     r = rng.normal(size=200)
     ci, _, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
     assert np.isnan(ci["m1"]) and all(np.isfinite(ci[p]) for p in PARAMS[1:])
+
+
+def test_the_scores_are_the_robust_losss_gradient():
+    """At a soft-L1 optimum of least_squares, its scaled Jacobian times the scaled residuals is
+    zero (the loss's gradient), and times the raw residuals it is not: the jackknife must use the
+    former when residuals reach the loss's bend (outliers on a real rig)."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 3))
+    y = X @ np.array([1.0, 2.0, 3.0]) + 3.0 * rng.standard_t(2, size=300)  # heavy tails
+    sol = so.least_squares(
+        lambda b: y - X @ b,
+        np.zeros(3),
+        jac=lambda b: -X,
+        loss="soft_l1",
+        f_scale=LOSS_SCALE_COUNTS,
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+    )
+    scale = np.abs(sol.jac).sum()
+    assert np.max(np.abs(sol.jac.T @ robust_residuals(sol.fun))) < 1e-8 * scale
+    assert np.max(np.abs(sol.jac.T @ sol.fun)) > 1e-3 * scale

@@ -21,13 +21,14 @@ through all of them), those of different pieces are not (no sample is a residual
 part of another's start). The covariance is therefore the cluster jackknife with the pieces as
 clusters (CR3): each piece's influence is how far the estimates move when it is left out, one
 Gauss-Newton step ``(A - A_g)^-1 g_g``, and the covariance is ``(G-1)/G`` times the sum of the
-influences' outer products. Unlike the plain sandwich it does not understate the spread of a
-parameter that rests on a few pieces (the added-mass chirp's, the contact edges'). Few pieces
-also make the variance estimate itself uncertain, so a 95 % interval is ``t(0.975, G* - 1)``
-standard errors with ``G*`` the parameter's effective number of pieces, ``(sum c_g)^2 / sum
-c_g^2`` over the pieces' squared influences ``c_g`` (``G`` when all weigh alike, 1 when one piece
-carries it all). The command's transport delay is the log's (0 samples on the sim board, 1 over
-a link).
+influences' outer products (``J`` and the residuals as ``least_squares`` scales them for the
+soft-L1 loss, so ``g_g`` is the piece's share of the loss's gradient). Unlike the plain sandwich
+it does not understate the spread of a parameter that rests on a few pieces (the added-mass
+chirp's, the contact edges'). Few pieces also make the variance estimate itself uncertain, so a
+95 % interval is ``t(0.975, G* - 1)`` standard errors with ``G*`` the parameter's effective
+number of pieces, ``(sum c_g)^2 / sum c_g^2`` over the pieces' squared influences ``c_g`` (``G``
+when all weigh alike, 1 when one piece carries it all). The command's transport delay is the
+log's (0 samples on the sim board, 1 over a link).
 """
 
 from __future__ import annotations
@@ -381,15 +382,25 @@ def fit_logs(
     )
 
 
+def robust_residuals(r: np.ndarray) -> np.ndarray:
+    """Residuals (counts) scaled as ``least_squares`` scales them for the soft-L1 loss, so that
+    with its scaled Jacobian ``J`` the score ``J.T @ robust_residuals(r)`` is the loss's
+    gradient: ``r rho'(z) / sqrt(rho'(z) + 2 z rho''(z))`` with ``z = (r / LOSS_SCALE_COUNTS)^2``,
+    which for soft-L1 is ``r (1 + z)^(1/4)``."""
+    z = (r / LOSS_SCALE_COUNTS) ** 2
+    return r * (1.0 + z) ** 0.25
+
+
 def _intervals(
     jac: np.ndarray, parts: list[np.ndarray], problem: _Problem
 ) -> tuple[dict[str, float], dict[str, float], np.ndarray]:
     """95 % half-widths, the effective numbers of pieces and the correlation matrix from the
     cluster jackknife over the pieces (module docstring). The parameters that a single piece
     determines (without it the rest do not) get NaN intervals: the caller refuses them."""
-    J = np.asarray(jac)
+    J = np.asarray(jac)  # least_squares' Jacobian, scaled for the soft-L1 loss
     A = J.T @ J
     G = len(parts)
+    parts = [robust_residuals(r) for r in parts]  # the residuals on the same scale
     influence = np.zeros((G, A.shape[0]))
     alone = np.zeros(A.shape[0], dtype=bool)  # parameters that a single piece determines
     row = 0
