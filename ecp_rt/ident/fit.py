@@ -216,8 +216,7 @@ class _Problem:
         """Compute the pieces' start-velocity directions at ``x`` (all pieces of ``logs``, or the
         problem's own)."""
         values = self.values(x)
-        pieces = self.pieces if logs is None else [(lg, sg) for lg in logs for sg in lg.segments]
-        cfgs = self._configs(values, logs if logs is not None else self.logs)
+        pieces, cfgs = self._pieces_and_configs(values, logs)
         for log, seg in pieces:
             basis = start_speed_basis(cfgs[id(log)], log, seg, self.count)
             self._bases[(id(log), seg.start)] = basis
@@ -235,6 +234,14 @@ class _Problem:
 
     def _configs(self, values: dict[str, float], logs: list[ExperimentLog]) -> dict[int, RigConfig]:
         return {id(log): plant_config(log.config, values, log.added_mass_kg) for log in logs}
+
+    def _pieces_and_configs(
+        self, values: dict[str, float], logs: list[ExperimentLog] | None
+    ) -> tuple[list[tuple[ExperimentLog, Segment]], dict[int, RigConfig]]:
+        """The pieces of ``logs`` (None: the problem's own) and each log's configuration."""
+        if logs is None:
+            return self.pieces, self._configs(values, self.logs)
+        return [(lg, sg) for lg in logs for sg in lg.segments], self._configs(values, logs)
 
     def _piece(
         self, log: ExperimentLog, seg: Segment, values: dict[str, float], cfg: RigConfig
@@ -259,8 +266,7 @@ class _Problem:
         self, x: np.ndarray, logs: list[ExperimentLog] | None = None
     ) -> list[np.ndarray]:
         values = self.values(x)
-        pieces = self.pieces if logs is None else [(lg, sg) for lg in logs for sg in lg.segments]
-        cfgs = self._configs(values, logs if logs is not None else self.logs)
+        pieces, cfgs = self._pieces_and_configs(values, logs)
         out = [self._piece(log, seg, values, cfgs[id(log)]) for log, seg in pieces]
         self.evaluations += 1
         if logs is None:
