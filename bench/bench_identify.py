@@ -4,7 +4,9 @@ For each of ``--rigs`` random rigs (seeded; m1, m2 +-30 %, sigma and Fc +-50 %, 
 mm, a+b 3-7 mm, force scale +-20 %, 2 um encoder noise), the experiments of `ecp-rt identify plan`
 run on the sim backend with that rig as a `--sim-plant` file (the chirp twice, once with 0.5 kg
 added), then `identify fit` on the logs. It prints, per parameter, the median and largest error, on
-how many rigs the target holds and on how many the true value lies inside the 95 % interval; then
+how many rigs the target holds and on how many the true value lies inside the 95 % interval, the
+largest error as a fraction of its half-width, the median and largest half-width and the median and
+least effective number of pieces of the intervals (G*); the logs' residual RMS; then
 the rig time of the experiments and the fit's wall time (median, max); and the closed loop on the
 true rig (both scenarios, 20 s, strict settling): the H-infinity controller designed from the fit
 against one designed from the true parameters. Usage:
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import tempfile
 from pathlib import Path
@@ -35,6 +38,7 @@ from ecp_rt.sweep.metrics import run_metrics
 NOMINAL = {"m1": 1.3, "m2": 1.0, "sigma01": 2.0, "sigma02": 1.5, "fc1": 0.3, "fc2": 0.2, "k": 400.0}
 SPREAD = {"m1": 0.3, "m2": 0.3, "sigma01": 0.5, "sigma02": 0.5, "fc1": 0.5, "fc2": 0.5, "k": 0.3}
 ADDED_MASS_KG = 0.5
+NOISE_M = 2e-6  # the encoders' white noise (before quantization)
 
 
 def target_met(p: str, true: float, fitted: float) -> bool:
@@ -63,7 +67,9 @@ def identify(
 ) -> tuple[dict, float]:
     hidden = tmp / "rig.toml"
     body = "\n".join(f"{k} = {v!r}" for k, v in rig.items())
-    hidden.write_text(f"[plant]\n{body}\n[simulation]\nnoise_std_m = 2e-6\nnoise_seed = {seed}\n")
+    hidden.write_text(
+        f"[plant]\n{body}\n[simulation]\nnoise_std_m = {NOISE_M!r}\nnoise_seed = {seed}\n"
+    )
     runs = [(name, 0.0) for name in EXPERIMENTS] + [("chirp", added_mass_kg)]
     paths, rig_time = [], 0.0
     for i, (name, mass) in enumerate(runs):
@@ -118,6 +124,9 @@ def main() -> None:
     met = dict.fromkeys(PARAMS, 0)
     covered = dict.fromkeys(PARAMS, 0)
     beyond: dict[str, list[float]] = {p: [] for p in PARAMS}  # |error| / 95 % half-width
+    halves: dict[str, list[float]] = {p: [] for p in PARAMS}  # 95 % half-widths, as errors
+    pieces: dict[str, list[float]] = {p: [] for p in PARAMS}  # effective numbers of pieces
+    residual_rms: list[float] = []  # counts, per log
     rig_times, walls = [], []
     ratios: list[float] = []
     unsettled = 0
@@ -132,9 +141,12 @@ def main() -> None:
         for p in PARAMS:
             true, value, ci = rig[p], fitted["values"][p], fitted["ci95"][p]
             errors[p].append(abs(value - true) / (1.0 if p in ("c", "ab") else true))
+            halves[p].append(ci / (1.0 if p in ("c", "ab") else true))
+            pieces[p].append(fitted["effective_pieces"][p])
             met[p] += target_met(p, true, value)
             covered[p] += abs(value - true) <= ci
             beyond[p].append(abs(value - true) / ci if ci > 0 else float("inf"))
+        residual_rms.extend(fitted["residual_rms_counts"].values())
         from_fit = closed_loop_settling(rig, fitted["values"])
         from_truth = closed_loop_settling(rig, rig)
         for a, b in zip(from_fit, from_truth, strict=True):
@@ -149,19 +161,27 @@ def main() -> None:
             print(f"rig {n + 1}/{args.rigs}: fit {fitted['wall_s']:.0f} s", flush=True)
     print(
         f"\n{args.rigs} rigs (seed {args.seed}, {args.added_mass_kg:g} kg added for the second "
-        "chirp); error: relative, c and ab in mm"
+        "chirp); error: relative, c and ab in um"
     )
     print(
         f"{'parameter':12s} {'median err':>11s} {'max err':>9s} {'target':>7s} {'in 95 %':>8s} "
-        f"{'max err/CI':>10s}"
+        f"{'max err/CI':>10s} {'median CI':>10s} {'max CI':>9s} {'G* median':>9s} {'min':>5s}"
     )
     for p in PARAMS:
-        e = np.array(errors[p])
-        unit, k = ("mm", 1e3) if p in ("c", "ab") else ("%", 100.0)
+        e, h, g = np.array(errors[p]), np.array(halves[p]), np.array(pieces[p])
+        unit, k = ("um", 1e6) if p in ("c", "ab") else ("%", 100.0)
         print(
             f"{p:12s} {np.median(e) * k:8.3f} {unit:2s} {e.max() * k:6.3f} {unit:2s} "
-            f"{met[p]:3d}/{args.rigs} {covered[p]:4d}/{args.rigs} {max(beyond[p]):10.2f}"
+            f"{met[p]:3d}/{args.rigs} {covered[p]:4d}/{args.rigs} {max(beyond[p]):10.2f} "
+            f"{np.median(h) * k:7.3f} {unit:2s} {h.max() * k:6.3f} {unit:2s} "
+            f"{np.median(g):9.1f} {g.min():5.1f}"
         )
+    count = 1.0 / load_config().encoder.counts_per_m
+    floor = math.hypot(NOISE_M, count / math.sqrt(12.0)) / count  # noise and quantization
+    print(
+        f"residual RMS per log: {min(residual_rms):.3f}-{max(residual_rms):.3f} counts "
+        f"(the encoder's noise and quantization alone: {floor:.3f})"
+    )
     print(
         f"rig time of the experiments: median {statistics.median(rig_times):.1f} s, "
         f"max {max(rig_times):.1f} s (target <= 180 s)"
