@@ -338,11 +338,11 @@ def test_a_parked_cart_1_stays_parked_at_the_dead_bands_edge(cfg):
 def test_learned_edges_only_ever_pull_cart_1s_set_point_in_from_the_spring():
     ctrl, contact = contact_controller(load_config())
     f, half = contact.controller.contact_fraction, 0.5 * contact.plant.c
-    believed = {side: ctrl._target_shift(side) for side in (1.0, -1.0, 0.0)}
+    believed = ctrl._target_shifts()
     assert believed == pytest.approx({1.0: f * half, -1.0: -f * half, 0.0: 0.0})
     edges = ctrl._edges
     edges.lower -= 0.006  # a larger gap, learned on the far side: nothing moves
-    assert {side: ctrl._target_shift(side) for side in believed} == pytest.approx(believed)
+    assert ctrl._target_shifts() == pytest.approx(believed)
     edges.lower += 0.006 + 0.004  # a gap of 6 mm instead of 10: the far side's set point moves in
     learned_half = edges.half_gap
     far = ctrl._target_shift(-1.0) + (ctrl.qdi - ctrl.qdo)
