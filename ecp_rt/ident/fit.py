@@ -9,7 +9,7 @@ are the measured minus simulated positions of both carts, in encoder counts;
 parameters from starting values found by closed forms (:mod:`ecp_rt.ident.starts`).
 
 A piece that does not start at rest starts from the smoothed measured state, whose velocities are
-estimates with errors of about 0.2 mm/s; over a quarter of a second such an error moves a
+estimates with errors of about 0.17 mm/s; over a quarter of a second such an error moves a
 free cart by several counts, more than any parameter of interest. The fit therefore disregards
 each such piece's residuals along the directions in which its start velocities move them (the
 piece's start-velocity sensitivities, by central differences at the start of each stage of the
