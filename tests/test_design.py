@@ -25,10 +25,9 @@ def cfg():
     return load_config()
 
 
-def hinfsyn_gamma(m):
-    control = pytest.importorskip("control")
-    pytest.importorskip("slycot")
-    plant = control.ss(
+def generalized_plant(m, control):
+    """The design model as python-control's generalized plant: inputs [w, u], outputs [z, y]."""
+    return control.ss(
         m.A,
         np.hstack([m.B1, m.B2]),
         np.vstack([m.C1, m.C2]),
@@ -39,8 +38,48 @@ def hinfsyn_gamma(m):
             ]
         ),
     )
-    _, _, gam, _ = control.hinfsyn(plant, m.C2.shape[0], 1)
-    return float(gam)
+
+
+def central_controller(m, gamma, control):
+    """Our design's controller for the linear problem (eps = 0): the filter of eq 26 with the
+    attenuator u = -B2' P xi, as an LTI system from y to u."""
+    sol_p, sol_z = solve_riccatis(m, gamma, 0.0)
+    P, Z = sol_p.X, sol_z.X
+    A_k = m.A + (m.B1 @ m.B1.T / gamma**2 - m.B2 @ m.B2.T) @ P - Z @ m.C2.T @ m.C2
+    return control.ss(A_k, Z @ m.C2.T, -m.B2.T @ P, np.zeros((1, m.C2.shape[0])))
+
+
+def achieved_norm(m, K, control):
+    """Closed-loop H-infinity norm from w to z with controller K (y -> u), and whether the loop
+    is stable."""
+    CL = generalized_plant(m, control).lft(K, nu=1, ny=m.C2.shape[0])
+    stable = bool(np.max(np.real(CL.poles())) < 0)
+    return float(control.norm(CL, p="inf")), stable
+
+
+def sb10ad_oracle(m, gamma, job):
+    """SLICOT SB10AD (slycot), the routine behind python-control's ``hinfsyn``: its gamma and
+    its controller's achieved norm and stability, or None when it finds no controller.
+
+    ``job=1`` is SB10AD's bisection on gamma; ``job=4`` designs at the given gamma only.
+    ``hinfsyn`` calls the default ``job=3`` (bisection, then a scan downward while the closed loop
+    stays stable), whose scan ignores the Riccati conditions: on some OpenBLAS kernels
+    (OPENBLAS_CORETYPE=Haswell or Prescott, with control 0.10.2 and slycot 0.7.1) it reports
+    gamma 0.3955 or 0.1955 for the paper's weights with reciprocal condition numbers of 1e-17,
+    while its own controller achieves 15.9. The bisection alone agrees on every kernel tried."""
+    control = pytest.importorskip("control")
+    slycot = pytest.importorskip("slycot")
+    P = generalized_plant(m, control)
+    n, nu, ny = m.A.shape[0], 1, m.C2.shape[0]
+    try:
+        out = slycot.sb10ad(
+            n, P.B.shape[1], P.C.shape[0], nu, ny, gamma, P.A, P.B, P.C, P.D, job=job
+        )
+    except slycot.exceptions.SlycotArithmeticError:
+        return None
+    K = control.ss(out[1], out[2], out[3], out[4])
+    norm, stable = achieved_norm(m, K, control)
+    return float(out[0]), norm, stable
 
 
 def test_riccati_solver_matches_scipy_on_a_definite_problem():
@@ -149,16 +188,47 @@ def test_feasibility_is_monotone_around_gamma_min(cfg):
             solve_riccatis(m, factor * des.gamma_min, eps)
 
 
+def _model(cfg, weights):
+    if weights == "default":
+        return design_model(cfg.plant, cfg.design, cfg.controller)
+    return paper_model(cfg)
+
+
+@pytest.mark.parametrize("weights", ["default", "paper"])
+def test_our_controller_achieves_gamma_and_below_gamma_min_is_infeasible(cfg, weights):
+    control = pytest.importorskip("control")
+    pytest.importorskip("slycot")
+    m = _model(cfg, weights)
+    gmin = gamma_min(m, epsilon=0.0, rel_tol=1e-6)
+    gamma = 1.01 * gmin
+    norm, stable = achieved_norm(m, central_controller(m, gamma, control), control)
+    assert stable
+    assert norm < gamma
+    # no controller does much better than gamma_min: the optimum is within 1 % of it
+    assert norm > 0.99 * gmin
+    with pytest.raises(RiccatiError):
+        solve_riccatis(m, 0.99 * gmin, 0.0)
+
+
 @pytest.mark.parametrize("weights", ["default", "paper"])
 def test_gamma_min_agrees_with_textbook_hinfsyn(cfg, weights):
-    m = (
-        design_model(cfg.plant, cfg.design, cfg.controller)
-        if weights == "default"
-        else paper_model(cfg)
-    )
+    m = _model(cfg, weights)
     ours = gamma_min(m, epsilon=0.0, rel_tol=1e-6)
-    ref = hinfsyn_gamma(m)
-    assert ours == pytest.approx(ref, rel=0.01)
+    # the oracle is checked before it is believed: its controller stabilizes and achieves the
+    # gamma it reports (which bounds the optimum from above)
+    found = sb10ad_oracle(m, 1e3, job=1)
+    assert found is not None, "SB10AD found no controller from gamma 1e3"
+    reported, achieved, stable = found
+    assert stable, "SB10AD's controller does not stabilize its own closed loop"
+    assert achieved == pytest.approx(reported, rel=0.01), (
+        f"SB10AD reports gamma {reported:.6g} but its controller achieves {achieved:.6g}"
+    )
+    assert ours == pytest.approx(reported, rel=0.01)
+    assert ours <= achieved * (1.0 + 1e-6)
+    # at a fixed gamma the textbook synthesis agrees on either side of ours
+    above = sb10ad_oracle(m, 1.01 * ours, job=4)
+    assert above is not None and above[2] and above[1] < 1.01 * ours
+    assert sb10ad_oracle(m, 0.99 * ours, job=4) is None
 
 
 def test_paper_weights_make_gamma_099_infeasible(cfg):
