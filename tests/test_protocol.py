@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import re
 import struct
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ecp_rt import protocol as p
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def test_crc32c_check_value_and_incremental() -> None:
@@ -121,6 +125,22 @@ def test_payload_layouts_are_documented_sizes() -> None:
         p.encode_frame(p.ForceCommand(2500, 7, True), 42).hex()
         == "0202022a03c4090102070201055c830ea100"
     )
+
+
+def test_the_spec_names_the_version_the_code_speaks() -> None:
+    """docs/protocol.md's title and HELLO table give the version the host sends and the firmware
+    answers with (firmware_bridge/core/proto.h), not an older one."""
+    spec = (REPO / "docs" / "protocol.md").read_text()
+    header = (REPO / "firmware_bridge" / "core" / "proto.h").read_text()
+    fw = {k: int(v) for k, v in re.findall(r"#define ECP_PROTO_(MAJOR|MINOR) (\d+)u", header)}
+    assert fw == {"MAJOR": p.PROTO_MAJOR, "MINOR": p.PROTO_MINOR}
+    assert spec.startswith(
+        f"# ECP-210 interface board: wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR}\n"
+    )
+    hello = spec[spec.index("### HELLO (0x01)") : spec.index("### HELLO_REPLY")]
+    rows = dict(re.findall(r"^\| \d+ \| u8 \| (proto_major|proto_minor) \| (\d+) \|", hello, re.M))
+    assert rows == {"proto_major": str(p.PROTO_MAJOR), "proto_minor": str(p.PROTO_MINOR)}
+    assert p.Hello().pack()[:2] == bytes((p.PROTO_MAJOR, p.PROTO_MINOR))
 
 
 def test_force_from_newtons() -> None:

@@ -1,4 +1,4 @@
-"""The ``can`` backend: the ECP-210 interface board on a CAN bus (wire protocol 1.0, CAN mapping).
+"""The ``can`` backend: the ECP-210 interface board on a CAN bus (wire protocol 2.0, CAN mapping).
 
 The board sends TELEM_A + TELEM_B (same 8-bit ``seq``) every sample and takes one FORCE_CMD per
 sample (IDs and signals: ``firmware_bridge/ecp210.dbc``, ``docs/protocol.md`` section 7). The bus is
