@@ -4,9 +4,11 @@ and bus load, fuzzing."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import threading
 import time
+from collections.abc import Iterator
 
 import can
 import pytest
@@ -261,24 +263,21 @@ def test_fuzzed_frames_never_crash_the_driver(frames: list[tuple[int, bytes, boo
         )
 
 
-def test_protocol_major_mismatch_refused() -> None:
-    """A board that acknowledges HELLO but answers with protocol 7.1 INFO pages (played by a test
-    node)."""
+@contextlib.contextmanager
+def _hello_answering_node(reply: p.HelloReply, ack: bool = True) -> Iterator[str]:
+    """A test node on a fresh virtual channel that answers every CONTROL(HELLO) with ACK(HELLO)
+    (unless ``ack`` is false, as a protocol 1.0 board) and the INFO pages of ``reply``; yields the
+    channel."""
     channel = _channel()
     node = can.Bus(interface="virtual", channel=channel)
-    reply = p.HelloReply(
-        7, 1, (7, 0, 0), 12, 3, 1000, (226600.0, 226600.0), 15000, 10000, 20000, 3000, 10**6, 20000
-    )
     stop = threading.Event()
 
     def fake_board() -> None:
         while not stop.is_set():
             m = node.recv(0.05)
             if m is not None and m.arbitration_id == p.CanId.CONTROL and m.data[0] == p.CanOp.HELLO:
-                for frame in (
-                    p.CanAck(p.MsgType.HELLO, p.AckCode.OK, m.data[1]),
-                    *p.info_pages(reply),
-                ):
+                acks = [p.CanAck(p.MsgType.HELLO, p.AckCode.OK, m.data[1])] if ack else []
+                for frame in (*acks, *p.info_pages(reply)):
                     node.send(
                         can.Message(
                             arbitration_id=frame.ID, data=frame.pack(), is_extended_id=False
@@ -288,15 +287,55 @@ def test_protocol_major_mismatch_refused() -> None:
     thread = threading.Thread(target=fake_board, daemon=True)
     thread.start()
     try:
-        with pytest.raises(
-            BoardError,
-            match=f"speaks wire protocol 7.1, this driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}",
-        ):
-            cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
+        yield channel
     finally:
         stop.set()
         thread.join(2)
         node.shutdown()
+
+
+def _reply_of_protocol(major: int, minor: int) -> p.HelloReply:
+    cpm = (226600.0, 226600.0)
+    return p.HelloReply(
+        major, minor, (major, 0, 0), 12, 3, 1000, cpm, 15000, 10000, 20000, 3000, 10**6, 20000
+    )
+
+
+def test_protocol_major_mismatch_refused() -> None:
+    """A board that acknowledges HELLO but answers with protocol 7.1 INFO pages (played by a test
+    node)."""
+    with (
+        _hello_answering_node(_reply_of_protocol(7, 1)) as channel,
+        pytest.raises(
+            BoardError,
+            match=f"speaks wire protocol 7.1, this driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}",
+        ),
+    ):
+        cb.CanBoard(CFG, "virtual", channel, 1_000_000).open()
+
+
+def test_info_pages_without_an_ack_are_refused_naming_what_came() -> None:
+    """A protocol 1.0 board answers HELLO with its 11 INFO pages and no ACK(HELLO): refused (the
+    pages are not taken without the ACK), and the message says what came and why, not that the
+    board might be unpowered."""
+    with _hello_answering_node(_reply_of_protocol(1, 0), ack=False) as channel:
+        board = cb.CanBoard(CFG, "virtual", channel, 1_000_000)
+        with pytest.raises(BoardError) as e:
+            board.open()
+    message = str(e.value)
+    assert message.startswith(
+        f"received 11 INFO pages but no ACK to HELLO on virtual:{channel} in the last of 3 "
+        "attempts of 300 ms: a board speaking protocol 1.0 (their page 0 says so)? This host "
+        f"needs {p.PROTO_MAJOR}.x"
+    ), message
+    assert "powered" not in message and "bit rate" not in message
+    assert board.reply is None and not board._open
+    # pages without their page 0: the likely version is guessed; pages of this major: the ACK is
+    # what went missing
+    board._stray_version = None
+    assert "a board speaking protocol 1.0? This host" in str(board._unacknowledged("3 attempts"))
+    board._stray_version = (p.PROTO_MAJOR, 0)
+    assert "yet no ACK(HELLO) (ID 0x280) came" in str(board._unacknowledged("3 attempts"))
 
 
 def test_no_board_on_the_bus_and_bad_interface() -> None:

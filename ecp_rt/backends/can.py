@@ -11,7 +11,7 @@ The protocol flows, supervision and status mapping are those of the serial drive
 
 - handshake: CONTROL(HELLO) answered by ACK(HELLO) and then the 11 INFO pages of the HELLO reply
   (one per board tick); only pages after the ACK count, so a stale reply is never taken for this
-  one;
+  one, and a board that sends the pages without the ACK (protocol 1.0) is refused with what came;
 - configuration: the CONFIG pages one at a time, each acknowledged, then COMMIT (stop-and-wait);
 - narrower fields: counts int24, board time 24 bits, seq 8 bits (unwrapped with the board time),
   status and faults as their low bytes; the full fault word comes with the board's FAULT frames.
@@ -79,6 +79,10 @@ class CanBoard(LinkBoard):
         self._hello_reply: p.HelloReply | None = None
         # the HELLO whose ACK came: INFO pages after it are its reply
         self._hello_seq: int | None = None
+        # INFO pages that came while no ACK(HELLO) had come (a protocol 1.0 board sends no ACK), and
+        # the version their page 0 named: what the refusal says
+        self._stray_info = 0
+        self._stray_version: tuple[int, int] | None = None
         self._faults_hi = 0  # fault bits above the low byte, from FAULT frames
         self._answered = [0] * 256  # the sample seq each command seq answered (for the command lag)
         self._can_counters: dict[str, int] = {
@@ -219,8 +223,11 @@ class CanBoard(LinkBoard):
             self._faults_hi = m.faults & 0xFF00
             self._on_fault_report(m.faults, p.undefined_bits(m))
         elif isinstance(m, p.CanInfo):
-            if self._hello_seq is not None:
-                return  # not (yet) a reply to our HELLO
+            if self._hello_seq is not None:  # not (yet) a reply to our HELLO
+                self._stray_info += 1
+                if m.page == p.CanInfoPage.VERSIONS:
+                    self._stray_version = (m.raw[0], m.raw[1])
+                return
             reply = self._info.feed(m)
             if reply is not None:
                 self._hello_reply = reply
@@ -257,6 +264,7 @@ class CanBoard(LinkBoard):
             self._hello_reply = None
             self._info = p.InfoAssembler()
             self._acks.clear()
+            self._stray_info, self._stray_version = 0, None
             seq = self._hello_seq = self._next_ctl()
             self._send_frame(p.CanControl.hello(seq))
             return seq
@@ -272,11 +280,36 @@ class CanBoard(LinkBoard):
         reply = self._exchange(send, answer, timeout)
         if reply is not None:
             return reply
+        if self._stray_info:
+            raise self._unacknowledged(
+                f"{self.REQUEST_ATTEMPTS} attempts of {timeout * 1e3:.0f} ms"
+            )
         raise BoardError(
             f"no INFO reply to HELLO on {self.where} within {self.REQUEST_ATTEMPTS} x "
             f"{timeout * 1e3:.0f} ms: is the board "
             f"powered and on this bus, is the bit rate ({self.bitrate} bit/s) right, is the bus "
             "terminated?"
+        )
+
+    def _unacknowledged(self, attempts: str) -> BoardError:
+        """The refusal of a board that answered HELLO with INFO pages but no ACK(HELLO): what came
+        and why it is not taken (a 2.x board acknowledges first, docs/protocol.md 10)."""
+        got = (
+            f"received {self._stray_info} INFO pages but no ACK to HELLO on {self.where} in the "
+            f"last of {attempts}"
+        )
+        said = self._stray_version
+        if said is not None and said[0] == p.PROTO_MAJOR:
+            return BoardError(
+                f"{got}: their page 0 says protocol {said[0]}.{said[1]}, yet no ACK(HELLO) "
+                f"(ID 0x{p.CanId.ACK:03x}) came: does the adapter filter it out?"
+            )
+        version = "1.0" if said is None else f"{said[0]}.{said[1]}"
+        named = "" if said is None else " (their page 0 says so)"
+        return BoardError(
+            f"{got}: a board speaking protocol {version}{named}? This host needs "
+            f"{p.PROTO_MAJOR}.x, whose boards acknowledge HELLO before the pages, and takes no "
+            "pages without that ACK: update the board's firmware"
         )
 
     def _configure(self, cfg: p.Config) -> None:
