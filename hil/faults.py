@@ -13,7 +13,8 @@ Corruption per link (what a real fault looks like there):
 - SLCAN, adapter -> host: one character of the ASCII line replaced by a non-hex letter (noise on the
   adapter's serial side); the host's slcan parser fails on it;
 - CAN frames: the frame arrives one byte short (a wrong DLC, as from a faulty node); CAN's own
-  CRC-15 means a bit error on the bus never delivers altered data, it is retransmitted.
+  CRC-15 means a bit error on the bus never delivers altered data, it is retransmitted. Such a frame
+  is CRC-valid, so the host fails closed on it (docs/protocol.md 1.1) and the board refuses it.
 """
 
 from __future__ import annotations

@@ -60,7 +60,8 @@ class Script:
     # from the fault sample on, every n-th telemetry frame arrives with a bad CRC
     corrupt_every: int = 0
     seq_jump: int = 0  # at the fault sample the sample counter jumps forward by this
-    # at the fault sample: a CRC-valid TELEMETRY with its reserved field set (serial)
+    # at the fault sample: a CRC-valid TELEMETRY with its reserved field set (serial), a TELEM_B one
+    # byte short (CAN and SLCAN: the frame has passed the bus's CRC-15 as every CAN frame has)
     malformed: bool = False
     hello: dict[str, Any] = field(default_factory=dict)  # HELLO_REPLY fields to replace
 
@@ -407,8 +408,11 @@ class SpecBoard:
                 self.sample & 0xFF,
             )
             self._can_out(*_can(a), corrupt=bool(corrupt))
+            arb_b, data_b = _can(b)
+            if first and s.malformed:
+                data_b = data_b[:-1]
             if not (first and s.drop_telem_b):
-                self._can_out(*_can(b), corrupt=bool(corrupt))
+                self._can_out(arb_b, data_b, corrupt=bool(corrupt))
         if first and s.fault_frame is not None and not s.fault_frame_first:
             self._fault_frame(status, s.fault_frame)
 

@@ -205,6 +205,21 @@ def test_frame_budget_and_bus_load(bus_rig: _BusRig) -> None:
     assert sum(bits) / len(bits) / 1000 < 0.5 and bits[int(0.95 * len(bits))] <= 480
 
 
+def _deliver(board: cb.CanBoard, arb: int, data: bytes) -> None:
+    """One frame from the bus into the driver's dispatch."""
+    board._dispatch(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+
+
+def _sample(board: cb.CanBoard, seq: int, status: int, faults: int) -> int:
+    """TELEM_A and TELEM_B of sample ``seq`` into the driver: the HAL status of the sample."""
+    for m in (
+        p.CanTelemetryA(1, 2, 0, seq),
+        p.CanTelemetryB(seq * 1000, status, faults, 0, seq),
+    ):
+        _deliver(board, m.ID, m.pack())
+    return board._pending.pop().sample.status
+
+
 def test_fault_bits_above_the_low_byte() -> None:
     """status.FAULT says a disabling fault is latched (ENC_RANGE, bit 8, only in FAULT frames): the
     driver stops on it whatever the order of the frames and whether the FAULT frame arrives at
@@ -214,16 +229,11 @@ def test_fault_bits_above_the_low_byte() -> None:
     ok = p.Status.SESSION | p.Status.ENABLED
 
     def sample(seq: int, status: int, faults: int) -> int:
-        for m in (
-            p.CanTelemetryA(1, 2, 0, seq),
-            p.CanTelemetryB(seq * 1000, status, faults, 0, seq),
-        ):
-            board._dispatch(can.Message(arbitration_id=m.ID, data=m.pack(), is_extended_id=False))
-        return board._pending.pop().sample.status
+        return _sample(board, seq, status, faults)
 
     def fault_frame(faults: int) -> None:
         f = p.CanFault(faults, faults, 4)
-        board._dispatch(can.Message(arbitration_id=f.ID, data=f.pack(), is_extended_id=False))
+        _deliver(board, f.ID, f.pack())
 
     assert sample(1, ok, 0) == Status.ENABLED
     assert sample(2, ok, p.Fault.LIMIT_HIT) == Status.ENABLED  # a warning only
@@ -241,8 +251,82 @@ def test_fault_bits_above_the_low_byte() -> None:
     )
     assert sample(5, ok, 0) & Status.PROTOCOL_FAULT
     cmd = p.CanForceCommand(1000, 1)
-    board._dispatch(can.Message(arbitration_id=cmd.ID, data=cmd.pack(), is_extended_id=False))
+    _deliver(board, cmd.ID, cmd.pack())
     assert board.link_stats()["other_host_frames"] == 1  # another node commanding our board
+
+
+@pytest.mark.parametrize(
+    "arb, data, says",
+    [
+        (p.CanId.TELEM_B, bytes(7), "TELEM_B: DLC 7, expected 8"),
+        (p.CanId.TELEM_A, bytes(9), "TELEM_A: DLC 9, expected 8"),
+        (p.CanId.FAULT, bytes(4), "FAULT: DLC 4, expected 5"),
+        (p.CanId.ACK, bytes(4), "ACK: DLC 4, expected 3"),
+        (p.CanId.INFO, bytes((11, 0, 0, 0, 0)), "INFO page 11 unknown"),
+    ],
+    ids=["short-telem-b", "long-telem-a", "short-fault", "long-ack", "unknown-info-page"],
+)
+def test_an_undecodable_frame_on_a_board_id_stops_the_run(arb: int, data: bytes, says: str) -> None:
+    """Every frame a CAN controller delivers has passed its CRC-15: one on the board's IDs that
+    does not decode is a board speaking another layout, not noise. The driver fails closed as on
+    any protocol fault (docs/protocol.md 1.1): zero force with ENABLE off at once, and every later
+    sample carries PROTOCOL_FAULT until the next enable()."""
+    channel = _channel()
+    listener = can.Bus(interface="virtual", channel=channel)
+    board = cb.CanBoard(CFG, "virtual", channel, 1_000_000)
+    board._bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        board.monitor = LinkMonitor(8, 24, 1000, 0.02)
+        board._want_enabled = board._running = True  # a run in progress
+        ok = p.Status.SESSION | p.Status.ENABLED
+        assert _sample(board, 1, ok, 0) == Status.ENABLED
+        _deliver(board, arb, data)
+        sent = listener.recv(1.0)
+        assert sent is not None and sent.arbitration_id == p.CanId.FORCE_CMD
+        guard = p.can_decode(sent.arbitration_id, bytes(sent.data))
+        assert isinstance(guard, p.CanForceCommand)
+        assert (guard.force_mn, guard.enable) == (0, False)
+        for seq in (2, 3):
+            assert _sample(board, seq, ok, 0) & Status.faults() == Status.PROTOCOL_FAULT
+        stats = board.link_stats()
+        reason = stats["protocol_fault"]
+        assert reason.startswith("a CRC-valid frame the host cannot decode") and says in reason
+        assert "CRC-15" in reason and f"CAN ID 0x{arb:03x}" in reason
+        assert stats["bad_decode"] == 1 and stats["driver_disables"] == 1
+        assert stats["link_fault"] is None  # a protocol fault, not a link error burst
+    finally:
+        board._bus.shutdown()
+        listener.shutdown()
+
+
+def test_the_rigs_corrupted_can_frame_stops_the_run(steady_rig: _BusRig) -> None:
+    """The virtual rig's CAN corruption (a frame one byte short, as from a faulty node) is
+    CRC-valid, as every frame on a bus is: the driver fails closed on the first one from the board
+    and the board (the firmware core) ends at zero force with the amplifier off (docs/hil.md)."""
+    board = steady_rig.board()
+    board.open()
+    board.enable()
+    for _ in range(20):
+        assert board.read_sample(0.5) is not None
+        board.write_force(0.5)
+    steady_rig.rig.command("corrupt 0.05")
+    stopped = None
+    for _ in range(2000):
+        s = board.read_sample(0.5)
+        assert s is not None
+        if s.status & Status.faults():
+            stopped = s
+            break
+        board.write_force(0.5)
+    steady_rig.rig.command("faults off")
+    assert stopped is not None and stopped.status & Status.faults() == Status.PROTOCOL_FAULT
+    stats = board.link_stats()
+    assert stats["bad_decode"] >= 1 and stats["driver_disables"] == 1
+    assert "expected" in stats["protocol_fault"] and "CRC-15" in stats["protocol_fault"]
+    time.sleep(0.02)  # the board's next tick consumes the driver's disabling command
+    core = steady_rig.rig.core
+    assert not core.amp_enabled and core.force_output == 0.0
+    board.close()
 
 
 _IDS = st.sampled_from([*map(int, p.CanId), 0x7FF, 0x181 + 1, 0x000])

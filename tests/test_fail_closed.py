@@ -205,11 +205,15 @@ def test_telemetry_alone_when_the_fault_frame_is_lost(link: str, tmp_path: Path)
     assert_fail_closed(board, code, d, log, says="status.FAULT")
 
 
-def test_crc_valid_frame_with_a_reserved_field_set(tmp_path: Path) -> None:
-    """Not line noise (its CRC matches) but a board speaking another layout: latched, the next
-    sample stops."""
-    board, code, d, log = _faulted("serial", Script(malformed=True), tmp_path)
-    assert_fail_closed(board, code, d, log, says="a CRC-valid frame the host cannot decode")
+@pytest.mark.parametrize("link", LINKS)
+def test_crc_valid_frame_the_host_cannot_decode(link: str, tmp_path: Path) -> None:
+    """Not line noise (its CRC matches: on serial a TELEMETRY with its reserved field set, on CAN a
+    TELEM_B one byte short, which has passed the bus's CRC-15 as every CAN frame has) but a board
+    speaking another layout: latched, the next sample stops."""
+    board, code, d, log = _faulted(link, Script(malformed=True), tmp_path)
+    fault = assert_fail_closed(board, code, d, log, says="a CRC-valid frame the host cannot decode")
+    if link != "serial":
+        assert "CAN ID 0x181, TELEM_B: DLC 7, expected 8" in fault["message"], fault
 
 
 # ---- link problems: one cause, one code (5), one wording, always a summary ----------------------

@@ -17,10 +17,13 @@ The protocol flows, supervision and status mapping are those of the serial drive
   status and faults as their low bytes; the full fault word comes with the board's FAULT frames.
   status.FAULT (bit 7) says that a disabling fault is latched, whatever its bit number, so the
   host stops on it without depending on a FAULT frame or on the order the frames arrive in;
-- CAN's CRC drops corrupted frames in the controller; what reaches the driver and fails decoding
-  (wrong DLC, unknown page) or cannot be parsed by the adapter's driver is counted as a bad frame;
-  frames from another node on the board's host-side IDs (another controller commanding the board)
-  are link errors.
+- CAN's CRC drops corrupted frames in the controller, so a frame on one of the board's IDs that
+  reaches the driver and fails decoding (wrong DLC, unknown page) is not noise: it is counted as a
+  bad frame and fails closed (a latched protocol fault, docs/protocol.md 1.1), like a CRC-valid
+  serial frame the host cannot decode. A line the adapter's driver cannot parse (noise on an SLCAN
+  adapter's serial side, which has no checksum) is counted as a bad frame only; frames from
+  another node on the board's host-side IDs (another controller commanding the board) are link
+  errors.
 """
 
 from __future__ import annotations
@@ -200,6 +203,12 @@ class CanBoard(LinkBoard):
             cc["bad_decode"] += 1
             if self.monitor is not None:
                 self.monitor.bad_frame()
+            # not noise: the bus delivers only frames that passed their CRC-15, so a frame on one
+            # of the board's IDs that does not decode is a board speaking another layout
+            self.latch_protocol_fault(
+                f"a CRC-valid frame the host cannot decode (CAN ID 0x{arb:03x}, {e}; every CAN "
+                "frame has passed its CRC-15): the board speaks another protocol"
+            )
             return
         self._counters["frames_received"] += 1
         if isinstance(m, (p.CanTelemetryA, p.CanTelemetryB)):
