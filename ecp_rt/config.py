@@ -77,7 +77,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "fc2": Key(F, (_nonnegative,)),
         "k": Key(F, (_positive,)),
         "c": Key(F, (_positive,)),
-        "ab": Key(F, (_nonnegative,)),
+        "ab": Key(F),  # either sign (the encoder zero's pose); qdi's travel check bounds it
         "force_scale": Key(F, (_positive,)),
     },
     "simulation": {

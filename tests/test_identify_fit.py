@@ -1,5 +1,7 @@
 """`ecp-rt identify fit` on logs of a rig whose parameters the fit is not told (a sim plant file,
-encoder noise on): the estimates, the overlay, and every way a set of logs can be unfit."""
+encoder noise on), zeroed as docs/commissioning.md says (cart 1 about the middle of its gap, so
+a+b is negative): the estimates, the overlay, every way a set of logs can be unfit, and the fits
+that must not be used."""
 
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ HIDDEN = {
     "fc2": 0.27,
     "k": 470.0,
     "c": 0.0072,
-    "ab": 0.0043,
+    "ab": -0.0032,  # zeroed with cart 1 0.4 mm from the middle of its gap: a+b = -c/2 + 0.4 mm
     "force_scale": 0.88,
 }
 EXPERIMENTS = ("breakaway", "velocity", "chirp", "gap", "bump")
@@ -89,6 +91,7 @@ def test_the_fit_finds_a_rig_it_is_not_told(logs, tmp_path, capsys):
     for p in ("c", "ab"):
         assert abs(values[p] - HIDDEN[p]) < 2e-4, (p, values[p])
     assert all(0.0 < ci[p] < abs(HIDDEN[p]) for p in HIDDEN), ci
+    assert d["usable"] and d["problems"] == [] and d["converged"]
     held = d["held_out_rms_counts"][str(logs["held"])]
     assert held < 3.0 * max(d["residual_rms_counts"].values())
     overlay = tomllib.loads(out.read_text())
@@ -168,3 +171,15 @@ def test_an_existing_output_is_kept_unless_overwrite(logs, tmp_path, capsys):
     out.write_text("keep me\n")
     code, _, err = fit(capsys, str(logs["chirp"]), "-o", str(out))
     assert code == 4 and "--overwrite" in err and out.read_text() == "keep me\n"
+
+
+def test_a_fit_that_does_not_converge_is_refused_without_an_overlay(logs, tmp_path, capsys):
+    out = tmp_path / "rig.toml"
+    fitted = [str(logs[n]) for n in (*EXPERIMENTS, "chirp-mass")]
+    code, text, err = fit(capsys, *fitted, "-o", str(out), "--json", "--max-evaluations", "1")
+    assert code == 7, err
+    d = json.loads(text)
+    assert not d["usable"] and not d["converged"] and d["output"] is None
+    assert any("before converging" in p for p in d["problems"])
+    assert "before converging" in err and "no overlay written" in err
+    assert not out.exists()

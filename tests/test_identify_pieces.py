@@ -8,6 +8,7 @@ import itertools
 from pathlib import Path
 
 import numpy as np
+import pytest
 import scipy.optimize as so
 import scipy.stats as stats
 
@@ -16,12 +17,16 @@ from ecp_rt.ident.fit import (
     LOSS_SCALE_COUNTS,
     PARAMS,
     _intervals,
+    _Problem,
+    bounds,
+    check_start_within_bounds,
     plant_config,
+    result_problems,
     robust_residuals,
     simulate_segment,
     start_speed_basis,
 )
-from ecp_rt.ident.logs import ExperimentLog, Segment
+from ecp_rt.ident.logs import ExperimentLog, IdentificationError, Segment
 
 SAMPLES = 250  # one piece (CHUNK_S at 1 kHz)
 
@@ -159,3 +164,45 @@ def test_the_scores_are_the_robust_losss_gradient():
     scale = np.abs(sol.jac).sum()
     assert np.max(np.abs(sol.jac.T @ robust_residuals(sol.fun))) < 1e-8 * scale
     assert np.max(np.abs(sol.jac.T @ sol.fun)) > 1e-3 * scale
+
+
+def _start(**changes: float) -> dict[str, float]:
+    p = load_config().plant
+    return {
+        **{n: getattr(p, n) for n in PARAMS if n != "force_scale"},
+        "force_scale": 1.0,
+        **changes,
+    }
+
+
+def test_ab_of_either_sign_within_the_travel_is_a_valid_start():
+    cfg = load_config()
+    log = _log_of(cfg, np.zeros(SAMPLES), (0.0, 0.0, 0.0, 0.0))
+    lo, hi = bounds([log])
+    span = cfg.safety.travel_max_m - cfg.safety.travel_min_m
+    problem = _Problem([log], _start())
+    for ab in (-0.005, 0.0, 0.005, -0.9 * span):  # the mid-gap zero, against cart 2, ...
+        x0 = check_start_within_bounds(problem, _start(ab=ab), lo, hi)
+        assert x0[PARAMS.index("ab")] == pytest.approx(ab * 1e3)
+    with pytest.raises(IdentificationError, match="zero the encoders again"):
+        check_start_within_bounds(problem, _start(ab=-1.1 * span), lo, hi)
+
+
+def test_estimates_on_a_bound_or_implausible_are_named():
+    cfg = load_config()
+    log = _log_of(cfg, np.zeros(SAMPLES), (0.0, 0.0, 0.0, 0.0))
+    lo, hi = bounds([log])
+    start = _start()
+    problem = _Problem([log], start)
+    good = problem.scaled(start)
+    assert result_problems(problem.values(good), good, lo, hi, True) == []
+    x = good.copy()
+    x[PARAMS.index("k")] = hi[PARAMS.index("k")]  # 20 x the start: on the bound
+    x[PARAMS.index("m2")] = 0.06  # 0.06 kg
+    x[PARAMS.index("c")] = 0.09  # 0.9 mm for a 10 mm start
+    problems = result_problems(problem.values(x), x, lo, hi, False)
+    assert any("before converging" in p for p in problems)
+    assert any(p.startswith("k = ") and "bound" in p for p in problems)
+    assert any(p.startswith("m2 = ") and "plausible range [0.2, 10] kg" in p for p in problems)
+    assert any(p.startswith("c = ") and "plausible" in p for p in problems)
+    assert len(problems) == 4

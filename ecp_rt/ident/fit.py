@@ -49,12 +49,26 @@ from ecp_rt.plant import SimulatedPlant
 
 PARAMS = ("m1", "m2", "sigma01", "sigma02", "fc1", "fc2", "k", "c", "ab", "force_scale")
 UNITS = {p: unit_of("plant", p) for p in PARAMS}
-_AB_UNIT = 1e-3  # ab is fitted in millimetres (it may be 0: not a ratio of a start value)
+_AB_UNIT = 1e-3  # ab is fitted in millimetres (either sign, may be 0: not a ratio of a start)
 LOSS_SCALE_COUNTS = 3.0  # the soft-L1 loss turns linear beyond this residual
 DIFF_STEP = 1e-4  # forward-difference step, relative to the scaled parameter
 COARSE_STRIDE = 3  # the first stage of the fit uses every this-many-th piece
 LEVERAGE_MARGIN = 1e-9  # a piece whose leverage is within this of 1 alone determines a parameter
 START_SPEED_STEP_M_S = 2e-4  # step of the start-velocity sensitivities (the smoother's error)
+BOUND_MARGIN = 1e-6  # a scaled estimate this close to a bound of the fit lies on it
+# Physically plausible values for an ECP-210 class rig (SI): an estimate outside is refused. ab
+# (the encoder zero's offset, either sign) is bounded by the travel instead (bounds()).
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "m1": (0.2, 10.0),
+    "m2": (0.2, 10.0),
+    "sigma01": (0.0, 50.0),
+    "sigma02": (0.0, 50.0),
+    "fc1": (0.0, 5.0),
+    "fc2": (0.0, 5.0),
+    "k": (20.0, 2e4),
+    "c": (1e-3, 0.05),
+    "force_scale": (0.3, 3.0),
+}
 
 
 @dataclass
@@ -71,6 +85,7 @@ class FitResult:
     delay_samples: dict[str, int] = field(default_factory=dict)  # per log path: the command's delay
     cost: float = 0.0
     converged: bool = True  # False: the solver stopped at its evaluation limit
+    problems: list[str] = field(default_factory=list)  # why the estimates must not be used
     evaluations: int = 0
     segments: int = 0
     wall_s: float = 0.0
@@ -99,6 +114,8 @@ class FitResult:
             "delay_samples": self.delay_samples,
             "cost": self.cost,
             "converged": self.converged,
+            "usable": not self.problems,
+            "problems": self.problems,
             "evaluations": self.evaluations,
             "segments": self.segments,
             "wall_s": self.wall_s,
@@ -318,11 +335,62 @@ def _solve(
     )
 
 
-def bounds() -> tuple[np.ndarray, np.ndarray]:
-    """Scaled bounds: each positive parameter within 1/20 to 20 times its start; ab 0 to 50 mm."""
-    lo = np.array([0.0 if p == "ab" else 0.05 for p in PARAMS])
-    hi = np.array([50.0 if p == "ab" else 20.0 for p in PARAMS])
+def bounds(logs: list[ExperimentLog]) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled bounds: each positive parameter within 1/20 to 20 times its start; ab (either sign:
+    it depends on the pose the encoders were zeroed in) within the travel's span either way, so
+    both contact edges (cart 1 - cart 2 = -ab and -ab - c) lie within reach of the travel."""
+    safety = logs[0].config.safety
+    span_mm = (safety.travel_max_m - safety.travel_min_m) / _AB_UNIT
+    lo = np.array([-span_mm if p == "ab" else 0.05 for p in PARAMS])
+    hi = np.array([span_mm if p == "ab" else 20.0 for p in PARAMS])
     return lo, hi
+
+
+def check_start_within_bounds(
+    problem: _Problem, start: dict[str, float], lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """The scaled start, or :class:`IdentificationError` naming a start outside the bounds (never
+    a clipped value: the closed forms found something the fit cannot represent)."""
+    x0 = problem.scaled(start)
+    for p, x, low, high in zip(PARAMS, x0, lo, hi, strict=True):
+        if not low < x < high:
+            scale = _AB_UNIT if p == "ab" else start[p]
+            raise IdentificationError(
+                f"the closed-form start of {p} is {start[p]:.6g} {UNITS[p]}, outside the fit's "
+                f"range [{low * scale:.6g}, {high * scale:.6g}] {UNITS[p]}"
+                + (
+                    ": the gap traverses place the contact edges beyond the travel; zero the "
+                    "encoders again with both carts near the middle of the travel (docs: "
+                    "commissioning, section 2) and repeat the experiments"
+                    if p == "ab"
+                    else ""
+                )
+            )
+    return x0
+
+
+def result_problems(
+    values: dict[str, float], x: np.ndarray, lo: np.ndarray, hi: np.ndarray, converged: bool
+) -> list[str]:
+    """Why a fit's estimates must not be used: the solver did not converge, an estimate lies on
+    a bound of the fit, or outside its physically plausible range (PLAUSIBLE)."""
+    out = []
+    if not converged:
+        out.append(
+            "the solver stopped at --max-evaluations before converging: rerun with a larger "
+            "limit, or check the logs with --plot"
+        )
+    for p, xi, low, high in zip(PARAMS, x, lo, hi, strict=True):
+        margin = BOUND_MARGIN * (high - low)
+        if xi <= low + margin or xi >= high - margin:
+            out.append(f"{p} = {values[p]:.6g} {UNITS[p]} lies on a bound of the fit")
+        elif p in PLAUSIBLE and not PLAUSIBLE[p][0] <= values[p] <= PLAUSIBLE[p][1]:
+            a, b = PLAUSIBLE[p]
+            out.append(
+                f"{p} = {values[p]:.6g} {UNITS[p]} is outside the plausible range "
+                f"[{a:g}, {b:g}] {UNITS[p]}"
+            )
+    return out
 
 
 def fit_logs(
@@ -339,8 +407,8 @@ def fit_logs(
         if p != "ab" and not start[p] > 0.0:
             raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
     problem = _Problem(logs, start)
-    lo, hi = bounds()
-    x0 = np.clip(problem.scaled(start), lo + 1e-9, hi - 1e-9)
+    lo, hi = bounds(logs)
+    x0 = check_start_within_bounds(problem, start, lo, hi)
     # first on every COARSE_STRIDE-th piece (a third of the simulation per evaluation), then on
     # all of them from there: the long way from the closed-form starts is walked cheaply
     coarse = _Problem(logs, start, stride=COARSE_STRIDE)
@@ -350,6 +418,7 @@ def fit_logs(
     sol = _solve(problem, x1, lo, hi, max_evaluations)
     problem.evaluations += round(coarse.evaluations / COARSE_STRIDE)  # in full-data units
     values = problem.values(sol.x)
+    converged = bool(sol.status > 0)
     parts = problem.residuals_by_segment(sol.x)
     ci95, effective, corr = _intervals(sol.jac, parts, problem)
     unknown = [p for p in PARAMS if not math.isfinite(ci95[p])]
@@ -381,7 +450,8 @@ def fit_logs(
         held_out_rms_counts=held,
         delay_samples={str(log.path): log.delay_samples for log in [*logs, *(held_out or [])]},
         cost=float(sol.cost),
-        converged=bool(sol.status > 0),
+        converged=converged,
+        problems=result_problems(values, sol.x, lo, hi, converged),
         evaluations=problem.evaluations,
         segments=len(parts),
         wall_s=time.perf_counter() - t0,

@@ -40,11 +40,6 @@ def overlay_toml(
         f"# {result.segments} pieces, {result.evaluations} simulations of them all, "
         f"{result.wall_s:.0f} s; intervals: cluster jackknife over the pieces."
     )
-    if not result.converged:
-        lines.append(
-            "# WARNING: the solver stopped at its evaluation limit before converging; "
-            "rerun with a larger --max-evaluations"
-        )
     pairs = result.strong_correlations()
     if pairs:
         lines.append(
@@ -83,7 +78,7 @@ def sweep_toml(result: FitResult, overlay: Path, sweep_path: Path) -> str:
     ]
     for p in PARAMS:
         v, ci = result.values[p], result.ci95[p]
-        lo = max(v - ci, 1e-9 if p != "ab" else 0.0)
+        lo = v - ci if p == "ab" else max(v - ci, 1e-9)
         lines.append(f'"plant.{p}" = {{uniform = [{lo:.10g}, {v + ci:.10g}]}}')
     return "\n".join(lines) + "\n"
 

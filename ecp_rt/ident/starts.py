@@ -127,6 +127,5 @@ def starting_values(logs: list[ExperimentLog]) -> dict[str, float]:
         start["fc1"] = fc1 * start["force_scale"]
     edges = gap_edges(logs, plant.fc2 / plant.k)
     if edges is not None and edges[0] > 0:
-        start["c"] = edges[0]
-        start["ab"] = max(edges[1], 0.0)
+        start["c"], start["ab"] = edges  # ab of either sign: the fit refuses one beyond its range
     return start
