@@ -9,10 +9,12 @@ from ecp_rt.cliargs import EPILOG_UNITS
 from ecp_rt.cliargs import print_json as _print_json
 
 PLAN_EPILOG = """\
-Run them in this order on a zeroed rig (ecp-rt zero) with the carts near the middle of the travel;
-each starts and ends at rest, and refuses to start when its reach would leave the travel. Run
-`chirp` a second time with the rig's brass weights on cart 1 and --added-mass-kg: the same force
-then moves a known extra mass, which separates cart 1's mass from the amplifier's force scale."""
+Run them in the order printed on a zeroed rig (ecp-rt zero) with the carts near the middle of the
+travel; each starts and ends at rest, and refuses to start when its reach would leave the travel.
+`chirp` runs a second time with the rig's brass weights on cart 1 (2 kg recommended: the ECP-210's
+four 500 g weights) and --added-mass-kg: the same force then moves a known extra mass, which
+separates cart 1's mass from the amplifier's force scale. --json gives the steps as data (the
+experiment, the added mass, the room cart 1 needs, what to do before each, the arguments)."""
 
 RUN_EPILOG = """\
 The experiment drives cart 1 (cart 2 only through the backlash), relative to where the carts are
@@ -26,25 +28,45 @@ travel and so never moved; 2 bad arguments; 4 log; 5 board)."""
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    """``ecp-rt identify plan``: the experiments, their duration, force and what they identify."""
-    from ecp_rt.ident.experiments import EXPERIMENTS
+    """``ecp-rt identify plan``: the experiments, their duration, force and what they identify,
+    and the runs in order with what to do before each."""
+    from ecp_rt.ident.experiments import (
+        EXPERIMENTS,
+        RECOMMENDED_ADDED_MASS_KG,
+        ZERO_POSE,
+        plan_steps,
+    )
 
-    rows = [e.describe() for e in EXPERIMENTS.values()]
+    steps = plan_steps()
     if args.json:
-        _print_json({"experiments": rows})
+        _print_json(
+            {
+                "experiments": [e.describe() for e in EXPERIMENTS.values()],
+                "zero_pose": ZERO_POSE,
+                "recommended_added_mass_kg": RECOMMENDED_ADDED_MASS_KG,
+                "steps": [step.describe(i) for i, step in enumerate(steps, 1)],
+                "then": "ecp-rt identify fit <the logs> -o rig.toml",
+            }
+        )
         return 0
-    total = 0.0
     print(f"{'experiment':10s} {'at most':>8s} {'force':>7s}  {'identifies':26s} what it does")
     for e in EXPERIMENTS.values():
-        total += e.max_duration_s
         print(
             f"{e.name:10s} {e.max_duration_s:6.1f} s {e.force_range_n:5.1f} N  "
             f"{', '.join(e.identifies):26s} {e.summary}"
         )
-    chirp = EXPERIMENTS["chirp"].max_duration_s
+    print(f"\nzero the encoders {ZERO_POSE}.\nthen, in this order:")
+    for i, step in enumerate(steps, 1):
+        below, above = step.room_m()
+        mass = f" --added-mass-kg {step.added_mass_kg:g}" if step.added_mass_kg else ""
+        print(
+            f"{i}. ecp-rt identify run {step.experiment}{mass}  (cart 1 needs "
+            f"{below * 1e3:.0f} mm below and {above * 1e3:.0f} mm above it; {step.before})"
+        )
+    total = sum(EXPERIMENTS[step.experiment].max_duration_s for step in steps)
     print(
-        f"all, and chirp again with --added-mass-kg: at most {total + chirp:.0f} s of rig time "
-        "(the moves that end on motion are usually shorter)"
+        f"at most {total:.0f} s of rig time (the moves that end on motion are usually shorter); "
+        "then ecp-rt identify fit <the logs> -o rig.toml"
     )
     return 0
 
@@ -64,7 +86,12 @@ re-zero between identification and control.
 
 exit codes: 0 fitted; 2 a log unfit for identification (not an experiment, unfinished, cut
 short, saturated, carts that never moved, logs of different rigs) or parameters the logs do not
-determine; 4 a log cannot be read or the output not written."""
+determine, or a zero pose the fit cannot represent (contact edges beyond the travel); 4 a log
+cannot be read or the output not written; 7 the estimates are not usable (the solver did not
+converge, an estimate lies on a bound of the fit or outside its plausible range: each reason on
+stderr and in --json's "problems"; no overlay is written)."""
+
+EXIT_FIT_UNUSABLE = 7
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
@@ -88,6 +115,17 @@ def cmd_fit(args: argparse.Namespace) -> int:
     held = [load_experiment_log(p) for p in args.hold_out]
     check_together(logs + held)
     result = fit_logs(logs, starting_values(logs), held, max_evaluations=args.max_evaluations)
+    plots = [str(p) for p in plot_fit(result, logs + held, args.plot)] if args.plot else []
+    if result.problems:
+        if args.json:
+            _print_json({**result.as_dict(), "output": None, "sweep": None, "plots": plots})
+        for problem in result.problems:
+            print(f"ecp-rt: identify fit: {problem}", file=sys.stderr)
+        print(
+            "ecp-rt: identify fit: the estimates are not usable; no overlay written",
+            file=sys.stderr,
+        )
+        return EXIT_FIT_UNUSABLE
     text = overlay_toml(result, logs, held)
     writes = [(out, text)] if out is not None else []
     if sweep is not None and out is not None:
@@ -97,7 +135,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
             path.write_text(content, encoding="utf-8")
         except OSError as e:
             raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
-    plots = [str(p) for p in plot_fit(result, logs + held, args.plot)] if args.plot else []
     if args.json:
         _print_json(
             {
@@ -117,12 +154,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
     for held_path, rms in result.held_out_rms_counts.items():
         print(f"held out     {held_path}: {rms:.2f} counts RMS")
     print(f"wrote {out} ({result.segments} pieces, {result.wall_s:.0f} s)")
-    if not result.converged:
-        print(
-            "ecp-rt: warning: the fit stopped at --max-evaluations before converging; rerun "
-            "with a larger limit",
-            file=sys.stderr,
-        )
     if sweep is not None:
         print(f"wrote {sweep}: `ecp-rt sweep {sweep}` checks the controller over the intervals")
     return 0

@@ -113,10 +113,25 @@ def test_bad_experiment_arguments_are_clear_errors(capsys, args, message):
 
 def test_the_plan_lists_every_experiment_within_the_rig_time_budget(capsys):
     assert main(["identify", "plan", "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)["experiments"]
+    plan = json.loads(capsys.readouterr().out)
+    rows = plan["experiments"]
     assert [r["name"] for r in rows] == list(EXPERIMENTS)
     total = sum(r["max_duration_s"] for r in rows) + EXPERIMENTS["chirp"].max_duration_s
     assert total <= RIG_TIME_S
+    # the steps a program runs: every experiment, then the chirp again with the added mass
+    steps = plan["steps"]
+    assert [s["experiment"] for s in steps] == [*EXPERIMENTS, "chirp"]
+    assert [s["step"] for s in steps] == list(range(1, len(steps) + 1))
+    assert sum(s["max_duration_s"] for s in steps) == pytest.approx(total)
+    mass = plan["recommended_added_mass_kg"]
+    assert mass > 0 and [s["added_mass_kg"] for s in steps] == [0.0] * len(EXPERIMENTS) + [mass]
+    assert steps[-1]["args"] == ["identify", "run", "chirp", "--added-mass-kg", f"{mass:g}"]
+    assert "brass weights" in steps[-1]["before"] and "take them off" in steps[-1]["before"]
+    for step in steps:  # the room cart 1 needs: the experiment's own reach and the margin
+        below, above = EXPERIMENTS[step["experiment"]].reach_m()
+        assert step["pose"]["cart1_room_below_m"] > below
+        assert step["pose"]["cart1_room_above_m"] > above
+    assert "ecp-rt zero" in plan["zero_pose"]
 
 
 @pytest.mark.parametrize("distance", [0.03, -0.002])

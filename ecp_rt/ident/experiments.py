@@ -137,6 +137,68 @@ EXPERIMENTS: dict[str, ExperimentDef] = {
 }
 
 
+RECOMMENDED_ADDED_MASS_KG = 2.0  # the ECP-210's four 500 g brass weights on cart 1
+ZERO_POSE = (
+    "once, before the first experiment: both carts at rest near the middle of the travel, cart 1 "
+    "anywhere in its gap to cart 2 (e.g. in the middle), then `ecp-rt zero`; do not zero again "
+    "until the fit and the first closed loop are done (a+b is relative to this zero)"
+)
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One run of the identification plan: the experiment, the mass on cart 1, and what the
+    person at the rig does before it."""
+
+    experiment: str
+    added_mass_kg: float
+    before: str
+
+    def room_m(self) -> tuple[float, float]:
+        """Room cart 1 needs below and above where it starts (m): its reach and the margin."""
+        below, above = EXPERIMENTS[self.experiment].reach_m()
+        return below + TRAVEL_MARGIN_M, above + TRAVEL_MARGIN_M
+
+    def describe(self, number: int) -> dict[str, Any]:
+        """The step as plain data (``identify plan --json``)."""
+        below, above = self.room_m()
+        args = ["identify", "run", self.experiment]
+        if self.added_mass_kg:
+            args += ["--added-mass-kg", f"{self.added_mass_kg:g}"]
+        return {
+            "step": number,
+            "experiment": self.experiment,
+            "added_mass_kg": self.added_mass_kg,
+            "before": self.before,
+            "pose": {
+                "carts": "at rest, where the previous step left them or moved by hand",
+                "cart1_room_below_m": below,
+                "cart1_room_above_m": above,
+            },
+            "max_duration_s": EXPERIMENTS[self.experiment].max_duration_s,
+            "args": args,
+        }
+
+
+def plan_steps(added_mass_kg: float = RECOMMENDED_ADDED_MASS_KG) -> list[PlanStep]:
+    """The plan in its order: every experiment once without added mass, then the chirp again
+    with ``added_mass_kg`` on cart 1 (which separates m1 from the force scale)."""
+    steps = [
+        PlanStep(name, 0.0, "nothing on cart 1 but its usual load; carts at rest")
+        for name in EXPERIMENTS
+    ]
+    steps.append(
+        PlanStep(
+            "chirp",
+            added_mass_kg,
+            f"put {added_mass_kg:g} kg of brass weights on cart 1 (the ECP-210's four 500 g "
+            "weights make 2 kg) and give their mass as --added-mass-kg; take them off again "
+            "after this run, before any closed loop (the fitted m1 is without them)",
+        )
+    )
+    return steps
+
+
 def experiment(name: str) -> ExperimentDef:
     """The experiment ``name``; :class:`UsageError` naming the known ones otherwise."""
     try:
