@@ -37,9 +37,11 @@ control (one command per line on stdin):
   noise HEX                           raw bytes on the line to the host, between frames (serial,
   slcan)
   stats                               print a stats event
+  mass KG                             the brass weights now on cart 1, in all (0: taken off);
+                                      only while the amplifier is disabled
 
 events (JSON lines): ready, hello, config, enable, disable, watchdog_trip, fault, limit_hit, clear,
-estop, zero, stall, stall_end, disconnect, rig_late, control, stats; each with t_board_s and
+estop, zero, stall, stall_end, disconnect, rig_late, control, stats, mass; each with t_board_s and
 sample."""
 
 
@@ -75,10 +77,6 @@ def _read_control(rig: VirtualRig) -> None:
 def cmd_serve(args: argparse.Namespace) -> int:
     """``ecp-hil serve``: the virtual rig on a pseudo-terminal until SIGINT/SIGTERM."""
     cfg = load_config(args.config)
-    if args.added_mass_kg:  # the brass weights on cart 1 (``ecp-rt identify run --added-mass-kg``)
-        cfg = cfg.with_overrides(
-            {"plant": {"m1": cfg.plant.m1 + args.added_mass_kg}}, "--added-mass-kg"
-        )
     faults = FaultSettings(
         args.drop,
         args.corrupt,
@@ -101,6 +99,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             stall_ms=args.stall_ms,
             disconnect_at_s=args.disconnect_at,
             spin_s=args.spin_us / 1e6,
+            added_mass_kg=args.added_mass_kg,
         )
     except ValueError as e:
         link.close()

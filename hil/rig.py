@@ -410,6 +410,8 @@ class VirtualRig:
         spin_s: busy-wait this long before each deadline (precision at the cost of CPU).
         x0: the plant's initial state in error coordinates (default ``initial.x0``), e.g. to start
             a cart where no valid configuration may put it.
+        added_mass_kg: the brass weights on cart 1 (kg, on top of ``plant.m1``); the ``mass``
+            command changes them at run time.
     """
 
     def __init__(
@@ -427,6 +429,7 @@ class VirtualRig:
         disconnect_at_s: float | None = None,
         spin_s: float = 0.0,
         x0: tuple[float, float, float, float, float] | None = None,
+        added_mass_kg: float = 0.0,
     ) -> None:
         self.cfg = cfg
         self.link = link
@@ -450,7 +453,8 @@ class VirtualRig:
             sample_period_us=period_us, counts_per_m=(cpm, cpm)
         )
         self.core = FirmwareCore(self.board)
-        self.plant = SimulatedPlant(cfg, x0=x0)
+        self.added_mass_kg = added_mass_kg
+        self.plant = SimulatedPlant(self._loaded(added_mass_kg), x0=x0)
         self.period_s = period_us / 1e6
         self._period_us = period_us
         if switches_m is None:
@@ -493,7 +497,7 @@ class VirtualRig:
     def _control(self, text: str) -> None:
         """``drop P``, ``corrupt P``, ``duplicate P``, ``delay MS [P]``, ``direction D``, ``faults
         off``, ``stall MS``, ``disconnect``, ``estop``, ``noise HEX`` (raw bytes to the host),
-        ``stats``."""
+        ``stats``, ``mass KG`` (the weights now on cart 1)."""
         words = text.split()
         if not words:
             return
@@ -522,11 +526,34 @@ class VirtualRig:
                 self.link.inject(bytes.fromhex(args[0]))
             elif cmd == "stats" and not args:
                 self._event("stats", **self.stats())
+            elif cmd == "mass" and len(args) == 1:
+                self._set_added_mass(float(args[0]))
             else:
                 raise ValueError(f"unknown command {text!r}")
         except ValueError as e:
             ok, error = False, str(e)
         self._event("control", command=text, ok=ok, error=error, faults=self.faults.as_dict())
+
+    def _loaded(self, added_mass_kg: float) -> RigConfig:
+        """The rig's configuration with ``added_mass_kg`` of weights on cart 1."""
+        if not added_mass_kg:
+            return self.cfg
+        return self.cfg.with_overrides(
+            {"plant": {"m1": self.cfg.plant.m1 + added_mass_kg}}, "added mass"
+        )
+
+    def _set_added_mass(self, kg: float) -> None:
+        """A person puts ``kg`` of weights on cart 1 in all (or takes them off, 0): only with the
+        amplifier disabled; the carts stay where they are."""
+        if not 0.0 <= kg < 100.0:
+            raise ValueError(f"mass must be in [0, 100) kg, got {kg:g}")
+        if self.core.amp_enabled:
+            raise ValueError("the amplifier is enabled: weights go on a cart at rest, disabled")
+        qi, vi, qo, vo = self.plant.state
+        cfg = self._loaded(kg)
+        self.plant = SimulatedPlant(cfg, x0=(qi - cfg.qdi, vi, 0.0, qo - cfg.qdo, vo))
+        self.added_mass_kg = kg
+        self._event("mass", added_mass_kg=kg)
 
     def _start_stall(self, ms: float) -> None:
         if not ms > 0:

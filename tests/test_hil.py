@@ -382,3 +382,32 @@ def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> Non
     # seen on the board's side
     assert core["rx_bad_crc"] > 0 and core["rx_dup_cmd"] > 0 and core["cmd_gaps"] > 0
     assert core["watchdog_trips"] == 0
+
+
+def test_weights_put_on_cart_1_at_run_time_change_its_mass_and_nothing_else() -> None:
+    """``mass KG``: the person at the rig puts the brass weights on (or takes them off); the carts
+    stay where they are and the plant then moves as one with the heavier cart 1."""
+    from ecp_rt.plant import SimulatedPlant
+    from hil.rig import SerialPtyLink, VirtualRig
+
+    cfg = load_config()
+    events: list[dict] = []
+    rig = VirtualRig(cfg, SerialPtyLink(), events.append)
+    try:
+        before = rig.plant.state
+        rig._control("mass 2")
+        assert events[-2]["event"] == "mass" and events[-2]["added_mass_kg"] == 2.0
+        assert events[-1]["event"] == "control" and events[-1]["ok"] is True
+        assert rig.plant.state == before and rig.added_mass_kg == 2.0
+        heavy = cfg.with_overrides({"plant": {"m1": cfg.plant.m1 + 2.0}})
+        q1, v1, q2, v2 = before
+        reference = SimulatedPlant(heavy, x0=(q1 - heavy.qdi, v1, 0.0, q2 - heavy.qdo, v2))
+        for force in [2.0] * 50 + [-2.0] * 50:
+            rig.plant.step(force)
+            reference.step(force)
+        assert rig.plant.state == reference.state and rig.plant.state != before
+        rig._control("mass -1")
+        assert events[-1]["ok"] is False and "[0, 100) kg" in events[-1]["error"]
+        assert rig.added_mass_kg == 2.0
+    finally:
+        rig.link.close()
