@@ -16,7 +16,7 @@ from typing import Any
 
 from ecp_rt import __version__
 from ecp_rt.cliargs import EPILOG_UNITS as EPILOG
-from ecp_rt.cliargs import factor_above_one
+from ecp_rt.cliargs import check_output_file, factor_above_one
 from ecp_rt.cliargs import positive_float as _positive_float
 from ecp_rt.cliargs import print_json as _print_json
 from ecp_rt.config import RigConfig, default_config_text, load_config
@@ -243,6 +243,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from ecp_rt.report import build_report, to_json, to_markdown
 
+    if args.output and not args.json:  # before minutes of runs, not after them
+        check_output_file(args.output, "the report")
     population, command = None, ""
     if not args.no_population:
         from ecp_rt.sweep.spec import load_sweep

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from ecp_rt.cliargs import positive_float
+from ecp_rt.cliargs import check_output_file, positive_float
 from ecp_rt.cliargs import print_json as _print_json
 
 EPILOG = """\
@@ -45,6 +45,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from ecp_rt.sweep.spec import load_sweep, parse_flag
     from ecp_rt.sweep.table import summary, write_parquet
 
+    if args.output:  # before the runs, not after them
+        check_output_file(args.output, "the table of runs")
     sweep = load_sweep(
         args.file,
         rigs=args.rigs,

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+from pathlib import Path
 from typing import Any
+
+from ecp_rt.errors import OutputError
 
 EPILOG_UNITS = (
     "Units are SI throughout (m, s, N). Configuration: ecp-rt config --defaults prints "
@@ -73,3 +77,27 @@ def positive_int(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be a whole number from 1, got {text!r}")
     return n
+
+
+def check_output_file(path: str | os.PathLike[str], what: str) -> Path:
+    """Refuse an output file that cannot be written before the work that fills it begins.
+
+    Raises :class:`~ecp_rt.errors.OutputError` (exit 4), naming ``what`` (e.g. ``"the report"``),
+    for a directory, a missing or unwritable directory, or a file that cannot be written. Nothing
+    is changed: an existing file is opened for appending, not truncated (whether it may be
+    replaced is the command's policy), and a file made to try is removed again. Returns the path.
+    """
+    target = Path(path)
+    if target.is_dir():
+        raise OutputError(f"cannot write {what} {target}: it is a directory")
+    try:
+        if os.path.lexists(target):
+            with open(target, "ab"):
+                pass
+        else:
+            with open(target, "xb"):
+                pass
+            target.unlink()
+    except OSError as e:
+        raise OutputError(f"cannot write {what} {target}: {e.strerror or e}") from None
+    return target

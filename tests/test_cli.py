@@ -83,6 +83,47 @@ def test_unwritable_outputs_exit_4(capsys, tmp_path, argv):
     assert code == 4 and err.startswith("ecp-rt: cannot ") and err.count("\n") == 1, err
 
 
+@pytest.mark.parametrize(
+    "output",
+    ["{dir}", "{dir}/missing/results.md", "{file}/results.md"],
+    ids=["a-directory", "a-missing-directory", "under-a-file"],
+)
+def test_report_refuses_an_unwritable_output_before_computing(
+    capsys, tmp_path, monkeypatch, output
+):
+    """``report -o`` checks its file before the experiments run (minutes with the population), not
+    when it writes the table."""
+    import ecp_rt.report
+
+    def no_report(*args, **kwargs):
+        raise AssertionError("the report was computed before its output was checked")
+
+    monkeypatch.setattr(ecp_rt.report, "build_report", no_report)
+    (tmp_path / "file").write_text("")
+    target = output.format(dir=tmp_path, file=tmp_path / "file")
+    code, out, err = run_cli(capsys, "report", "-o", target)
+    assert code == 4 and out == "" and err.count("\n") == 1, err
+    assert err.startswith(f"ecp-rt: cannot write the report {target}: "), err
+
+
+def test_the_output_check_changes_nothing(tmp_path):
+    """An existing file keeps its content (whether it may be replaced is each command's policy), a
+    new one is not left behind, and the reasons are the system's."""
+    from ecp_rt.cliargs import check_output_file
+    from ecp_rt.errors import OutputError
+
+    old = tmp_path / "old.md"
+    old.write_text("kept")
+    assert check_output_file(old, "the report") == old and old.read_text() == "kept"
+    new = tmp_path / "new.md"
+    assert check_output_file(str(new), "the report") == new and not new.exists()
+    with pytest.raises(OutputError, match=r"the report .*/old.md/x.md: Not a directory"):
+        check_output_file(old / "x.md", "the report")
+    with pytest.raises(OutputError, match=r"the report .*: it is a directory") as e:
+        check_output_file(tmp_path, "the report")
+    assert e.value.exit_code == 4
+
+
 def test_tangent_coupling_is_explained(capsys, tmp_path):
     cfg = tmp_path / "t.toml"
     cfg.write_text("[design]\ncoupling = 'tangent'\n")

@@ -167,6 +167,22 @@ def test_bad_input_on_the_command_line_is_one_line_exit_2(tmp_path: Path) -> Non
         assert r.stderr.count("\n") == 1
 
 
+def test_an_unwritable_table_is_refused_before_the_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import ecp_rt.sweep.engine
+
+    def no_runs(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the runs started before the output was checked")
+
+    monkeypatch.setattr(ecp_rt.sweep.engine, "execute", no_runs)
+    for target in (tmp_path / "missing" / "runs.parquet", tmp_path):
+        assert main(["sweep", "--rigs", "1", "-o", str(target)]) == 4
+        err = capsys.readouterr().err
+        assert err.startswith(f"ecp-rt: cannot write the table of runs {target}: "), err
+        assert err.count("\n") == 1
+
+
 # ---- runs ---------------------------------------------------------------------------------------
 
 
