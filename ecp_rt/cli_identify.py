@@ -98,6 +98,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     """``ecp-rt identify fit``: the plant's parameters from experiment logs."""
     from pathlib import Path
 
+    from ecp_rt.cliargs import check_output_file
     from ecp_rt.errors import OutputError, UsageError
     from ecp_rt.ident.fit import PARAMS, UNITS, fit_logs
     from ecp_rt.ident.logs import check_together, load_experiment_log
@@ -108,9 +109,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
     sweep = Path(args.sweep) if args.sweep else None
     if sweep is not None and out is None:
         raise UsageError("--sweep needs -o: the sweep's controllers use the written overlay")
-    for path in (out, sweep):
+    for path, what in ((out, "the overlay"), (sweep, "the sweep file")):
         if path is not None and path.exists() and not args.overwrite:
             raise OutputError(f"{path} exists; give --overwrite to replace it")
+        if path is not None:
+            check_output_file(path, what)  # before minutes of fitting
     logs = [load_experiment_log(p) for p in args.logs]
     held = [load_experiment_log(p) for p in args.hold_out]
     check_together(logs + held)

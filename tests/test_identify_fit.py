@@ -183,3 +183,9 @@ def test_a_fit_that_does_not_converge_is_refused_without_an_overlay(logs, tmp_pa
     assert any("before converging" in p for p in d["problems"])
     assert "before converging" in err and "no overlay written" in err
     assert not out.exists()
+
+
+def test_an_unwritable_output_is_refused_before_the_fit(logs, tmp_path, capsys):
+    out = tmp_path / "missing" / "rig.toml"
+    code, _, err = fit(capsys, str(logs["chirp"]), str(logs["chirp-mass"]), "-o", str(out))
+    assert code == 4 and "cannot write the overlay" in err and str(out) in err
