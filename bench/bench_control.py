@@ -5,8 +5,8 @@ one).
 
 Figures: one controller step; one plant step over the perturbed run (exact steps where no event
 happens, located sub-steps where one does, and the sub-steps alone for comparison); the closed loop
-plant + H-infinity controller as a sweep runs it (``ecp_rt.scenarios.simulate``, 10 s at 1 kHz) in
-times real time, on one core.
+plant + H-infinity controller as a sweep runs it (``ecp_rt.studies.scenarios.simulate``, 10 s at 1
+kHz) in times real time, on one core.
 
 Targets: one controller step <= 20 us median in CPython; the closed loop >= 100x real time per
 core, both scenarios.
@@ -20,9 +20,11 @@ import statistics
 import time
 
 from ecp_rt.config import load_config
-from ecp_rt.design import design_from_config
-from ecp_rt.plant import SimulatedPlant
-from ecp_rt.scenarios import SCENARIOS, make_controller, run_closed_loop, simulate
+from ecp_rt.control.registry import make_controller
+from ecp_rt.design.hinf import design_from_config
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.plant.simulated import SimulatedPlant
+from ecp_rt.studies.scenarios import run_closed_loop, simulate
 
 
 def step_us(controller, y_seq, repeat: int) -> float:

@@ -26,13 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from ecp_rt.config import load_config
-from ecp_rt.daemon import RunOptions, run_daemon
-from ecp_rt.design import design_from_config
-from ecp_rt.ident.experiments import EXPERIMENTS
+from ecp_rt.control.registry import make_controller
+from ecp_rt.design.hinf import design_from_config
+from ecp_rt.ident.experiments import EXPERIMENTS, experiment_plan
 from ecp_rt.ident.fit import PARAMS, fit_logs
 from ecp_rt.ident.logs import load_experiment_log
 from ecp_rt.ident.starts import starting_values
-from ecp_rt.scenarios import make_controller, simulate
+from ecp_rt.runtime.run import RunOptions, run_daemon
+from ecp_rt.studies.scenarios import simulate
 from ecp_rt.sweep.metrics import run_metrics
 
 NOMINAL = {"m1": 1.3, "m2": 1.0, "sigma01": 2.0, "sigma02": 1.5, "fc1": 0.3, "fc2": 0.2, "k": 400.0}
@@ -77,8 +78,7 @@ def identify(
         opts = RunOptions(
             mode="fast",
             duration_s=EXPERIMENTS[name].max_duration_s + 1.0,
-            experiment=name,
-            added_mass_kg=mass,
+            plan=experiment_plan(name, mass),
             sim_plant=str(hidden),
             log_path=str(path),
         )

@@ -19,7 +19,7 @@ in docs/protocol.md section 7), and the daemon over SLCAN (``ecp-rt run --backen
 --can-duration s.
 
 SLCAN before/after: the daemon's loop in-process (ControlLoop with the --realtime settings) over
-the rig's SLCAN pty for --can-duration s, with ecp-rt's SLCAN bus (``ecp_rt.backends.slcan``) and
+the rig's SLCAN pty for --can-duration s, with ecp-rt's SLCAN bus (``ecp_rt.hal.slcan``) and
 with python-can's stock ``slcan`` bus: overruns, lateness, and command coverage (the share of
 enabled board ticks whose fresh force command answered the sample just before, counted by the
 rig).
@@ -61,12 +61,12 @@ sys.path.insert(0, str(REPO))
 from machine_floor import c_timer_floor, judge, median_floor
 
 from ecp_rt import protocol as p
-from ecp_rt.backends.can import CanBoard
-from ecp_rt.clock import MonotonicClock
 from ecp_rt.config import load_config
-from ecp_rt.loop import ControlLoop, LoopSettings
-from ecp_rt.realtime import apply_realtime
-from ecp_rt.scenarios import make_controller
+from ecp_rt.control.registry import make_controller
+from ecp_rt.hal.can import CanBoard
+from ecp_rt.hal.clock import MonotonicClock
+from ecp_rt.runtime.loop import ControlLoop, LoopSettings
+from ecp_rt.runtime.rt import apply_realtime
 from hil.rig import CanBusLink, VirtualRig
 
 BENCH_CONFIG = """\
@@ -172,7 +172,7 @@ def daemon_run(backend: str, port: str, duration: float, cfg_path: str) -> dict[
         [
             sys.executable,
             "-m",
-            "ecp_rt.cli",
+            "ecp_rt.cli.main",
             "run",
             "--backend",
             backend,
@@ -302,7 +302,7 @@ def slcan_loop(duration: float, cfg_path: str, stock: bool) -> dict[str, Any]:
     instead of ecp-rt's. Overruns and lateness from the loop, command coverage from the rig."""
     from can.interfaces.slcan import slcanBus
 
-    from ecp_rt.backends import can as can_backend
+    from ecp_rt.hal import can as can_backend
 
     cfg = load_config(cfg_path)
     rig = RigProcess("--transport", "slcan", "--realtime", "20")

@@ -29,8 +29,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ecp_rt.mcaplog import McapLogger
-from ecp_rt.sample import Sample
+from ecp_rt.log.writer import McapLogger
+from ecp_rt.runtime.sample import Sample
 
 COUNTS_PER_M = 226_600.0  # 2266 counts/cm
 DT = 1e-3

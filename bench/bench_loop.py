@@ -57,7 +57,7 @@ def ecp_rt_run(args: list[str], cfg_text: str, tmp: Path, scenario: str = "pertu
     cmd = [
         sys.executable,
         "-m",
-        "ecp_rt.cli",
+        "ecp_rt.cli.main",
         "run",
         "--backend",
         "sim",

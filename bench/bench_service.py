@@ -43,7 +43,7 @@ from typing import Any
 
 from machine_floor import c_timer_floor, judge, median_floor
 
-from ecp_rt.cli_service import ServiceUnreachable, send_request
+from ecp_rt.cli.service import ServiceUnreachable, send_request
 
 RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
 MARGIN_US = 100.0
@@ -182,8 +182,8 @@ def start_service(tmp: Path, realtime: bool) -> tuple[subprocess.Popen, Path]:
     cfg = tmp / "bench.toml"
     cfg.write_text(RELAXED)
     sock = tmp / "ctl.sock"
-    cmd = [sys.executable, "-m", "ecp_rt.cli", "serve", "--config", str(cfg), "--socket", str(sock),
-           "--log-dir", str(tmp / "runs"), "--foxglove", str(FOXGLOVE_PORT),
+    cmd = [sys.executable, "-m", "ecp_rt.cli.main", "serve", "--config", str(cfg), "--socket",
+    str(sock), "--log-dir", str(tmp / "runs"), "--foxglove", str(FOXGLOVE_PORT),
            *(["--realtime"] if realtime else [])]  # fmt: skip
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     end = time.monotonic() + 60

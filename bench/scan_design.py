@@ -18,8 +18,10 @@ import json
 import multiprocessing as mp
 
 from ecp_rt.config import load_config
-from ecp_rt.design import design_from_config
-from ecp_rt.scenarios import SCENARIOS, make_controller, metrics, run_closed_loop
+from ecp_rt.control.registry import make_controller
+from ecp_rt.design.hinf import design_from_config
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.studies.scenarios import metrics, run_closed_loop
 
 PERTURBATIONS: dict[str, dict] = {
     "nominal": {},

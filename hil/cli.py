@@ -16,11 +16,11 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from ecp_rt.cliargs import jsonable as _jsonable
-from ecp_rt.cliargs import nonnegative_float as _nonnegative
+from ecp_rt.cli.args import nonnegative_float as _nonnegative
 from ecp_rt.config import load_config
 from ecp_rt.errors import EcpRtError
-from ecp_rt.realtime import set_sched_fifo
+from ecp_rt.jsonable import jsonable as _jsonable
+from ecp_rt.runtime.rt import set_sched_fifo
 from hil.faults import DIRECTIONS, FaultSettings
 from hil.rig import SerialPtyLink, SlcanPtyLink, VirtualRig
 

@@ -50,8 +50,9 @@ import can
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
-from ecp_rt.plant import SimulatedPlant, limit_switch_positions
-from ecp_rt.realtime import LatencyHistogram, set_timer_slack
+from ecp_rt.plant.simulated import SimulatedPlant, limit_switch_positions
+from ecp_rt.runtime.rt import set_timer_slack
+from ecp_rt.runtime.stats import LatencyHistogram
 from hil import fwcore
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
 from hil.fwcore import FirmwareCore

@@ -176,7 +176,7 @@ class Rig:
 def ecp_rt(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
     """``ecp-rt ARGS`` in a subprocess."""
     return subprocess.run(
-        [sys.executable, "-m", "ecp_rt.cli", *args],
+        [sys.executable, "-m", "ecp_rt.cli.main", *args],
         cwd=REPO,
         capture_output=True,
         text=True,

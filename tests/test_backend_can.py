@@ -1,4 +1,4 @@
-"""The CAN driver (ecp_rt.backends.can) on python-can's ``virtual`` bus in-process and over the
+"""The CAN driver (ecp_rt.hal.can) on python-can's ``virtual`` bus in-process and over the
 virtual rig's SLCAN adapter (``slcan`` across processes), the SLCAN emulation itself, frame budget
 and bus load, fuzzing."""
 
@@ -17,10 +17,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ecp_rt import protocol as p
-from ecp_rt.backends import can as cb
-from ecp_rt.backends.link import LinkMonitor
 from ecp_rt.config import RigConfig, load_config
-from ecp_rt.hal import BoardError, Status, make_board
+from ecp_rt.hal import can as cb
+from ecp_rt.hal.board import BoardError, Status, make_board
+from ecp_rt.hal.link import LinkMonitor
 from hil.rig import CanBusLink, VirtualRig
 from hil.slcan import SlcanAdapter
 

@@ -1,4 +1,4 @@
-"""The serial driver (ecp_rt.backends.serial): status mapping, link supervision, handshake checks,
+"""The serial driver (ecp_rt.hal.serial): status mapping, link supervision, handshake checks,
 the HAL lifecycle against the real firmware core (in-process, and on the virtual rig's
 pseudo-terminal), fuzzing."""
 
@@ -16,10 +16,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ecp_rt import protocol as p
-from ecp_rt.backends import link as lb
-from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
-from ecp_rt.hal import ZERO_CART1, BoardError, Status, Units, make_board
+from ecp_rt.hal import link as lb
+from ecp_rt.hal import serial as sb
+from ecp_rt.hal.board import ZERO_CART1, BoardError, Status, Units, make_board
 from hil.rig import SerialPtyLink, VirtualRig
 
 CFG = load_config()

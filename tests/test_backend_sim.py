@@ -7,13 +7,13 @@ import time
 
 import pytest
 
-from ecp_rt.backends import sim
-from ecp_rt.backends.sim import SimBoard
-from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.config import load_config
 from ecp_rt.errors import EcpRtError
-from ecp_rt.hal import ZERO_CART2, Board, BoardError, Status, make_board
-from ecp_rt.plant import SimulatedPlant
+from ecp_rt.hal import sim
+from ecp_rt.hal.board import ZERO_CART2, Board, BoardError, Status, make_board
+from ecp_rt.hal.clock import MonotonicClock, VirtualClock
+from ecp_rt.hal.sim import SimBoard
+from ecp_rt.plant.simulated import SimulatedPlant
 
 CFG = load_config()
 DT = 1.0 / CFG.rate_hz

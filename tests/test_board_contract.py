@@ -2,11 +2,11 @@
 virtual rig (the firmware core behind a pseudo-terminal) and CAN on python-can's virtual bus (the
 firmware core behind the bus), in the spirit of python-can's back-to-back tests.
 
-What a :class:`~ecp_rt.hal.Board` must do, through the HAL only: open with the amplifier off, the
-configured limits in force, enable and disable, the force clamp, the watchdog trip and its latching
-until an explicit enable, the e-stop, zeroing, travel limits and limit switches refusing force
-further in, and close. Sample counts are given with a tolerance of a sample or two where a link adds
-its one sample of command delay.
+What a :class:`~ecp_rt.hal.board.Board` must do, through the HAL only: open with the amplifier off,
+the configured limits in force, enable and disable, the force clamp, the watchdog trip and its
+latching until an explicit enable, the e-stop, zeroing, travel limits and limit switches refusing
+force further in, and close. Sample counts are given with a tolerance of a sample or two where a
+link adds its one sample of command delay.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from typing import Any
 import can
 import pytest
 
-from ecp_rt.backends.can import CanBoard
-from ecp_rt.backends.serial import SerialBoard
-from ecp_rt.backends.sim import SimBoard
-from ecp_rt.clock import VirtualClock
 from ecp_rt.config import RigConfig, load_config
-from ecp_rt.hal import ZERO_CART2, Board, BoardError, BoardSample, Status
+from ecp_rt.hal.board import ZERO_CART2, Board, BoardError, BoardSample, Status
+from ecp_rt.hal.can import CanBoard
+from ecp_rt.hal.clock import VirtualClock
+from ecp_rt.hal.serial import SerialBoard
+from ecp_rt.hal.sim import SimBoard
 from hil.rig import CanBusLink, SerialPtyLink, VirtualRig
 
 KINDS = ["sim", "serial", "can"]

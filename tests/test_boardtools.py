@@ -1,5 +1,5 @@
-"""``ecp-rt status`` and ``ecp-rt zero`` (ecp_rt.boardtools) on the sim board; over the serial pty
-in test_hil.py."""
+"""``ecp-rt status`` and ``ecp-rt zero`` (ecp_rt.hal.boardtools) on the sim board; over the serial
+pty in test_hil.py."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import sys
 import pytest
 from hil_support import REPO
 
-from ecp_rt.boardtools import BoardReport, board_status, status_names, zero_encoders
 from ecp_rt.config import load_config
-from ecp_rt.hal import BoardError, Status
+from ecp_rt.hal.board import BoardError, Status
+from ecp_rt.hal.boardtools import BoardReport, board_status, status_names, zero_encoders
 
 CFG = load_config()
 
@@ -59,7 +59,7 @@ def test_status_names() -> None:
 @pytest.mark.hardware_like
 def test_sigterm_ends_an_open_ended_watch_cleanly() -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", "status", "--watch", "--json"],
+        [sys.executable, "-m", "ecp_rt.cli.main", "status", "--watch", "--json"],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 
 
 def run_cli(capsys, *argv):
@@ -93,12 +93,12 @@ def test_report_refuses_an_unwritable_output_before_computing(
 ):
     """``report -o`` checks its file before the experiments run (minutes with the population), not
     when it writes the table."""
-    import ecp_rt.report
+    import ecp_rt.studies.report
 
     def no_report(*args, **kwargs):
         raise AssertionError("the report was computed before its output was checked")
 
-    monkeypatch.setattr(ecp_rt.report, "build_report", no_report)
+    monkeypatch.setattr(ecp_rt.studies.report, "build_report", no_report)
     (tmp_path / "file").write_text("")
     target = output.format(dir=tmp_path, file=tmp_path / "file")
     code, out, err = run_cli(capsys, "report", "-o", target)
@@ -109,7 +109,7 @@ def test_report_refuses_an_unwritable_output_before_computing(
 def test_the_output_check_changes_nothing(tmp_path):
     """An existing file keeps its content (whether it may be replaced is each command's policy), a
     new one is not left behind, and the reasons are the system's."""
-    from ecp_rt.cliargs import check_output_file
+    from ecp_rt.cli.args import check_output_file
     from ecp_rt.errors import OutputError
 
     old = tmp_path / "old.md"
@@ -194,7 +194,7 @@ def test_sim_compare_overlays_controllers(capsys, tmp_path):
 )
 def test_user_mistakes_give_one_line_and_no_traceback(argv, code, needle):
     proc = subprocess.run(
-        [sys.executable, "-m", "ecp_rt.cli", *argv], capture_output=True, text=True
+        [sys.executable, "-m", "ecp_rt.cli.main", *argv], capture_output=True, text=True
     )
     assert proc.returncode == code
     assert needle in proc.stderr
@@ -205,7 +205,7 @@ def test_bad_config_value_names_key_and_file(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[plant]\nm1 = -1.0\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "ecp_rt.cli", "sim", "--config", str(cfg)],
+        [sys.executable, "-m", "ecp_rt.cli.main", "sim", "--config", str(cfg)],
         capture_output=True,
         text=True,
     )
@@ -275,7 +275,7 @@ def test_sim_human_output_is_a_table_with_units(capsys):
 
 def test_sim_help_defines_the_metrics():
     proc = subprocess.run(
-        [sys.executable, "-m", "ecp_rt.cli", "sim", "--help"], capture_output=True, text=True
+        [sys.executable, "-m", "ecp_rt.cli.main", "sim", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0
     for text in ("rms_error_m      RMS of x4 over t >= 5 s", "settling_time_s", "0.5 mm"):

@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 from hil_support import RELAXED, REPO, Rig
 
-from ecp_rt.logread import open_log
+from ecp_rt.log.reader import open_log
 
 GUIDE = REPO / "docs" / "commissioning.md"
 PORT = "/dev/ttyACM0"

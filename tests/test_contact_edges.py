@@ -1,11 +1,11 @@
-"""The contact edges learned from cart 2's starts (ecp_rt/contact_edges.py)."""
+"""The contact edges learned from cart 2's starts (ecp_rt/control/contact_edges.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from ecp_rt.contact_edges import ContactEdges, EdgeLearning
+from ecp_rt.control.contact_edges import ContactEdges, EdgeLearning
 
 LOWER, UPPER = -0.015, -0.005  # m of deflection y1 - y2: the nominal rig's edges
 BREAKAWAY = 5e-4  # m, Fc2 / k

@@ -6,8 +6,8 @@ import pytest
 import scipy.signal as sig
 
 from ecp_rt.config import PAPER_STRUCTURE, load_config
-from ecp_rt.control import HinfController, PIController, zoh_discretize
-from ecp_rt.design import design_from_config
+from ecp_rt.control.controllers import HinfController, PIController, zoh_discretize
+from ecp_rt.design.hinf import design_from_config
 from ecp_rt.sweep.runner import run_one
 from ecp_rt.sweep.spec import RunSpec
 
@@ -166,7 +166,7 @@ def test_filter_init_from_measurement_is_bumpless(cfg):
 def test_pid_law_velocity_filter_and_anti_windup(cfg):
     import math
 
-    from ecp_rt.control import PIDController
+    from ecp_rt.control.controllers import PIDController
 
     pid_cfg = cfg.with_overrides(
         {"pid": {"kp": 100.0, "ki": 10.0, "kd": 5.0, "velocity_filter_hz": 20.0}}
@@ -265,7 +265,7 @@ def test_the_soft_start_begins_at_cart_2_and_feeds_the_path_forward(cfg):
     assert first.tau == 0.0  # on the reference, the filter at zero: nothing to correct
     # the same errors to the reference with and without the path's motion: the forces differ by
     # the feed-forward of the path, (m1 + m2) a + (sigma1 + sigma2) v
-    from ecp_rt.reference import SoftStart
+    from ecp_rt.control.reference import SoftStart
 
     point = SoftStart(-0.02, 1.0).at(1e-3)
     still = HinfController(design, ramp)

@@ -15,16 +15,17 @@ from pathlib import Path
 
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.config import PAPER_STRUCTURE, load_config
-from ecp_rt.daemon import default_log_path
-from ecp_rt.hal import Status
-from ecp_rt.logread import open_log
-from ecp_rt.mcaplog import McapLogger
-from ecp_rt.plant import SimulatedPlant
-from ecp_rt.replay import replay
-from ecp_rt.runlog import logged_config
-from ecp_rt.scenarios import SCENARIOS, make_controller
+from ecp_rt.control.registry import make_controller
+from ecp_rt.hal.board import Status
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.replay import replay
+from ecp_rt.log.runlog import logged_config
+from ecp_rt.log.writer import McapLogger
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.plant.simulated import SimulatedPlant
+from ecp_rt.runtime.run import default_log_path
 
 # Real-time runs on a shared VM see host stalls of up to ~20 ms (20 missed deadlines at 1 kHz):
 # these tests are about signals and logs, so they do not let the overrun policy end the run.
@@ -41,7 +42,7 @@ def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict |
 
 def ecp_rt(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", *args],
+        [sys.executable, "-m", "ecp_rt.cli.main", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -214,7 +215,7 @@ def test_status_line_on_a_terminal(tmp_path: Path) -> None:
 
     cfg = tmp_path / "tolerant.toml"
     cfg.write_text(TOLERANT)
-    run_0_6_s = [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "0.6", "--no-log"]
+    run_0_6_s = [sys.executable, "-m", "ecp_rt.cli.main", "run", "--duration", "0.6", "--no-log"]
     for extra, want in (([], True), (["--json"], False)):
         master, slave = pty.openpty()
         proc = subprocess.Popen(

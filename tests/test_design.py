@@ -8,16 +8,16 @@ import pytest
 import scipy.linalg as sla
 
 from ecp_rt.config import load_config
-from ecp_rt.design import (
+from ecp_rt.design.hinf import (
     InfeasibleGamma,
     design_from_config,
     design_model,
     gamma_min,
     solve_riccatis,
 )
+from ecp_rt.design.riccati import RiccatiError, solve_stabilizing_care
 from ecp_rt.errors import DesignError
-from ecp_rt.report import paper_design_model as paper_model
-from ecp_rt.riccati import RiccatiError, solve_stabilizing_care
+from ecp_rt.studies.report import paper_design_model as paper_model
 
 
 @pytest.fixture(scope="module")

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecp_rt.cli import main
-from ecp_rt.export import COLUMNS, CSV_COLUMNS, ECP_COLUMNS, ECP_HEADER, FORMATS, _row
-from ecp_rt.hal import Units
-from ecp_rt.logread import open_log
-from ecp_rt.mcaplog import McapLogger
-from ecp_rt.runlog import logged_config
+from ecp_rt.cli.main import main
+from ecp_rt.hal.board import Units
+from ecp_rt.log.export import COLUMNS, CSV_COLUMNS, ECP_COLUMNS, ECP_HEADER, FORMATS, _row
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.runlog import logged_config
+from ecp_rt.log.writer import McapLogger
 
 
 @pytest.fixture(scope="module")

@@ -23,9 +23,9 @@ from hil_support import ecp_rt
 from spec_board import Script, SpecBoard
 
 from ecp_rt import protocol as p
-from ecp_rt.backends.link import LINK_ERROR_BURST
-from ecp_rt.daemon import RunOptions, run_daemon
-from ecp_rt.logread import open_log
+from ecp_rt.hal.link import LINK_ERROR_BURST
+from ecp_rt.log.reader import open_log
+from ecp_rt.runtime.run import RunOptions, run_daemon
 
 S, F, In = p.Status, p.Fault, p.Input
 LINKS = ["serial", "can", "slcan"]
@@ -298,7 +298,7 @@ def test_sigterm_while_starting_is_a_clean_stop(tmp_path: Path) -> None:
     from hil_support import REPO
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", "run", "--duration", "5", "--json", "--no-log"],
+        [sys.executable, "-m", "ecp_rt.cli.main", "run", "--duration", "5", "--json", "--no-log"],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -347,10 +347,10 @@ def test_lost_link_still_sends_disable_and_estop(link: str) -> None:
     import can
     import serial
 
-    from ecp_rt.backends import can as cb
-    from ecp_rt.backends import serial as sb
     from ecp_rt.config import load_config
-    from ecp_rt.hal import BoardError
+    from ecp_rt.hal import can as cb
+    from ecp_rt.hal import serial as sb
+    from ecp_rt.hal.board import BoardError
 
     cfg = load_config()
     with SpecBoard(link) as spec:

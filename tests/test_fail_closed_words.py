@@ -16,12 +16,12 @@ from spec_board import Script, SpecBoard, SpecPort
 from test_loop import ListLogger
 
 from ecp_rt import protocol as p
-from ecp_rt.backends import serial as sb
-from ecp_rt.clock import MonotonicClock
 from ecp_rt.config import load_config
-from ecp_rt.loop import ControlLoop, LoopSettings
-from ecp_rt.scenarios import make_controller
-from ecp_rt.stop import SAFETY_STOPS, StopKind
+from ecp_rt.control.registry import make_controller
+from ecp_rt.hal import serial as sb
+from ecp_rt.hal.clock import MonotonicClock
+from ecp_rt.runtime.loop import ControlLoop, LoopSettings
+from ecp_rt.runtime.stop import SAFETY_STOPS, StopKind
 
 S = p.Status
 CFG = load_config().with_overrides({"loop": {"max_consecutive_overruns": 10**9}}, "test")

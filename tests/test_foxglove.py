@@ -27,11 +27,11 @@ from typing import Any
 import pytest
 import websockets
 
-from ecp_rt.cli_service import send_request
+from ecp_rt.cli.service import send_request
 from ecp_rt.config import load_config
 from ecp_rt.errors import UsageError
-from ecp_rt.logread import open_log
-from ecp_rt.sample import Sample
+from ecp_rt.log.reader import open_log
+from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.foxglove_bridge import (
     SAMPLE_FIELDS,
     SUBPROTOCOL,
@@ -286,8 +286,8 @@ def foxglove_service(tmp_path: Path) -> Iterator[tuple[Path, Path, int, Path]]:
     sock, port, cfg, logs = short / "ctl.sock", free_port(), tmp_path / "t.toml", tmp_path / "runs"
     cfg.write_text(TOLERANT)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(sock), "--config", str(cfg),
-         "--log-dir", str(logs), "--foxglove", str(port), "--telemetry-rate", "100"],
+        [sys.executable, "-m", "ecp_rt.cli.main", "serve", "--socket", str(sock), "--config",
+        str(cfg), "--log-dir", str(logs), "--foxglove", str(port), "--telemetry-rate", "100"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:

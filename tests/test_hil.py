@@ -16,11 +16,12 @@ from pathlib import Path
 import pytest
 from hil_support import RELAXED, REPO, Rig, ecp_rt, write_config
 
-from ecp_rt.backends import serial as sb
 from ecp_rt.config import load_config
-from ecp_rt.hal import Status
-from ecp_rt.logread import open_log
-from ecp_rt.scenarios import SETTLING_BAND_M, make_controller
+from ecp_rt.control.registry import make_controller
+from ecp_rt.hal import serial as sb
+from ecp_rt.hal.board import Status
+from ecp_rt.log.reader import open_log
+from ecp_rt.studies.scenarios import SETTLING_BAND_M
 from hil.faults import FaultSettings, FrameFaults, flip_bit, garble_slcan_line, truncate_can
 
 RT = ("--realtime", "20")  # SCHED_FIFO for the rig where permitted (an event says when it is not)
@@ -240,7 +241,7 @@ def test_sigkill_of_the_daemon_trips_the_board_watchdog(tmp_path: Path) -> None:
             [
                 sys.executable,
                 "-m",
-                "ecp_rt.cli",
+                "ecp_rt.cli.main",
                 "run",
                 "--backend",
                 "serial",
@@ -387,7 +388,7 @@ def test_corrupted_dropped_duplicated_frames_are_counted_never_acted_on() -> Non
 def test_weights_put_on_cart_1_at_run_time_change_its_mass_and_nothing_else() -> None:
     """``mass KG``: the person at the rig puts the brass weights on (or takes them off); the carts
     stay where they are and the plant then moves as one with the heavier cart 1."""
-    from ecp_rt.plant import SimulatedPlant
+    from ecp_rt.plant.simulated import SimulatedPlant
     from hil.rig import SerialPtyLink, VirtualRig
 
     cfg = load_config()

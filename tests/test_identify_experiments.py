@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.config import load_config
 from ecp_rt.ident.experiments import EXPERIMENTS
 from ecp_rt.ident.moves import MoveContext, Track
-from ecp_rt.logread import open_log
+from ecp_rt.log.reader import open_log
 
 RIG_TIME_S = 180.0  # the budget for all experiments together
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.config import load_config
 from ecp_rt.sweep.spec import load_sweep
 

@@ -14,8 +14,8 @@ from hil_support import Rig, ecp_rt, write_config
 
 from ecp_rt.config import load_config
 from ecp_rt.ident.logs import board_command
-from ecp_rt.logread import open_log
-from ecp_rt.runlog import logged_config
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.runlog import logged_config
 
 # The rig the virtual board simulates, chosen once within the spread around the defaults
 # (m1 1.30, m2 1.00, sigma01 2.0, sigma02 1.5, fc1 0.30, fc2 0.20, k 400, c 10 mm, ab 5 mm,

@@ -1,6 +1,8 @@
-"""The package's dependencies point one way: drivers below the loop, the loop below the log format's
-writer and the daemon, offline tools beside the daemon rather than on top of it. Read from the
-sources (every import statement, also those inside functions)."""
+"""The package's layers and the rules between them: imports point down (the protocol and the design
+at the bottom, the command line at the top), never sideways where a package has no business (the
+controllers never import the plant, the simulation studies never open a board). Read from the
+sources (every import statement, also those inside functions), so a future wrong-way import fails
+here."""
 
 from __future__ import annotations
 
@@ -55,7 +57,7 @@ def deps(module: str, *, top_level_only: bool = False) -> set[str]:
 
 
 def test_the_layout_is_read_correctly() -> None:
-    assert "ecp_rt.backends.link" in deps("ecp_rt.backends.serial")
+    assert "ecp_rt.hal.link" in deps("ecp_rt.hal.serial")
     assert "ecp_rt.errors" in deps("ecp_rt.config")
 
 
@@ -71,39 +73,80 @@ def test_the_protocol_stands_on_its_own() -> None:
         assert not wrong, f"{module} imports {sorted(wrong)}"
 
 
-ABOVE_THE_DRIVERS = {
-    "ecp_rt.loop",
-    "ecp_rt.daemon",
-    "ecp_rt.mcaplog",
-    "ecp_rt.logread",
-    "ecp_rt.replay",
-    "ecp_rt.runlog",
-    "ecp_rt.scenarios",
-    "ecp_rt.cli",
-    "ecp_rt.cli_daemon",
+def layer(module: str) -> str:
+    """The package a module belongs to (``ecp_rt.hal.serial`` -> ``hal``); a top-level module
+    (``errors``, ``config``, ``jsonable``) is its own."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+LAYERS = ("protocol", "design", "control", "plant", "hal", "runtime", "log", "ident", "sweep")
+LAYERS += ("studies", "service", "cli")
+# What each package must never import: the floors above it, and its neighbours that are not its
+# business (the controllers never see the plant they control; the simulation studies never open a
+# board). The top-level modules (errors, config, jsonable) are the ground floor.
+FORBIDDEN: dict[str, set[str]] = {
+    "protocol": set(LAYERS) - {"protocol"},
+    "design": set(LAYERS) - {"design"},
+    "control": set(LAYERS) - {"control", "design"},
+    "plant": set(LAYERS) - {"plant", "design"},
+    "hal": {"control", "runtime", "log", "ident", "sweep", "studies", "service", "cli"},
+    "runtime": {"ident", "sweep", "studies", "service", "cli"},
+    "log": {"ident", "sweep", "studies", "service", "cli"},
+    "ident": {"sweep", "service", "cli"},
+    "sweep": {"hal", "runtime", "log", "ident", "service", "cli"},
+    "studies": {"hal", "runtime", "log", "ident", "service", "cli"},
+    "service": {"ident", "sweep", "studies", "cli"},
+    "cli": set(),
 }
+GROUND = {"ecp_rt.errors", "ecp_rt.config", "ecp_rt.jsonable"}
 
 
-@pytest.mark.parametrize("module", sorted(m for m in MODULES if m.startswith("ecp_rt.backends.")))
-def test_drivers_sit_below_the_loop_and_the_log(module: str) -> None:
-    assert not deps(module) & ABOVE_THE_DRIVERS, sorted(deps(module) & ABOVE_THE_DRIVERS)
+def test_every_package_has_its_rule() -> None:
+    packages = {layer(m) for m in MODULES if m.count(".") >= 1} - {"data"}
+    assert packages == set(FORBIDDEN) | {m.split(".")[1] for m in GROUND}
+
+
+@pytest.mark.parametrize("module", sorted(m for m in MODULES if m.count(".") >= 2))
+def test_imports_point_down_the_layers(module: str) -> None:
+    wrong = {d for d in deps(module) if d.count(".") and layer(d) in FORBIDDEN[layer(module)]}
+    assert not wrong, f"{module} imports {sorted(wrong)}"
+
+
+@pytest.mark.parametrize("module", sorted(GROUND))
+def test_the_ground_floor_imports_only_the_ground_floor(module: str) -> None:
+    assert deps(module) <= GROUND, sorted(deps(module) - GROUND)
+
+
+def test_the_real_time_core_knows_neither_the_log_format_nor_the_assembly() -> None:
+    """The loop, its stops, commands and records are below the log; only the run's assembly
+    (``runtime.run``) puts a loop and a log writer together."""
+    for module in (m for m in MODULES if layer(m) == "runtime" and m != "ecp_rt.runtime.run"):
+        wrong = {d for d in deps(module) if layer(d) == "log" or d == "ecp_rt.runtime.run"}
+        assert not wrong, f"{module} imports {sorted(wrong)}"
+    for module in (m for m in MODULES if layer(m) == "log"):
+        assert "ecp_rt.runtime.run" not in deps(module), module
 
 
 def test_serial_and_can_share_link_not_each_other() -> None:
-    assert "ecp_rt.backends.serial" not in deps("ecp_rt.backends.can")
-    assert "ecp_rt.backends.can" not in deps("ecp_rt.backends.serial")
-    assert "ecp_rt.backends.link" in deps("ecp_rt.backends.can")
+    assert "ecp_rt.hal.serial" not in deps("ecp_rt.hal.can")
+    assert "ecp_rt.hal.can" not in deps("ecp_rt.hal.serial")
+    assert "ecp_rt.hal.link" in deps("ecp_rt.hal.can")
 
 
 def test_the_loop_knows_the_sample_record_not_the_log_format() -> None:
-    assert "ecp_rt.sample" in deps("ecp_rt.loop")
-    banned = {"ecp_rt.mcaplog", "ecp_rt.logread", "ecp_rt.daemon", "ecp_rt.cli"}
-    assert not deps("ecp_rt.loop") & banned
+    assert "ecp_rt.runtime.sample" in deps("ecp_rt.runtime.loop")
 
 
-@pytest.mark.parametrize("module", ["ecp_rt.replay", "ecp_rt.runlog", "ecp_rt.logread"])
-def test_offline_tools_do_not_import_the_live_daemon(module: str) -> None:
-    assert not deps(module) & {"ecp_rt.daemon", "ecp_rt.cli", "ecp_rt.cli_daemon"}
+def test_controllers_are_built_in_one_place() -> None:
+    """Only the registry constructs a controller by name; the run, the service, replay, sweeps
+    and studies ask it."""
+    for module, path in MODULES.items():
+        if module == "ecp_rt.control.registry":
+            continue
+        text = path.read_text()
+        for cls in ("HinfController(", "PIDController(", "PIController("):
+            assert f"= {cls}" not in text and f"return {cls}" not in text, (module, cls)
 
 
 def test_no_import_cycles_at_module_level() -> None:

@@ -1,5 +1,5 @@
 """MCAP run-log reader: clear errors, truncated files (cut, damaged, SIGKILL); the CSV writer of
-:mod:`ecp_rt.export` on its logs."""
+:mod:`ecp_rt.log.export` on its logs."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ from pathlib import Path
 import pytest
 
 from ecp_rt.errors import EcpRtError, LogError, OutputError
-from ecp_rt.export import CSV_COLUMNS, to_csv
-from ecp_rt.logread import open_log
-from ecp_rt.mcaplog import McapLogger
-from ecp_rt.sample import Sample
+from ecp_rt.log.export import CSV_COLUMNS, to_csv
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.writer import McapLogger
+from ecp_rt.runtime.sample import Sample
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -167,8 +167,8 @@ WRITER_SCRIPT = (
         """
     import math, sys, time
     sys.path.insert(0, sys.argv[2])
-    from ecp_rt.mcaplog import McapLogger
-    from ecp_rt.sample import Sample
+    from ecp_rt.log.writer import McapLogger
+    from ecp_rt.runtime.sample import Sample
     """
     )
     + inspect.getsource(make_sample)

@@ -16,16 +16,17 @@ from typing import Any
 import pytest
 
 from ecp_rt import realtime as realtime_mod
-from ecp_rt.backends.sim import SimBoard
-from ecp_rt.clock import MonotonicClock, VirtualClock
 from ecp_rt.config import load_config
-from ecp_rt.control import ControlOutput, PIController
+from ecp_rt.control.controllers import ControlOutput, PIController
 from ecp_rt.errors import ConfigError
-from ecp_rt.hal import BoardError, BoardSample, Status
-from ecp_rt.loop import ControlLoop, LoopSettings, guard_force
-from ecp_rt.realtime import LatencyHistogram, apply_realtime
-from ecp_rt.sample import Sample
-from ecp_rt.stop import StopFlag, StopKind, StopReason
+from ecp_rt.hal.board import BoardError, BoardSample, Status
+from ecp_rt.hal.clock import MonotonicClock, VirtualClock
+from ecp_rt.hal.sim import SimBoard
+from ecp_rt.runtime.loop import ControlLoop, LoopSettings, guard_force
+from ecp_rt.runtime.rt import apply_realtime
+from ecp_rt.runtime.sample import Sample
+from ecp_rt.runtime.stats import LatencyHistogram
+from ecp_rt.runtime.stop import StopFlag, StopKind, StopReason
 
 CFG = load_config()
 PERIOD = 1.0 / CFG.rate_hz
@@ -514,15 +515,15 @@ def test_gil_switch_interval_is_set_in_real_time_runs_and_restored() -> None:
 
 def test_enable_grace_comes_from_the_config() -> None:
     from ecp_rt.config import load_config
-    from ecp_rt.loop import LoopSettings
+    from ecp_rt.runtime.loop import LoopSettings
 
     cfg = load_config().with_overrides({"loop": {"enable_grace_s": 0.25}})
     assert LoopSettings.from_config(cfg).enable_grace_s == 0.25
 
 
 def test_queued_changes_are_applied_at_a_cycle_boundary_and_logged() -> None:
-    from ecp_rt.commands import LoopCommands
-    from ecp_rt.trajectory import move
+    from ecp_rt.control.trajectory import move
+    from ecp_rt.runtime.commands import LoopCommands
 
     commands = LoopCommands()
     pid = PIController(CFG)

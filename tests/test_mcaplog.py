@@ -14,9 +14,10 @@ import pytest
 from mcap.reader import make_reader
 
 from ecp_rt.errors import EcpRtError, LogError
-from ecp_rt.logread import decode_array, open_log
-from ecp_rt.mcaplog import SAMPLE_RECORD_BYTES, McapLogger, encode_array
-from ecp_rt.sample import SAMPLE_STRUCT, SAMPLE_STRUCT_V1, Sample, pack_sample, unpack_sample
+from ecp_rt.log.reader import decode_array, open_log
+from ecp_rt.log.schema import SAMPLE_STRUCT, SAMPLE_STRUCT_V1, pack_sample, unpack_sample
+from ecp_rt.log.writer import SAMPLE_RECORD_BYTES, McapLogger, encode_array
+from ecp_rt.runtime.sample import Sample
 
 COUNTS_PER_M = 226_600.0
 

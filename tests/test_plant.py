@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from ecp_rt import model
 from ecp_rt.config import load_config
-from ecp_rt.plant import PlantEvent, SimulatedPlant
+from ecp_rt.design import model
+from ecp_rt.plant.simulated import PlantEvent, SimulatedPlant
 
 BASE = load_config()
 

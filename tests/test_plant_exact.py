@@ -1,4 +1,4 @@
-"""The exact one-period steps of the plant (ecp_rt.plant_exact) against its located sub-steps:
+"""The exact one-period steps of the plant (ecp_rt.plant.exact) against its located sub-steps:
 the same events in the same order, the same trajectories, on the nominal rig and on a population
 of rigs; a sinusoidal disturbance integrated exactly."""
 
@@ -11,9 +11,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from ecp_rt.config import PAPER_STRUCTURE, RigConfig, load_config
-from ecp_rt.plant import SimulatedPlant
-from ecp_rt.plant_exact import ExactModes, SinusoidalDisturbance
-from ecp_rt.scenarios import SCENARIOS, make_controller
+from ecp_rt.control.registry import make_controller
+from ecp_rt.plant.exact import ExactModes, SinusoidalDisturbance
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.plant.simulated import SimulatedPlant
 
 BASE = load_config().with_overrides(PAPER_STRUCTURE)  # the controller these runs were checked with
 

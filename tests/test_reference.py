@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ecp_rt.reference import AT_REST, SoftStart, minimum_jerk
+from ecp_rt.control.reference import AT_REST, SoftStart, minimum_jerk
 
 
 def test_minimum_jerk_starts_and_ends_at_rest() -> None:

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.errors import LogError
-from ecp_rt.logread import decode_array, open_log
-from ecp_rt.mcaplog import McapLogger, encode_array
-from ecp_rt.replay import replay
-from ecp_rt.runlog import coefficients_from_log, design_from_log, logged_config
+from ecp_rt.log.reader import decode_array, open_log
+from ecp_rt.log.replay import replay
+from ecp_rt.log.runlog import coefficients_from_log, design_from_log, logged_config
+from ecp_rt.log.writer import McapLogger, encode_array
 
 
 def fast_run(path: Path, *extra: str) -> None:
@@ -108,7 +108,7 @@ def test_replay_steps_on_the_logged_filter_not_a_recomputed_one(
 ) -> None:
     """A machine whose matrix exponential rounds differently (simulated by nudging it) still replays
     exactly."""
-    import ecp_rt.control as control
+    import ecp_rt.control.controllers as control
 
     exact_zoh = control.zoh_discretize
     monkeypatch.setattr(

@@ -12,15 +12,10 @@ import numpy as np
 import pytest
 
 from ecp_rt.config import PAPER_STRUCTURE, load_config
-from ecp_rt.design import design_from_config
-from ecp_rt.scenarios import (
-    SCENARIOS,
-    make_controller,
-    metrics,
-    run_closed_loop,
-    settling_time,
-    simulate,
-)
+from ecp_rt.control.registry import make_controller
+from ecp_rt.design.hinf import design_from_config
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.studies.scenarios import metrics, run_closed_loop, settling_time, simulate
 from ecp_rt.sweep.metrics import run_metrics
 
 pytestmark = pytest.mark.slow

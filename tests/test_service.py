@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from ecp_rt.cli_service import send_request
+from ecp_rt.cli.service import send_request
 from ecp_rt.config import load_config
-from ecp_rt.logread import open_log
-from ecp_rt.replay import replay
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.replay import replay
 
 # a loaded shared VM misses deadlines now and then: these tests are about the service, not timing
 TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n[board]\nwatchdog_timeout_s = 0.5\n"
@@ -28,7 +28,7 @@ TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n[board]\nwatchdog_timeout
 
 def ctl(sock: Path, *args: str) -> tuple[int, dict]:
     p = subprocess.run(
-        [sys.executable, "-m", "ecp_rt.cli", "ctl", *args, "--socket", str(sock), "--json"],
+        [sys.executable, "-m", "ecp_rt.cli.main", "ctl", *args, "--socket", str(sock), "--json"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -60,8 +60,8 @@ def start_serve(
     cfg.write_text(config)
     logs = tmp_path / "runs"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(sock), "--config", str(cfg),
-         "--log-dir", str(logs), *extra],
+        [sys.executable, "-m", "ecp_rt.cli.main", "serve", "--socket", str(sock), "--config",
+        str(cfg), "--log-dir", str(logs), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -273,7 +273,7 @@ def test_serve_under_systemd_notifies_ready_watchdog_stopping(tmp_path: Path) ->
     env = {**os.environ, "NOTIFY_SOCKET": str(short / "notify"), "WATCHDOG_USEC": "400000",
            "JOURNAL_STREAM": "8:1234"}  # fmt: skip
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecp_rt.cli", "serve", "--socket", str(short / "ctl.sock"),
+        [sys.executable, "-m", "ecp_rt.cli.main", "serve", "--socket", str(short / "ctl.sock"),
          "--config", str(cfg), "--log-dir", str(tmp_path / "runs")],
         env=env, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip

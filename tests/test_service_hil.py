@@ -13,7 +13,7 @@ import pytest
 from hil_support import RELAXED, Rig
 
 from ecp_rt.config import load_config
-from ecp_rt.logread import open_log
+from ecp_rt.log.reader import open_log
 from tests.test_service import ctl, start_serve, stop_serve, wait_for_state
 
 TIMEOUTS = RELAXED.replace("link_timeout_s = 0.25", "link_timeout_s = 0.1")

@@ -9,13 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.config import load_config
-from ecp_rt.hal import Units
-from ecp_rt.logread import open_log
-from ecp_rt.plant import SimulatedPlant
-from ecp_rt.scenarios import SCENARIOS, make_controller, metrics, run_closed_loop
-from ecp_rt.simplant import load_sim_plant
+from ecp_rt.control.registry import make_controller
+from ecp_rt.hal.board import Units
+from ecp_rt.log.reader import open_log
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.plant.sim_plant import load_sim_plant
+from ecp_rt.plant.simulated import SimulatedPlant
+from ecp_rt.studies.scenarios import metrics, run_closed_loop
 
 AT_REST = [0.0, 0.0, 0.0, 0.0, 0.0]  # cart 1 free in the centre of the gap, both at rest
 

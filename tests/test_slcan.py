@@ -1,4 +1,4 @@
-"""ecp-rt's SLCAN bus (ecp_rt.backends.slcan): the strict line parser, noise on the adapter's serial
+"""ecp-rt's SLCAN bus (ecp_rt.hal.slcan): the strict line parser, noise on the adapter's serial
 side, and a run over the virtual rig's SLCAN adapter that goes on through noise bytes, counting
 them."""
 
@@ -11,10 +11,10 @@ from collections.abc import Iterator
 import pytest
 from hil_support import Rig
 
-from ecp_rt.backends import can as cb
-from ecp_rt.backends.slcan import SlcanBus, SlcanLineError, parse_line
 from ecp_rt.config import load_config
-from ecp_rt.hal import Status
+from ecp_rt.hal import can as cb
+from ecp_rt.hal.board import Status
+from ecp_rt.hal.slcan import SlcanBus, SlcanLineError, parse_line
 
 CFG = load_config()
 # the noise test's board: a watchdog and link timeout that ride over a loaded machine's stalls

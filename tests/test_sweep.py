@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.sweep.engine import SchedulerError, execute
 from ecp_rt.sweep.metrics import run_metrics
 from ecp_rt.sweep.runner import run_one
@@ -157,7 +157,9 @@ def test_bad_input_on_the_command_line_is_one_line_exit_2(tmp_path: Path) -> Non
     bad = write(tmp_path, '[vary]\n"plant.m1" = {uniform = [-1.0, 1.0]}\n')
     for argv in ([str(bad)], ["--vary", "plant.fc1=scale:1.5"], ["/nonexistent/sweep.toml"]):
         r = subprocess.run(
-            [sys.executable, "-m", "ecp_rt.cli", "sweep", *argv], capture_output=True, text=True
+            [sys.executable, "-m", "ecp_rt.cli.main", "sweep", *argv],
+            capture_output=True,
+            text=True,
         )
         assert (
             r.returncode == 2
@@ -208,7 +210,9 @@ def test_a_run_is_reproducible_and_a_failed_run_is_a_row(tmp_path: Path) -> None
 
 def test_a_nominal_run_matches_the_closed_loop_simulation(tmp_path: Path) -> None:
     from ecp_rt.config import load_config
-    from ecp_rt.scenarios import SCENARIOS, make_controller, run_closed_loop
+    from ecp_rt.control.registry import make_controller
+    from ecp_rt.plant.scenarios import SCENARIOS
+    from ecp_rt.studies.scenarios import run_closed_loop
 
     sweep = load_sweep(None, duration_s=3.0, scenarios=["perturbed"])
     (row,) = execute(sweep.runs(), jobs=1).rows

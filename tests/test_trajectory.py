@@ -1,6 +1,6 @@
-"""Reference trajectories for cart 2 (ecp_rt.trajectory): shapes, the command-line form, the checks
-before a start, and controllers that follow them (H-infinity, PID, PI), in simulation and in a
-daemon run whose log replays exactly."""
+"""Reference trajectories for cart 2 (ecp_rt.control.trajectory): shapes, the command-line form,
+the checks before a start, and controllers that follow them (H-infinity, PID, PI), in simulation
+and in a daemon run whose log replays exactly."""
 
 from __future__ import annotations
 
@@ -11,14 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecp_rt.cli import main
+from ecp_rt.cli.main import main
 from ecp_rt.config import load_config
-from ecp_rt.errors import UsageError
-from ecp_rt.logread import open_log
-from ecp_rt.replay import replay
-from ecp_rt.scenarios import SCENARIOS, make_controller, run_closed_loop
-from ecp_rt.tracking import lag_s, tracking_metrics
-from ecp_rt.trajectory import (
+from ecp_rt.control.registry import make_controller
+from ecp_rt.control.trajectory import (
     FORCE_SHARE,
     check_reference,
     chirp,
@@ -31,6 +27,12 @@ from ecp_rt.trajectory import (
     sine,
     step,
 )
+from ecp_rt.errors import UsageError
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.replay import replay
+from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.studies.scenarios import run_closed_loop
+from ecp_rt.studies.tracking import lag_s, tracking_metrics
 
 ALL = {
     "step": step(0.01, 1.0, reps=2),

@@ -11,17 +11,19 @@ margin of a limit, and never asks for more than its own force ceiling.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from ecp_rt.config import RigConfig
-from ecp_rt.control import ControlOutput
+from ecp_rt.control.controllers import Controller, ControlOutput
+from ecp_rt.control.reference import Path
 from ecp_rt.errors import UsageError
 from ecp_rt.ident.moves import BreakAway, Chirp, Dwell, Move, MoveContext, Track
-from ecp_rt.reference import Path
-from ecp_rt.stop import StopKind, StopReason
+from ecp_rt.runtime.plan import RunPlan
+from ecp_rt.runtime.stop import StopKind, StopReason
 
 TRAVEL_MARGIN_M = 0.01  # room kept from each travel limit by an experiment's plan
 VELOCITY_FILTER_HZ = 50.0  # corner of cart 1's velocity estimate
@@ -197,6 +199,33 @@ def plan_steps(added_mass_kg: float = RECOMMENDED_ADDED_MASS_KG) -> list[PlanSte
         )
     )
     return steps
+
+
+def experiment_plan(name: str, added_mass_kg: float = 0.0) -> RunPlan:
+    """The run of experiment ``name`` with ``added_mass_kg`` on cart 1, as the runtime takes it:
+    the experiment's controller, its ``experiment`` record (the definition and the added mass),
+    and on the sim board a start at rest with cart 1 in the middle of its gap (the paper's initial
+    state has the spring compressed: both carts would break away at once)."""
+    definition = experiment(name)
+    if not 0.0 <= added_mass_kg < 100.0:
+        raise UsageError(f"--added-mass-kg must be in [0, 100) kg, got {added_mass_kg!r}")
+
+    def controller(cfg: RigConfig, request_stop: Callable[[StopReason], None]) -> Controller:
+        return ExperimentController(definition, cfg, request_stop)
+
+    record = {
+        "name": definition.name,
+        "definition": json.dumps(definition.describe()),
+        "added_mass_kg": repr(added_mass_kg),
+    }
+    return RunPlan(
+        label=f"identify-{name}",
+        controller=controller,
+        metadata={"experiment": record},
+        reference_refusal="--reference is for the controllers; an experiment runs its own moves",
+        sim_x0=(0.0, 0.0, 0.0, 0.0, 0.0),
+        sim_added_mass_kg=added_mass_kg,
+    )
 
 
 def experiment(name: str) -> ExperimentDef:

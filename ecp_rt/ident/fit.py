@@ -1,10 +1,10 @@
 """The grey-box, output-error fit of the plant to identification logs (``ecp-rt identify fit``).
 
 Each segment of each log (:mod:`ecp_rt.ident.logs`: it starts with both carts at rest) is simulated
-with the project's own plant (:class:`~ecp_rt.plant.SimulatedPlant`: dead-zone backlash, Coulomb
-and viscous friction, exact steps) from the measured positions, driven by the logged amplifier
-command held over each period, with the rig's force scale and the log's added mass. The residuals
-are the measured minus simulated positions of both carts, in encoder counts;
+with the project's own plant (:class:`~ecp_rt.plant.simulated.SimulatedPlant`: dead-zone backlash,
+Coulomb and viscous friction, exact steps) from the measured positions, driven by the logged
+amplifier command held over each period, with the rig's force scale and the log's added mass. The
+residuals are the measured minus simulated positions of both carts, in encoder counts;
 ``scipy.optimize.least_squares`` (trust-region reflective, bounds, soft-L1 loss) adjusts the ten
 parameters from starting values found by closed forms (:mod:`ecp_rt.ident.starts`).
 
@@ -45,7 +45,7 @@ import scipy.stats as st
 from ecp_rt.config import RigConfig, unit_of
 from ecp_rt.ident.experiments import EXPERIMENTS
 from ecp_rt.ident.logs import ExperimentLog, IdentificationError, Segment
-from ecp_rt.plant import SimulatedPlant
+from ecp_rt.plant.simulated import SimulatedPlant
 
 PARAMS = ("m1", "m2", "sigma01", "sigma02", "fc1", "fc2", "k", "c", "ab", "force_scale")
 UNITS = {p: unit_of("plant", p) for p in PARAMS}

@@ -24,9 +24,9 @@ from scipy.signal import savgol_filter
 
 from ecp_rt.config import RigConfig
 from ecp_rt.errors import EcpRtError
-from ecp_rt.hal import Units
-from ecp_rt.logread import open_log
-from ecp_rt.runlog import logged_config
+from ecp_rt.hal.board import Units
+from ecp_rt.log.reader import open_log
+from ecp_rt.log.runlog import logged_config
 
 REST_SAMPLES = 50  # both encoders steady this long before a segment: the carts are at rest ...
 REST_COUNTS = 3  # ... each within this many counts (encoder noise)

@@ -11,7 +11,7 @@ import numpy as np
 from ecp_rt import __version__
 from ecp_rt.ident.fit import PARAMS, UNITS, FitResult, plant_config, simulate_segment
 from ecp_rt.ident.logs import ExperimentLog
-from ecp_rt.plots import output_dir, pyplot, save_figure
+from ecp_rt.studies.plots import output_dir, pyplot, save_figure
 
 
 def overlay_toml(

@@ -48,9 +48,9 @@ from foxglove.websocket import (
     StatusLevel,
 )
 
-from ecp_rt.cliargs import jsonable
 from ecp_rt.errors import UsageError
-from ecp_rt.mcaplog import (
+from ecp_rt.jsonable import jsonable
+from ecp_rt.log.writer import (
     EVENT_JSON_SCHEMA,
     EVENT_TOPIC,
     LOG_ERROR,
@@ -60,7 +60,7 @@ from ecp_rt.mcaplog import (
     SAMPLE_TOPIC,
     event_log_line,
 )
-from ecp_rt.sample import Sample
+from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.socket_server import ProtocolError
 
 STATE_TOPIC = "/state"

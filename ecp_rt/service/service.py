@@ -10,8 +10,8 @@ started it.
 
 Threads: the main thread owns the board and runs the loop; the control socket's I/O thread calls
 :meth:`Service.handle`, which only checks a request and queues it (for the main thread while idle,
-for the loop's next cycle boundary while running, :class:`~ecp_rt.commands.LoopCommands`), or
-answers from the last snapshot. Nothing on the request path waits on the loop.
+for the loop's next cycle boundary while running, :class:`~ecp_rt.runtime.commands.LoopCommands`),
+or answers from the last snapshot. Nothing on the request path waits on the loop.
 
 What may change when (as QUARC's tunable online / offline / not tunable): the set point and the
 reference online (while running); the controller and its gains between experiments; the plant
@@ -33,23 +33,23 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ecp_rt.clock import MonotonicClock
-from ecp_rt.commands import LoopCommands
 from ecp_rt.config import RigConfig, load_config
-from ecp_rt.control import Controller
-from ecp_rt.daemon import default_log_path
+from ecp_rt.control.controllers import Controller
+from ecp_rt.control.registry import CONTROLLERS
+from ecp_rt.control.trajectory import Trajectory, check_reference, move, parse_reference
 from ecp_rt.errors import EcpRtError, LogError
-from ecp_rt.hal import Board, BoardError, make_board
-from ecp_rt.loop import ControlLoop, LoopResult, LoopSettings
-from ecp_rt.mcaplog import McapLogger
-from ecp_rt.runlog import build_controller, config_metadata, design_metadata
-from ecp_rt.sample import SampleLog
-from ecp_rt.scenarios import CONTROLLERS
+from ecp_rt.hal.board import Board, BoardError, make_board
+from ecp_rt.hal.clock import MonotonicClock
+from ecp_rt.log.runlog import build_controller, config_metadata, design_metadata
+from ecp_rt.log.writer import McapLogger
+from ecp_rt.runtime.commands import LoopCommands
+from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings
+from ecp_rt.runtime.run import default_log_path
+from ecp_rt.runtime.sample import SampleLog
+from ecp_rt.runtime.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 from ecp_rt.service.socket_server import ProtocolError, Reply
 from ecp_rt.service.systemd import say
 from ecp_rt.service.telemetry import Telemetry, TelemetryTee, decimation_for, idle_sample
-from ecp_rt.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
-from ecp_rt.trajectory import Trajectory, check_reference, move, parse_reference
 
 IDLE, ARMED, RUNNING, FAULT = "idle", "armed", "running", "fault"
 COMMANDS = ("status", "start", "stop", "estop", "clear", "set", "reference", "controller", "wait")

@@ -39,7 +39,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, TypeAlias
 
-from ecp_rt.cliargs import jsonable
+from ecp_rt.jsonable import jsonable
 
 PROTOCOL_VERSION = 1
 MAX_LINE_BYTES = 65536

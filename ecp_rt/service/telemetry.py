@@ -12,8 +12,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
-from ecp_rt.hal import BoardSample
-from ecp_rt.sample import Sample, SampleLog
+from ecp_rt.hal.board import BoardSample
+from ecp_rt.runtime.sample import Sample, SampleLog
 
 _NAN2 = (math.nan, math.nan)
 _NAN5 = (math.nan,) * 5

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ecp_rt.plots import output_dir, pyplot, save_figure
+from ecp_rt.studies.plots import output_dir, pyplot, save_figure
 from ecp_rt.sweep.engine import SweepResult
 from ecp_rt.sweep.spec import Sweep
 from ecp_rt.sweep.table import param_column

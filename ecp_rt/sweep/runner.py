@@ -12,9 +12,10 @@ from typing import Any
 import numpy as np
 
 from ecp_rt.config import RigConfig, config_from_dict
-from ecp_rt.control import Controller
-from ecp_rt.design import HinfDesign, design_from_config
-from ecp_rt.scenarios import make_controller, simulate
+from ecp_rt.control.controllers import Controller
+from ecp_rt.control.registry import make_controller
+from ecp_rt.design.hinf import HinfDesign, design_from_config
+from ecp_rt.studies.scenarios import simulate
 from ecp_rt.sweep.metrics import RunMetrics, run_metrics
 from ecp_rt.sweep.spec import RunSpec, controller_config, rig_config
 

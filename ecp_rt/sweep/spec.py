@@ -47,8 +47,9 @@ from typing import Any
 import numpy as np
 
 from ecp_rt.config import SCHEMA, RigConfig, config_from_dict, load_config, unit_of
+from ecp_rt.control.registry import CONTROLLERS
 from ecp_rt.errors import ConfigError, EcpRtError
-from ecp_rt.scenarios import CONTROLLERS, SCENARIOS
+from ecp_rt.plant.scenarios import SCENARIOS
 
 RIG_ONLY_SECTIONS = frozenset({"plant", "simulation", "initial", "encoder", "start"})
 # pseudo-keys of the initial state of carts at rest: name -> unit

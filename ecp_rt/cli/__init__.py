@@ -1,0 +1,1 @@
+"""The command lines: ``ecp-rt`` and its subcommands, argument types, output helpers."""

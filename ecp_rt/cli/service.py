@@ -1,0 +1,265 @@
+"""``ecp-rt serve`` (the daemon as a service) and ``ecp-rt ctl`` (its client over the control
+socket)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+from ecp_rt.errors import EcpRtError, UsageError
+
+EXIT_REFUSED = 2
+EXIT_UNREACHABLE = 5
+CTL_TIMEOUT_S = 10.0
+
+
+class ServiceUnreachable(EcpRtError):
+    """The control socket cannot be reached."""
+
+    exit_code = EXIT_UNREACHABLE
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """``ecp-rt serve``: run the service until SIGTERM or SIGINT."""
+    from ecp_rt.runtime.rt import apply_realtime
+    from ecp_rt.service.service import Service, ServiceOptions
+    from ecp_rt.service.socket_server import ControlServer
+    from ecp_rt.service.systemd import Notifier, say
+
+    opts = ServiceOptions(
+        backend=args.backend,
+        config=args.config,
+        port=args.port,
+        log_dir=Path(args.log_dir),
+        telemetry_hz=args.telemetry_rate,
+    )
+    bridge = None
+    if args.foxglove is not None:
+        from ecp_rt.service.foxglove_bridge import FoxgloveBridge, parse_listen
+
+        bridge = FoxgloveBridge(*parse_listen(args.foxglove))
+    service = Service(opts, telemetry=[bridge] if bridge is not None else [])
+    notifier = Notifier()
+    old = {sig: signal.signal(sig, service.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    path = Path(args.socket) if args.socket else _default_socket()
+    server = ControlServer(path, service.handle, group=args.socket_group)
+    rt = apply_realtime(service.cfg, scheduling=args.realtime)
+    for warning in rt.warnings:
+        say("warning", warning)
+    try:
+        server.start()
+        if bridge is not None:
+            bridge.start(service, lambda: service.cfg.qdo)
+            say("info", f"Foxglove WebSocket on {bridge.url} (Foxglove: Open connection)")
+
+        def ready() -> None:
+            line = f"ready: {args.backend} board, idle; control socket {server.path}"
+            say("info", line)
+            notifier.ready(line)
+
+        service.serve_forever(on_ready=ready, heartbeat=notifier.heartbeat)
+    finally:
+        notifier.stopping()
+        server.close()
+        if bridge is not None:
+            bridge.close()
+        rt.restore()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        notifier.close()
+    say("info", "stopped (amplifier disabled, board closed)")
+    return 0
+
+
+def _default_socket() -> Path:
+    from ecp_rt.service.socket_server import default_socket_path
+
+    return default_socket_path()
+
+
+def _value(text: str) -> Any:
+    """A ``set`` value: JSON where it parses (numbers, true/false, lists), else the text."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _request(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
+    """The control request for ``ecp-rt ctl`` 's arguments."""
+    what = args.what
+    if what == "set":
+        key, eq, value = (args.arg or "").partition("=")
+        if not eq or not key:
+            raise UsageError("ctl set takes KEY=VALUE, e.g. setpoint.qdo=0.02")
+        return "set", {"key": key.strip(), "value": _value(value.strip())}
+    if what == "reference":
+        if args.arg is None:
+            raise UsageError(
+                "ctl reference takes SPEC (e.g. sine:amplitude_m=0.005,freq_hz=0.5) or none"
+            )
+        return "reference", {"spec": args.arg}
+    if what == "controller":
+        if args.arg is None:
+            raise UsageError("ctl controller takes NAME (hinf, hinf-nominal, pid, pi-paper)")
+        return "controller", {"name": args.arg}
+    if args.arg is not None:
+        raise UsageError(f"ctl {what} takes no argument, got {args.arg!r}")
+    request: dict[str, Any] = {}
+    if what == "start":
+        for key, value in (
+            ("controller", args.controller),
+            ("reference", args.reference),
+            ("duration_s", args.duration),
+        ):
+            if value is not None:
+                request[key] = value
+    if what == "wait" and args.timeout is not None:
+        request["timeout_s"] = args.timeout
+    return what, request
+
+
+def send_request(path: Path, cmd: str, request: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+    """One request over the control socket and its reply (a dict); :class:`ServiceUnreachable`
+    if nothing answers."""
+    from ecp_rt.service.socket_server import PROTOCOL_VERSION
+
+    line = json.dumps({"v": PROTOCOL_VERSION, "id": 1, "cmd": cmd, "args": request}) + "\n"
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(timeout_s)
+            s.connect(str(path))
+            s.sendall(line.encode())
+            data = b""
+            while not data.endswith(b"\n"):
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                data += chunk
+    except FileNotFoundError:
+        raise ServiceUnreachable(
+            f"no control socket at {path}: is `ecp-rt serve` running (and with this --socket)?"
+        ) from None
+    except (ConnectionRefusedError, PermissionError, TimeoutError, OSError) as e:
+        raise ServiceUnreachable(f"cannot talk to the service at {path}: {e}") from None
+    if not data:
+        raise ServiceUnreachable(f"the service at {path} closed the connection without a reply")
+    reply: dict[str, Any] = json.loads(data)
+    return reply
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    """``ecp-rt ctl``: one request to the running service, its reply on stdout."""
+    cmd, request = _request(args)
+    timeout = CTL_TIMEOUT_S if cmd != "wait" else (args.timeout or 1e9) + CTL_TIMEOUT_S
+    path = Path(args.socket) if args.socket else _default_socket()
+    reply = send_request(path, cmd, request, timeout)
+    if args.json:
+        print(json.dumps(reply, indent=2, sort_keys=True, allow_nan=False, default=str))
+    elif reply.get("ok"):
+        for key, value in sorted((reply.get("result") or {}).items()):
+            print(f"{key:<14} {json.dumps(value, default=str)}")
+    if not reply.get("ok"):
+        error = reply.get("error") or {}
+        print(
+            f"ecp-rt ctl: refused ({error.get('code', '?')}): {error.get('message', '')}",
+            file=sys.stderr,
+        )
+        return EXIT_REFUSED
+    return 0
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``serve`` and ``ctl`` to ``ecp-rt``."""
+    from ecp_rt.cli.args import positive_float
+    from ecp_rt.cli.run import board_options
+    from ecp_rt.service.service import COMMANDS as SERVICE_COMMANDS
+
+    fmt = argparse.RawDescriptionHelpFormatter
+    p = subparsers.add_parser(
+        "serve",
+        help="run the daemon as a service: owns the board, takes commands over a Unix socket",
+        formatter_class=fmt,
+        description="Open the board and stay up: idle (amplifier disabled, samples read), running "
+        "(an experiment started with `ecp-rt ctl start`, logged to its own MCAP under --log-dir), "
+        "fault (latched until `ecp-rt ctl clear`). An experiment's end never ends the service; "
+        "SIGTERM or SIGINT ends it safely (zero force, amplifier disabled).",
+        epilog="states: idle -> armed -> running -> idle | fault; clear: fault -> idle.\n"
+        "online (while running): setpoint.qdo, the reference; between experiments: the "
+        "controller and its gains; never while running: plant.*\n"
+        "exit codes: 0 stopped by a signal, 2 bad configuration, 5 the board cannot be opened.",
+    )
+    board_options(p)
+    p.add_argument(
+        "--socket",
+        metavar="PATH",
+        help="control socket (default $XDG_RUNTIME_DIR/ecp-rt/ctl.sock, else /run/ecp-rt/ctl.sock)",
+    )
+    p.add_argument(
+        "--socket-group",
+        metavar="GROUP",
+        help="the control socket's group (mode 0660: its members may move the rig; default: the "
+        "service's own group)",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real-time scheduling and memory locking for the loop, as `ecp-rt run --realtime`",
+    )
+    p.add_argument(
+        "--log-dir",
+        default="runs",
+        metavar="DIR",
+        help="where each experiment's MCAP log goes, named by its UTC start (default runs)",
+    )
+    p.add_argument(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        help="serve the Foxglove WebSocket protocol (live plots, parameters, start/stop) on PORT "
+        "of 127.0.0.1, or of HOST if given (off by default)",
+    )
+    p.add_argument(
+        "--telemetry-rate",
+        type=positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="samples per second to live viewers (default 100; the MCAP log keeps all)",
+    )
+    p.set_defaults(func=cmd_serve)
+
+    p = subparsers.add_parser(
+        "ctl",
+        help="send one command to a running `ecp-rt serve`",
+        formatter_class=fmt,
+        description="One request over the service's control socket; prints the reply.",
+        epilog="commands:\n"
+        "  status                     state, fault, positions, last experiment\n"
+        "  start [--controller --reference --duration]   start an experiment (idle only)\n"
+        "  stop                       end the running experiment (zero force, disabled)\n"
+        "  estop                      stop now and latch a fault\n"
+        "  clear                      clear a latched fault (reopens a lost board)\n"
+        "  set KEY=VALUE              setpoint.qdo online; other keys between experiments\n"
+        "  reference SPEC|none        cart 2's reference (online while running)\n"
+        "  controller NAME            the controller of the next experiment\n"
+        "  wait [--timeout S]         until the running experiment ends\n"
+        "exit codes: 0 done, 2 refused (the reply says why; nothing changed), 5 no service.",
+    )
+    p.add_argument(
+        "what",
+        choices=SERVICE_COMMANDS,
+        metavar="COMMAND",
+        help=", ".join(SERVICE_COMMANDS),
+    )
+    p.add_argument("arg", nargs="?", metavar="ARG", help="KEY=VALUE, SPEC or NAME")
+    p.add_argument("--socket", metavar="PATH", help="the service's control socket")
+    p.add_argument("--controller", help="start: the controller (default: the service's)")
+    p.add_argument("--reference", metavar="SPEC", help="start: cart 2's reference")
+    p.add_argument("--duration", type=float, metavar="S", help="start: end after S seconds")
+    p.add_argument("--timeout", type=float, metavar="S", help="wait: give up after S seconds")
+    p.add_argument("--json", action="store_true", help="print the whole reply as JSON")
+    p.set_defaults(func=cmd_ctl)

@@ -1,0 +1,1 @@
+"""The simulated two-cart plant, its exact steps, and simulated rigs that differ from the model."""

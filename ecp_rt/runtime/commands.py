@@ -1,0 +1,46 @@
+"""Changes queued for the control loop from other threads, applied at a cycle boundary.
+
+The service's I/O thread checks a request and puts the change here; the loop applies everything
+queued just before its next controller step, so a change never lands half-way through a step and
+the request path never waits on the loop. Each applied change is an event in the run log, with the
+``seq`` of the sample whose step it came before and what the change returned (the reference it
+set, as ``applied_reference``), so that replay can apply it at the same step.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ecp_rt.control.controllers import Controller
+
+Apply = Callable[["Controller"], "dict[str, Any] | None"]
+EventSink = Callable[[str, dict[str, Any]], None]
+
+
+class LoopCommands:
+    """A queue of ``(event kind, event detail, change)``; ``put`` from any thread, ``apply_all``
+    from the loop's."""
+
+    def __init__(self) -> None:
+        self.pending: deque[tuple[str, dict[str, Any], Apply]] = deque()
+
+    def put(self, kind: str, detail: dict[str, Any], change: Apply) -> None:
+        """Queue ``change`` (called with the controller) and the event that records it."""
+        self.pending.append((kind, detail, change))
+
+    def apply_all(self, controller: Controller, event: EventSink, seq: int) -> int:
+        """Apply every queued change in order before the step of sample ``seq``, logging each
+        (its detail, ``seq`` and what the change returned); returns how many were applied."""
+        n = 0
+        while self.pending:
+            kind, detail, change = self.pending.popleft()
+            applied = change(controller)
+            event(kind, {**detail, **(applied or {}), "seq": seq})
+            n += 1
+        return n
+
+
+__all__ = ["LoopCommands"]

@@ -1,0 +1,2 @@
+"""The paper's experiments and figures in simulation: scenarios, tracking, PID tuning, the report,
+plots."""
