@@ -108,6 +108,7 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     assert code == 0 and reply["result"]["state"] == "armed"
     wait_for_state(sock, "running")
     time.sleep(1.5)
+    reported = [request(sock, "status")["result"]["lateness_us"] for _ in range(5)]
     new = cfg.qdo + 0.005
     code, reply = ctl(sock, "set", f"setpoint.qdo={new}")
     assert code == 0 and reply["result"]["applied"] == "online"
@@ -122,10 +123,10 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     time.sleep(1.0)
     # a reference given while running starts from the set point as it is now (moved above)
     code, reply = ctl(sock, "reference", "step:size_m=0.003,dwell_s=0.4")
-    assert code == 0 and reply["result"]["applied"] == "online"
+    assert code == 0 and reply["result"]["applied"] == "online", request(sock, "status")
     time.sleep(1.5)
     code, reply = ctl(sock, "stop")
-    assert code == 0
+    assert code == 0, (reply, request(sock, "status"))
     code, reply = ctl(sock, "wait", "--timeout", "20")
     assert code == 0 and reply["result"]["state"] == "idle"
     first = reply["result"]["last_result"]
@@ -143,6 +144,9 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     # the logs: the request that started each, the online change as an event, the set point moved
     r = open_log(first["log_path"])
     assert json.loads(r.metadata()["run"]["command_line"])["cmd"] == "start"
+    # the status reports the loop's lateness in microseconds, as the samples hold it
+    logged_max_us = max(s.lateness_us for s in r.samples())
+    assert all(0.0 <= x <= logged_max_us + 1.0 for x in reported), (reported, logged_max_us)
     events = [e for e in r.events() if e.kind == "setpoint"]
     assert len(events) == 1 and events[0].detail["setpoint.qdo"] == pytest.approx(new)
     (online,) = [e for e in r.events() if e.kind == "reference"]

@@ -40,7 +40,7 @@ import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from ecp_rt.config import RigConfig
 from ecp_rt.hal.board import Board, BoardError, BoardSample, Status
@@ -125,9 +125,19 @@ class LoopResult:
         return cls(stop, 0, 0, 0, 0, dict(nan), dict(nan), None, False, 0.0, 0.0)
 
 
-StatusCallback = Callable[[int, float, float, float, float, int], None]
-"""Called every few ticks: (control ticks, board time s, q2 - qdo m, force N, max lateness since
-last call us, overruns)."""
+class LoopStatus(NamedTuple):
+    """What the loop reports every few ticks to :data:`StatusCallback` (units in the names)."""
+
+    control_ticks: int
+    t_board_s: float
+    cart2_error_m: float  # q2 - qdo
+    force_n: float  # the force sent to the board
+    max_lateness_us: float  # the largest lateness since the last report
+    overruns: int
+
+
+StatusCallback = Callable[[LoopStatus], None]
+"""Called every few ticks with a :class:`LoopStatus`."""
 
 
 # ---- the loop ---------------------------------------------------------------------------------
@@ -523,7 +533,9 @@ class ControlLoop:
                         if self.wait_for_log and self._logged - logger.written > _LOG_BACKLOG_HIGH:
                             self._wait_for_writer()
                     if self.on_status is not None:
-                        self.on_status(ticks, s.t_board_s, q2 - qdo, tau, window_late, overruns)
+                        self.on_status(
+                            LoopStatus(ticks, s.t_board_s, q2 - qdo, tau, window_late, overruns)
+                        )
                         window_late = 0.0
         finally:
             if pending is not None:

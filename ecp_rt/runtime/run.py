@@ -35,7 +35,7 @@ from ecp_rt.log.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.log.writer import McapLogger
 from ecp_rt.plant.scenarios import SCENARIOS
 from ecp_rt.plant.sim_plant import SimPlant, load_sim_plant
-from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings
+from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings, LoopStatus
 from ecp_rt.runtime.plan import RunPlan
 from ecp_rt.runtime.rt import RealtimeSetup, apply_realtime
 from ecp_rt.runtime.stop import (
@@ -236,9 +236,7 @@ class StatusLine:
         self._next = 0.0
         self.printed = False
 
-    def __call__(
-        self, ticks: int, t_board: float, x4: float, tau: float, late_us: float, overruns: int
-    ) -> None:
+    def __call__(self, status: LoopStatus) -> None:
         """One status update (:data:`ecp_rt.runtime.loop.StatusCallback`), shown at most every
         interval."""
         now = time.monotonic()
@@ -246,8 +244,9 @@ class StatusLine:
             return
         self._next = now + self.interval_s
         self.stream.write(
-            f"\r t {t_board:8.2f} s  x4 {x4 * 1e3:+8.3f} mm  force {tau:+7.3f} N  "
-            f"lateness {late_us:7.0f} us  overruns {overruns}  "
+            f"\r t {status.t_board_s:8.2f} s  x4 {status.cart2_error_m * 1e3:+8.3f} mm  "
+            f"force {status.force_n:+7.3f} N  lateness {status.max_lateness_us:7.0f} us  "
+            f"overruns {status.overruns}  "
         )
         self.stream.flush()
         self.printed = True

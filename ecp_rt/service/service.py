@@ -43,7 +43,7 @@ from ecp_rt.hal.clock import MonotonicClock
 from ecp_rt.log.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.log.writer import McapLogger
 from ecp_rt.runtime.commands import LoopCommands
-from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings
+from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings, LoopStatus
 from ecp_rt.runtime.run import default_log_path
 from ecp_rt.runtime.sample import SampleLog
 from ecp_rt.runtime.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
@@ -217,19 +217,17 @@ class Service:
         if flag is not None:
             flag.on_signal(signum)
 
-    def _on_loop_status(
-        self, ticks: int, t_board_s: float, error_m: float, tau: float, late: float, overruns: int
-    ) -> None:
+    def _on_loop_status(self, status: LoopStatus) -> None:
         if self._heartbeat is not None:
             self._heartbeat()
         self.snapshot = {
             **self.snapshot,
-            "control_ticks": ticks,
-            "t_board_s": t_board_s,
-            "error_m": error_m,
-            "force_n": tau,
-            "lateness_us": late * 1e6,
-            "overruns": overruns,
+            "control_ticks": status.control_ticks,
+            "t_board_s": status.t_board_s,
+            "error_m": status.cart2_error_m,
+            "force_n": status.force_n,
+            "lateness_us": status.max_lateness_us,
+            "overruns": status.overruns,
         }
 
     def _run_experiment(self) -> None:
