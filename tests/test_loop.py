@@ -15,13 +15,13 @@ from typing import Any
 
 import pytest
 
-from ecp_rt import realtime as realtime_mod
 from ecp_rt.config import load_config
 from ecp_rt.control.controllers import ControlOutput, PIController
 from ecp_rt.errors import ConfigError
 from ecp_rt.hal.board import BoardError, BoardSample, Status
 from ecp_rt.hal.clock import MonotonicClock, VirtualClock
 from ecp_rt.hal.sim import SimBoard
+from ecp_rt.runtime import rt as realtime_mod
 from ecp_rt.runtime.loop import ControlLoop, LoopSettings, guard_force
 from ecp_rt.runtime.rt import apply_realtime
 from ecp_rt.runtime.sample import Sample
