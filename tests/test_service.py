@@ -26,6 +26,10 @@ from ecp_rt.log.replay import replay
 TOLERANT = "[loop]\nmax_consecutive_overruns = 100000\n[board]\nwatchdog_timeout_s = 0.5\n"
 
 
+ECP_RT = (sys.executable, "-m", "ecp_rt.cli.main")
+CTL = (*ECP_RT, "ctl")
+
+
 def ctl(sock: Path, *args: str) -> tuple[int, dict]:
     p = subprocess.run(
         [sys.executable, "-m", "ecp_rt.cli.main", "ctl", *args, "--socket", str(sock), "--json"],
@@ -112,6 +116,15 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     new = cfg.qdo + 0.005
     code, reply = ctl(sock, "set", f"setpoint.qdo={new}")
     assert code == 0 and reply["result"]["applied"] == "online"
+    code, reply = ctl(sock, "set", "plant.mass=1.5")  # no such key: said so, in any state
+    assert code == 2 and "unknown configuration key 'plant.mass'" in reply["error"]["message"]
+    p = subprocess.run(
+        [*CTL, "wait", "--timeout", "0.2", "--socket", str(sock)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 3 and "timed out" in p.stderr, (p.returncode, p.stderr)
     code, reply = ctl(sock, "set", "plant.m1=2.0")  # the model never while running
     assert code == 2 and "never while running" in reply["error"]["message"]
     code, reply = ctl(sock, "set", "controller.lambda1=0.02")
@@ -176,6 +189,17 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     code, reply = ctl(sock, "clear")
     assert code == 0
     wait_for_state(sock, "idle")
+    # a second service on the same socket is refused with a sentence and exit 2; the first
+    # goes on
+    second = subprocess.run(
+        [*ECP_RT, "serve", "--socket", str(sock), "--log-dir", str(logs)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert second.returncode == 2 and "already answers on" in second.stderr, second.stderr
+    assert "Traceback" not in second.stderr
+    assert request(sock, "status")["result"]["state"] == "idle"
     # SIGTERM: the service ends cleanly
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 0

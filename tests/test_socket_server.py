@@ -24,6 +24,7 @@ from ecp_rt.service.socket_server import (
     ControlServer,
     ProtocolError,
     Reply,
+    SocketInUse,
     default_socket_path,
 )
 
@@ -586,7 +587,7 @@ def test_a_second_server_on_a_live_path_refuses_to_start(
 ) -> None:
     first = make_server()
     second = ControlServer(first.path, echo_handler)
-    with pytest.raises(RuntimeError, match=f"already answers on {first.path}"):
+    with pytest.raises(SocketInUse, match=f"already answers on {first.path}"):
         second.start()
     second.close()
     c = Client(first.path)  # the first is untouched
@@ -609,7 +610,7 @@ def test_a_stale_socket_file_is_replaced(
 def test_a_file_that_is_not_a_socket_is_left_alone(sockdir: pathlib.Path) -> None:
     (sockdir / "ctl.sock").write_text("keep me")
     server = ControlServer(sockdir / "ctl.sock", echo_handler)
-    with pytest.raises(RuntimeError, match="not a socket"):
+    with pytest.raises(SocketInUse, match="not a socket"):
         server.start()
     assert (sockdir / "ctl.sock").read_text() == "keep me"
 

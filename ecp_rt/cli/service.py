@@ -14,6 +14,7 @@ from typing import Any
 from ecp_rt.errors import EcpRtError, UsageError
 
 EXIT_REFUSED = 2
+EXIT_TIMED_OUT = 3
 EXIT_UNREACHABLE = 5
 CTL_TIMEOUT_S = 10.0
 
@@ -171,6 +172,9 @@ def cmd_ctl(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_REFUSED
+    if cmd == "wait" and (reply.get("result") or {}).get("timed_out"):
+        print("ecp-rt ctl: wait timed out; the experiment goes on", file=sys.stderr)
+        return EXIT_TIMED_OUT
     return 0
 
 
@@ -192,7 +196,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         epilog="states: idle -> armed -> running -> idle | fault; clear: fault -> idle.\n"
         "online (while running): setpoint.qdo, the reference; between experiments: the "
         "controller and its gains; never while running: plant.*\n"
-        "exit codes: 0 stopped by a signal, 2 bad configuration, 5 the board cannot be opened.",
+        "exit codes: 0 stopped by a signal, 2 bad configuration or a control socket another "
+        "server answers on, 5 the board cannot be opened.",
     )
     board_options(p)
     p.add_argument(
@@ -247,7 +252,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "  reference SPEC|none        cart 2's reference (online while running)\n"
         "  controller NAME            the controller of the next experiment\n"
         "  wait [--timeout S]         until the running experiment ends\n"
-        "exit codes: 0 done, 2 refused (the reply says why; nothing changed), 5 no service.",
+        "exit codes: 0 done, 2 refused (the reply says why; nothing changed), 3 `wait` timed out "
+        "(the experiment goes on), 5 no service.",
     )
     p.add_argument(
         "what",

@@ -33,7 +33,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ecp_rt.config import RigConfig, load_config
+from ecp_rt.config import SCHEMA, RigConfig, load_config
 from ecp_rt.control.controllers import Controller
 from ecp_rt.control.registry import CONTROLLERS
 from ecp_rt.control.trajectory import Trajectory, check_reference, move, parse_reference
@@ -492,6 +492,11 @@ class Service:
         if not name:
             raise ProtocolError(
                 "bad_argument", f"set takes KEY=VALUE with KEY as section.name, got {key!r}"
+            )
+        if name not in SCHEMA.get(section, {}):
+            raise ProtocolError(
+                "bad_argument",
+                f"unknown configuration key {key!r} (`ecp-rt config --defaults` lists every key)",
             )
         running = self.state in (ARMED, RUNNING)
         if running and key not in ONLINE_KEYS:

@@ -39,6 +39,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, TypeAlias
 
+from ecp_rt.errors import EcpRtError
 from ecp_rt.jsonable import jsonable
 
 PROTOCOL_VERSION = 1
@@ -71,6 +72,12 @@ def default_socket_path() -> pathlib.Path:
     runtime = os.environ.get("XDG_RUNTIME_DIR")
     base = pathlib.Path(runtime) if runtime else pathlib.Path("/run")
     return base / "ecp-rt" / "ctl.sock"
+
+
+class SocketInUse(EcpRtError):
+    """The control socket's path is taken: another server answers on it, or it is no socket."""
+
+    exit_code = 2
 
 
 class ProtocolError(Exception):
@@ -399,7 +406,7 @@ class ControlServer:
         except FileNotFoundError:
             return
         if not stat.S_ISSOCK(st.st_mode):
-            raise RuntimeError(
+            raise SocketInUse(
                 f"{path} exists and is not a socket; remove it or choose another path for the "
                 "control socket"
             )
@@ -414,10 +421,10 @@ class ControlServer:
         except (TimeoutError, BlockingIOError):
             pass  # its backlog is full: alive
         except OSError as e:
-            raise RuntimeError(f"cannot tell whether a server answers on {path}: {e}") from e
+            raise SocketInUse(f"cannot tell whether a server answers on {path}: {e}") from e
         finally:
             probe.close()
-        raise RuntimeError(
+        raise SocketInUse(
             f"another server already answers on {path}; stop it first or choose another control "
             "socket path"
         )
