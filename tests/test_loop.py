@@ -549,3 +549,67 @@ def make_sample_like(i: int) -> Sample:
     nan = math.nan
     return Sample(i * PERIOD, i * PERIOD, i, (0, 0), (0.0, 0.0), (nan, nan), (0.0,) * 5,
                   0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1)  # fmt: skip
+
+
+class Skipping(SpyBoard):
+    """A board whose link loses the samples of the given sequence numbers (never delivered)."""
+
+    def __init__(self, inner: SimBoard, lost: set[int]) -> None:
+        super().__init__(inner)
+        self.lost = lost
+
+    def read_sample(self, timeout_s: float) -> BoardSample | None:
+        s = self.inner.read_sample(timeout_s)
+        while s is not None and s.seq in self.lost:
+            s = self.inner.read_sample(timeout_s)
+        return s
+
+
+def _run_with_lost(lost: set[int]) -> ListLogger:
+    from ecp_rt.control.registry import make_controller
+
+    clock = VirtualClock()
+    inner = SimBoard(CFG, clock=clock)
+    inner.open()
+    log = ListLogger()
+    loop = ControlLoop(
+        Skipping(inner, lost),
+        make_controller("hinf", CFG),
+        LoopSettings.from_config(CFG, 0.6),
+        clock=clock,
+        logger=log,
+    )
+    assert loop.run().stop.kind is StopKind.DURATION
+    return log
+
+
+def test_a_lost_sample_does_not_shift_the_soft_start_or_the_reference() -> None:
+    """The controller's time is the board's: after samples 30 and 200-202 are lost, the set
+    point of every later tick is the one of the same board sample in a run that lost none (the
+    soft start moves it every tick, so a shift of one period shows)."""
+    whole = {s.seq: s.r_m for s in _run_with_lost(set()).samples}
+    lossy = _run_with_lost({30, 200, 201, 202})
+    later = [
+        s
+        for s in lossy.samples
+        if s.seq > 30 and s.seq in whole and not math.isnan(s.r_m[1] + whole[s.seq][1])
+    ]
+    assert len(later) > 300
+    assert all(s.r_m == whole[s.seq] for s in later)
+    assert whole[31] != whole[30]  # the set point moves: the check can see a shift
+
+
+def test_more_lost_samples_than_a_link_timeout_stop_the_run() -> None:
+    clock = VirtualClock()
+    inner = SimBoard(CFG, clock=clock)
+    inner.open()
+    lost = set(range(50, 50 + round(CFG.board.link_timeout_s * CFG.rate_hz) + 1))
+    board = Skipping(inner, lost)
+    log = ListLogger()
+    loop = ControlLoop(
+        board, PIController(CFG), LoopSettings.from_config(CFG, 1.0), clock=clock, logger=log
+    )
+    result = loop.run()
+    assert result.stop.kind is StopKind.LINK and "samples lost on the link" in result.stop.message
+    assert board.forces[-1] == 0.0 and board.calls[-1] == "disable"
+    assert log.events[-1][0] == "shutdown" and log.events[-1][1]["board_disabled"] is True

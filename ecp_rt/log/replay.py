@@ -40,7 +40,7 @@ from ecp_rt.log.runlog import (
     logged_config,
     reference_from_log,
 )
-from ecp_rt.runtime.loop import guard_force
+from ecp_rt.runtime.loop import catch_up, guard_force
 
 
 @dataclass
@@ -185,6 +185,7 @@ def replay(
     max_t: float | None = None
     peak_log = peak_rep = 0.0
     rows: list[tuple[float, ...]] = []
+    prev: tuple[int, float, float] | None = None  # the last control sample's seq and positions
     for s in reader.samples():
         if n_ctl is not None:
             if n >= n_ctl:
@@ -197,7 +198,10 @@ def replay(
         q1, q2 = to_m((c[0], c[1]))
         if (q1, q2) != tuple(s.q_m):
             mismatches += 1
+        if prev is not None and s.seq - prev[0] > 1:  # samples the link lost: as the loop did
+            catch_up(step, s.seq - prev[0] - 1, prev[1], prev[2])
         out = step(q1, q2)
+        prev = (s.seq, q1, q2)
         tau = guard_force(out.tau)
         d = abs(tau - s.tau_n)
         if d > max_diff or (max_t is None and d == max_diff):

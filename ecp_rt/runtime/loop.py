@@ -51,7 +51,7 @@ from ecp_rt.runtime.stats import LatencyHistogram
 from ecp_rt.runtime.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 
 if TYPE_CHECKING:
-    from ecp_rt.control.controllers import Controller
+    from ecp_rt.control.controllers import Controller, ControlOutput
 
 _U32 = 0xFFFFFFFF
 _NAN = math.nan
@@ -141,6 +141,17 @@ StatusCallback = Callable[[LoopStatus], None]
 
 
 # ---- the loop ---------------------------------------------------------------------------------
+
+
+def catch_up(
+    step: Callable[[float, float], ControlOutput], missed: int, y1: float, y2: float
+) -> None:
+    """Samples lost on the link: the controller steps once for each missed period on the last
+    measurement (held), its outputs discarded, so that its own time (the soft start, the
+    reference, an experiment's moves) stays on the board's clock. The loop and replay both do
+    this, so replay stays exact."""
+    for _ in range(missed):
+        step(y1, y2)
 
 
 def guard_force(tau: float) -> float:
@@ -371,6 +382,8 @@ class ControlLoop:
         ticks = overruns = consec = 0
         seen_enabled = False
         prev1 = prev2 = _NAN
+        prev_seq = 0
+        max_gap = max(1, round(timeout * st.rate_hz))  # more lost samples than a link timeout
         q2 = tau = t = late = 0.0
         # the sample in hand until it is logged (an exception logs it)
         pending: BoardSample | None = None
@@ -450,6 +463,18 @@ class ControlLoop:
                 # ---- control
                 if changes:  # queued from another thread: applied at this cycle boundary
                     self.commands.apply_all(self.controller, self._event, s.seq)
+                if ticks and s.seq - prev_seq > 1:  # samples lost on the link
+                    missed = s.seq - prev_seq - 1
+                    if missed > max_gap:
+                        pending = None
+                        write(0.0)
+                        self._log_idle(s, t, late, (q1, q2))
+                        return StopReason(
+                            StopKind.LINK,
+                            f"{missed} samples lost on the link at once (seq {prev_seq} -> "
+                            f"{s.seq}), more than board.link_timeout_s = {timeout:g} s holds",
+                        )
+                    catch_up(step, missed, prev1, prev2)
                 out = step(q1, q2)
                 tau = out.tau
                 finite = tau - tau == 0.0  # neither NaN nor infinite
@@ -485,7 +510,7 @@ class ControlLoop:
                         f"the controller returned a non-finite force {tau!r} N (tau_cmd "
                         f"{out.tau_cmd!r})",
                     )
-                prev1, prev2 = q1, q2
+                prev1, prev2, prev_seq = q1, q2, s.seq
                 # ---- timing statistics and the overrun policy
                 i = int(late_us)
                 lat_bins[i if i < _HIST_BINS else _HIST_BINS] += 1
