@@ -27,6 +27,7 @@ from ecp_rt.errors import EcpRtError
 from ecp_rt.hal.board import Units
 from ecp_rt.log.reader import open_log
 from ecp_rt.log.runlog import logged_config
+from ecp_rt.runtime.events import EventKind
 
 REST_SAMPLES = 50  # both encoders steady this long before a segment: the carts are at rest ...
 REST_COUNTS = 3  # ... each within this many counts (encoder noise)
@@ -136,7 +137,7 @@ def load_experiment_log(path: str | Path) -> ExperimentLog:
         raise _fail(path, f"cut short ({reader.summary.problem}); run the experiment again")
     cfg = logged_config(reader)
     definition = json.loads(meta["experiment"]["definition"])
-    shutdown = [e for e in reader.events() if e.kind == "shutdown"]
+    shutdown = [e for e in reader.events() if e.kind == EventKind.SHUTDOWN]
     if not shutdown or shutdown[-1].detail.get("kind") != "request":
         why = shutdown[-1].detail.get("reason") if shutdown else "no shutdown event"
         raise _fail(path, f"the experiment did not finish ({why}); run it again")

@@ -23,6 +23,7 @@ from mcap.stream_reader import StreamReader
 from ecp_rt.errors import LogError
 from ecp_rt.log.schema import SAMPLE_SCHEMA_NAME, unpack_sample
 from ecp_rt.log.writer import EVENT_TOPIC, SAMPLE_TOPIC
+from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.sample import Sample
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -159,7 +160,7 @@ class LogReader:
                 elif rec.channel_id in self._event_channels:
                     ev = _decode_event(rec.data)
                     n_events += 1
-                    if ev.kind == "drop":
+                    if ev.kind == EventKind.DROP:
                         dropped = max(dropped, int(ev.detail.get("total_samples", 0)))
             elif isinstance(rec, Schema):
                 schemas[rec.id] = rec

@@ -40,6 +40,7 @@ from ecp_rt.log.runlog import (
     logged_config,
     reference_from_log,
 )
+from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.loop import catch_up, guard_force
 
 
@@ -105,7 +106,7 @@ def _from_events(reader: LogReader) -> tuple[int | None, dict[int, list[Trajecto
     ticks: int | None = None
     changes: dict[int, list[Trajectory]] = {}
     for ev in reader.events():
-        if ev.kind == "shutdown" and "control_ticks" in ev.detail:
+        if ev.kind == EventKind.SHUTDOWN and "control_ticks" in ev.detail:
             ticks = int(ev.detail["control_ticks"])
         spec = ev.detail.get("applied_reference")
         if spec is None or "seq" not in ev.detail:

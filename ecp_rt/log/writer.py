@@ -51,6 +51,7 @@ from ecp_rt import __version__
 from ecp_rt.errors import LogError
 from ecp_rt.hal.board import Status
 from ecp_rt.log.schema import SAMPLE_MSGDEF, SAMPLE_SCHEMA_NAME, SAMPLE_STRUCT, pack_sample
+from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.sample import Sample
 
 SAMPLE_TOPIC = "/sample"
@@ -91,12 +92,12 @@ FOXGLOVE_LOG_JSON_SCHEMA = {
 }
 LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
 # Events worth more than "info" in the Log panel; every other kind is info.
-EVENT_LOG_LEVELS = {
-    "fault": LOG_ERROR,
-    "overrun": LOG_WARNING,
-    "drop": LOG_WARNING,
-    "seq_gap": LOG_WARNING,
-    "refused": LOG_WARNING,
+EVENT_LOG_LEVELS: dict[str, int] = {
+    EventKind.FAULT: LOG_ERROR,
+    EventKind.OVERRUN: LOG_WARNING,
+    EventKind.DROP: LOG_WARNING,
+    EventKind.SEQ_GAP: LOG_WARNING,
+    EventKind.REFUSED: LOG_WARNING,
 }
 
 
@@ -513,7 +514,7 @@ class McapLogger:
         }
         if now[2]:
             detail["first_reject"] = self._first_reject
-        self._write_event(_Event(self._clock(), "drop", json.dumps(detail, sort_keys=True)))
+        self._write_event(_Event(self._clock(), EventKind.DROP, json.dumps(detail, sort_keys=True)))
 
 
 __all__ = [

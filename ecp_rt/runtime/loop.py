@@ -46,6 +46,7 @@ from ecp_rt.config import RigConfig
 from ecp_rt.hal.board import Board, BoardError, BoardSample, Status
 from ecp_rt.hal.clock import Clock
 from ecp_rt.runtime.commands import LoopCommands
+from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.sample import Sample, SampleLog
 from ecp_rt.runtime.stats import LatencyHistogram
 from ecp_rt.runtime.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
@@ -276,7 +277,9 @@ class ControlLoop:
         if reason is not None:
             return reason
         board.enable()
-        self._event("enable", {"stale_samples_discarded": stale, "rate_hz": self.settings.rate_hz})
+        self._event(
+            EventKind.ENABLE, {"stale_samples_discarded": stale, "rate_hz": self.settings.rate_hz}
+        )
         return None
 
     def _shutdown(self, reason: StopReason) -> bool:
@@ -299,10 +302,10 @@ class ControlLoop:
                 problems.append(f"estop: {type(e).__name__}: {e}")
         if reason.kind in SAFETY_STOPS or reason.kind in (StopKind.LINK, StopKind.ERROR):
             self._event(
-                "fault",
+                EventKind.FAULT,
                 {"kind": reason.kind.value, "message": reason.message, **self._fault_detail},
             )
-        self._event("disable", {"problems": problems})
+        self._event(EventKind.DISABLE, {"problems": problems})
         # Read back until the board reports the disabled state: samples queued before the disable
         # (a loop that fell behind) come first; each is logged, so seq stays contiguous.
         final: BoardSample | None = None
@@ -333,9 +336,9 @@ class ControlLoop:
             problems.append(f"link_stats: {type(e).__name__}: {e}")
             stats = {}
         if stats:
-            self._event("link_stats", stats)
+            self._event(EventKind.LINK_STATS, stats)
         self._event(
-            "shutdown",
+            EventKind.SHUTDOWN,
             {
                 "reason": str(reason),
                 "kind": reason.kind.value,
@@ -526,7 +529,7 @@ class ControlLoop:
                     overruns += 1
                     consec += 1
                     self._event(
-                        "overrun",
+                        EventKind.OVERRUN,
                         {
                             "seq": s.seq,
                             "lateness_us": late_us,
@@ -615,7 +618,7 @@ class ControlLoop:
         if j != self._last_k + 1:
             self.seq_gaps += 1
             self._event(
-                "seq_gap",
+                EventKind.SEQ_GAP,
                 {"expected": (self._seq0 + self._last_k + 1) & _U32, "got": s.seq},
                 t_host_s=t,
             )

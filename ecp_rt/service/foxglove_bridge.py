@@ -60,6 +60,7 @@ from ecp_rt.log.writer import (
     SAMPLE_TOPIC,
     event_log_line,
 )
+from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.socket_server import ProtocolError
 
@@ -386,7 +387,7 @@ class FoxgloveBridge:
         return json.dumps(jsonable(reply), default=str).encode()
 
     def _refused(self, what: str, code: str, message: str) -> None:
-        self._put(("refused", f"{what} refused ({code}): {message}"))
+        self._put((EventKind.REFUSED, f"{what} refused ({code}): {message}"))
 
     # ---- the publisher thread ------------------------------------------------------------------
 

@@ -43,6 +43,7 @@ from ecp_rt.hal.clock import MonotonicClock
 from ecp_rt.log.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.log.writer import McapLogger
 from ecp_rt.runtime.commands import LoopCommands
+from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings, LoopStatus
 from ecp_rt.runtime.run import default_log_path
 from ecp_rt.runtime.sample import SampleLog
@@ -471,7 +472,7 @@ class Service:
             online = replace(trajectory, base_m=base) if base else trajectory
             check_reference(online, running)
             change = _set_reference(online)
-        self._commands.put("reference", {"reference": detail_of(trajectory)}, change)
+        self._commands.put(EventKind.REFERENCE, {"reference": detail_of(trajectory)}, change)
         self.reference = trajectory
         return {"reference": detail_of(trajectory), "applied": "online"}
 
@@ -524,7 +525,7 @@ class Service:
         running = self._running_cfg
         offset = cfg.qdo - running.qdo  # from the running experiment's configured set point
         check_reference(move(offset, 0.2), running)  # its start is where the reference is now
-        self._commands.put("setpoint", {"setpoint.qdo": cfg.qdo}, self._move_to(offset))
+        self._commands.put(EventKind.SETPOINT, {"setpoint.qdo": cfg.qdo}, self._move_to(offset))
         self.cfg = cfg
         return {"key": "setpoint.qdo", "value": cfg.qdo, "applied": "online"}
 
