@@ -157,6 +157,21 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     # the logs: the request that started each, the online change as an event, the set point moved
     r = open_log(first["log_path"])
     assert json.loads(r.metadata()["run"]["command_line"])["cmd"] == "start"
+    # the same records as a log of `ecp-rt run` (one assembly writes both): board and real time
+    daemon_log = logs.parent / "daemon.mcap"
+    run = subprocess.run(
+        [*ECP_RT, "run", "--duration", "0.3", "--log", str(daemon_log), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr
+    daemon_meta, serve_meta = open_log(daemon_log).metadata(), r.metadata()
+    assert set(serve_meta) == set(daemon_meta)
+    assert set(serve_meta["run"]) == set(daemon_meta["run"])
+    assert json.loads(serve_meta["run"]["board"]) == json.loads(daemon_meta["run"]["board"])
+    assert json.loads(serve_meta["run"]["realtime"]) is not None
+    assert serve_meta["run"]["mode"] == "serve"
     # the status reports the loop's lateness in microseconds, as the samples hold it
     logged_max_us = max(s.lateness_us for s in r.samples())
     assert all(0.0 <= x <= logged_max_us + 1.0 for x in reported), (reported, logged_max_us)

@@ -49,7 +49,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     old = {sig: signal.signal(sig, service.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     path = Path(args.socket) if args.socket else _default_socket()
     server = ControlServer(path, service.handle, group=args.socket_group)
-    rt = apply_realtime(service.cfg, scheduling=args.realtime)
+    rt = service.realtime = apply_realtime(service.cfg, scheduling=args.realtime)
     for warning in rt.warnings:
         say("warning", warning)
     try:

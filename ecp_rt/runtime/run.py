@@ -191,23 +191,34 @@ def _open_board(
     return make_board(opts.backend, cfg, opts.port)
 
 
-def _run_metadata(
-    opts: RunOptions,
-    cfg: RigConfig,
-    info: Any,
-    rt: RealtimeSetup | None,
-    sim_plant: SimPlant | None,
+@dataclass(frozen=True)
+class RunRecord:
+    """What the ``run`` metadata record of a log says, for ``ecp-rt run`` and ``ecp-rt serve``
+    alike (one function writes it: :func:`run_record`)."""
+
+    backend: str
+    controller: str  # the controller's name, or the plan's label (``identify-chirp``)
+    mode: str  # normal, realtime, fast, serve
+    duration_s: float | None
+    command_line: str  # JSON: the argument list, or the request that started it
+    scenario: str = ""  # sim only
+    sim_plant_sha256: str = ""  # that a separate simulated rig was used: never its values
+
+
+def run_record(
+    record: RunRecord, cfg: RigConfig, info: Any, rt: RealtimeSetup | None
 ) -> dict[str, str]:
+    """The ``run`` metadata record: what was run, on which board (its versions), with which
+    real-time settings."""
     return {
-        "backend": opts.backend,
-        # that a separate simulated rig was used, and its file's digest: never its values
-        "sim_plant_sha256": sim_plant.sha256 if sim_plant is not None else "",
-        "controller": _controller_name(opts),
-        "scenario": (opts.scenario or "unperturbed") if opts.backend == "sim" else "",
+        "backend": record.backend,
+        "sim_plant_sha256": record.sim_plant_sha256,
+        "controller": record.controller,
+        "scenario": record.scenario,
         "rate_hz": repr(cfg.rate_hz),
-        "mode": opts.mode,
-        "duration_s": "" if opts.duration_s is None else repr(opts.duration_s),
-        "command_line": json.dumps(opts.command_line),
+        "mode": record.mode,
+        "duration_s": "" if record.duration_s is None else repr(record.duration_s),
+        "command_line": record.command_line,
         "config_source": cfg.source,
         "board": json.dumps(
             {
@@ -221,6 +232,36 @@ def _run_metadata(
         "ecp_rt_version": __version__,
         "started_utc": datetime.now(UTC).isoformat(),
     }
+
+
+def write_header(
+    logger: McapLogger,
+    cfg: RigConfig,
+    controller: Controller,
+    design: HinfDesign | None,
+    trajectory: Trajectory | None,
+    plan: RunPlan | None = None,
+) -> None:
+    """The records a log begins with, before its run record: the configuration, and the design
+    (or a plan's own records in its place)."""
+    logger.write_metadata("config", config_metadata(cfg))
+    if plan is not None:
+        for name, record in plan.metadata.items():
+            logger.write_metadata(name, dict(record))
+    else:
+        logger.write_metadata("design", design_metadata(controller, cfg, design, trajectory))
+
+
+def _record_of(opts: RunOptions, sim_plant: SimPlant | None) -> RunRecord:
+    return RunRecord(
+        backend=opts.backend,
+        controller=_controller_name(opts),
+        mode=opts.mode,
+        duration_s=opts.duration_s,
+        command_line=json.dumps(opts.command_line),
+        scenario=(opts.scenario or "unperturbed") if opts.backend == "sim" else "",
+        sim_plant_sha256=sim_plant.sha256 if sim_plant is not None else "",
+    )
 
 
 def _controller_name(opts: RunOptions) -> str:
@@ -366,20 +407,13 @@ def _run(
                 "the controller is discretized at the loop rate; make them equal (--rate)"
             )
         if logger is not None:
-            logger.write_metadata("config", config_metadata(cfg))
-            if opts.plan is not None:
-                for name, record in opts.plan.metadata.items():
-                    logger.write_metadata(name, dict(record))
-            else:
-                logger.write_metadata(
-                    "design", design_metadata(controller, cfg, design, trajectory)
-                )
+            write_header(logger, cfg, controller, design, trajectory, opts.plan)
         if opts.mode != "fast":
             rt = apply_realtime(cfg, scheduling=opts.mode == "realtime")
             for w in rt.warnings:
                 print(f"ecp-rt: warning: {w}", file=warn)
         if logger is not None:
-            logger.write_metadata("run", _run_metadata(opts, cfg, info, rt, sim_plant))
+            logger.write_metadata("run", run_record(_record_of(opts, sim_plant), cfg, info, rt))
         loop = ControlLoop(
             board,
             controller,

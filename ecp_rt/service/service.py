@@ -29,7 +29,6 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -38,14 +37,15 @@ from ecp_rt.control.controllers import Controller
 from ecp_rt.control.registry import CONTROLLERS
 from ecp_rt.control.trajectory import Trajectory, check_reference, move, parse_reference
 from ecp_rt.errors import EcpRtError, LogError
-from ecp_rt.hal.board import Board, BoardError, make_board
+from ecp_rt.hal.board import Board, BoardError, BoardInfo, make_board
 from ecp_rt.hal.clock import MonotonicClock
-from ecp_rt.log.runlog import build_controller, config_metadata, design_metadata
+from ecp_rt.log.runlog import build_controller
 from ecp_rt.log.writer import McapLogger
 from ecp_rt.runtime.commands import LoopCommands
 from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.loop import ControlLoop, LoopResult, LoopSettings, LoopStatus
-from ecp_rt.runtime.run import default_log_path
+from ecp_rt.runtime.rt import RealtimeSetup
+from ecp_rt.runtime.run import RunRecord, default_log_path, run_record, write_header
 from ecp_rt.runtime.sample import SampleLog
 from ecp_rt.runtime.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
 from ecp_rt.service.socket_server import ProtocolError, Reply
@@ -110,6 +110,8 @@ class Service:
         self._estop = False
         self._estop_source = "the control socket"
         self._board: Board | None = None
+        self._board_info: BoardInfo | None = None  # what the open board said of itself
+        self.realtime: RealtimeSetup | None = None  # the process's real-time settings (serve)
         self._clock = MonotonicClock()
         self._started = time.monotonic()
         self._lock = threading.Lock()  # guards state changes between the two threads
@@ -149,7 +151,7 @@ class Service:
         sim = {"clock": self._clock} if o.backend == "sim" else {}  # its samples on our clock
         board = make_board(o.backend, self.cfg, o.port, **sim)
         info = board.open()
-        self._board = board
+        self._board, self._board_info = board, info
         self.snapshot = {"board": info.name, "firmware": info.firmware_version}
 
     def _drain_main(self) -> None:
@@ -251,11 +253,17 @@ class Service:
             sink: SampleLog = (
                 TelemetryTee(logger, self._sinks, self._decimation) if self._sinks else logger
             )
-            logger.write_metadata("config", config_metadata(cfg))
-            logger.write_metadata(
-                "design", design_metadata(controller, cfg, design, start.reference)
+            write_header(logger, cfg, controller, design, start.reference)
+            record = RunRecord(
+                backend=self.options.backend,
+                controller=controller.name,
+                mode="serve",
+                duration_s=start.duration_s,
+                command_line=json.dumps(start.request),
             )
-            logger.write_metadata("run", self._run_metadata(cfg, start, controller))
+            info = self._board_info
+            assert info is not None  # the board is open
+            logger.write_metadata("run", run_record(record, cfg, info, self.realtime))
             self._commands = LoopCommands()
             loop = ControlLoop(
                 board,
@@ -326,20 +334,6 @@ class Service:
         path = default_log_path(f"serve-{self.options.backend}", directory)
         self.log_path = str(path)
         return McapLogger(path, rate_hz=cfg.rate_hz, clock=self._clock.now)
-
-    def _run_metadata(
-        self, cfg: RigConfig, start: _Start, controller: Controller
-    ) -> dict[str, str]:
-        return {
-            "backend": self.options.backend,
-            "controller": controller.name,
-            "rate_hz": repr(cfg.rate_hz),
-            "mode": "serve",
-            "duration_s": "" if start.duration_s is None else repr(start.duration_s),
-            "command_line": json.dumps(start.request),
-            "config_source": cfg.source,
-            "started_utc": datetime.now(UTC).isoformat(),
-        }
 
     # ---- the control socket's thread -------------------------------------------------------------
 
