@@ -144,6 +144,8 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
     assert code == 0 and reply["result"]["state"] == "idle"
     first = reply["result"]["last_result"]
     assert first["stop_kind"] == "request" and first["board_disabled"] is True
+    # the reference set online ended with its experiment
+    assert request(sock, "status")["result"]["reference"] is None
     # a second experiment with a reference, in its own log
     code, reply = ctl(sock, "controller", "pid")
     assert code == 0
@@ -213,6 +215,14 @@ def test_a_service_runs_experiments_one_after_another(service) -> None:
         timeout=60,
     )
     assert second.returncode == 2 and "already answers on" in second.stderr, second.stderr
+    nolog = subprocess.run(
+        [*ECP_RT, "serve", "--socket", str(sock.parent / "b.sock"), "--log-dir", "/proc/nolog"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert nolog.returncode == 4 and "cannot write experiment logs in /proc/nolog" in nolog.stderr
+    assert "Traceback" not in nolog.stderr
     assert "Traceback" not in second.stderr
     assert request(sock, "status")["result"]["state"] == "idle"
     # SIGTERM: the service ends cleanly

@@ -24,6 +24,7 @@ import json
 import math
 import queue
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -80,6 +81,19 @@ class _Start:
     request: dict[str, Any]
 
 
+def check_log_dir(directory: Path) -> None:
+    """Make the experiments' log directory if needed and check that a file can be made in it;
+    :class:`LogError` naming the directory and the system's reason otherwise."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".ecp-rt-probe-"):
+            pass
+    except OSError as e:
+        raise LogError(
+            f"cannot write experiment logs in {directory}: {e.strerror or e} (--log-dir)"
+        ) from None
+
+
 class Service:
     """The service's state, its main loop (:meth:`serve_forever`) and the request handler."""
 
@@ -92,6 +106,7 @@ class Service:
         self.options = options
         self._sinks = tuple(telemetry)
         self.cfg: RigConfig = load_config(options.config)
+        check_log_dir(options.log_dir)  # at start-up, not when the first experiment dies
         self.controller_name = "hinf"
         self.reference: Trajectory | None = None
         self.state = IDLE
@@ -391,6 +406,10 @@ class Service:
             reference = parse_reference(str(args["reference"]))
         if reference is not None:
             check_reference(reference, self.cfg)
+        try:
+            check_log_dir(self.options.log_dir)
+        except LogError as e:
+            raise ProtocolError("log", str(e)) from None
         with self._lock:
             if self.state != IDLE:
                 raise self._wrong_state("start", IDLE)
@@ -467,8 +486,8 @@ class Service:
             check_reference(online, running)
             change = _set_reference(online)
         self._commands.put(EventKind.REFERENCE, {"reference": detail_of(trajectory)}, change)
-        self.reference = trajectory
-        return {"reference": detail_of(trajectory), "applied": "online"}
+        # for this experiment only: the next one starts with the reference set while idle
+        return {"reference": detail_of(trajectory), "applied": "online", "until": "its end"}
 
     def _move_to(self, offset: float) -> Callable[[Controller], dict[str, Any]]:
         """The change that moves the running experiment's reference from where it is to
