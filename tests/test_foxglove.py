@@ -40,7 +40,7 @@ from ecp_rt.service.foxglove_bridge import (
     reference_text,
     sample_message,
 )
-from ecp_rt.service.socket_server import ProtocolError
+from ecp_rt.service.socket_server import RequestRefused
 from tests.test_service import TOLERANT, wait_for_state
 
 TOPICS = ("/sample", "/event", "/log", "/state")
@@ -206,9 +206,9 @@ class FakeService:
         assert source == "Foxglove"  # so the log says where a stop came from
         self.requests.append((cmd, args))
         if cmd == "set" and not (-0.03 < args["value"] < 0.03):
-            raise ProtocolError("bad_argument", f"setpoint.qdo={args['value']} is out of travel")
+            raise RequestRefused("bad_argument", f"setpoint.qdo={args['value']} is out of travel")
         if cmd == "stop":
-            raise ProtocolError("wrong_state", "cannot stop while idle: only while running")
+            raise RequestRefused("wrong_state", "cannot stop while idle: only while running")
         if cmd == "set":
             self.qdo = args["value"]
             return {"key": args["key"], "value": args["value"], "applied": "next experiment"}

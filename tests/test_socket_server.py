@@ -22,8 +22,8 @@ from ecp_rt.service.socket_server import (
     MAX_LINE_BYTES,
     PROTOCOL_VERSION,
     ControlServer,
-    ProtocolError,
     Reply,
+    RequestRefused,
     SocketInUse,
     default_socket_path,
 )
@@ -97,10 +97,10 @@ def echo_handler(cmd: str, args: dict[str, Any]) -> Reply:
     if cmd == "big":
         return {"blob": "x" * int(args["n"])}
     if cmd == "fail":
-        raise ProtocolError("wrong_state", "cannot start while running; stop first.")
+        raise RequestRefused("wrong_state", "cannot start while running; stop first.")
     if cmd == "boom":
         raise ZeroDivisionError("division by zero")
-    raise ProtocolError("unknown_command", f"unknown command {cmd!r}")
+    raise RequestRefused("unknown_command", f"unknown command {cmd!r}")
 
 
 @pytest.fixture
@@ -505,7 +505,7 @@ def test_other_clients_are_answered_while_a_poll_is_pending(
 def test_a_poll_can_refuse_or_fail(make_server: Callable[..., ControlServer]) -> None:
     def handler(cmd: str, args: dict[str, Any]) -> Reply | Callable[[], Reply | None]:
         def refuse() -> Reply | None:
-            raise ProtocolError("fault", "the board was lost while waiting; clear the fault.")
+            raise RequestRefused("fault", "the board was lost while waiting; clear the fault.")
 
         def fail() -> Reply | None:
             raise KeyError("x")

@@ -17,6 +17,7 @@ from __future__ import annotations
 import abc
 import enum
 import importlib
+import inspect
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -215,9 +216,8 @@ def make_board(name: str, cfg: RigConfig, port: str | None = None, **options: An
         raise EcpRtError(
             f"backend {name!r} is not available in this installation ({exc})"
         ) from None
-    try:
-        return module.create_board(cfg, port, **options)  # type: ignore[no-any-return]
-    except TypeError as e:
-        if options and "unexpected keyword" in str(e):
-            raise UsageError(f"backend {name!r} takes no options {sorted(options)}") from None
-        raise
+    try:  # the backend's own options, checked against its signature before it runs
+        inspect.signature(module.create_board).bind(cfg, port, **options)
+    except TypeError:
+        raise UsageError(f"backend {name!r} takes no options {sorted(options)}") from None
+    return module.create_board(cfg, port, **options)  # type: ignore[no-any-return]

@@ -62,7 +62,7 @@ from ecp_rt.log.writer import (
 )
 from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.sample import Sample
-from ecp_rt.service.socket_server import ProtocolError
+from ecp_rt.service.socket_server import RequestRefused
 
 STATE_TOPIC = "/state"
 DEFAULT_HOST = "127.0.0.1"
@@ -155,7 +155,7 @@ class Controlled(Protocol):
     """What the bridge needs of the service (:class:`~ecp_rt.service.service.Service`)."""
 
     def handle(self, cmd: str, args: dict[str, Any], source: str = ...) -> Any:
-        """Check a request and queue it; raise ProtocolError for a refused one."""
+        """Check a request and queue it; raise RequestRefused for a refused one."""
 
     def status(self) -> dict[str, Any]:
         """The service's status."""
@@ -335,7 +335,7 @@ class FoxgloveBridge:
         for p in parameters:
             try:
                 self._set_one(p.name, p.get_value())
-            except ProtocolError as e:
+            except RequestRefused as e:
                 self._refused(f"parameter {p.name}", e.code, e.message)
             except Exception as e:  # not the service's refusal: still an answer, not a crash
                 self._refused(f"parameter {p.name}", "error", f"{type(e).__name__}: {e}")
@@ -344,10 +344,10 @@ class FoxgloveBridge:
     def _set_one(self, name: str, value: Any) -> None:
         service = self._service
         if service is None:
-            raise ProtocolError("unavailable", "the service is not up yet")
+            raise RequestRefused("unavailable", "the service is not up yet")
         if name == "setpoint.qdo":
             if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ProtocolError("bad_argument", f"setpoint.qdo takes metres, got {value!r}")
+                raise RequestRefused("bad_argument", f"setpoint.qdo takes metres, got {value!r}")
             result = service.handle("set", {"key": name, "value": float(value)}, SOURCE)
             new: Any = float(result.get("value", value))
         elif name == "reference":
@@ -355,9 +355,9 @@ class FoxgloveBridge:
             service.handle("reference", {"spec": text or None}, SOURCE)
             new = text
         elif name in READ_ONLY:
-            raise ProtocolError("read_only", f"{name} is read-only (the service's state)")
+            raise RequestRefused("read_only", f"{name} is read-only (the service's state)")
         else:
-            raise ProtocolError(
+            raise RequestRefused(
                 "unknown_key", f"no parameter {name!r}; settable: {', '.join(TUNABLE)}"
             )
         with self._lock:
@@ -369,19 +369,19 @@ class FoxgloveBridge:
         try:
             service = self._service
             if service is None:
-                raise ProtocolError("unavailable", "the service is not up yet")
+                raise RequestRefused("unavailable", "the service is not up yet")
             text = request.payload.decode("utf-8").strip() if request.payload else ""
             try:
                 args = json.loads(text) if text else {}
             except json.JSONDecodeError as e:
-                raise ProtocolError("bad_request", f"the request is not JSON: {e}") from None
+                raise RequestRefused("bad_request", f"the request is not JSON: {e}") from None
             if not isinstance(args, dict):
-                raise ProtocolError("bad_request", "the request must be a JSON object")
+                raise RequestRefused("bad_request", "the request must be a JSON object")
             if request.service_name != "start":
                 args = {}
             result = service.handle(request.service_name, args, SOURCE)
             reply = {"ok": True, "result": result if isinstance(result, dict) else {}}
-        except ProtocolError as e:
+        except RequestRefused as e:
             self._refused(f"service {request.service_name}", e.code, e.message)
             reply = {"ok": False, "error": {"code": e.code, "message": e.message}}
         return json.dumps(jsonable(reply), default=str).encode()

@@ -49,7 +49,7 @@ from ecp_rt.runtime.rt import RealtimeSetup
 from ecp_rt.runtime.run import RunRecord, default_log_path, run_record, write_header
 from ecp_rt.runtime.sample import SampleLog
 from ecp_rt.runtime.stop import SAFETY_STOPS, StopFlag, StopKind, StopReason
-from ecp_rt.service.socket_server import ProtocolError, Reply
+from ecp_rt.service.socket_server import Reply, RequestRefused
 from ecp_rt.service.systemd import say
 from ecp_rt.service.telemetry import Telemetry, TelemetryTee, decimation_for, idle_sample
 
@@ -356,17 +356,17 @@ class Service:
         self, cmd: str, args: dict[str, Any], source: str = "the control socket"
     ) -> Reply | Callable[[], Reply | None]:
         """One request (from the control socket, or ``source``: Foxglove): checked here, applied
-        by the main thread or the loop; a refused one raises :class:`ProtocolError` and changes
+        by the main thread or the loop; a refused one raises :class:`RequestRefused` and changes
         nothing. ``source`` names where a stop or e-stop came from, in the log."""
         handler = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
         if handler is None:
-            raise ProtocolError(
+            raise RequestRefused(
                 "unknown_command", f"unknown command {cmd!r}; one of {', '.join(COMMANDS)}"
             )
         try:
             return handler(args, source)  # type: ignore[no-any-return]
         except EcpRtError as e:
-            raise ProtocolError("bad_argument", str(e)) from None
+            raise RequestRefused("bad_argument", str(e)) from None
 
     def status(self) -> Reply:
         """The service's state as the ``status`` command reports it."""
@@ -386,21 +386,21 @@ class Service:
     def _cmd_status(self, args: dict[str, Any], source: str) -> Reply:
         return self.status()
 
-    def _wrong_state(self, what: str, allowed: str) -> ProtocolError:
-        return ProtocolError(
+    def _wrong_state(self, what: str, allowed: str) -> RequestRefused:
+        return RequestRefused(
             "wrong_state", f"cannot {what} while {self.state}: only while {allowed}"
         )
 
     def _cmd_start(self, args: dict[str, Any], source: str) -> Reply:
         controller = str(args.get("controller", self.controller_name))
         if controller not in CONTROLLERS:
-            raise ProtocolError(
+            raise RequestRefused(
                 "bad_argument",
                 f"unknown controller {controller!r}; one of {', '.join(CONTROLLERS)}",
             )
         duration = args.get("duration_s")
         if duration is not None and not (isinstance(duration, (int, float)) and duration > 0):
-            raise ProtocolError("bad_argument", f"duration_s must be > 0 s, got {duration!r}")
+            raise RequestRefused("bad_argument", f"duration_s must be > 0 s, got {duration!r}")
         reference = self.reference
         if "reference" in args:
             reference = parse_reference(str(args["reference"]))
@@ -409,7 +409,7 @@ class Service:
         try:
             check_log_dir(self.options.log_dir)
         except LogError as e:
-            raise ProtocolError("log", str(e)) from None
+            raise RequestRefused("log", str(e)) from None
         with self._lock:
             if self.state != IDLE:
                 raise self._wrong_state("start", IDLE)
@@ -458,7 +458,7 @@ class Service:
     def _cmd_controller(self, args: dict[str, Any], source: str) -> Reply:
         name = str(args.get("name", ""))
         if name not in CONTROLLERS:
-            raise ProtocolError(
+            raise RequestRefused(
                 "bad_argument", f"unknown controller {name!r}; one of {', '.join(CONTROLLERS)}"
             )
         if self.state in (ARMED, RUNNING):
@@ -504,11 +504,11 @@ class Service:
         key, value = str(args.get("key", "")), args.get("value")
         section, _, name = key.partition(".")
         if not name:
-            raise ProtocolError(
+            raise RequestRefused(
                 "bad_argument", f"set takes KEY=VALUE with KEY as section.name, got {key!r}"
             )
         if name not in SCHEMA.get(section, {}):
-            raise ProtocolError(
+            raise RequestRefused(
                 "bad_argument",
                 f"unknown configuration key {key!r} (`ecp-rt config --defaults` lists every key)",
             )
@@ -518,7 +518,7 @@ class Service:
             when = (
                 "never while running" if section in NEVER_WHILE_RUNNING else "between experiments"
             )
-            raise ProtocolError(
+            raise RequestRefused(
                 "wrong_state",
                 f"{key} is not tunable online ({when}); online: {tunable}. Stop the experiment "
                 "first.",

@@ -4,7 +4,7 @@ one JSON reply per line (protocol version 1).
 One daemon thread ("ecp-rt-ctl") runs a ``selectors`` loop over non-blocking sockets; nothing in
 it blocks, so a slow, silent, flooding or vanished client costs the others (and the control loop,
 which never waits on this thread) nothing. Each valid request goes to a handler on this thread;
-the handler answers at once, refuses with :class:`ProtocolError`, or returns a poll function for
+the handler answers at once, refuses with :class:`RequestRefused`, or returns a poll function for
 a reply that comes later (``wait``). Replies to one client go out in its request order.
 
 Wire format, UTF-8, each object on one ``\\n``-terminated line:
@@ -80,7 +80,7 @@ class SocketInUse(EcpRtError):
     exit_code = 2
 
 
-class ProtocolError(Exception):
+class RequestRefused(Exception):
     """A refused request: ``code`` (a short identifier such as ``wrong_state``) and ``message``
     (a sentence saying what is wrong and what to do); the server sends both in an error reply."""
 
@@ -90,7 +90,7 @@ class ProtocolError(Exception):
         self.message = message
 
 
-class _Rejected(ProtocolError):
+class _Rejected(RequestRefused):
     """A request the server itself refuses, with the id to echo (None when it has none)."""
 
     def __init__(self, code: str, message: str, request_id: Any = None) -> None:
@@ -650,7 +650,7 @@ class ControlServer:
             return
         try:
             result = self._handler(cmd, args)
-        except ProtocolError as e:
+        except RequestRefused as e:
             self._send(client, _error(rid, str(e.code), str(e.message)))
             return
         except Exception as e:
@@ -685,7 +685,7 @@ class ControlServer:
             return
         try:
             result = poll()
-        except ProtocolError as e:
+        except RequestRefused as e:
             self._end_poll(client)
             self._send(client, _error(rid, str(e.code), str(e.message)))
             return
