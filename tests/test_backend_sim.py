@@ -53,6 +53,15 @@ def test_made_through_the_hal_registry_like_every_backend() -> None:
         make_board("serial", CFG, clock=clock)
 
 
+def test_a_bug_inside_a_backend_is_not_reported_as_a_usage_error(monkeypatch) -> None:
+    def broken(cfg, port, **options):
+        raise TypeError("__init__() got an unexpected keyword argument 'x'")  # a bug in there
+
+    monkeypatch.setattr(sim, "create_board", broken)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        make_board("sim", CFG, clock=VirtualClock())
+
+
 def test_samples_on_the_board_clock_and_disabled_means_zero_force() -> None:
     board, clock = virtual_board()
     s0 = board.read_sample(0.0)
