@@ -12,8 +12,8 @@ from scipy.integrate import solve_ivp
 
 from ecp_rt.config import PAPER_STRUCTURE, RigConfig, load_config
 from ecp_rt.control.registry import make_controller
-from ecp_rt.plant.exact import ExactModes, SinusoidalDisturbance
-from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.plant.exact import ExactModes
+from ecp_rt.plant.scenarios import SCENARIOS, SinusoidalDisturbance
 from ecp_rt.plant.simulated import SimulatedPlant
 
 BASE = load_config().with_overrides(PAPER_STRUCTURE)  # the controller these runs were checked with

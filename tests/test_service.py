@@ -236,6 +236,17 @@ def test_ctl_without_a_service_says_so(tmp_path: Path) -> None:
     assert code == 5 and "is `ecp-rt serve` running" in reply["stderr"]
 
 
+def test_the_client_loads_neither_numpy_nor_scipy(tmp_path: Path) -> None:
+    """Each `ecp-rt ctl` is one short process: it must not pay for the controller's imports."""
+    script = (
+        "import sys; from ecp_rt.cli.main import main; "
+        f"code = main(['ctl', 'status', '--socket', {str(tmp_path / 'none.sock')!r}]); "
+        "print(code, sorted(m for m in ('numpy', 'scipy', 'mcap') if m in sys.modules))"
+    )
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert p.stdout.split("\n")[-2] == "5 []", (p.stdout, p.stderr)
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

@@ -471,8 +471,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ecp-rt`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    if words[:1] == ["ctl"]:  # the service's client: only what it needs, so each call is quick
+        from ecp_rt.cli.service import add_ctl_command
+
+        parser = argparse.ArgumentParser(prog="ecp-rt")
+        add_ctl_command(parser.add_subparsers(dest="command", metavar="COMMAND"))
+    else:
+        parser = build_parser()
+    args = parser.parse_args(words)
     try:
         return int(args.func(args))
     except EcpRtError as exc:

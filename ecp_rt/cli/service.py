@@ -182,7 +182,6 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add ``serve`` and ``ctl`` to ``ecp-rt``."""
     from ecp_rt.cli.args import positive_float
     from ecp_rt.cli.run import board_options
-    from ecp_rt.service.service import COMMANDS as SERVICE_COMMANDS
 
     fmt = argparse.RawDescriptionHelpFormatter
     p = subparsers.add_parser(
@@ -237,6 +236,14 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=cmd_serve)
 
+    add_ctl_command(subparsers)
+
+
+def add_ctl_command(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``ctl`` (alone for a ``ecp-rt ctl`` call: the client imports no numpy or scipy)."""
+    from ecp_rt.service.socket_server import COMMANDS as SERVICE_COMMANDS
+
+    fmt = argparse.RawDescriptionHelpFormatter
     p = subparsers.add_parser(
         "ctl",
         help="send one command to a running `ecp-rt serve`",

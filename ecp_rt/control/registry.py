@@ -1,18 +1,19 @@
 """The controllers by name: the one place that maps a controller's CLI name to its construction
-(the daemon, the service, replay, sweeps and the studies all build their controllers here)."""
+(the daemon, the service, replay, sweeps and the studies all build their controllers here).
+
+The names are cheap to import (the command line's choices, ``ecp-rt ctl``); the controllers and
+the design, with numpy and scipy, load when one is built."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from ecp_rt.config import RigConfig
-from ecp_rt.control.controllers import (
-    Controller,
-    FilterCoefficients,
-    HinfController,
-    PIController,
-    PIDController,
-)
-from ecp_rt.design.hinf import HinfDesign, design_from_config
 from ecp_rt.errors import UsageError
+
+if TYPE_CHECKING:
+    from ecp_rt.control.controllers import Controller, FilterCoefficients
+    from ecp_rt.design.hinf import HinfDesign
 
 CONTROLLERS = ("hinf", "hinf-nominal", "pid", "pi-paper")
 HINF_CONTROLLERS = ("hinf", "hinf-nominal")  # the ones built from an H-infinity design
@@ -28,6 +29,9 @@ def make_controller(
 ) -> Controller:
     """A controller by its CLI name; the H-infinity ones reuse ``design`` (and a logged
     discretization, ``coefficients``) when given."""
+    from ecp_rt.control.controllers import HinfController, PIController, PIDController
+    from ecp_rt.design.hinf import design_from_config
+
     name = canonical_name(name)
     if name == "pi-paper":
         return PIController(cfg, rate_hz=rate_hz)

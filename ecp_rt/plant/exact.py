@@ -28,24 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from ecp_rt.plant.scenarios import SinusoidalDisturbance
+
 Vec4 = tuple[float, float, float, float]
 Mat4 = tuple[Vec4, Vec4, Vec4, Vec4]
 Row = tuple[float, float, float, float, float, float, float]
-
-
-@dataclass(frozen=True)
-class SinusoidalDisturbance:
-    """``w(t) = (a1 sin(omega t + p1), a2 sin(omega t + p2))`` in N: a disturbance the plant can
-    integrate exactly (any other callable is integrated with sub-steps)."""
-
-    omega: float  # rad/s
-    amplitudes: tuple[float, float]  # N on cart 1, cart 2
-    phases: tuple[float, float] = (0.0, 0.0)  # rad
-
-    def __call__(self, t: float) -> tuple[float, float]:
-        """The forces at time ``t`` (s)."""
-        (a1, a2), (p1, p2) = self.amplitudes, self.phases
-        return (a1 * math.sin(self.omega * t + p1), a2 * math.sin(self.omega * t + p2))
 
 
 @dataclass(frozen=True)

@@ -3,10 +3,25 @@ board or a study applies, by name."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ecp_rt.plant.exact import SinusoidalDisturbance
+
+@dataclass(frozen=True)
+class SinusoidalDisturbance:
+    """``w(t) = (a1 sin(omega t + p1), a2 sin(omega t + p2))`` in N: a disturbance the plant can
+    integrate exactly (any other callable is integrated with sub-steps)."""
+
+    omega: float  # rad/s
+    amplitudes: tuple[float, float]  # N on cart 1, cart 2
+    phases: tuple[float, float] = (0.0, 0.0)  # rad
+
+    def __call__(self, t: float) -> tuple[float, float]:
+        """The forces at time ``t`` (s)."""
+        (a1, a2), (p1, p2) = self.amplitudes, self.phases
+        return (a1 * math.sin(self.omega * t + p1), a2 * math.sin(self.omega * t + p2))
+
 
 _NO_DISTURBANCE = SinusoidalDisturbance(omega=0.0, amplitudes=(0.0, 0.0))
 # eq 45: w11 = 0.2 sin(10 t) N on cart 1, nothing on cart 2 (a sinusoid: integrated exactly)

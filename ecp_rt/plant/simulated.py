@@ -83,7 +83,8 @@ import numpy as np
 
 from ecp_rt.config import RigConfig
 from ecp_rt.design import model
-from ecp_rt.plant.exact import ExactModes, SinusoidalDisturbance
+from ecp_rt.plant.exact import ExactModes
+from ecp_rt.plant.scenarios import SinusoidalDisturbance
 
 Disturbance = Callable[[float], tuple[float, float]]
 

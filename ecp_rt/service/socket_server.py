@@ -42,6 +42,8 @@ from typing import Any, TypeAlias
 from ecp_rt.errors import EcpRtError
 from ecp_rt.jsonable import jsonable
 
+# The requests the service answers (the wire protocol's vocabulary; the client shares it).
+COMMANDS = ("status", "start", "stop", "estop", "clear", "set", "reference", "controller", "wait")
 PROTOCOL_VERSION = 1
 MAX_LINE_BYTES = 65536
 
