@@ -99,7 +99,7 @@ FORBIDDEN: dict[str, set[str]] = {
     "service": {"ident", "sweep", "studies", "cli"},
     "cli": set(),
 }
-GROUND = {"ecp_rt.errors", "ecp_rt.config", "ecp_rt.jsonable"}
+GROUND = {"ecp_rt.errors", "ecp_rt.config", "ecp_rt.jsonable", "ecp_rt.progress"}
 
 
 def test_every_package_has_its_rule() -> None:

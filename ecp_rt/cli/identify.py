@@ -104,6 +104,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from ecp_rt.ident.logs import check_together, load_experiment_log
     from ecp_rt.ident.report import overlay_toml, plot_fit, sweep_toml
     from ecp_rt.ident.starts import starting_values
+    from ecp_rt.progress import Heartbeat
 
     out = Path(args.output) if args.output else None
     sweep = Path(args.sweep) if args.sweep else None
@@ -117,7 +118,15 @@ def cmd_fit(args: argparse.Namespace) -> int:
     logs = [load_experiment_log(p) for p in args.logs]
     held = [load_experiment_log(p) for p in args.hold_out]
     check_together(logs + held)
-    result = fit_logs(logs, starting_values(logs), held, max_evaluations=args.max_evaluations)
+    heartbeat = Heartbeat("identify fit")
+    heartbeat.beat(f"{len(logs)} logs, from the closed-form starts", force=True)
+    result = fit_logs(
+        logs,
+        starting_values(logs),
+        held,
+        max_evaluations=args.max_evaluations,
+        progress=heartbeat.beat,
+    )
     plots = [str(p) for p in plot_fit(result, logs + held, args.plot)] if args.plot else []
     if result.problems:
         if args.json:

@@ -41,7 +41,8 @@ exit codes: 0 done (failed runs are rows), 2 bad sweep file or flag, 4 output no
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``ecp-rt sweep``."""
-    from ecp_rt.sweep.engine import Progress, execute
+    from ecp_rt.progress import Progress
+    from ecp_rt.sweep.engine import execute
     from ecp_rt.sweep.spec import load_sweep, parse_flag
     from ecp_rt.sweep.table import summary, write_parquet
 
@@ -60,7 +61,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     runs = sweep.runs()
     progress = Progress(len(runs))
     try:
-        result = execute(runs, jobs=args.jobs, scheduler=args.dask, on_row=progress.update)
+        result = execute(
+            runs,
+            jobs=args.jobs,
+            scheduler=args.dask,
+            on_row=lambda row: progress.advance(row["error"] is not None),
+        )
     finally:
         progress.end()
     written = write_parquet(sweep, result, args.output) if args.output else None

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -218,10 +219,18 @@ class _Problem:
     while the solver runs (a fixed linear map, so the Jacobian's differences see it too).
     """
 
-    def __init__(self, logs: list[ExperimentLog], start: dict[str, float], stride: int = 1) -> None:
+    def __init__(
+        self,
+        logs: list[ExperimentLog],
+        start: dict[str, float],
+        stride: int = 1,
+        progress: Callable[[str], None] | None = None,
+        stage: str = "",
+    ) -> None:
         self.logs = logs
         self.start = start
         self.evaluations = 0
+        self.progress, self.stage = progress, stage
         self.count = 1.0 / logs[0].config.encoder.counts_per_m
         self.pieces = [(log, seg) for log in logs for seg in log.segments][::stride]
         self._x: np.ndarray | None = None
@@ -286,6 +295,7 @@ class _Problem:
         pieces, cfgs = self._pieces_and_configs(values, logs)
         out = [self._piece(log, seg, values, cfgs[id(log)]) for log, seg in pieces]
         self.evaluations += 1
+        self._tell()
         if logs is None:
             self._x, self._parts, self._contact = x.copy(), [r for r, _ in out], [c for _, c in out]
         return [r for r, _ in out]
@@ -314,7 +324,12 @@ class _Problem:
                 r, _ = self._piece(log, seg, values, cfgs[id(log)])
                 J[offsets[k] : offsets[k + 1], i] = (r - base[k]) / h
         self.evaluations += x.size
+        self._tell()
         return J
+
+    def _tell(self) -> None:
+        if self.progress is not None:
+            self.progress(f"{self.stage}: {self.evaluations} simulations of its pieces")
 
 
 def _solve(
@@ -398,20 +413,24 @@ def fit_logs(
     start: dict[str, float],
     held_out: list[ExperimentLog] | None = None,
     max_evaluations: int = 60,
+    progress: Callable[[str], None] | None = None,
 ) -> FitResult:
     """Fit the ten plant parameters to ``logs`` from ``start``; predict ``held_out``.
-    ``max_evaluations``: iterations of the solver at most."""
+    ``max_evaluations``: iterations of the solver at most; ``progress`` is told what the fit is
+    doing as it goes (it decides how often to show it)."""
     t0 = time.perf_counter()
     check_identifiable(logs)
     for p in PARAMS:
         if p != "ab" and not start[p] > 0.0:
             raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
-    problem = _Problem(logs, start)
+    problem = _Problem(logs, start, progress=progress, stage="stage 2 of 2 (all pieces)")
     lo, hi = bounds(logs)
     x0 = check_start_within_bounds(problem, start, lo, hi)
     # first on every COARSE_STRIDE-th piece (a third of the simulation per evaluation), then on
     # all of them from there: the long way from the closed-form starts is walked cheaply
-    coarse = _Problem(logs, start, stride=COARSE_STRIDE)
+    coarse = _Problem(
+        logs, start, COARSE_STRIDE, progress, f"stage 1 of 2 (one piece in {COARSE_STRIDE})"
+    )
     coarse.fix_projection(x0)
     x1 = _solve(coarse, x0, lo, hi, max_evaluations).x
     problem.fix_projection(x1)

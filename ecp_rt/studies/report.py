@@ -14,9 +14,10 @@ from ecp_rt.control.registry import CONTROLLERS, make_controller
 from ecp_rt.design.hinf import DesignModel, design_from_config, design_model, gamma_min
 from ecp_rt.design.model import smooth_eta_scale, smooth_force
 from ecp_rt.plant.scenarios import SCENARIOS
+from ecp_rt.progress import Heartbeat, Progress
 from ecp_rt.studies.scenarios import Trace, metrics, run_closed_loop, simulate
 from ecp_rt.studies.tracking import AFTER_S, STEP_BAND_M, tracking_table
-from ecp_rt.sweep.engine import execute
+from ecp_rt.sweep.engine import SweepResult, execute
 from ecp_rt.sweep.metrics import run_metrics
 from ecp_rt.sweep.spec import Sweep
 from ecp_rt.sweep.table import SUCCESS_WITHIN_S, summary
@@ -80,6 +81,18 @@ def _backlash_fit(cfg: RigConfig, trace: Trace) -> dict:
     return out
 
 
+def _executed(sweep: Sweep, jobs: int) -> SweepResult:
+    """The sweep's runs, with their progress on stderr."""
+    runs = sweep.runs()
+    progress = Progress(len(runs))
+    try:
+        return execute(
+            runs, jobs=jobs, on_row=lambda row: progress.advance(row["error"] is not None)
+        )
+    finally:
+        progress.end()
+
+
 def build_report(
     cfg: RigConfig,
     duration_s: float = 10.0,
@@ -104,6 +117,8 @@ def build_report(
     runs = {}
     fit = {}
     targets = {}
+    heartbeat = Heartbeat("report")
+    heartbeat.beat("the paper's scenarios, every controller", force=True)
     for scenario in ("unperturbed", "perturbed"):
         for name in (*CONTROLLERS, PAPER_HINF):
             c, d = hinf_both.get(name, (cfg, des))
@@ -117,18 +132,21 @@ def build_report(
                 targets[(scenario, name)] = strict.as_dict()
     robustness = None
     if population is not None:
-        robustness = summary(population, execute(population.runs(), jobs=jobs))
+        heartbeat.beat("the population sweep (the defaults' controllers)", force=True)
+        robustness = summary(population, _executed(population, jobs))
         paper_population = replace(
             population,
             nominal=population.nominal.with_overrides(PAPER_STRUCTURE, "the paper's structure"),
             controllers=("hinf",),
         )
-        paper_rows = execute(paper_population.runs(), jobs=jobs)
+        heartbeat.beat("the population sweep (the paper's structure)", force=True)
+        paper_rows = _executed(paper_population, jobs)
         paper_summary = summary(paper_population, paper_rows)
         robustness["controllers"][PAPER_HINF] = paper_summary["controllers"]["hinf"]
         robustness["sweep"]["wall_s"] += paper_summary["sweep"]["wall_s"]
         robustness["sweep"]["finished_runs"] += paper_summary["sweep"]["finished_runs"]
         robustness["sweep"]["failed_runs"] += paper_summary["sweep"]["failed_runs"]
+    heartbeat.beat("the tracking runs", force=True)
     tracking = tracking_table(cfg)
     return Report(design, runs, fit, cfg.source, robustness, population_command, targets, tracking)
 

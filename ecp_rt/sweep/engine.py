@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import os
 import socket
-import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
-from typing import IO, Any
+from typing import Any
 
 from ecp_rt.errors import EcpRtError
 from ecp_rt.sweep.runner import run_one
@@ -48,39 +47,6 @@ class SweepResult:
     def complete(self) -> bool:
         """Every planned run has its row."""
         return len(self.rows) == self.planned
-
-
-class Progress:
-    """A one-line progress bar on a terminal (nothing otherwise)."""
-
-    def __init__(self, total: int, stream: IO[str] | None = None) -> None:
-        self.total, self.done, self.failed = total, 0, 0
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = self.stream.isatty()
-        self._t0 = time.monotonic()
-        self._last = 0.0
-
-    def update(self, row: dict[str, Any]) -> None:
-        """Count one finished run and redraw at most 10 times a second."""
-        self.done += 1
-        self.failed += row["error"] is not None
-        now = time.monotonic()
-        if self.enabled and (now - self._last > 0.1 or self.done == self.total):
-            self._last = now
-            rate = self.done / max(now - self._t0, 1e-9)
-            eta = (self.total - self.done) / rate if rate > 0 else 0.0
-            filled = round(30 * self.done / self.total)
-            self.stream.write(
-                f"\r[{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total} runs, "
-                f"{self.failed} failed, {rate:.1f} runs/s, ETA {eta:.0f} s "
-            )
-            self.stream.flush()
-
-    def end(self) -> None:
-        """Finish the line."""
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 def execute(
