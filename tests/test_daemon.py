@@ -523,3 +523,26 @@ def test_plot_and_export(
     assert main(["export", str(path), "--csv", "-o", str(tmp_path)]) == 4  # a dir, not a file
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and all(line.startswith("ecp-rt: cannot ") for line in err), err
+
+
+def test_a_logs_figures_show_the_errors_from_the_reference_it_followed(tmp_path) -> None:
+    """`ecp-rt plot` of a reference run: x4 is cart 2's distance from its reference at each tick
+    (the sample's set point), not from the configured set point; idle ticks fall back to it."""
+    import numpy as np
+
+    from ecp_rt.cli.run import log_signals
+
+    log = tmp_path / "ref.mcap"
+    args = ["run", "--fast", "--duration", "4", "--log", str(log), "--json"]
+    assert main([*args, "--reference", "step:size_m=0.01,dwell_s=1.5"]) == 0
+    reader = open_log(log)
+    samples = list(reader.samples())
+    rows = np.array(
+        [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n, *s.r_m) for s in samples], dtype=float
+    )
+    cfg = load_config()
+    sig = log_signals("hinf", rows, cfg.qdi, cfg.qdo)
+    control = np.isfinite(rows[:, 7])
+    assert np.array_equal(sig.x4[control], rows[control, 2] - rows[control, 7])
+    assert np.array_equal(sig.x4[~control], rows[~control, 2] - cfg.qdo)
+    assert np.ptp(rows[control, 7]) > 0.009  # the reference moved cart 2's set point by 10 mm

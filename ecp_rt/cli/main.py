@@ -111,7 +111,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from ecp_rt.design.hinf import design_from_config
     from ecp_rt.plant.scenarios import SCENARIOS
     from ecp_rt.studies.plots import RunSignals, plot_runs, plot_transmitted_force
-    from ecp_rt.studies.scenarios import metrics, run_closed_loop
+    from ecp_rt.studies.scenarios import SETTLING_BAND_M, metrics, run_closed_loop
 
     cfg = load_config(args.config)
     if args.rate:
@@ -139,10 +139,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
             for n, t in traces.items()
         ]
         stem = "_".join([args.scenario, *names])
-        files = plot_runs(runs, args.plot, stem)
+        title = f"{args.scenario} scenario, simulated: {' vs '.join(names)}"
+        files = plot_runs(runs, args.plot, stem, title, band_m=SETTLING_BAND_M)
         files.append(
             plot_transmitted_force(
-                trace.t, trace.transmitted, trace.transmitted_smooth, args.plot, stem
+                trace.t, trace.transmitted, trace.transmitted_smooth, args.plot, stem, title
             )
         )
         result["plots"] = [str(f) for f in files]

@@ -187,6 +187,7 @@ def _plot_replay(res: Any, out_dir: str) -> list[Path]:
     from ecp_rt.log.reader import open_log
     from ecp_rt.log.runlog import logged_config
     from ecp_rt.studies.plots import RunSignals, plot_runs
+    from ecp_rt.studies.scenarios import SETTLING_BAND_M
 
     cfg = logged_config(open_log(res.log_path))
     t = res.t - res.t[0]
@@ -203,10 +204,29 @@ def _plot_replay(res: Any, out_dir: str) -> list[Path]:
             res.tau_replayed,
         ),
     ]
-    return plot_runs(runs, out_dir, f"{Path(res.log_path).stem}_replay")
+    title = f"replay of {Path(res.log_path).name} ({res.controller})"
+    return plot_runs(
+        runs, out_dir, f"{Path(res.log_path).stem}_replay", title, band_m=SETTLING_BAND_M
+    )
 
 
 # ---- plot --------------------------------------------------------------------------------------
+
+
+def log_signals(label: str, rows: Any, qdi: float, qdo: float) -> Any:
+    """A log's figure signals from rows of ``(t, q1, q2, xi2, xi5, tau, r1, r2)``: the errors from
+    the set points the controller regulated to at each tick (a reference, the soft start), where
+    the log has them (``r``, NaN on idle ticks); else from the configured ``qdi``, ``qdo``."""
+    import numpy as np
+
+    from ecp_rt.studies.plots import RunSignals
+
+    a = rows
+    r1 = np.where(np.isfinite(a[:, 6]), a[:, 6], qdi)
+    r2 = np.where(np.isfinite(a[:, 7]), a[:, 7], qdo)
+    return RunSignals(
+        label, a[:, 0] - a[0, 0], a[:, 1] - r1, a[:, 2] - r2, a[:, 3], a[:, 4], a[:, 5]
+    )
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -217,10 +237,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ecp_rt.errors import LogError
     from ecp_rt.log.reader import open_log
     from ecp_rt.log.runlog import logged_config
-    from ecp_rt.studies.plots import RunSignals, plot_runs
+    from ecp_rt.studies.plots import plot_runs
+    from ecp_rt.studies.scenarios import SETTLING_BAND_M
 
     reader = open_log(args.log)
-    rows = [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n) for s in reader.samples()]
+    rows = [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n, *s.r_m) for s in reader.samples()]
     if not rows:
         raise reader.lacks("first sample", "nothing to plot")
     try:
@@ -228,12 +249,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except LogError as e:
         print(f"ecp-rt: warning: {e}; using the default set points", file=sys.stderr)
         cfg = load_config()
-    a = np.array(rows, dtype=float)
     label = reader.metadata().get("run", {}).get("controller") or Path(args.log).stem
-    sig = RunSignals(
-        label, a[:, 0] - a[0, 0], a[:, 1] - cfg.qdi, a[:, 2] - cfg.qdo, a[:, 3], a[:, 4], a[:, 5]
-    )
-    files = plot_runs([sig], args.out, Path(args.log).stem)
+    sig = log_signals(label, np.array(rows, dtype=float), cfg.qdi, cfg.qdo)
+    title = f"run log {Path(args.log).name} ({label})"
+    files = plot_runs([sig], args.out, Path(args.log).stem, title, band_m=SETTLING_BAND_M)
     if reader.truncated:
         print(
             f"ecp-rt: note: {reader.path} was cut short ({reader.summary.problem}); plotted what "

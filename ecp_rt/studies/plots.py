@@ -61,9 +61,21 @@ def save_figure(fig: Any, path: Path) -> Path:
     return path
 
 
-def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Path]:
+def plain_axis(ax: Any) -> None:
+    """Tick labels as the values themselves: no offset (``+3e1``) and no scientific notation."""
+    ax.ticklabel_format(axis="y", useOffset=False, style="plain")
+
+
+def plot_runs(
+    runs: list[RunSignals],
+    out_dir: str | Path,
+    stem: str,
+    title: str,
+    band_m: float | None = None,
+) -> list[Path]:
     """Three figures like the paper's Fig. 6-8, one curve per run: errors, velocity estimates,
-    force."""
+    force; each file named ``<stem>_<figure>.png`` and titled ``<title>: <figure>``. ``band_m``:
+    the settling band drawn about x4 = 0 (+-, in metres)."""
     plt = pyplot()
     out = output_dir(out_dir)
     files = []
@@ -79,18 +91,32 @@ def plot_runs(runs: list[RunSignals], out_dir: str | Path, stem: str) -> list[Pa
         for ax, (attr, ylabel) in zip(axes[:, 0], signals):
             for run in runs:
                 ax.plot(run.t, getattr(run, attr) * scale, label=run.label, linewidth=1.0)
+            if attr == "x4" and band_m is not None:
+                ax.axhspan(
+                    -band_m * scale,
+                    band_m * scale,
+                    color="tab:green",
+                    alpha=0.15,
+                    label=f"settling band +-{band_m * 1e3:g} mm",
+                )
             ax.set_ylabel(ylabel)
             ax.grid(True, alpha=0.4)
+            plain_axis(ax)
             ax.legend(loc="best", fontsize=8)
         axes[-1, 0].set_xlabel("t (s)")
-        fig.suptitle(f"{stem}: {name.replace('_', ' ')}")
+        fig.suptitle(f"{title}: {name.replace('_', ' ')}")
         fig.tight_layout()
         files.append(save_figure(fig, out / f"{stem}_{name}.png"))
     return files
 
 
 def plot_transmitted_force(
-    t: np.ndarray, deadzone: np.ndarray, smooth: np.ndarray, out_dir: str | Path, stem: str
+    t: np.ndarray,
+    deadzone: np.ndarray,
+    smooth: np.ndarray,
+    out_dir: str | Path,
+    stem: str,
+    title: str,
 ) -> Path:
     """Fig. 5: transmitted force of the dead-zone model (the plant) against the smooth
     approximation."""
@@ -102,7 +128,8 @@ def plot_transmitted_force(
     ax.set_xlabel("t (s)")
     ax.set_ylabel("T (N)")
     ax.grid(True, alpha=0.4)
+    plain_axis(ax)
     ax.legend(fontsize=8)
-    fig.suptitle(f"{stem}: transmitted force")
+    fig.suptitle(f"{title}: transmitted force")
     fig.tight_layout()
     return save_figure(fig, out / f"{stem}_transmitted_force.png")
