@@ -19,7 +19,16 @@ from ecp_rt import protocol as p
 from ecp_rt.config import load_config
 from ecp_rt.hal import link as lb
 from ecp_rt.hal import serial as sb
-from ecp_rt.hal.board import ZERO_CART1, BoardError, Status, Units, make_board
+from ecp_rt.hal.board import (
+    ZERO_CART1,
+    BoardError,
+    BoardInitError,
+    BoardOperationError,
+    BoardTimeout,
+    Status,
+    Units,
+    make_board,
+)
 from hil.rig import SerialPtyLink, VirtualRig
 
 CFG = load_config()
@@ -305,7 +314,7 @@ def test_limits_from_config() -> None:
 )
 def test_limits_refused(reply: p.HelloReply, overrides: dict, words: str) -> None:
     cfg = CFG.with_overrides(overrides) if overrides else CFG
-    with pytest.raises(BoardError, match=words):
+    with pytest.raises(BoardInitError, match=words):
         lb.BoardLimits.from_config(cfg, Units(cfg)).check(reply, Units(cfg))
 
 
@@ -513,19 +522,23 @@ def test_protocol_major_mismatch_refused(monkeypatch: pytest.MonkeyPatch) -> Non
 
 
 def test_unopenable_port_and_backend_registry() -> None:
-    with pytest.raises(BoardError, match="cannot open the serial port '/nonexistent/ttyX'"):
+    """Each situation has its own error (all of them BoardError, exit 5): a port that cannot be
+    opened, a board that never answers (also a TimeoutError), a board not open."""
+    with pytest.raises(BoardInitError, match="cannot open the serial port '/nonexistent/ttyX'"):
         make_board("serial", CFG, "/nonexistent/ttyX").open()
     with pytest.raises(
-        BoardError, match=r"no HELLO_REPLY from 'loop://' .* \(our own frames came back: a loopback"
-    ):
+        BoardTimeout,
+        match=r"no HELLO_REPLY from 'loop://' .* \(our own frames came back: a loopback",
+    ) as timeout:
         make_board("serial", CFG, "loop://").open()
+    assert isinstance(timeout.value, TimeoutError) and isinstance(timeout.value, BoardError)
     board = make_board("serial", CFG)
     assert (
         isinstance(board, sb.SerialBoard)
         and board.url == "/dev/ttyACM0"
         and board.baudrate == 2_000_000
     )
-    with pytest.raises(BoardError, match="not open"):
+    with pytest.raises(BoardOperationError, match="not open"):
         board.read_sample(0.0)
     board.close()
     board.estop()  # nothing enabled: nothing to do

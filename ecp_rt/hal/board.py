@@ -113,9 +113,24 @@ class Units:
 
 
 class BoardError(EcpRtError):
-    """The board cannot be reached, refused the handshake, or the link failed."""
+    """Something went wrong with the board: one of the three situations below (catch this for
+    all of them). As python-can splits its errors."""
 
     exit_code = 5
+
+
+class BoardInitError(BoardError):
+    """The board cannot be opened: no such port or interface, a board of another protocol, a
+    handshake or a configuration it refused, settings outside what it accepts."""
+
+
+class BoardOperationError(BoardError):
+    """The board in use failed: the link was lost, a command refused (enable, zero), a call on a
+    board that is not open."""
+
+
+class BoardTimeout(BoardError, TimeoutError):
+    """The board did not answer in time (a request, the handshake, the first sample, an enable)."""
 
 
 ZERO_CART1, ZERO_CART2 = 1, 2  # Board.zero_encoders selection (the wire's ZERO mask bits)

@@ -23,9 +23,10 @@ from ecp_rt.hal.board import (
     ZERO_CART1,
     ZERO_CART2,
     Board,
-    BoardError,
     BoardInfo,
+    BoardOperationError,
     BoardSample,
+    BoardTimeout,
     Status,
     make_board,
 )
@@ -51,7 +52,7 @@ class ZeroResult:
 def _sample(board: Board, what: str) -> BoardSample:
     s = board.read_sample(0.5)
     if s is None:
-        raise BoardError(f"no sample from the board {what} within 0.5 s")
+        raise BoardTimeout(f"no sample from the board {what} within 0.5 s")
     return s
 
 
@@ -74,7 +75,7 @@ def zero_encoders(
     for i, bit in enumerate((ZERO_CART1, ZERO_CART2)):
         # a cart may move by a count or so between the ZERO and the sample (vibration, a hand on it)
         if mask & bit and abs(after.counts[i]) > 2:
-            raise BoardError(
+            raise BoardOperationError(
                 f"cart {i + 1} reads {after.counts[i]} counts right after the ZERO (expected about "
                 "0): "
                 "was it moving? Hold the carts still and zero again"

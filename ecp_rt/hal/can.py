@@ -34,7 +34,7 @@ import can
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
-from ecp_rt.hal.board import BoardError
+from ecp_rt.hal.board import BoardInitError, BoardOperationError, BoardTimeout
 from ecp_rt.hal.link import BoardWords, LinkBoard, code_name
 from ecp_rt.hal.slcan import SlcanBus, SlcanLineError
 
@@ -118,7 +118,7 @@ class CanBoard(LinkBoard):
                     **self.bus_kwargs,
                 )
         except (can.CanError, OSError, ValueError, ImportError, TypeError) as e:
-            raise BoardError(
+            raise BoardInitError(
                 f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {e}"
             ) from None
         self._pairer = p.CanTelemetryPairer()
@@ -134,7 +134,7 @@ class CanBoard(LinkBoard):
 
     def _send_frame(self, msg: p.CanMessage) -> None:
         if self._dead is not None:
-            raise BoardError(self._dead)
+            raise BoardOperationError(self._dead)
         assert self._bus is not None
         arb, data = p.can_encode(msg)
         try:
@@ -147,7 +147,7 @@ class CanBoard(LinkBoard):
 
     def _pump(self, timeout_s: float) -> bool:
         if self._dead is not None:
-            raise BoardError(self._dead)
+            raise BoardOperationError(self._dead)
         assert self._bus is not None
         got = False
         wait = timeout_s
@@ -254,7 +254,7 @@ class CanBoard(LinkBoard):
 
         ack = self._exchange(send, answer, timeout_s)
         if ack is None:
-            raise BoardError(
+            raise BoardTimeout(
                 f"no answer from the board ({self.where}) to {type(msg).__name__} after "
                 f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms"
             )
@@ -293,14 +293,14 @@ class CanBoard(LinkBoard):
             raise self._unacknowledged(
                 f"{self.REQUEST_ATTEMPTS} attempts of {timeout * 1e3:.0f} ms"
             )
-        raise BoardError(
+        raise BoardTimeout(
             f"no INFO reply to HELLO on {self.where} within {self.REQUEST_ATTEMPTS} x "
             f"{timeout * 1e3:.0f} ms: is the board "
             f"powered and on this bus, is the bit rate ({self.bitrate} bit/s) right, is the bus "
             "terminated?"
         )
 
-    def _unacknowledged(self, attempts: str) -> BoardError:
+    def _unacknowledged(self, attempts: str) -> BoardInitError:
         """The refusal of a board that answered HELLO with INFO pages but no ACK(HELLO): what came
         and why it is not taken (a 2.x board acknowledges first, docs/protocol.md 10)."""
         got = (
@@ -309,13 +309,13 @@ class CanBoard(LinkBoard):
         )
         said = self._stray_version
         if said is not None and said[0] == p.PROTO_MAJOR:
-            return BoardError(
+            return BoardInitError(
                 f"{got}: their page 0 says protocol {said[0]}.{said[1]}, yet no ACK(HELLO) "
                 f"(ID 0x{p.CanId.ACK:03x}) came: does the adapter filter it out?"
             )
         version = "1.0" if said is None else f"{said[0]}.{said[1]}"
         named = "" if said is None else " (their page 0 says so)"
-        return BoardError(
+        return BoardInitError(
             f"{got}: a board speaking protocol {version}{named}? This host needs "
             f"{p.PROTO_MAJOR}.x, whose boards acknowledge HELLO before the pages, and takes no "
             "pages without that ACK: update the board's firmware"
@@ -330,7 +330,7 @@ class CanBoard(LinkBoard):
                     if page.page == p.CanConfigPage.COMMIT
                     else p.CanConfigPage(page.page).name
                 )
-                raise BoardError(
+                raise BoardInitError(
                     f"the board refused CONFIG page {what} ({code_name(ack.code)}): {cfg}"
                 )
 

@@ -43,7 +43,18 @@ from typing import Any, NamedTuple, TypeVar
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
-from ecp_rt.hal.board import ZERO_BOTH, Board, BoardError, BoardInfo, BoardSample, Status, Units
+from ecp_rt.hal.board import (
+    ZERO_BOTH,
+    Board,
+    BoardError,
+    BoardInfo,
+    BoardInitError,
+    BoardOperationError,
+    BoardSample,
+    BoardTimeout,
+    Status,
+    Units,
+)
 
 __all__ = [
     "LINK_ERROR_BURST",
@@ -271,7 +282,7 @@ class BoardLimits:
         for cart in (0, 1):
             board_cpm, cfg_cpm = float(reply.counts_per_m[cart]), float(units.counts_per_m[cart])
             if not (math.isfinite(board_cpm) and abs(board_cpm - cfg_cpm) <= 1e-6 * abs(cfg_cpm)):
-                raise BoardError(
+                raise BoardInitError(
                     f"encoder resolution mismatch on cart {cart + 1}: the board reports "
                     f"{board_cpm:.9g} counts/m, "
                     f"the configuration has encoder.counts_per_m = {cfg_cpm:.9g}; positions would "
@@ -280,13 +291,13 @@ class BoardLimits:
                     "encoder setup)"
                 )
         if not reply.watchdog_min_us <= self.watchdog_us <= reply.watchdog_max_us:
-            raise BoardError(
+            raise BoardInitError(
                 f"board.watchdog_timeout_s = {self.watchdog_us / 1e6:g} s is outside the board's "
                 "accepted range "
                 f"{reply.watchdog_min_us / 1e6:g} .. {reply.watchdog_max_us / 1e6:g} s"
             )
         if not 0 < self.force_limit_mn <= reply.force_limit_max_mn:
-            raise BoardError(
+            raise BoardInitError(
                 f"actuator.force_limit_n = {self.force_limit_mn / 1000:g} N exceeds the board's "
                 "ceiling of "
                 f"{reply.force_limit_max_mn / 1000:g} N"
@@ -577,13 +588,13 @@ class LinkBoard(Board):
                 self._wait_until(deadline)
         return None
 
-    def _version_refused(self) -> BoardError:
-        return BoardError(
+    def _version_refused(self) -> BoardInitError:
+        return BoardInitError(
             f"the board ({self.where}) refused wire protocol {p.PROTO_MAJOR}.{p.PROTO_MINOR} "
             "(NACK VERSION): update the firmware or ecp-rt"
         )
 
-    def _lost(self, what: str) -> BoardError:
+    def _lost(self, what: str) -> BoardOperationError:
         """Mark the link dead and return the error to raise, after a last try at zero force,
         disable, ESTOP.
 
@@ -592,7 +603,7 @@ class LinkBoard(Board):
         """
         message = f"{self.LINK} link to the board lost ({self.where}): {what}"
         if self._dying or self._dead is not None:
-            return BoardError(self._dead or message)
+            return BoardOperationError(self._dead or message)
         self._dying = True
         self._want_enabled = self._running = False
         sent = []
@@ -609,13 +620,13 @@ class LinkBoard(Board):
         self._counters["last_gasp_frames"] = len(sent)
         tried = " and ".join(sent) + " sent" if sent else "disable and ESTOP could not be sent"
         self._dead = f"{message} ({tried})"
-        return BoardError(self._dead)
+        return BoardOperationError(self._dead)
 
     def _check(self) -> None:
         if self._dead is not None and not self._dying:
-            raise BoardError(self._dead)
+            raise BoardOperationError(self._dead)
         if not self._open:
-            raise BoardError(f"the {self.LINK} board ({self.where}) is not open")
+            raise BoardOperationError(f"the {self.LINK} board ({self.where}) is not open")
 
     def _wait_until(self, deadline: float) -> bool:
         """Pump once, waiting at most until ``deadline``; note a silence if nothing came."""
@@ -718,14 +729,14 @@ class LinkBoard(Board):
         """Connect, handshake, configure and wait for the first sample; the amplifier is
         disabled."""
         if self._open:
-            raise BoardError(f"the {self.LINK} board ({self.where}) is already open")
+            raise BoardInitError(f"the {self.LINK} board ({self.where}) is already open")
         self._dead = None
         self._connect()
         try:
             self._open = True
             reply = self._hello()
             if reply.proto_major != p.PROTO_MAJOR:
-                raise BoardError(
+                raise BoardInitError(
                     f"the board ({self.where}) speaks wire protocol "
                     f"{reply.proto_major}.{reply.proto_minor}, this "
                     f"driver {p.PROTO_MAJOR}.{p.PROTO_MINOR}: update the firmware or ecp-rt so "
@@ -734,7 +745,7 @@ class LinkBoard(Board):
             try:
                 reply.check(self.LINK_CAP)
             except p.ProtocolError as e:
-                raise BoardError(
+                raise BoardInitError(
                     f"the board ({self.where}) sent an implausible HELLO reply, not used: {e}"
                 ) from None
             self.limits.check(reply, self.units)
@@ -745,7 +756,7 @@ class LinkBoard(Board):
             self._configure(self.limits.message())
             first = self._next(time.monotonic() + max(0.2, 20 * reply.sample_period_us / 1e6))
             if first is None:
-                raise BoardError(
+                raise BoardInitError(
                     f"the board ({self.where}) answered the handshake but sends no telemetry"
                 )
             self._continue_after(first.cmd_seq)
@@ -815,12 +826,14 @@ class LinkBoard(Board):
         self._protocol_fault = None
         code, still = self._clear_faults()
         if code == p.AckCode.STILL_ACTIVE:
-            raise BoardError(
+            raise BoardOperationError(
                 f"cannot enable: the board's fault(s) {fault_names(still)} are still active "
                 "(e-stop pressed, amplifier fault, limit-switch wiring or encoder range?)"
             )
         if code != p.AckCode.OK:
-            raise BoardError(f"cannot enable: the board refused CLEAR_FAULT ({code_name(code)})")
+            raise BoardOperationError(
+                f"cannot enable: the board refused CLEAR_FAULT ({code_name(code)})"
+            )
         timeout = max(0.1, 20 * self.reply.sample_period_us / 1e6)
         deadline = time.monotonic() + timeout
         self._want_enabled = True
@@ -830,7 +843,7 @@ class LinkBoard(Board):
             item = self._next(deadline)
             if item is None:
                 self.disable()
-                raise BoardError(
+                raise BoardTimeout(
                     f"the board ({self.where}) did not enable within {timeout * 1e3:.0f} ms"
                 )
             sample, seq_raw, echo = item.sample, item.seq_raw, item.cmd_seq
@@ -842,7 +855,7 @@ class LinkBoard(Board):
                     self._running = True
                     return
                 self.disable()
-                raise BoardError(
+                raise BoardOperationError(
                     f"the board refused to enable (faults {fault_names(self._last_faults)}, "
                     f"status 0x{self._last_status:x})"
                 )
@@ -861,12 +874,12 @@ class LinkBoard(Board):
         before the board's ACK are dropped, so the next sample read counts from the new origin."""
         self._check()
         if self._want_enabled or self._last_status & _HAL_ENABLED:
-            raise BoardError(
+            raise BoardOperationError(
                 "cannot zero the encoders while the amplifier is enabled: disable first"
             )
         code = self._zero(carts & ZERO_BOTH)
         if code != p.AckCode.OK:
-            raise BoardError(f"the board ({self.where}) refused ZERO ({code_name(code)})")
+            raise BoardOperationError(f"the board ({self.where}) refused ZERO ({code_name(code)})")
         self._pending.clear()
 
     def read_sample(self, timeout_s: float) -> BoardSample | None:
@@ -910,7 +923,9 @@ class LinkBoard(Board):
         if not self._open:
             return
         if self._dead is not None:
-            raise BoardError(f"{self._dead}; ESTOP not sent (the board's watchdog stops the motor)")
+            raise BoardOperationError(
+                f"{self._dead}; ESTOP not sent (the board's watchdog stops the motor)"
+            )
         self._send_estop()
 
     # ---- diagnostics ---------------------------------------------------------------------------

@@ -19,7 +19,7 @@ import serial
 
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
-from ecp_rt.hal.board import BoardError
+from ecp_rt.hal.board import BoardInitError, BoardOperationError, BoardTimeout
 from ecp_rt.hal.link import BoardWords, LinkBoard, code_name
 
 __all__ = ["SerialBoard", "create_board"]
@@ -65,7 +65,7 @@ class SerialBoard(LinkBoard):
                 exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as e:
-            raise BoardError(f"cannot open the serial port {self.url!r}: {e}") from None
+            raise BoardInitError(f"cannot open the serial port {self.url!r}: {e}") from None
         try:
             self._fd = self._port.fileno()
         except (AttributeError, io.UnsupportedOperation, serial.SerialException):
@@ -87,7 +87,7 @@ class SerialBoard(LinkBoard):
 
     def _write(self, frame: bytes) -> None:
         if self._dead is not None:
-            raise BoardError(self._dead)
+            raise BoardOperationError(self._dead)
         try:
             self._port.write(frame)
         except serial.SerialTimeoutException:
@@ -104,7 +104,7 @@ class SerialBoard(LinkBoard):
 
     def _pump(self, timeout_s: float) -> bool:
         if self._dead is not None:
-            raise BoardError(self._dead)
+            raise BoardOperationError(self._dead)
         port = self._port
         try:
             if self._fd is not None:
@@ -186,7 +186,7 @@ class SerialBoard(LinkBoard):
 
         reply = self._exchange(send, answer, timeout_s)
         if reply is None:
-            raise BoardError(
+            raise BoardTimeout(
                 f"no answer from the board ({self.where}) to {p.MsgType(msg.TYPE).name} after "
                 f"{self.REQUEST_ATTEMPTS} attempts of {timeout_s * 1e3:.0f} ms"
             )
@@ -218,7 +218,7 @@ class SerialBoard(LinkBoard):
             if self._counters["unexpected_frames"]
             else ""
         )
-        raise BoardError(
+        raise BoardTimeout(
             f"no HELLO_REPLY from {self.url!r} within {self.REQUEST_ATTEMPTS} x "
             f"{timeout * 1e3:.0f} ms{echo}: is the "
             "interface board connected and powered, is this its port, is the baud rate "
@@ -228,7 +228,7 @@ class SerialBoard(LinkBoard):
     def _configure(self, cfg: p.Config) -> None:
         reply = self._request(cfg, 0.1)
         if reply.code != p.AckCode.OK:
-            raise BoardError(f"the board refused CONFIG ({code_name(reply.code)}): {cfg}")
+            raise BoardInitError(f"the board refused CONFIG ({code_name(reply.code)}): {cfg}")
 
     def _clear_faults(self) -> tuple[int, int]:
         reply = self._request(p.ClearFault(0xFFFF), 0.1)

@@ -44,8 +44,9 @@ from ecp_rt.hal.board import (
     ZERO_CART1,
     ZERO_CART2,
     Board,
-    BoardError,
     BoardInfo,
+    BoardInitError,
+    BoardOperationError,
     BoardSample,
     Status,
     Units,
@@ -113,7 +114,7 @@ class SimBoard(Board):
     def plant(self) -> SimulatedPlant:
         """The simulated plant (true state, for tests and diagnostics); exists once opened."""
         if self._plant is None:
-            raise BoardError("the simulated board has not been opened")
+            raise BoardOperationError("the simulated board has not been opened")
         return self._plant
 
     # ---- Board interface -----------------------------------------------------------------------
@@ -122,7 +123,7 @@ class SimBoard(Board):
         """Create the plant at its initial state and start the sample clock (sample 0 is due
         now)."""
         if self._open:
-            raise BoardError("the simulated board is already open")
+            raise BoardInitError("the simulated board is already open")
         self._plant = SimulatedPlant(
             self.hardware, x0=self._x0, disturbance=self._disturbance, rate_hz=self.rate_hz
         )
@@ -217,7 +218,7 @@ class SimBoard(Board):
         the plant anew)."""
         self._check_open()
         if self._enabled:
-            raise BoardError("cannot zero the encoders while the amplifier is enabled")
+            raise BoardOperationError("cannot zero the encoders while the amplifier is enabled")
         self._catch_up()
         counts = self._plant.encoder_counts() if self._plant is not None else (0, 0)
         for i, bit in enumerate((ZERO_CART1, ZERO_CART2)):
@@ -228,7 +229,7 @@ class SimBoard(Board):
 
     def _check_open(self) -> None:
         if not self._open:
-            raise BoardError("the simulated board is not open")
+            raise BoardOperationError("the simulated board is not open")
 
     def _catch_up(self, now: float | None = None) -> None:
         """Simulate every period that has ended by ``now`` (default: the clock's now)."""
@@ -296,7 +297,7 @@ def create_board(
     """A simulated board from ``cfg`` (HAL entry point; ``hardware``: see :class:`SimBoard`). The
     sim has no port: passing one is an error."""
     if port is not None:
-        raise BoardError(
+        raise BoardInitError(
             f"the sim backend has no port (got {port!r}); --port is for the serial and can backends"
         )
     return SimBoard(cfg, clock=clock, disturbance=disturbance, hardware=hardware, x0=x0)

@@ -29,7 +29,7 @@ from ecp_rt.control.controllers import Controller
 from ecp_rt.control.trajectory import Trajectory, check_reference, parse_reference
 from ecp_rt.design.hinf import HinfDesign
 from ecp_rt.errors import ConfigError, DesignError, EcpRtError, LogError, UsageError
-from ecp_rt.hal.board import Board, BoardError, make_board
+from ecp_rt.hal.board import Board, BoardError, BoardInitError, make_board
 from ecp_rt.hal.clock import Clock, MonotonicClock, VirtualClock
 from ecp_rt.log.runlog import build_controller, config_metadata, design_metadata
 from ecp_rt.log.writer import McapLogger
@@ -401,7 +401,7 @@ def _run(
         board = _open_board(opts, cfg, clock, sim_plant)
         info = board.open()
         if abs(info.sample_rate_hz - cfg.rate_hz) > 1e-9 * cfg.rate_hz:
-            raise BoardError(
+            raise BoardInitError(
                 f"the board samples at {info.sample_rate_hz:g} Hz but loop.rate_hz is "
                 f"{cfg.rate_hz:g} Hz: "
                 "the controller is discretized at the loop rate; make them equal (--rate)"
