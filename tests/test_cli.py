@@ -107,14 +107,17 @@ def test_report_refuses_an_unwritable_output_before_computing(
 
 
 def test_the_output_check_changes_nothing(tmp_path):
-    """An existing file keeps its content (whether it may be replaced is each command's policy), a
-    new one is not left behind, and the reasons are the system's."""
+    """An existing file is refused without --overwrite and keeps its content either way, a new one
+    is not left behind, and the reasons are the system's."""
     from ecp_rt.cli.args import check_output_file
     from ecp_rt.errors import OutputError
 
     old = tmp_path / "old.md"
     old.write_text("kept")
-    assert check_output_file(old, "the report") == old and old.read_text() == "kept"
+    with pytest.raises(OutputError, match=r"old.md exists; give --overwrite to replace it"):
+        check_output_file(old, "the report")
+    assert check_output_file(old, "the report", overwrite=True) == old
+    assert old.read_text() == "kept"
     new = tmp_path / "new.md"
     assert check_output_file(str(new), "the report") == new and not new.exists()
     with pytest.raises(OutputError, match=r"the report .*/old.md/x.md: Not a directory"):
@@ -281,3 +284,18 @@ def test_sim_help_defines_the_metrics():
     for text in ("rms_error_m      RMS of x4 over t >= 5 s", "settling_time_s", "0.5 mm"):
         assert text in proc.stdout
     assert "one sample later" in proc.stdout and "encoder" in proc.stdout
+
+
+@pytest.mark.parametrize("command", [["report", "--no-population"], ["sweep", "SPEC"]])
+def test_report_and_sweep_keep_an_existing_output_unless_overwrite(capsys, tmp_path, command):
+    """One policy for every output (as run --log, export and identify fit): refused, untouched."""
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(
+        '[sweep]\nrigs = 2\nseed = 1\nduration_s = 1.5\ncontrollers = ["pid"]\n'
+        'scenarios = ["unperturbed"]\n[vary]\n"plant.m1" = {scale = [0.9, 1.1]}\n'
+    )
+    out = tmp_path / "existing"
+    out.write_text("keep me\n")
+    argv = [str(spec) if w == "SPEC" else w for w in command]
+    code, _, err = run_cli(capsys, *argv, "-o", str(out))
+    assert code == 4 and "exists; give --overwrite" in err and out.read_text() == "keep me\n"

@@ -69,17 +69,20 @@ def positive_int(text: str) -> int:
     return n
 
 
-def check_output_file(path: str | os.PathLike[str], what: str) -> Path:
+def check_output_file(path: str | os.PathLike[str], what: str, overwrite: bool = False) -> Path:
     """Refuse an output file that cannot be written before the work that fills it begins.
 
     Raises :class:`~ecp_rt.errors.OutputError` (exit 4), naming ``what`` (e.g. ``"the report"``),
-    for a directory, a missing or unwritable directory, or a file that cannot be written. Nothing
-    is changed: an existing file is opened for appending, not truncated (whether it may be
-    replaced is the command's policy), and a file made to try is removed again. Returns the path.
+    for a directory, a missing or unwritable directory, a file that cannot be written, or an
+    existing file without ``overwrite`` (the same policy for every command's output). Nothing is
+    changed: an existing file is opened for appending, not truncated, and a file made to try is
+    removed again. Returns the path.
     """
     target = Path(path)
     if target.is_dir():
         raise OutputError(f"cannot write {what} {target}: it is a directory")
+    if os.path.lexists(target) and not overwrite:  # every command's policy: kept unless asked
+        raise OutputError(f"{target} exists; give --overwrite to replace it")
     try:
         if os.path.lexists(target):
             with open(target, "ab"):

@@ -111,10 +111,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if sweep is not None and out is None:
         raise UsageError("--sweep needs -o: the sweep's controllers use the written overlay")
     for path, what in ((out, "the overlay"), (sweep, "the sweep file")):
-        if path is not None and path.exists() and not args.overwrite:
-            raise OutputError(f"{path} exists; give --overwrite to replace it")
         if path is not None:
-            check_output_file(path, what)  # before minutes of fitting
+            check_output_file(path, what, args.overwrite)  # before minutes of fitting
     logs = [load_experiment_log(p) for p in args.logs]
     held = [load_experiment_log(p) for p in args.hold_out]
     check_together(logs + held)

@@ -234,6 +234,8 @@ def _report_command(args: argparse.Namespace) -> str:
         words += ["--no-population"]
     if args.output:
         words += ["-o", args.output]
+    if args.overwrite:
+        words += ["--overwrite"]
     return shlex.join(words)
 
 
@@ -247,7 +249,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from ecp_rt.studies.report import build_report, to_json, to_markdown
 
     if args.output and not args.json:  # before minutes of runs, not after them
-        check_output_file(args.output, "the report")
+        check_output_file(args.output, "the report", args.overwrite)
     population, command = None, ""
     if not args.no_population:
         from ecp_rt.sweep.spec import load_sweep
@@ -408,6 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "-o", "--output", metavar="FILE", help="write the Markdown table to FILE instead of stdout"
     )
+    p.add_argument("--overwrite", action="store_true", help="replace the -o file if it exists")
     p.add_argument(
         "--sweep",
         metavar="SWEEP.toml",

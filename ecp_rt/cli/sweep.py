@@ -47,7 +47,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from ecp_rt.sweep.table import summary, write_parquet
 
     if args.output:  # before the runs, not after them
-        check_output_file(args.output, "the table of runs")
+        check_output_file(args.output, "the table of runs", args.overwrite)
     sweep = load_sweep(
         args.file,
         rigs=args.rigs,
@@ -174,6 +174,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         help="grid key, e.g. plant.k=scale:0.7,1,1.3 (repeatable)",
     )
     p.add_argument("-o", "--output", metavar="F.parquet", help="write the table of runs here")
+    p.add_argument("--overwrite", action="store_true", help="replace the -o file if it exists")
     p.add_argument("--plot", metavar="DIR", help="write the figures into DIR")
     p.add_argument(
         "--jobs", type=int, default=-1, metavar="N", help="local processes (default: all CPUs)"
