@@ -20,7 +20,7 @@ from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig, load_config
 from ecp_rt.hal import can as cb
 from ecp_rt.hal.board import BoardError, Status, make_board
-from ecp_rt.hal.link import LinkMonitor
+from ecp_rt.hal.supervision import LinkMonitor
 from hil.rig import CanBusLink, VirtualRig
 from hil.slcan import SlcanAdapter
 

@@ -17,8 +17,9 @@ from hypothesis import strategies as st
 
 from ecp_rt import protocol as p
 from ecp_rt.config import load_config
-from ecp_rt.hal import link as lb
 from ecp_rt.hal import serial as sb
+from ecp_rt.hal import status_words as sw
+from ecp_rt.hal import supervision as sup
 from ecp_rt.hal.board import (
     ZERO_CART1,
     BoardError,
@@ -60,7 +61,7 @@ def _reply(**changes: object) -> p.HelloReply:
 def _words(
     status: int, faults: int = 0, inputs: int | None = 0, narrow: bool = False
 ) -> tuple[int, str | None]:
-    return lb.map_status(lb.BoardWords(status, faults, inputs, narrow))
+    return sw.map_status(sw.BoardWords(status, faults, inputs, narrow))
 
 
 def test_status_mapping() -> None:
@@ -222,7 +223,7 @@ def test_can_words_are_judged_on_what_can_carries() -> None:
 
 
 def test_monitor_unwraps_sequence_and_time() -> None:
-    m = lb.LinkMonitor(16, 32, 1000, 0.02)
+    m = sup.LinkMonitor(16, 32, 1000, 0.02)
     seq0, t0 = 65530, 2**32 - 3000
     got = [
         m.accept((seq0 + i) & 0xFFFF, (t0 + 1000 * i) & 0xFFFFFFFF, time.monotonic())
@@ -235,7 +236,7 @@ def test_monitor_unwraps_sequence_and_time() -> None:
 
 
 def test_monitor_gaps_duplicates_stale() -> None:
-    m = lb.LinkMonitor(16, 32, 1000, 0.02)
+    m = sup.LinkMonitor(16, 32, 1000, 0.02)
     now = time.monotonic()
     assert m.accept(10, 10_000, now) == (10, 0.01)
     assert m.accept(10, 10_000, now) is None  # duplicate
@@ -253,7 +254,7 @@ def test_monitor_gaps_duplicates_stale() -> None:
 
 
 def test_monitor_can_gap_longer_than_the_8_bit_seq_wrap() -> None:
-    m = lb.LinkMonitor(8, 24, 1000, 0.02)
+    m = sup.LinkMonitor(8, 24, 1000, 0.02)
     now = time.monotonic()
     m.accept(200, 5_000_000 % 2**24, now)
     # 299 samples lost: seq wrapped past 256
@@ -264,20 +265,20 @@ def test_monitor_can_gap_longer_than_the_8_bit_seq_wrap() -> None:
 
 
 def test_monitor_burst_latches_and_rearm_clears() -> None:
-    m = lb.LinkMonitor(16, 32, 1000, 0.02)
-    m.bad_frame(lb.LINK_ERROR_BURST)
+    m = sup.LinkMonitor(16, 32, 1000, 0.02)
+    m.bad_frame(sup.LINK_ERROR_BURST)
     assert m.fault is None
     m.bad_frame()
     assert m.fault is not None and "burst" in m.fault
     m.rearm()
-    assert m.fault is None and m.counters["bad_frames"] == lb.LINK_ERROR_BURST + 1
+    assert m.fault is None and m.counters["bad_frames"] == sup.LINK_ERROR_BURST + 1
 
 
 @pytest.mark.parametrize("every, faults", [(5, True), (50, False)])
 def test_monitor_sustained_error_rate(every: int, faults: bool) -> None:
     """One lost sample every `every` samples: above 1/LINK_ERROR_LEAK it latches, below it never
     does."""
-    m = lb.LinkMonitor(16, 32, 1000, 0.02)
+    m = sup.LinkMonitor(16, 32, 1000, 0.02)
     seq = 0
     for i in range(5000):
         seq += 2 if i % every == 0 else 1
@@ -286,7 +287,7 @@ def test_monitor_sustained_error_rate(every: int, faults: bool) -> None:
 
 
 def test_monitor_silence() -> None:
-    m = lb.LinkMonitor(16, 32, 1000, 0.02)
+    m = sup.LinkMonitor(16, 32, 1000, 0.02)
     m.accept(1, 1000, time.monotonic())
     m.silence(m.last_rx + 0.01)
     assert m.fault is None
@@ -298,8 +299,8 @@ def test_monitor_silence() -> None:
 
 
 def test_limits_from_config() -> None:
-    lim = lb.BoardLimits.from_config(CFG, Units(CFG))
-    assert lim == lb.BoardLimits(50_000, 10_000, (-22660, -22660), (22660, 22660), 1133)
+    lim = sup.BoardLimits.from_config(CFG, Units(CFG))
+    assert lim == sup.BoardLimits(50_000, 10_000, (-22660, -22660), (22660, 22660), 1133)
     assert lim.message() == p.Config(50_000, 10_000, (-22660, -22660), (22660, 22660), True, 1133)
     lim.check(_reply(), Units(CFG))
 
@@ -315,7 +316,7 @@ def test_limits_from_config() -> None:
 def test_limits_refused(reply: p.HelloReply, overrides: dict, words: str) -> None:
     cfg = CFG.with_overrides(overrides) if overrides else CFG
     with pytest.raises(BoardInitError, match=words):
-        lb.BoardLimits.from_config(cfg, Units(cfg)).check(reply, Units(cfg))
+        sup.BoardLimits.from_config(cfg, Units(cfg)).check(reply, Units(cfg))
 
 
 # ---- against the firmware core, in-process --------------------------------------------------
@@ -459,7 +460,7 @@ def test_bad_frames_counted_then_link_fault_and_safe_reaction(core_board) -> Non
     port.inject(bytes(bad) * 3)
     s = board.read_sample(0.1)
     assert s is not None and not s.status & Status.LINK_FAULT and board.link_stats()["bad_crc"] == 3
-    port.inject(bytes(bad) * (lb.LINK_ERROR_BURST + 1))
+    port.inject(bytes(bad) * (sup.LINK_ERROR_BURST + 1))
     s = board.read_sample(0.1)
     assert s is not None and s.status & Status.LINK_FAULT and s.counts == (1000, 2000)
     assert board.link_stats()["link_fault"].startswith("link errors")

@@ -23,7 +23,7 @@ from hil_support import ecp_rt
 from spec_board import Script, SpecBoard
 
 from ecp_rt import protocol as p
-from ecp_rt.hal.link import LINK_ERROR_BURST
+from ecp_rt.hal.supervision import LINK_ERROR_BURST
 from ecp_rt.log.reader import open_log
 from ecp_rt.runtime.run import RunOptions, run_daemon
 

@@ -35,8 +35,9 @@ import can
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
 from ecp_rt.hal.board import BoardInitError, BoardOperationError, BoardTimeout
-from ecp_rt.hal.link import BoardWords, LinkBoard, code_name
+from ecp_rt.hal.link import LinkBoard
 from ecp_rt.hal.slcan import SlcanBus, SlcanLineError
+from ecp_rt.hal.status_words import BoardWords, code_name
 
 __all__ = ["CanBoard", "create_board"]
 

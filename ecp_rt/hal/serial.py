@@ -20,7 +20,8 @@ import serial
 from ecp_rt import protocol as p
 from ecp_rt.config import RigConfig
 from ecp_rt.hal.board import BoardInitError, BoardOperationError, BoardTimeout
-from ecp_rt.hal.link import BoardWords, LinkBoard, code_name
+from ecp_rt.hal.link import LinkBoard
+from ecp_rt.hal.status_words import BoardWords, code_name
 
 __all__ = ["SerialBoard", "create_board"]
 
