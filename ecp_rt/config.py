@@ -468,6 +468,13 @@ class RigConfig:
         _merge_checked(merged, overrides, source)
         return _validated(merged, f"{self.source} + {source}")
 
+    def with_added_mass(self, kg: float, source: str = "added mass") -> RigConfig:
+        """The rig with ``kg`` of weights on cart 1 (its brass weights): ``plant.m1`` plus ``kg``;
+        itself when ``kg`` is 0."""
+        if not kg:
+            return self
+        return self.with_overrides({"plant": {"m1": self.plant.m1 + kg}}, source)
+
 
 def _kind_ok(kind: str, v: Any) -> bool:
     number = isinstance(v, (int, float)) and not isinstance(v, bool)

@@ -455,7 +455,7 @@ class VirtualRig:
         )
         self.core = FirmwareCore(self.board)
         self.added_mass_kg = added_mass_kg
-        self.plant = SimulatedPlant(self._loaded(added_mass_kg), x0=x0)
+        self.plant = SimulatedPlant(self.cfg.with_added_mass(added_mass_kg), x0=x0)
         self.period_s = period_us / 1e6
         self._period_us = period_us
         if switches_m is None:
@@ -535,14 +535,6 @@ class VirtualRig:
             ok, error = False, str(e)
         self._event("control", command=text, ok=ok, error=error, faults=self.faults.as_dict())
 
-    def _loaded(self, added_mass_kg: float) -> RigConfig:
-        """The rig's configuration with ``added_mass_kg`` of weights on cart 1."""
-        if not added_mass_kg:
-            return self.cfg
-        return self.cfg.with_overrides(
-            {"plant": {"m1": self.cfg.plant.m1 + added_mass_kg}}, "added mass"
-        )
-
     def _set_added_mass(self, kg: float) -> None:
         """A person puts ``kg`` of weights on cart 1 in all (or takes them off, 0): only with the
         amplifier disabled; the carts stay where they are."""
@@ -551,7 +543,7 @@ class VirtualRig:
         if self.core.amp_enabled:
             raise ValueError("the amplifier is enabled: weights go on a cart at rest, disabled")
         qi, vi, qo, vo = self.plant.state
-        cfg = self._loaded(kg)
+        cfg = self.cfg.with_added_mass(kg)
         self.plant = SimulatedPlant(cfg, x0=(qi - cfg.qdi, vi, 0.0, qo - cfg.qdo, vo))
         self.added_mass_kg = kg
         self._event("mass", added_mass_kg=kg)

@@ -182,8 +182,7 @@ def _open_board(
         plan = opts.plan
         if plan is not None and plan.sim_added_mass_kg:  # the weights a user puts on cart 1
             rig = hardware if hardware is not None else cfg
-            extra = {"plant": {"m1": rig.plant.m1 + plan.sim_added_mass_kg}}
-            hardware = rig.with_overrides(extra, "--added-mass-kg")
+            hardware = rig.with_added_mass(plan.sim_added_mass_kg, "--added-mass-kg")
         x0 = plan.sim_x0 if plan is not None else None
         return make_board(
             "sim", cfg, clock=clock, disturbance=disturbance, hardware=hardware, x0=x0
