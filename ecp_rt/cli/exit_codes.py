@@ -59,6 +59,8 @@ ERROR_EXIT_CODES: dict[str, int] = {
     "ecp_rt.sweep.spec.SweepError": EXIT_USAGE,
     "ecp_rt.sweep.engine.SchedulerError": EXIT_BOARD,
     "ecp_rt.service.socket_server.SocketInUse": EXIT_USAGE,
+    # the service's real-time process did not come up with the board open
+    "ecp_rt.service.rt_process.RealtimeProcessError": EXIT_BOARD,
     "ecp_rt.cli.service.ServiceUnreachable": EXIT_CTL_UNREACHABLE,
     "ecp_rt.service.wire.BadReply": EXIT_CTL_UNREACHABLE,  # an answer that is not a reply
 }

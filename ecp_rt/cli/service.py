@@ -4,6 +4,7 @@ socket)."""
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import signal
@@ -26,8 +27,8 @@ class ServiceUnreachable(EcpRtError):
 def cmd_serve(args: argparse.Namespace) -> int:
     """``ecp-rt serve``: run the service until SIGTERM or SIGINT."""
     from ecp_rt.cli.log_lines import show_log_lines
-    from ecp_rt.runtime.rt import apply_realtime
-    from ecp_rt.service.service import Service, ServiceOptions
+    from ecp_rt.service.options import ServiceOptions
+    from ecp_rt.service.service import Service
     from ecp_rt.service.socket_server import ControlServer
     from ecp_rt.service.systemd import Notifier
 
@@ -39,6 +40,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         log_dir=Path(args.log_dir),
         telemetry_hz=args.telemetry_rate,
+        realtime=args.realtime,
+        process_setup=functools.partial(show_log_lines, "ecp-rt serve"),
     )
     bridge = None
     if args.foxglove is not None:
@@ -50,9 +53,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
     old = {sig: signal.signal(sig, service.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     path = Path(args.socket) if args.socket else _default_socket()
     server = ControlServer(path, service.handle, group=args.socket_group)
-    rt = service.realtime = apply_realtime(service.cfg, scheduling=args.realtime)
-    for warning in rt.warnings:
-        _log.warning("%s", warning)
     try:
         server.start()
         if bridge is not None:
@@ -70,7 +70,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
         server.close()
         if bridge is not None:
             bridge.close()
-        rt.restore()
         for sig, handler in old.items():
             signal.signal(sig, handler)
         notifier.close()
@@ -194,7 +193,10 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "(an experiment started with `ecp-rt ctl start`, logged to its own MCAP under --log-dir), "
         "fault (latched until `ecp-rt ctl clear`). An experiment's end never ends the service; "
         "SIGTERM or SIGINT ends it safely (zero force, amplifier disabled).",
-        epilog="states: idle -> armed -> running -> idle | fault; clear: fault -> idle.\n"
+        epilog="states: starting -> idle -> armed -> running -> idle | fault; clear: fault -> "
+        "idle.\n"
+        "processes: this one (socket, viewers, systemd) and a real-time one (board, loop; its "
+        "pid is `ctl status`'s loop_pid), plus a log writer per experiment.\n"
         "online (while running): setpoint.qdo, the reference; between experiments: the "
         "controller and its gains; never while running: plant.*\n"
         "exit codes: 0 stopped by a signal, 2 bad configuration or a control socket another "
@@ -215,7 +217,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--realtime",
         action="store_true",
-        help="real-time scheduling and memory locking for the loop, as `ecp-rt run --realtime`",
+        help="real-time scheduling and memory locking for the loop's process (the service's "
+        "socket and viewers run in another), as `ecp-rt run --realtime`",
     )
     p.add_argument(
         "--log-dir",

@@ -11,7 +11,10 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
+
+from ecp_rt.control.trajectory import move, reference_from_spec
 
 if TYPE_CHECKING:
     from ecp_rt.control.controllers import Controller
@@ -43,4 +46,35 @@ class LoopCommands:
         return n
 
 
-__all__ = ["LoopCommands"]
+@dataclass(frozen=True)
+class SetReference:
+    """The change that makes the controller follow the reference of ``spec``
+    (:meth:`~ecp_rt.control.trajectory.Trajectory.spec`); it returns the spec for the log
+    (``applied_reference``), which replay applies at the same step. A value, not a closure: it
+    crosses from the service's process to the loop's."""
+
+    spec: dict[str, Any]
+
+    def __call__(self, controller: Controller) -> dict[str, Any]:
+        """Apply it to ``controller``; the event's ``applied_reference``."""
+        trajectory = reference_from_spec(self.spec)
+        controller.set_reference(trajectory)
+        return {"applied_reference": trajectory.spec()}
+
+
+@dataclass(frozen=True)
+class MoveReference:
+    """The change that moves the reference from where it is to ``offset_m`` (from the running
+    experiment's configured set point) along a minimum-jerk path of ``rise_s``, then holds it."""
+
+    offset_m: float
+    rise_s: float
+
+    def __call__(self, controller: Controller) -> dict[str, Any]:
+        """Apply it to ``controller``; the event's ``applied_reference``."""
+        path = move(self.offset_m, self.rise_s, controller.reference_offset())
+        controller.set_reference(path)
+        return {"applied_reference": path.spec()}
+
+
+__all__ = ["LoopCommands", "MoveReference", "SetReference"]

@@ -25,6 +25,7 @@ __all__ = [
     "limit_blas_threads",
     "set_sched_fifo",
     "set_timer_slack",
+    "signal_on_parent_death",
 ]
 
 
@@ -51,6 +52,7 @@ class RealtimeSetup:
         return {"applied": list(self.applied), "warnings": list(self.warnings)}
 
 
+_PR_SET_PDEATHSIG = 1
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -101,6 +103,14 @@ def set_timer_slack(ns: int) -> int | None:
     if old < 0 or libc.prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) != 0:
         return None
     return old
+
+
+def signal_on_parent_death(signum: int) -> bool:
+    """``prctl(PR_SET_PDEATHSIG, signum)``: the kernel sends ``signum`` to this process when the
+    thread that started it ends (e.g. the service process is killed). False if it cannot be set
+    (then the caller must watch ``os.getppid()``)."""
+    libc = _libc()
+    return libc is not None and libc.prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0) == 0
 
 
 def set_sched_fifo(priority: int) -> str | None:

@@ -19,8 +19,8 @@ _NAN2 = (math.nan, math.nan)
 _NAN5 = (math.nan,) * 5
 
 
-class Telemetry(Protocol):
-    """A live sink: a sample (decimated), an event, the service's state."""
+class LiveSink(Protocol):
+    """Where the loop's live samples (decimated) and events go."""
 
     def sample(self, sample: Sample) -> None:
         """A sample (decimated); called on the loop's thread while running: only enqueue."""
@@ -28,6 +28,10 @@ class Telemetry(Protocol):
     def event(self, kind: str, detail: dict[str, Any], t_host_s: float | None = None) -> None:
         """A run event (enable, overrun, fault, setpoint, ...) at host time ``t_host_s`` (None:
         now)."""
+
+
+class Telemetry(LiveSink, Protocol):
+    """A live viewer: samples and events, and the service's state."""
 
     def state(self, status: dict[str, Any]) -> None:
         """The service's status after a change of state."""
@@ -44,7 +48,7 @@ class TelemetryTee:
     """The loop's logger for a service experiment: everything to ``log``, every ``decimation``-th
     sample and all events to ``sinks``."""
 
-    def __init__(self, log: SampleLog, sinks: Sequence[Telemetry], decimation: int) -> None:
+    def __init__(self, log: SampleLog, sinks: Sequence[LiveSink], decimation: int) -> None:
         self._log, self._sinks, self._every = log, tuple(sinks), max(1, int(decimation))
         self._n = 0
 
@@ -87,4 +91,4 @@ def idle_sample(s: BoardSample, t_host_s: float, q: tuple[float, float]) -> Samp
     )  # fmt: skip
 
 
-__all__ = ["Telemetry", "TelemetryTee", "decimation_for", "idle_sample"]
+__all__ = ["LiveSink", "Telemetry", "TelemetryTee", "decimation_for", "idle_sample"]
