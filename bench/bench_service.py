@@ -1,6 +1,7 @@
 """Benchmark of `ecp-rt serve`: does the control socket (or a viewer) disturb the loop?
 
     python bench/bench_service.py [--duration 20] [--runs 3] [--realtime] [--json]
+    python bench/bench_service.py --soak 600 [--realtime]
 
 One `ecp-rt serve --backend sim` process (logging on, the relaxed overrun policy of
 bench/relaxed.toml so every overrun is counted); experiments of ``--duration`` s at 1 kHz started
@@ -19,8 +20,16 @@ differ only in who is connected.
 
 Before each experiment, bench/timer_floor.c measures the machine's floor for as long at the same
 rate (SCHED_FIFO with ``--realtime``). Figures are medians over the rounds: lateness p50/p99/max,
-overruns, log samples dropped; each condition is judged as bench_loop's runs are: lateness p99 <=
-the floor's p99 + 100 us, overruns <= 2x the floor's.
+overruns, log samples dropped, and the Python threads of the loop's process at the experiment's
+end (one: nothing in that interpreter can hold the GIL while the loop waits, so the lateness
+beyond the floor is the loop's own work and the kernel's, not a GIL wait). Each condition is
+judged against the loop-alone targets: with ``--realtime`` lateness p99 <= the floor's p99 +
+30 us and overruns <= the floor's; under normal scheduling p99 <= the floor's p99 + 50 us and
+overruns <= 2x the floor's (the project's other loop benchmarks' rule).
+
+``--soak S``: one experiment of S seconds with everything at once (the viewer, `status` 10 times
+a second, the bad clients), judged on the samples the log lost (target 0) and printed with the
+lateness and the overruns.
 """
 
 from __future__ import annotations
@@ -46,7 +55,8 @@ from machine_floor import c_timer_floor, judge, median_floor
 from ecp_rt.cli.service import ServiceUnreachable, send_request
 
 RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
-MARGIN_US = 100.0
+MARGIN_US = {True: 30.0, False: 50.0}  # --realtime or not: p99 <= floor p99 + this
+OVERRUNS_VS_FLOOR = {True: 1.0, False: 2.0}  # overruns <= this x the floor's
 FOXGLOVE_PORT = 18765
 
 
@@ -163,6 +173,17 @@ def nothing(sock: Path) -> Iterator[dict[str, int]]:
     yield {}
 
 
+@contextlib.contextmanager
+def everything(sock: Path) -> Iterator[dict[str, Any]]:
+    """The soak's load: the viewer, `status` at 10 Hz and the bad clients, all at once."""
+    with (
+        viewer(sock) as seen,
+        status_polling(sock, hz=10.0) as polled,
+        bad_clients(sock) as crowd,
+    ):
+        yield {"viewer": seen, "status 10 Hz": polled, "bad clients": crowd}
+
+
 def experiment(
     sock: Path, seconds: float, load: Callable[[Path], contextlib.AbstractContextManager]
 ) -> dict[str, Any]:
@@ -210,9 +231,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="rounds of all conditions (default 3)")
     ap.add_argument("--realtime", action="store_true", help="serve --realtime, floor with FIFO")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ap.add_argument("--soak", type=float, metavar="S", help="one experiment of S s, all loads")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="ecp-bench-", dir="/tmp"))
     proc, sock = start_service(tmp, a.realtime)
+    if a.soak:
+        soak(proc, sock, a.soak, a.json)
+        return
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONDITIONS}
     floors: list[dict[str, Any] | None] = []
     try:
@@ -234,9 +259,12 @@ def main() -> None:
         med = {k: statistics.median(r["lateness_us"][k] for r in rs) for k in ("p50", "p99", "max")}
         overruns = statistics.median(r["overruns"] for r in rs)
         dropped = max(r.get("log_dropped", 0) for r in rs)
-        verdict = judge(name, med["p99"], overruns, floor, MARGIN_US)
+        verdict = judge(name, med["p99"], overruns, floor, MARGIN_US[a.realtime],
+                        OVERRUNS_VS_FLOOR[a.realtime])  # fmt: skip
+        threads = max(r["loop_python_threads"] for r in rs)
         out[name] = {"lateness_us": med, "overruns": overruns, "log_dropped_max": dropped,
-                     "client": rs[-1]["client"], "judged": verdict}  # fmt: skip
+                     "loop_python_threads_max": threads, "client": rs[-1]["client"],
+                     "judged": verdict}  # fmt: skip
     if a.json:
         print(json.dumps(out, indent=2))
         return
@@ -252,9 +280,41 @@ def main() -> None:
         lat = r["lateness_us"]
         print(f"{name:>14}: lateness p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max "
               f"{lat['max']:.0f} us; overruns {r['overruns']:g}; log dropped {r['log_dropped_max']}"
+              f"; Python threads in the loop's process {r['loop_python_threads_max']}"
               f"; client {r['client']}")  # fmt: skip
     for name in runs:
         print(out[name]["judged"]["line"])
+
+
+def soak(proc: subprocess.Popen, sock: Path, seconds: float, as_json: bool) -> None:
+    """One experiment of ``seconds`` with every load at once; the log's losses judged."""
+    try:
+        r = experiment(sock, seconds, everything)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+    dropped = r.get("log_dropped")
+    out = {
+        "soak_s": seconds,
+        "log_written": r.get("log_written"),
+        "log_dropped": dropped,
+        "lateness_us": r["lateness_us"],
+        "overruns": r["overruns"],
+        "loop_python_threads": r["loop_python_threads"],
+        "clients": r["client"],
+    }
+    if as_json:
+        print(json.dumps(out, indent=2))
+        return
+    lat = r["lateness_us"]
+    print(
+        f"soak {seconds:g} s at 1 kHz (viewer, status 10 Hz, bad clients): log written "
+        f"{out['log_written']}, dropped {dropped}; lateness p50 {lat['p50']:.0f} us, p99 "
+        f"{lat['p99']:.0f} us, max {lat['max']:.0f} us; overruns {r['overruns']}; Python "
+        f"threads in the loop's process {r['loop_python_threads']}; clients {r['client']}"
+    )
+    verdict = "MET" if dropped == 0 else "MISSED"
+    print(f"judged soak: log samples dropped {dropped} vs 0 -> {verdict}")
 
 
 if __name__ == "__main__":

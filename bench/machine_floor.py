@@ -73,14 +73,20 @@ def median_floor(floors: list[dict[str, Any] | None]) -> dict[str, Any] | None:
 
 
 def judge(
-    label: str, p99_us: float, overruns: float, floor: dict[str, Any] | None, margin_us: float
+    label: str,
+    p99_us: float,
+    overruns: float,
+    floor: dict[str, Any] | None,
+    margin_us: float,
+    overrun_factor: float = OVERRUN_FACTOR,
 ) -> dict[str, Any]:
     """The verdict on a daemon's median lateness p99 and overruns against the floor measured in the
-    same run: ``p99 <= floor p99 + margin_us`` and ``overruns <= 2 x floor overruns``."""
+    same run: ``p99 <= floor p99 + margin_us`` and ``overruns <= overrun_factor x floor
+    overruns``."""
     if floor is None:
         return {"label": label, "line": f"judged {label}: no C timer floor (no C compiler?)"}
     p99_limit = floor["p99"] + margin_us
-    overrun_limit = OVERRUN_FACTOR * floor["overruns"]
+    overrun_limit = overrun_factor * floor["overruns"]
     p99_met, overruns_met = p99_us <= p99_limit, overruns <= overrun_limit
     ratio = overruns / floor["overruns"] if floor["overruns"] else None
     ratio_text = f"{ratio:.1f}x the floor's" if ratio is not None else "floor had none"
@@ -88,7 +94,7 @@ def judge(
         f"judged {label}: lateness p99 {p99_us:.0f} us vs floor p99 {floor['p99']:.0f} + "
         f"{margin_us:.0f} = {p99_limit:.0f} us -> {'MET' if p99_met else 'MISSED'} "
         f"(p99 {p99_us / floor['p99']:.2f}x the floor's); overruns {overruns:g} vs "
-        f"{OVERRUN_FACTOR} x {floor['overruns']:g} = {overrun_limit:g} -> "
+        f"{overrun_factor:g} x {floor['overruns']:g} = {overrun_limit:g} -> "
         f"{'MET' if overruns_met else 'MISSED'} ({ratio_text})"
     )
     return {

@@ -23,6 +23,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -332,7 +333,12 @@ class RealtimeSide:
     def _finish(
         self, experiment: int, result: LoopResult | None, problem: str | None, log: dict[str, Any]
     ) -> None:
-        summary: dict[str, Any] = {"log_path": self._log_path, "error": problem, **log}
+        summary: dict[str, Any] = {
+            "log_path": self._log_path,
+            "error": problem,
+            "loop_python_threads": threading.active_count(),  # 1: no GIL to wait for
+            **log,
+        }
         fault = problem
         if result is not None:
             stop = result.stop
