@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run sim test stress-test lint bench clean
+.PHONY: run sim test stress-test lint bench clean vendor-uplot
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,21 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_loop.py
 	$(BIN)/python bench/bench_link.py
 	$(MAKE) -C firmware_bridge bench
+
+# The dashboard's chart library, vendored so that `pip install` needs no Node: uPlot (MIT) from
+# the npm registry, pinned by version and by the tarball's sha256. `make vendor-uplot` fetches it
+# again (needs npm) and copies its built files and licence into the package's static assets.
+UPLOT_VERSION := 1.6.32
+UPLOT_SHA256 := 4b8a8191e425658e3ea8c8c1314b0fc679c861ee3a1af2b20c7b16ba50b5133d
+UPLOT_DIR := ecp_rt/service/static/vendor
+
+vendor-uplot:
+	rm -rf build/uplot && mkdir -p build/uplot
+	cd build/uplot && npm pack --silent uplot@$(UPLOT_VERSION)
+	echo "$(UPLOT_SHA256)  build/uplot/uplot-$(UPLOT_VERSION).tgz" | sha256sum -c -
+	tar -xzf build/uplot/uplot-$(UPLOT_VERSION).tgz -C build/uplot
+	cp build/uplot/package/dist/uPlot.iife.min.js build/uplot/package/dist/uPlot.min.css $(UPLOT_DIR)/
+	cp build/uplot/package/LICENSE $(UPLOT_DIR)/uPlot.LICENSE
 
 clean:
 	rm -rf $(VENV) build *.egg-info

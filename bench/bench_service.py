@@ -193,7 +193,8 @@ def experiment(
     while request(sock, "status")["result"]["state"] != "running":
         time.sleep(0.02)
     with load(sock) as counts:
-        result = request(sock, "wait", timeout_s=seconds + 30)["result"]
+        # the socket's own timeout outlasts the wait
+        result = send_request(sock, "wait", {"timeout_s": seconds + 30}, seconds + 60)["result"]
     last = result["last_result"]
     assert last["stop_kind"] == "duration", last
     return {**last, "client": counts}

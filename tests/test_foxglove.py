@@ -149,7 +149,9 @@ async def until(get: Callable[[], Any], timeout_s: float = 20.0) -> Any:
     raise AssertionError("timed out waiting for the server")
 
 
-async def connect(port: int, timeout_s: float = 30.0) -> tuple[Any, Client, asyncio.Task]:
+async def connect(
+    port: int, timeout_s: float = 30.0, services: int = 4
+) -> tuple[Any, Client, asyncio.Task]:
     end = time.monotonic() + timeout_s
     while True:
         try:
@@ -161,7 +163,9 @@ async def connect(port: int, timeout_s: float = 30.0) -> tuple[Any, Client, asyn
             await asyncio.sleep(0.1)
     client = Client(ws)
     reader = asyncio.create_task(client.read())
-    await until(lambda: client.info and len(client.channels) >= 4 and len(client.services) >= 4)
+    await until(
+        lambda: client.info and len(client.channels) >= 4 and len(client.services) >= services
+    )
     return ws, client, reader
 
 
@@ -221,7 +225,7 @@ class FakeService:
 
 def test_the_bridge_in_process_answers_parameters_and_services_and_drops_oldest() -> None:
     fake = FakeService()
-    bridge = FoxgloveBridge("127.0.0.1", 0, queue_size=4)
+    bridge = FoxgloveBridge("127.0.0.1", 0, queue_size=4, control=True)
     for seq in range(10):  # before start, and more than the queue holds: the oldest go
         bridge.sample(idle_like(seq))
     assert bridge.samples_dropped == 6 and [s.seq for s in bridge._samples] == [6, 7, 8, 9]
@@ -269,6 +273,34 @@ def test_the_bridge_in_process_answers_parameters_and_services_and_drops_oldest(
     assert ("start", {"duration_s": 3}) in fake.requests and ("stop", {}) in fake.requests
 
 
+def test_the_bridge_is_view_only_unless_asked() -> None:
+    """Without --foxglove-control: no services, and every parameter set refused (the Foxglove
+    protocol has no authentication); the plots still come."""
+    fake = FakeService()
+    bridge = FoxgloveBridge("127.0.0.1", 0)
+    bridge.start(fake, lambda: fake.qdo)
+
+    async def scenario() -> None:
+        ws, client, reader = await connect(bridge.port, services=0)
+        try:
+            assert "services" not in client.info["capabilities"] and not client.services
+            assert await client.set_parameter("setpoint.qdo", 0.02) == {"setpoint.qdo": 0.01}
+            await until(lambda: client.statuses)
+            assert "view-only" in client.statuses[0]["message"]
+            await client.subscribe("/sample")
+            bridge.sample(idle_like(3))
+            await until(lambda: client.messages("/sample"))
+        finally:
+            reader.cancel()
+            await ws.close()
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        bridge.close()
+    assert fake.requests == [] and fake.qdo == 0.01
+
+
 def read_stderr_until(proc: subprocess.Popen, text: str, timeout_s: float = 30.0) -> str:
     """What the process wrote to stderr up to and including ``text``."""
     seen, end = b"", time.monotonic() + timeout_s
@@ -287,7 +319,8 @@ def foxglove_service(tmp_path: Path) -> Iterator[tuple[Path, Path, int, Path]]:
     cfg.write_text(TOLERANT)
     proc = subprocess.Popen(
         [sys.executable, "-m", "ecp_rt.cli.main", "serve", "--socket", str(sock), "--config",
-        str(cfg), "--log-dir", str(logs), "--foxglove", str(port), "--telemetry-rate", "100"],
+        str(cfg), "--log-dir", str(logs), "--foxglove", str(port), "--foxglove-control",
+        "--telemetry-rate", "100"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:

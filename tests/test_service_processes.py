@@ -6,6 +6,7 @@ process."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pickle
@@ -134,6 +135,15 @@ def _children(pid: int) -> list[int]:
     return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
 
 
+def _nice_of_threads(pid: int) -> list[int]:
+    """The niceness of each thread of ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(FileNotFoundError):
+            out.append(int((task / "stat").read_text().rsplit(")", 1)[1].split()[16]))
+    return out
+
+
 def _gone(pid: int, timeout_s: float = 30.0) -> bool:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -165,6 +175,9 @@ def test_the_loop_runs_in_a_process_of_its_own(tmp_path: Path) -> None:
         # the loop's process holds no socket: the control socket is the service's alone
         fds = [os.readlink(f) for f in Path(f"/proc/{loop_pid}/fd").iterdir() if f.exists()]
         assert not [f for f in fds if f.startswith("socket:")], fds
+        # the service's I/O threads step back for the loop's process (nice 10); the loop's: 0
+        assert set(_nice_of_threads(loop_pid)) == {0}
+        assert 10 in _nice_of_threads(proc.pid), _nice_of_threads(proc.pid)
     finally:
         assert stop_serve(proc) == 0
 

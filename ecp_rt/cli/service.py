@@ -27,7 +27,7 @@ class ServiceUnreachable(EcpRtError):
 def cmd_serve(args: argparse.Namespace) -> int:
     """``ecp-rt serve``: run the service until SIGTERM or SIGINT."""
     from ecp_rt.cli.log_lines import show_log_lines
-    from ecp_rt.service.options import ServiceOptions
+    from ecp_rt.service.options import ServiceOptions, parse_listen
     from ecp_rt.service.service import Service
     from ecp_rt.service.socket_server import ControlServer
     from ecp_rt.service.systemd import Notifier
@@ -43,21 +43,50 @@ def cmd_serve(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         process_setup=functools.partial(show_log_lines, "ecp-rt serve"),
     )
+    if args.foxglove_control and args.foxglove is None:
+        raise UsageError("--foxglove-control needs --foxglove [HOST:]PORT")
+    sinks: list[Any] = []
     bridge = None
     if args.foxglove is not None:
-        from ecp_rt.service.foxglove_bridge import FoxgloveBridge, parse_listen
+        from ecp_rt.service.foxglove_bridge import FoxgloveBridge
 
-        bridge = FoxgloveBridge(*parse_listen(args.foxglove))
-    service = Service(opts, telemetry=[bridge] if bridge is not None else [])
+        bridge = FoxgloveBridge(
+            *parse_listen(args.foxglove, "--foxglove"), control=args.foxglove_control
+        )
+        sinks.append(bridge)
+    dashboard = None
+    path = Path(args.socket) if args.socket else _default_socket()
+    if args.http is not None:
+        from ecp_rt.service.dashboard import Dashboard
+        from ecp_rt.service.dashboard_access import AccessToken
+
+        token_file = path.with_name("dashboard.token")
+        dashboard = Dashboard(
+            *parse_listen(args.http, "--http"),
+            AccessToken(),
+            Path(args.log_dir),
+            token_file=token_file,
+        )
+        sinks.append(dashboard)
+    service = Service(opts, telemetry=sinks)
     notifier = Notifier()
     old = {sig: signal.signal(sig, service.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    path = Path(args.socket) if args.socket else _default_socket()
     server = ControlServer(path, service.handle, group=args.socket_group)
     try:
         server.start()
         if bridge is not None:
             bridge.start(service, lambda: service.cfg.qdo)
-            _log.info("Foxglove WebSocket on %s (Foxglove: Open connection)", bridge.url)
+            how = "viewers may move the rig" if bridge.control else "view-only"
+            _log.info("Foxglove WebSocket on %s, %s (Foxglove: Open connection)", bridge.url, how)
+        if dashboard is not None:
+            dashboard.write_token(server.gid())
+            dashboard.start(service)
+            _log.info(
+                "dashboard on %s?token=%s (commands need the token; it is also in %s)",
+                dashboard.url,
+                dashboard.token,
+                dashboard.token_file,
+            )
 
         def ready() -> None:
             line = f"ready: {args.backend} board, idle; control socket {server.path}"
@@ -70,6 +99,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         server.close()
         if bridge is not None:
             bridge.close()
+        if dashboard is not None:
+            dashboard.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
         notifier.close()
@@ -231,6 +262,21 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         metavar="[HOST:]PORT",
         help="serve the Foxglove WebSocket protocol (live plots, parameters, start/stop) on PORT "
         "of 127.0.0.1, or of HOST if given (off by default)",
+    )
+    p.add_argument(
+        "--foxglove-control",
+        action="store_true",
+        help="let Foxglove viewers move the rig (its parameters and start/stop/estop/clear "
+        "services). WARNING: the Foxglove protocol has no authentication: anyone who reaches "
+        "the port can then start the rig. Off: the bridge is view-only",
+    )
+    p.add_argument(
+        "--http",
+        metavar="[HOST:]PORT",
+        help="serve the web dashboard (live plots, experiments, start/stop, e-stop) on PORT of "
+        "127.0.0.1, or of HOST if given (off by default). Viewing is open; every command needs "
+        "the token printed at start and written beside the control socket (dashboard.token, "
+        "mode 0640)",
     )
     p.add_argument(
         "--telemetry-rate",

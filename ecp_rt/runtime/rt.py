@@ -23,6 +23,7 @@ __all__ = [
     "RealtimeSetup",
     "apply_realtime",
     "limit_blas_threads",
+    "lower_thread_priority",
     "set_sched_fifo",
     "set_timer_slack",
     "signal_on_parent_death",
@@ -111,6 +112,24 @@ def signal_on_parent_death(signum: int) -> bool:
     (then the caller must watch ``os.getppid()``)."""
     libc = _libc()
     return libc is not None and libc.prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0) == 0
+
+
+SERVICE_THREAD_NICE = 10  # how far the service's I/O threads step back for the loop's process
+
+
+def lower_thread_priority(by: int = SERVICE_THREAD_NICE) -> bool:
+    """Make the calling thread ``by`` steps nicer (Linux: niceness is per thread; raising it
+    needs no privilege): the service's socket, dashboard and viewer threads, so that under the
+    normal scheduler the kernel runs the loop's process first when both want a CPU. False if the
+    system refused."""
+    import threading
+
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
+    except OSError:
+        return False
+    return True
 
 
 def set_sched_fifo(priority: int) -> str | None:

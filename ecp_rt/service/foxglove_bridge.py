@@ -61,11 +61,13 @@ from ecp_rt.log.schema import (
     event_log_line,
 )
 from ecp_rt.runtime.events import EventKind
+from ecp_rt.runtime.rt import lower_thread_priority
 from ecp_rt.runtime.sample import Sample
+from ecp_rt.service.options import DEFAULT_HOST, parse_listen
+from ecp_rt.service.telemetry import SAMPLE_FIELDS, sample_message
 from ecp_rt.service.wire import RequestRefused
 
 STATE_TOPIC = "/state"
-DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 SUBPROTOCOL = "foxglove.sdk.v1"
 SOURCE = "Foxglove"  # where its stops and e-stops came from, in the log
@@ -74,34 +76,6 @@ TUNABLE = ("setpoint.qdo", "reference")  # the parameters a viewer may set
 READ_ONLY = ("state", "fault", "controller", "experiments", "log_path")
 STATE_EVERY_S = 1.0  # /state also goes out this often (a viewer connecting late sees it)
 _LEVELS = {LOG_INFO: LogLevel.Info, LOG_WARNING: LogLevel.Warning, LOG_ERROR: LogLevel.Error}
-
-# /sample's fields: (name, JSON type, description, value of a Sample)
-SAMPLE_FIELDS: tuple[tuple[str, str, str, Callable[[Sample], Any]], ...] = (
-    ("t_host_s", "number", "host monotonic time [s]", lambda s: s.t_host_s),
-    ("t_board_s", "number", "board sample clock [s]", lambda s: s.t_board_s),
-    ("seq", "integer", "board sequence number", lambda s: s.seq),
-    ("counts1", "integer", "encoder counts of cart 1", lambda s: s.counts[0]),
-    ("counts2", "integer", "encoder counts of cart 2", lambda s: s.counts[1]),
-    ("q1_m", "number", "position of cart 1 [m]", lambda s: s.q_m[0]),
-    ("q2_m", "number", "position of cart 2 [m]", lambda s: s.q_m[1]),
-    ("r1_m", "number", "set point of cart 1 [m] (null: none)", lambda s: s.r_m[0]),
-    ("r2_m", "number", "set point of cart 2 [m] (null: none)", lambda s: s.r_m[1]),
-    ("e1_m", "number", "error q1 - r1 [m]", lambda s: s.e_m[0]),
-    ("e2_m", "number", "error q2 - r2 [m]", lambda s: s.e_m[1]),
-    *(
-        (f"xi{i + 1}", "number", f"filter state x{i + 1}", lambda s, i=i: s.xi[i])
-        for i in range(5)
-    ),
-    ("tau_d_n", "number", "regulator force tau_d [N]", lambda s: s.tau_d_n),
-    ("u_n", "number", "attenuator force u [N]", lambda s: s.u_n),
-    ("tau_cmd_n", "number", "commanded force tau_d + u [N]", lambda s: s.tau_cmd_n),
-    ("tau_n", "number", "saturated force sent to the board [N]", lambda s: s.tau_n),
-    ("lateness_us", "number", "lateness of the tick against its deadline [us]",
-     lambda s: s.lateness_us),
-    ("compute_us", "number", "compute time of the tick [us]", lambda s: s.compute_us),
-    ("status", "integer", "board status bits (named on /status of the MCAP log)",
-     lambda s: s.status),
-)  # fmt: skip
 
 SAMPLE_JSON_SCHEMA = {
     "title": "ecp_rt.LiveSample",
@@ -161,19 +135,6 @@ class Controlled(Protocol):
         """The service's status."""
 
 
-def parse_listen(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` of ``--foxglove``: ``8765`` is 127.0.0.1:8765; IPv6 as ``[::1]:8765``."""
-    host, sep, port = text.rpartition(":")
-    host = host.strip("[]") if sep else DEFAULT_HOST
-    try:
-        number = int(port)
-    except ValueError:
-        number = -1
-    if not (0 <= number <= 65535) or (sep and not host):
-        raise UsageError(f"--foxglove takes [HOST:]PORT with PORT 0..65535, got {text!r}")
-    return host, number
-
-
 def reference_text(spec: dict[str, Any] | None) -> str:
     """A reference spec as ``ecp-rt ctl reference`` takes it (JSON where it is not flat)."""
     if not spec:
@@ -182,15 +143,6 @@ def reference_text(spec: dict[str, Any] | None) -> str:
     if all(isinstance(v, int | float) and not isinstance(v, bool) for v in params.values()):
         return f"{spec['kind']}:" + ",".join(f"{k}={v:g}" for k, v in params.items())
     return json.dumps(spec)
-
-
-def sample_message(s: Sample) -> dict[str, Any]:
-    """``/sample``'s message for a sample (numbers; NaN as null)."""
-    out: dict[str, Any] = {}
-    for name, kind, _, get in SAMPLE_FIELDS:
-        v = get(s)
-        out[name] = int(v) if kind == "integer" else (float(v) if math.isfinite(v) else None)
-    return out
 
 
 def _json_schema(schema: dict[str, Any]) -> MessageSchema:
@@ -215,8 +167,10 @@ class FoxgloveBridge:
         queue_size: int = 1024,
         poll_s: float = 0.01,
         name: str = "ecp-rt serve",
+        control: bool = False,
     ) -> None:
         self.host, self._port, self._name = host, port, name
+        self.control = control  # parameters and services may move the rig (--foxglove-control)
         self._samples: deque[Sample] = deque(maxlen=max(1, queue_size))
         self._other: deque[tuple[str, Any]] = deque(maxlen=max(1, queue_size))
         self._poll_s = poll_s
@@ -282,13 +236,15 @@ class FoxgloveBridge:
                 handler=self._call,
             )
             for name in SERVICES
+            if self.control
         ]
+        capabilities = [Capability.Parameters] + ([Capability.Services] if self.control else [])
         try:
             self._server = foxglove.start_server(
                 name=self._name,
                 host=self.host,
                 port=self._port,
-                capabilities=[Capability.Parameters, Capability.Services],
+                capabilities=capabilities,
                 server_listener=_Listener(self),
                 supported_encodings=["json"],
                 services=services,
@@ -342,6 +298,12 @@ class FoxgloveBridge:
         return self.get_parameters(p.name for p in parameters)
 
     def _set_one(self, name: str, value: Any) -> None:
+        if not self.control:
+            raise RequestRefused(
+                "read_only",
+                "the Foxglove bridge is view-only (its protocol has no authentication); serve "
+                "with --foxglove-control to let viewers move the rig",
+            )
         service = self._service
         if service is None:
             raise RequestRefused("unavailable", "the service is not up yet")
@@ -392,6 +354,7 @@ class FoxgloveBridge:
     # ---- the publisher thread ------------------------------------------------------------------
 
     def _run(self) -> None:
+        lower_thread_priority()  # the loop's process comes first
         next_state = 0.0
         while not self._stop.wait(self._poll_s):
             self._drain()

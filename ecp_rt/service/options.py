@@ -8,9 +8,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ecp_rt.errors import LogError
+from ecp_rt.errors import LogError, UsageError
 
-__all__ = ["ServiceOptions", "check_log_dir"]
+__all__ = ["DEFAULT_HOST", "ServiceOptions", "check_log_dir", "parse_listen"]
+
+DEFAULT_HOST = "127.0.0.1"
 
 
 @dataclass(frozen=True)
@@ -38,3 +40,17 @@ def check_log_dir(directory: Path) -> None:
         raise LogError(
             f"cannot write experiment logs in {directory}: {e.strerror or e} (--log-dir)"
         ) from None
+
+
+def parse_listen(text: str, option: str = "--foxglove") -> tuple[str, int]:
+    """``[HOST:]PORT`` of a listening option: ``8765`` is 127.0.0.1:8765; IPv6 as
+    ``[::1]:8765``."""
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") if sep else DEFAULT_HOST
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not (0 <= number <= 65535) or (sep and not host):
+        raise UsageError(f"{option} takes [HOST:]PORT with PORT 0..65535, got {text!r}")
+    return host, number

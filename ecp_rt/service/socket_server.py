@@ -33,6 +33,7 @@ from collections.abc import Callable
 from typing import Any, TypeAlias
 
 from ecp_rt.errors import EcpRtError
+from ecp_rt.runtime.rt import lower_thread_priority
 from ecp_rt.service.wire import (
     MAX_LINE_BYTES,
     BadRequest,
@@ -180,7 +181,7 @@ class ControlServer:
                 f"the control socket path {path} is longer than {_MAX_AF_UNIX_PATH} bytes, the "
                 "limit of Unix sockets; choose a shorter path",
             )
-        gid = self._gid()
+        gid = self.gid()
         self._make_parent(gid)
         self._remove_stale()
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -242,7 +243,8 @@ class ControlServer:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _gid(self) -> int | None:
+    def gid(self) -> int | None:
+        """The socket's group id (None: the service's own); an OSError for an unknown group."""
         if self._group is None:
             return None
         if self._group.isdigit():
@@ -333,6 +335,7 @@ class ControlServer:
 
     def _run(self) -> None:
         assert self._sel is not None and self._listener is not None
+        lower_thread_priority()  # the loop's process comes first
         try:
             while not self._stop:
                 try:

@@ -9,11 +9,40 @@ running): they must only enqueue, never block or do real work.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 from ecp_rt.hal.board import BoardSample
 from ecp_rt.runtime.sample import Sample, SampleLog
+
+# the live sample's fields, for Foxglove's /sample and the dashboard's stream:
+# (name, JSON type, description, value of a Sample)
+SAMPLE_FIELDS: tuple[tuple[str, str, str, Callable[[Sample], Any]], ...] = (
+    ("t_host_s", "number", "host monotonic time [s]", lambda s: s.t_host_s),
+    ("t_board_s", "number", "board sample clock [s]", lambda s: s.t_board_s),
+    ("seq", "integer", "board sequence number", lambda s: s.seq),
+    ("counts1", "integer", "encoder counts of cart 1", lambda s: s.counts[0]),
+    ("counts2", "integer", "encoder counts of cart 2", lambda s: s.counts[1]),
+    ("q1_m", "number", "position of cart 1 [m]", lambda s: s.q_m[0]),
+    ("q2_m", "number", "position of cart 2 [m]", lambda s: s.q_m[1]),
+    ("r1_m", "number", "set point of cart 1 [m] (null: none)", lambda s: s.r_m[0]),
+    ("r2_m", "number", "set point of cart 2 [m] (null: none)", lambda s: s.r_m[1]),
+    ("e1_m", "number", "error q1 - r1 [m]", lambda s: s.e_m[0]),
+    ("e2_m", "number", "error q2 - r2 [m]", lambda s: s.e_m[1]),
+    *(
+        (f"xi{i + 1}", "number", f"filter state x{i + 1}", lambda s, i=i: s.xi[i])
+        for i in range(5)
+    ),
+    ("tau_d_n", "number", "regulator force tau_d [N]", lambda s: s.tau_d_n),
+    ("u_n", "number", "attenuator force u [N]", lambda s: s.u_n),
+    ("tau_cmd_n", "number", "commanded force tau_d + u [N]", lambda s: s.tau_cmd_n),
+    ("tau_n", "number", "saturated force sent to the board [N]", lambda s: s.tau_n),
+    ("lateness_us", "number", "lateness of the tick against its deadline [us]",
+     lambda s: s.lateness_us),
+    ("compute_us", "number", "compute time of the tick [us]", lambda s: s.compute_us),
+    ("status", "integer", "board status bits (named on /status of the MCAP log)",
+     lambda s: s.status),
+)  # fmt: skip
 
 _NAN2 = (math.nan, math.nan)
 _NAN5 = (math.nan,) * 5
@@ -81,6 +110,15 @@ class TelemetryTee:
         return self._log.error
 
 
+def sample_message(s: Sample) -> dict[str, Any]:
+    """A live sample as JSON-ready numbers by :data:`SAMPLE_FIELDS` name (NaN as None)."""
+    out: dict[str, Any] = {}
+    for name, kind, _, get in SAMPLE_FIELDS:
+        v = get(s)
+        out[name] = int(v) if kind == "integer" else (float(v) if math.isfinite(v) else None)
+    return out
+
+
 def idle_sample(s: BoardSample, t_host_s: float, q: tuple[float, float]) -> Sample:
     """A board sample read while idle (positions ``q``, m), as a :class:`Sample` (no controller:
     its fields NaN)."""
@@ -91,4 +129,12 @@ def idle_sample(s: BoardSample, t_host_s: float, q: tuple[float, float]) -> Samp
     )  # fmt: skip
 
 
-__all__ = ["LiveSink", "Telemetry", "TelemetryTee", "decimation_for", "idle_sample"]
+__all__ = [
+    "SAMPLE_FIELDS",
+    "LiveSink",
+    "Telemetry",
+    "TelemetryTee",
+    "decimation_for",
+    "idle_sample",
+    "sample_message",
+]
