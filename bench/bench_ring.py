@@ -16,6 +16,12 @@ in-process McapLogger (a writer thread sharing the loop's GIL).
    (bench/timer_floor.c, a C thread on the same deadlines; absolute lateness) for context: all
    interleaved in each run, medians over ``--runs``.
 
+The loop sleeps through bench/wake_stamp.c (built here with cc; ``time.sleep`` without a C
+compiler), which stamps the moment the thread woke, in C, before Python takes the GIL back. Each
+tick's lateness then splits into the kernel's share (the stamp minus the deadline) and the
+interpreter's (Python's ``time.monotonic_ns()`` after the call minus the stamp: waiting for the
+GIL that the writer thread holds, plus ctypes' own return of about a microsecond).
+
 ``--fifo``: SCHED_FIFO 49 for the loop thread (the writer thread or process keeps the normal
 scheduler), as ``--realtime`` does. ``--switch-us``: the GIL switch interval the daemon sets
 (loop.gil_switch_interval_us, 100 us by default; 0 leaves Python's 5 ms). Samples are
@@ -25,8 +31,10 @@ bench_logging's realistic 1 kHz run. No targets: the figures are printed for com
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -121,27 +129,57 @@ def busy(us: float) -> None:
         x += 1
 
 
+def wake_stamp(tmp: Path) -> Callable[[int], int] | None:
+    """bench/wake_stamp.c's ``sleep_until_stamp(deadline_ns) -> woke_ns`` through ctypes (the GIL
+    released during the call), or None without a C compiler."""
+    lib = tmp / "wake_stamp.so"
+    if not lib.exists():
+        src = Path(__file__).with_name("wake_stamp.c")
+        cmd = ["cc", "-O2", "-std=c99", "-shared", "-fPIC", "-o", str(lib), str(src)]
+        if subprocess.run(cmd, capture_output=True, check=False).returncode:
+            return None
+    fn = ctypes.CDLL(str(lib)).sleep_until_stamp
+    fn.argtypes, fn.restype = [ctypes.c_int64], ctypes.c_int64
+    return fn  # type: ignore[no-any-return]
+
+
 def paced_loop(
-    log: Any, samples: list[Sample], seconds: float, compute_us: float, fifo: bool
+    log: Any,
+    samples: list[Sample],
+    seconds: float,
+    compute_us: float,
+    fifo: bool,
+    stamp: Callable[[int], int] | None = None,
 ) -> dict[str, Any]:
     """A 1 kHz loop thread logging one sample a tick: wake-up lateness and log_sample time
-    [us]."""
+    [us]; with ``stamp`` (:func:`wake_stamp`) also the lateness's kernel and interpreter
+    shares."""
     late: list[float] = []
+    kernel: list[float] = []
+    interpreter: list[float] = []
     call: list[float] = []
     result: dict[str, Any] = {}
 
     def run() -> None:
         if fifo:
             result["fifo"] = set_sched_fifo(FIFO_PRIORITY) or "SCHED_FIFO"
-        now, sleep, clock = time.monotonic, time.sleep, time.perf_counter
+        now_ns, sleep, clock = time.monotonic_ns, time.sleep, time.perf_counter
         n = int(seconds / PERIOD_S)
-        t0 = now() + 0.01
+        period_ns = round(PERIOD_S * 1e9)
+        t0 = now_ns() + 10_000_000
         for k in range(n):
-            due = t0 + k * PERIOD_S
-            d = due - now()
-            if d > 0:
-                sleep(d)
-            late.append((now() - due) * 1e6)
+            due = t0 + k * period_ns
+            if stamp is not None:
+                woke = stamp(due)
+                back = now_ns()
+                kernel.append(max(0, woke - due) * 1e-3)
+                interpreter.append((back - woke) * 1e-3)
+            else:
+                d = due - now_ns()
+                if d > 0:
+                    sleep(d * 1e-9)
+                back = now_ns()
+            late.append((back - due) * 1e-3)
             busy(compute_us)
             s = fresh(samples[k % len(samples)])
             c0 = clock()
@@ -153,6 +191,9 @@ def paced_loop(
     t.join()
     result["lateness_us"] = percentiles(late)
     result["log_sample_us"] = percentiles(call)
+    if stamp is not None:
+        result["kernel_us"] = percentiles(kernel)
+        result["interpreter_us"] = percentiles(interpreter)
     return result
 
 
@@ -207,6 +248,9 @@ def main() -> None:
             f"1 kHz loop thread, {args.seconds:g} s, {args.compute_us:g} us of work a tick"
             f"{', SCHED_FIFO ' + str(FIFO_PRIORITY) if args.fifo else ''}:"
         )
+        stamp = wake_stamp(tmp)
+        if stamp is None:
+            print("  (no C compiler: no wake-up stamp, the lateness is not split)")
         runs, floors = [], []
         for _ in range(args.runs):
             floor = c_timer_floor(args.seconds, args.fifo, tmp)
@@ -215,7 +259,9 @@ def main() -> None:
                 each_log(
                     tmp,
                     queue,
-                    lambda log: paced_loop(log, samples, args.seconds, args.compute_us, args.fifo),
+                    lambda log: paced_loop(
+                        log, samples, args.seconds, args.compute_us, args.fifo, stamp
+                    ),
                 )
             )
         if floors:
@@ -225,6 +271,9 @@ def main() -> None:
             mine = [r[kind] for r in runs]
             print(f"  {LABELS[kind]:<27} lateness    {fmt(median_of(mine, 'lateness_us'))}")
             print(f"  {'':<27} log_sample  {fmt(median_of(mine, 'log_sample_us'))}")
+            if stamp is not None:
+                print(f"  {'':<27} kernel      {fmt(median_of(mine, 'kernel_us'))}")
+                print(f"  {'':<27} interpreter {fmt(median_of(mine, 'interpreter_us'))}")
             for r in mine:
                 print(f"  {'':<29}run: lateness {fmt(r['lateness_us'])}")
             for note in {r.get("fifo") for r in mine} - {None, "SCHED_FIFO"}:

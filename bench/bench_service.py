@@ -13,10 +13,15 @@ over its socket, under each condition in turn, interleaved over ``--runs`` round
   of them malformed JSON, an unknown command or an oversized line), and one client sends 200
   requests a second and never reads its replies;
 - ``viewer``: a Foxglove WebSocket client (``foxglove.sdk.v1``) subscribed to every channel
-  (the decimated samples, events, log, state).
+  (the decimated samples, events, log, state);
+- ``5 dashboard streams``: five clients of the web dashboard's WebSocket stream (``--http``):
+  the dashboard server's cost;
+- ``5 dashboard pages``: five pages of the dashboard open in headless Chromium (Playwright;
+  without Chromium, five stream clients again), each plotting: the server's and the browser's
+  cost, when the browser runs on the same machine.
 
-The service runs with ``--foxglove`` throughout (as a lab would run it), so the conditions
-differ only in who is connected.
+The service runs with ``--foxglove`` and ``--http`` throughout (as a lab would run it), so the
+conditions differ only in who is connected.
 
 Before each experiment, bench/timer_floor.c measures the machine's floor for as long at the same
 rate (SCHED_FIFO with ``--realtime``). Figures are medians over the rounds: lateness p50/p99/max,
@@ -52,12 +57,17 @@ from typing import Any
 
 from machine_floor import c_timer_floor, judge, median_floor
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from browser import have_chromium, launch
+
 from ecp_rt.cli.service import ServiceUnreachable, send_request
 
 RELAXED = Path(__file__).with_name("relaxed.toml").read_text()
 MARGIN_US = {True: 30.0, False: 50.0}  # --realtime or not: p99 <= floor p99 + this
 OVERRUNS_VS_FLOOR = {True: 1.0, False: 2.0}  # overruns <= this x the floor's
 FOXGLOVE_PORT = 18765
+HTTP_PORT = 18766
+PAGES = 5
 
 
 def request(sock: Path, cmd: str, **args: Any) -> dict[str, Any]:
@@ -168,6 +178,65 @@ def viewer(sock: Path) -> Iterator[dict[str, int]]:
 
 
 @contextlib.contextmanager
+def dashboard_pages(sock: Path) -> Iterator[dict[str, Any]]:
+    """Five dashboard pages open in headless Chromium (Playwright), each plotting the stream; the
+    samples each received. Without Chromium, five WebSocket clients of the stream instead."""
+    counts: dict[str, Any] = {}
+    if not have_chromium():
+        with stream_clients(counts):
+            yield counts
+        return
+    from playwright.sync_api import sync_playwright
+
+    token = (sock.parent / "dashboard.token").read_text().strip()
+    with sync_playwright() as p:
+        browser = launch(p)
+        try:
+            pages = [browser.new_page() for _ in range(PAGES)]
+            for page in pages:
+                page.goto(f"http://127.0.0.1:{HTTP_PORT}/?token={token}")
+            for page in pages:
+                page.locator("#state").filter(has_text="running").wait_for(timeout=30_000)
+            yield counts
+            counts["pages"] = PAGES
+            counts["samples_per_page"] = [int(pg.locator("#received").inner_text()) for pg in pages]
+        finally:
+            browser.close()
+
+
+@contextlib.contextmanager
+def dashboard_streams(sock: Path) -> Iterator[dict[str, Any]]:
+    """Five clients of the dashboard's WebSocket stream: the server's cost without a browser's."""
+    counts: dict[str, Any] = {}
+    with stream_clients(counts):
+        yield counts
+
+
+@contextlib.contextmanager
+def stream_clients(counts: dict[str, Any]) -> Iterator[None]:
+    """:data:`PAGES` WebSocket clients of the dashboard's stream, counting samples."""
+    import asyncio
+
+    import websockets
+
+    counts["stream_clients"], counts["samples"] = PAGES, 0
+
+    async def read_all(stop: threading.Event) -> None:
+        async def one() -> None:
+            async with websockets.connect(f"ws://127.0.0.1:{HTTP_PORT}/ws") as ws:
+                while not stop.is_set():
+                    with contextlib.suppress(TimeoutError):
+                        msg = json.loads(await asyncio.wait_for(ws.recv(), 0.2))
+                        if msg["type"] == "samples":
+                            counts["samples"] += len(msg["data"]["t_host_s"])
+
+        await asyncio.gather(*(one() for _ in range(PAGES)))
+
+    with in_background(lambda stop: asyncio.run(read_all(stop))):
+        yield
+
+
+@contextlib.contextmanager
 def nothing(sock: Path) -> Iterator[dict[str, int]]:
     """No client at all."""
     yield {}
@@ -206,6 +275,7 @@ def start_service(tmp: Path, realtime: bool) -> tuple[subprocess.Popen, Path]:
     sock = tmp / "ctl.sock"
     cmd = [sys.executable, "-m", "ecp_rt.cli.main", "serve", "--config", str(cfg), "--socket",
     str(sock), "--log-dir", str(tmp / "runs"), "--foxglove", str(FOXGLOVE_PORT),
+           "--http", str(HTTP_PORT),
            *(["--realtime"] if realtime else [])]  # fmt: skip
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     end = time.monotonic() + 60
@@ -223,6 +293,8 @@ CONDITIONS = {
     "status 100 Hz": status_polling,
     "viewer": viewer,
     "bad clients": bad_clients,
+    "5 dashboard streams": dashboard_streams,
+    "5 dashboard pages": dashboard_pages,
 }
 
 

@@ -11,7 +11,6 @@ import csv
 import io
 import json
 import os
-import shutil
 import socket
 import stat
 import time
@@ -20,27 +19,18 @@ from pathlib import Path
 
 import aiohttp
 import pytest
+from browser import CHROMIUM, have_chromium, launch
 
 from ecp_rt.config import load_config
 from ecp_rt.hal.board import Status
+from ecp_rt.log.reader import open_log
 from ecp_rt.service.dashboard import status_bit_names
 from ecp_rt.service.dashboard_access import TOKEN_HEADER, AccessToken, same_origin
 from ecp_rt.service.options import parse_listen
-from tests.test_service import TOLERANT, start_serve, stop_serve, wait_for_state
+from tests.test_service import TOLERANT, ctl, start_serve, stop_serve, wait_for_state
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 REQUIRED = os.environ.get("ECP_RT_REQUIRE_TARGET_TOOLS") == "1"  # .ci/run installs chromium
 SCREENSHOTS = Path(__file__).resolve().parents[1] / "build" / "screenshots"
-# Chromium's flags for this machine's closed network (no background connections, no QUIC)
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 # ---- access rules (no service) -------------------------------------------------------------------
@@ -148,6 +138,12 @@ def test_commands_need_the_token_and_the_dashboards_origin(dashboard) -> None:
     assert _status(base)["experiments"] == 0
     code, reply = asyncio.run(_post(base, "launch", {}, {TOKEN_HEADER: token}))
     assert code == 404 and reply["error"]["code"] == "unknown_command"
+    # the service reads no files for its clients (it would, with its own rights)
+    code, reply = asyncio.run(
+        _post(base, "start", {"reference": "pwl:file=/etc/passwd"}, {TOKEN_HEADER: token})
+    )
+    assert reply["ok"] is False and "reads no files" in reply["error"]["message"]
+    assert "root" not in reply["error"]["message"] and _status(base)["experiments"] == 0
 
 
 @pytest.mark.slow
@@ -196,14 +192,14 @@ def test_the_stream_carries_samples_and_states_and_a_download_parses(dashboard) 
 
 @pytest.fixture
 def browser() -> Iterator[object]:
-    if not Path(CHROMIUM).exists():
+    if not have_chromium():
         if REQUIRED:
             pytest.fail(f"no {CHROMIUM} (apt-get install chromium): .ci/run installs it")
         pytest.skip(f"no {CHROMIUM} (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        b = launch(p)
         try:
             yield b
         finally:
@@ -224,7 +220,9 @@ def _shot(page, name: str) -> None:
 
 
 @pytest.mark.slow
-def test_the_page_plots_runs_stops_estops_and_clears_in_a_browser(dashboard, browser) -> None:
+def test_the_page_plots_runs_stops_estops_and_clears_in_a_browser(
+    dashboard, browser, tmp_path: Path
+) -> None:
     base, token, sock, _ = dashboard
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     errors: list[str] = []
@@ -244,17 +242,34 @@ def test_the_page_plots_runs_stops_estops_and_clears_in_a_browser(dashboard, bro
     page.locator("#message.error").filter(has_text="travel").wait_for()
     assert wait_for_state(sock, "idle")["experiments"] == 0
     # start, running, stop, idle
+    # a CSV of points becomes a pwl reference on the page's side
+    csv_file = tmp_path / "points.csv"
+    csv_file.write_text("time_s,offset_m\n0,0\n1,0.004\n2,0.004\n")
+    page.set_input_files("#pwl-file", str(csv_file))
+    _until(lambda: '"pwl"' in page.input_value("#reference"))
+    assert json.loads(page.input_value("#reference"))["points"][1] == [1, 0.004]
     page.fill("#reference", "step:size_m=0.005,dwell_s=2")
     page.fill("#duration", "30")
     page.click("#start")
     state.filter(has_text="running").wait_for(timeout=30_000)
+    # the set point moved online, as `ctl set setpoint.qdo=...` does
+    new = cfg.qdo + 0.003
+    page.fill("#setpoint", f"{new:.4f}")
+    page.click("#setpoint-apply")
+    page.locator("#message").filter(has_text="online").wait_for()
     page.click("nav button[data-view=live]")
     time.sleep(2.5)
     _shot(page, "live-running")
+    page.set_viewport_size({"width": 1280, "height": 720})  # a laptop; the projector is wider
+    _shot(page, "live-laptop")
     page.click("nav button[data-view=run]")
     page.click("#stop")
     state.filter(has_text="idle").wait_for(timeout=30_000)
-    assert wait_for_state(sock, "idle")["last_result"]["stop_kind"] == "request"
+    done = wait_for_state(sock, "idle")
+    assert done["last_result"]["stop_kind"] == "request"
+    assert done["setpoint_qdo_m"] == pytest.approx(new)
+    setpoints = [e for e in open_log(done["log_path"]).events() if e.kind == "setpoint"]
+    assert [e.detail["setpoint.qdo"] for e in setpoints] == [pytest.approx(new)]
     # e-stop: fault with its reason, then clear
     page.click("#estop")
     state.filter(has_text="fault").wait_for(timeout=30_000)
@@ -274,3 +289,17 @@ def test_the_page_plots_runs_stops_estops_and_clears_in_a_browser(dashboard, bro
     viewer.click("#estop")
     viewer.locator("#message.error").filter(has_text="token").wait_for()
     assert wait_for_state(sock, "idle")["fault"] is None
+
+
+@pytest.mark.slow
+def test_ctl_reads_a_pwl_file_on_its_side(dashboard, tmp_path: Path) -> None:
+    """`ecp-rt ctl reference pwl:file=PATH` reads the file itself and sends the points."""
+    base, _, sock, _ = dashboard
+    points = tmp_path / "pts.csv"
+    points.write_text("# t, x\n0,0\n0.5,0.003\n1.5,0.003\n")
+    code, reply = ctl(sock, "reference", f"pwl:file={points}")
+    assert code == 0 and reply["result"]["applied"] == "next experiment", reply
+    assert _status(base)["reference"] == {"kind": "pwl", "points": [[0, 0], [0.5, 0.003],
+                                                                    [1.5, 0.003]]}  # fmt: skip
+    code, reply = ctl(sock, "reference", "pwl:file=/nonexistent.csv")
+    assert code == 2 and "cannot read pwl file" in reply["stderr"]

@@ -204,6 +204,24 @@ def test_sigkill_of_the_service_ends_the_experiment_safely(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
+def test_sigterm_of_the_service_ends_the_experiment_safely_then_both_processes(
+    tmp_path: Path,
+) -> None:
+    sock, _, proc = start_serve(tmp_path)
+    try:
+        status = _running(sock)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+        assert _gone(status["loop_pid"])
+    finally:
+        stop_serve(proc)
+    log = open_log(status["log_path"])
+    events = {e.kind: e.detail for e in log.events()}
+    assert events["shutdown"]["kind"] == "signal" and events["shutdown"]["signal"] == 15
+    assert events["disable"]["problems"] == [] and not log.truncated
+
+
+@pytest.mark.slow
 def test_sigterm_of_the_real_time_process_ends_the_experiment_and_latches_a_fault(
     tmp_path: Path,
 ) -> None:

@@ -122,6 +122,17 @@ def _value(text: str) -> Any:
         return text
 
 
+def _client_reference(text: str) -> str:
+    """A reference as the service takes it: a ``pwl:file=PATH`` is read here, by the client, and
+    sent as its points (the service reads no files for its clients)."""
+    from ecp_rt.control.pwl_file import PWL_PREFIX, pwl_file_of, read_pwl_points
+
+    if not text.strip().startswith(PWL_PREFIX):
+        return text
+    points = read_pwl_points(pwl_file_of(text))
+    return json.dumps({"kind": "pwl", "points": [list(p) for p in points]})
+
+
 def _request(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     """The control request for ``ecp-rt ctl`` 's arguments."""
     what = args.what
@@ -135,7 +146,7 @@ def _request(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
             raise UsageError(
                 "ctl reference takes SPEC (e.g. sine:amplitude_m=0.005,freq_hz=0.5) or none"
             )
-        return "reference", {"spec": args.arg}
+        return "reference", {"spec": _client_reference(args.arg)}
     if what == "controller":
         if args.arg is None:
             raise UsageError("ctl controller takes NAME (hinf, hinf-nominal, pid, pi-paper)")
@@ -146,7 +157,7 @@ def _request(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     if what == "start":
         for key, value in (
             ("controller", args.controller),
-            ("reference", args.reference),
+            ("reference", None if args.reference is None else _client_reference(args.reference)),
             ("duration_s", args.duration),
         ):
             if value is not None:

@@ -26,7 +26,6 @@ the log records (a pwl's points included), which :func:`reference_from_spec` rea
 from __future__ import annotations
 
 import bisect
-import csv
 import json
 import math
 from collections.abc import Callable, Mapping
@@ -35,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from ecp_rt.config import RigConfig
+from ecp_rt.control.pwl_file import pwl_file_of, read_pwl_points
 from ecp_rt.control.reference import AT_REST, PathPoint, minimum_jerk
 from ecp_rt.errors import UsageError
 
@@ -235,25 +235,7 @@ def pwl(points: list[tuple[float, float]] | list[list[float]]) -> Trajectory:
 def load_pwl(path: str | Path) -> Trajectory:
     """A pwl from a CSV file of ``time_s, offset_m`` rows (a header line is allowed; ``#``
     comments and blank lines are skipped)."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise UsageError(f"reference: cannot read pwl file {p}: {e.strerror or e}") from None
-    points: list[tuple[float, float]] = []
-    for n, row in enumerate(csv.reader(text.splitlines()), start=1):
-        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
-            continue
-        try:
-            t, x = (float(v) for v in row)
-        except ValueError:
-            if not points and n == 1:
-                continue  # a header line
-            raise UsageError(
-                f"reference: {p} line {n}: expected 'time_s, offset_m', got {','.join(row)!r}"
-            ) from None
-        points.append((t, x))
-    return pwl(points)
+    return pwl(read_pwl_points(path))
 
 
 _KINDS: dict[str, Callable[..., Trajectory]] = {
@@ -320,9 +302,7 @@ def parse_reference(text: str) -> Trajectory:
             raise UsageError(f"reference: expected key=value, got {item!r} (in {text!r})")
         params[key.strip()] = value.strip()
     if kind == "pwl":
-        if set(params) != {"file"}:
-            raise UsageError("reference: pwl takes one key, file=PATH (a CSV of time_s, offset_m)")
-        return load_pwl(params["file"])
+        return load_pwl(pwl_file_of(text))
     if kind not in _KINDS:
         raise UsageError(
             f"reference: unknown kind {kind!r} in {text!r}; one of {', '.join(KINDS)} "

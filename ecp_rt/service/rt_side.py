@@ -191,6 +191,8 @@ class RealtimeSide:
         self._loop_commands.put(args["kind"], args["detail"], args["change"])
 
     def _on_clear(self, args: dict[str, Any]) -> None:
+        if self._run_flag is not None:  # the service clears only a fault: a bug, fail closed
+            raise RingError("a clear arrived while an experiment runs")
         try:  # a lost board is opened again; an open one's latched bits clear at the next enable
             if self._board is None:
                 self._open_board()

@@ -36,6 +36,7 @@ from dataclasses import replace
 from typing import Any
 
 from ecp_rt.config import SCHEMA, RigConfig, load_config
+from ecp_rt.control.pwl_file import PWL_PREFIX
 from ecp_rt.control.registry import CONTROLLERS
 from ecp_rt.control.trajectory import Trajectory, check_reference, move, parse_reference
 from ecp_rt.errors import EcpRtError, LogError
@@ -290,7 +291,7 @@ class Service:
             raise RequestRefused("bad_argument", f"duration_s must be > 0 s, got {duration!r}")
         reference = self.reference
         if "reference" in args:
-            reference = parse_reference(str(args["reference"]))
+            reference = _reference_of(str(args["reference"]))
         if reference is not None:
             check_reference(reference, self.cfg)
         try:
@@ -362,7 +363,7 @@ class Service:
 
     def _cmd_reference(self, args: dict[str, Any], source: str) -> Reply:
         spec = args.get("spec")
-        trajectory = None if spec in (None, "", "none") else parse_reference(str(spec))
+        trajectory = None if spec in (None, "", "none") else _reference_of(str(spec))
         if self.state == ARMED:
             raise self._wrong_state("change the reference", "idle, fault or running")
         if self.state != RUNNING:
@@ -449,6 +450,19 @@ class Service:
             return None
 
         return poll
+
+
+def _reference_of(text: str) -> Trajectory:
+    """A client's reference; a ``pwl:file=PATH`` is refused: the service reads no files for its
+    clients (it would read them with its own rights, and echo their lines in its errors)."""
+    if text.strip().startswith(PWL_PREFIX):
+        raise RequestRefused(
+            "bad_argument",
+            "the service reads no files for its clients: send a pwl reference as its points, "
+            '{"kind": "pwl", "points": [[0, 0], [1, 0.005], ...]} (`ecp-rt ctl` reads '
+            "pwl:file=PATH on your side and does so; the dashboard uploads the CSV)",
+        )
+    return parse_reference(text)
 
 
 def detail_of(trajectory: Trajectory | None) -> dict[str, Any] | None:

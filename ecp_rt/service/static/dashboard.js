@@ -160,6 +160,12 @@ function makeCharts() {
   });
 }
 
+function fitCharts() {
+  for (const {spec, plot} of charts) {
+    plot.setSize({width: Math.max(300, $(spec.id).clientWidth - 10), height: 220});
+  }
+}
+
 function redraw() {
   if (!paused && buffer.t_host_s.length) {
     const t = buffer.t_host_s;
@@ -207,6 +213,26 @@ async function loadExperiments() {
   }
 }
 
+// ---- a CSV of time_s, offset_m as a pwl reference (the service reads no files) ----------------
+
+function pwlFromCsv(text) {
+  const points = [];
+  const lines = text.split(/\r?\n/);
+  for (let n = 0; n < lines.length; n += 1) {
+    const line = lines[n].trim();
+    if (!line || line.startsWith("#")) continue;
+    const cells = line.split(",").map((c) => c.trim());
+    const t = Number(cells[0]);
+    const x = Number(cells[1]);
+    if (cells.length !== 2 || cells.some((c) => c === "") || !Number.isFinite(t) || !Number.isFinite(x)) {
+      if (!points.length && n === 0) continue; // a header line
+      throw new Error(`line ${n + 1}: expected 'time_s, offset_m', got '${line}'`);
+    }
+    points.push([t, x]);
+  }
+  return JSON.stringify({kind: "pwl", points});
+}
+
 // ---- wiring ----------------------------------------------------------------------------------
 
 function showView(name) {
@@ -229,6 +255,7 @@ async function init() {
   $("kinds").textContent = info.reference_kinds.join(", ");
   showStatus(await (await fetch("/api/status")).json());
   makeCharts();
+  window.addEventListener("resize", fitCharts);
   connect();
   redraw();
 
@@ -253,6 +280,16 @@ async function init() {
     if (ref) args.reference = ref;
     const result = await command("start", args);
     if (result) say(`experiment ${result.experiment} started`);
+  };
+  $("pwl-file").onchange = async () => {
+    const file = $("pwl-file").files[0];
+    if (!file) return;
+    try {
+      $("reference").value = pwlFromCsv(await file.text());
+      say(`${file.name}: a pwl reference (checked by the service at Start)`);
+    } catch (e) {
+      say(`${file.name}: ${e.message}`, true);
+    }
   };
   $("setpoint-form").onsubmit = async (ev) => {
     ev.preventDefault();
