@@ -223,6 +223,14 @@ class FakeService:
                 "experiments": 0, "log_path": None, "q_m": [0.0, math.nan]}  # fmt: skip
 
 
+def run_then_close(bridge: FoxgloveBridge, scenario: Callable[[], Any]) -> None:
+    """Run the async ``scenario`` against ``bridge``, then close the bridge whatever happens."""
+    try:
+        asyncio.run(scenario())
+    finally:
+        bridge.close()
+
+
 def test_the_bridge_in_process_answers_parameters_and_services_and_drops_oldest() -> None:
     fake = FakeService()
     bridge = FoxgloveBridge("127.0.0.1", 0, queue_size=4, control=True)
@@ -266,10 +274,7 @@ def test_the_bridge_in_process_answers_parameters_and_services_and_drops_oldest(
             reader.cancel()
             await ws.close()
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        bridge.close()
+    run_then_close(bridge, scenario)
     assert ("start", {"duration_s": 3}) in fake.requests and ("stop", {}) in fake.requests
 
 
@@ -294,10 +299,7 @@ def test_the_bridge_is_view_only_unless_asked() -> None:
             reader.cancel()
             await ws.close()
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        bridge.close()
+    run_then_close(bridge, scenario)
     assert fake.requests == [] and fake.qdo == 0.01
 
 

@@ -18,7 +18,7 @@ import pytest
 from hil_support import RELAXED, Rig
 
 from ecp_rt.hal.board import Status
-from ecp_rt.log.reader import open_log
+from ecp_rt.log.reader import LogReader, open_log
 from ecp_rt.runtime.commands import MoveReference, SetReference
 from ecp_rt.runtime.ring import Ring, RingError
 from ecp_rt.runtime.ring_log import RingEvent
@@ -157,6 +157,15 @@ def _gone(pid: int, timeout_s: float = 30.0) -> bool:
     return False
 
 
+def _ended_by_sigterm(log_path: str) -> LogReader:
+    """The log, checked: the run ended by SIGTERM, the amplifier disabled without a problem."""
+    log = open_log(log_path)
+    events = {e.kind: e.detail for e in log.events()}
+    assert events["shutdown"]["kind"] == "signal" and events["shutdown"]["signal"] == 15
+    assert events["disable"]["problems"] == []
+    return log
+
+
 def _running(sock: Path) -> dict:
     assert ctl(sock, "start", "--duration", "60")[0] == 0
     status = wait_for_state(sock, "running")
@@ -195,10 +204,7 @@ def test_sigkill_of_the_service_ends_the_experiment_safely(tmp_path: Path) -> No
         assert _gone(loop_pid), "the real-time process outlived the service"
     finally:
         stop_serve(proc)
-    log = open_log(log_path)
-    events = {e.kind: e.detail for e in log.events()}
-    assert events["shutdown"]["kind"] == "signal" and events["shutdown"]["signal"] == 15
-    assert events["disable"]["problems"] == []
+    log = _ended_by_sigterm(log_path)
     final = list(log.samples())[-1]
     assert not final.status & Status.ENABLED and final.tau_n == 0.0  # disabled, zero force
 
@@ -215,10 +221,7 @@ def test_sigterm_of_the_service_ends_the_experiment_safely_then_both_processes(
         assert _gone(status["loop_pid"])
     finally:
         stop_serve(proc)
-    log = open_log(status["log_path"])
-    events = {e.kind: e.detail for e in log.events()}
-    assert events["shutdown"]["kind"] == "signal" and events["shutdown"]["signal"] == 15
-    assert events["disable"]["problems"] == [] and not log.truncated
+    assert not _ended_by_sigterm(status["log_path"]).truncated
 
 
 @pytest.mark.slow

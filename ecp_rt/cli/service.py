@@ -31,6 +31,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from ecp_rt.service.service import Service
     from ecp_rt.service.socket_server import ControlServer
     from ecp_rt.service.systemd import Notifier
+    from ecp_rt.service.telemetry import Telemetry
 
     show_log_lines("ecp-rt serve")
 
@@ -45,7 +46,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     )
     if args.foxglove_control and args.foxglove is None:
         raise UsageError("--foxglove-control needs --foxglove [HOST:]PORT")
-    sinks: list[Any] = []
+    sinks: list[Telemetry] = []
     bridge = None
     if args.foxglove is not None:
         from ecp_rt.service.foxglove_bridge import FoxgloveBridge

@@ -36,7 +36,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from aiohttp import WSMsgType, web
 
@@ -46,7 +46,7 @@ from ecp_rt.jsonable import jsonable
 from ecp_rt.runtime.rt import lower_thread_priority
 from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.dashboard_access import TOKEN_HEADER, AccessToken, same_origin
-from ecp_rt.service.telemetry import SAMPLE_FIELDS, sample_message
+from ecp_rt.service.telemetry import SAMPLE_FIELDS, Controlled, sample_message
 from ecp_rt.service.wire import RequestRefused
 
 __all__ = ["COMMANDS", "STREAM_HZ", "Dashboard", "status_bit_names"]
@@ -64,16 +64,6 @@ _CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
     "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
 )
-
-
-class Controlled(Protocol):
-    """What the dashboard needs of the service."""
-
-    def handle(self, cmd: str, args: dict[str, Any], source: str = ...) -> Any:
-        """Check a request and send it on; raise RequestRefused for a refused one."""
-
-    def status(self) -> dict[str, Any]:
-        """The service's status."""
 
 
 def status_bit_names(bits: int) -> list[str]:

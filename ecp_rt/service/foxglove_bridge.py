@@ -33,7 +33,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from typing import Any, Protocol
+from typing import Any
 
 import foxglove
 from foxglove import Channel, MessageSchema, Parameter, Schema, Service, ServiceSchema
@@ -64,7 +64,7 @@ from ecp_rt.runtime.events import EventKind
 from ecp_rt.runtime.rt import lower_thread_priority
 from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.options import DEFAULT_HOST, parse_listen
-from ecp_rt.service.telemetry import SAMPLE_FIELDS, sample_message
+from ecp_rt.service.telemetry import SAMPLE_FIELDS, Controlled, sample_message
 from ecp_rt.service.wire import RequestRefused
 
 STATE_TOPIC = "/state"
@@ -123,16 +123,6 @@ _REPLY_SCHEMA = {
         },
     },
 }
-
-
-class Controlled(Protocol):
-    """What the bridge needs of the service (:class:`~ecp_rt.service.service.Service`)."""
-
-    def handle(self, cmd: str, args: dict[str, Any], source: str = ...) -> Any:
-        """Check a request and queue it; raise RequestRefused for a refused one."""
-
-    def status(self) -> dict[str, Any]:
-        """The service's status."""
 
 
 def reference_text(spec: dict[str, Any] | None) -> str:

@@ -159,22 +159,26 @@ class Service:
             for item in rt.reports():
                 self._on_report(item)
         except RingError as e:  # fail closed: a process that says what we cannot read is ended
-            _log.error("unreadable report from the real-time process: %s", e)
-            self._rt = None
-            rt.stop(signal.SIGTERM)
-            self._latch(f"the real-time process sent what this service cannot read ({e})")
+            self._lose_realtime(
+                rt, f"the real-time process sent what this service cannot read ({e})"
+            )
             return
         if not alive:
-            self._rt = None
-            rt.stop(signal.SIGTERM)  # joins it, removes the rings
-            why = (
-                f"the real-time process ended unasked (exit code {rt.exitcode}); the board was "
-                "closed by it, or disabled by its watchdog; clear starts it again"
-            )
-            if self.state == FAULT:  # the first reason stays latched (an e-stop that killed it)
-                _log.error("%s", why)
-            else:
-                self._latch(why)
+            self._lose_realtime(rt, None)
+
+    def _lose_realtime(self, rt: RealtimeProcess, why: str | None) -> None:
+        """End ``rt`` (it is joined, its rings removed) and latch the fault: ``why``, or that it
+        ended unasked. The first reason stays latched (an e-stop that killed it)."""
+        self._rt = None
+        rt.stop(signal.SIGTERM)
+        why = why or (
+            f"the real-time process ended unasked (exit code {rt.exitcode}); the board was "
+            "closed by it, or disabled by its watchdog; clear starts it again"
+        )
+        if self.state == FAULT:
+            _log.error("%s", why)
+        else:
+            self._latch(why)
 
     def _responsive(self) -> bool:
         """True unless the real-time process runs but has read no command for :data:`SILENT_S`

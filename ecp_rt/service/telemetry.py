@@ -66,6 +66,17 @@ class Telemetry(LiveSink, Protocol):
         """The service's status after a change of state."""
 
 
+class Controlled(Protocol):
+    """What a live viewer that also takes commands (the Foxglove bridge, the dashboard) needs of
+    the service (:class:`~ecp_rt.service.service.Service`)."""
+
+    def handle(self, cmd: str, args: dict[str, Any], source: str = ...) -> Any:
+        """Check a request and send it on; raise RequestRefused for a refused one."""
+
+    def status(self) -> dict[str, Any]:
+        """The service's status."""
+
+
 def decimation_for(rate_hz: float, telemetry_hz: float) -> int:
     """Every how many samples one goes to the viewer: ``rate_hz / telemetry_hz``, at least 1."""
     if not (math.isfinite(telemetry_hz) and telemetry_hz > 0):
@@ -131,6 +142,7 @@ def idle_sample(s: BoardSample, t_host_s: float, q: tuple[float, float]) -> Samp
 
 __all__ = [
     "SAMPLE_FIELDS",
+    "Controlled",
     "LiveSink",
     "Telemetry",
     "TelemetryTee",
