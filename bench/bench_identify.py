@@ -15,14 +15,19 @@ counts the rigs whose fit the diagnostics flag as not explained by the model.
 
 ``--effects`` draws, per rig, the physics the fit's model leaves out (docs/simulation.md): a
 static/Coulomb ratio 1.2-1.5 and a Stribeck velocity 2-10 mm/s per cart, Coulomb asymmetry
-+-10 %, an amplifier lag 0.5-1.5 ms, force ripple +-2 %, and the force scale 0.85-1.15. Usage:
++-10 %, an amplifier lag 0.5-1.5 ms, force ripple +-2 %, and the force scale 0.85-1.15. The fit
+chooses its model extensions as `identify fit` does (``--extensions none``: the plain model); the
+summary says which models were chosen and how the extensions' own estimates compare with the
+truth. Usage:
 
-    python bench/bench_identify.py --rigs 10 [--seed 1] [--added-mass-kg 2] [--effects] [--json]
+    python bench/bench_identify.py --rigs 10 [--seed 1] [--added-mass-kg 2] [--effects]
+        [--extensions auto|none] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
 import statistics
@@ -88,7 +93,11 @@ CLOSED_LOOP_TARGETS = ((2.0, 3.0), 5e-3, 5.0)  # settling (unperturbed, perturbe
 
 
 def identify(
-    rig: dict[str, float], tmp: Path, seed: int, added_mass_kg: float = ADDED_MASS_KG
+    rig: dict[str, float],
+    tmp: Path,
+    seed: int,
+    added_mass_kg: float = ADDED_MASS_KG,
+    extensions: str = "auto",
 ) -> tuple[dict, float]:
     hidden = tmp / "rig.toml"
     body = "\n".join(f"{k} = {v!r}" for k, v in rig.items())
@@ -112,7 +121,7 @@ def identify(
         rig_time += summary.data["board_time_s"]
         paths.append(path)
     logs = [load_experiment_log(p) for p in paths]
-    result = fit_logs(logs, starting_values(logs))
+    result = fit_logs(logs, starting_values(logs), extensions=extensions)
     return result.as_dict(), rig_time
 
 
@@ -159,6 +168,12 @@ def main() -> None:
         action="store_true",
         help="draw the physics the model leaves out on every rig (see the module docstring)",
     )
+    ap.add_argument(
+        "--extensions",
+        choices=("auto", "none"),
+        default="auto",
+        help="the fit's model extensions: auto (as identify fit) or none (the plain model)",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     errors: dict[str, list[float]] = {p: [] for p in PARAMS}
@@ -170,15 +185,15 @@ def main() -> None:
     residual_rms: list[float] = []  # counts, per log
     rig_times, walls = [], []
     ratios: list[float] = []
-    unsettled = flagged = loops_met = 0
+    unsettled = flagged = plain_flagged = loops_met = 0
+    models: collections.Counter[str] = collections.Counter()  # the model each fit chose
+    extra: dict[str, list[tuple[float, float, float]]] = collections.defaultdict(list)
     for n in range(args.rigs):
         rig = random_rig(rng)
         if args.effects:
             rig.update(random_effects(rng))
         with tempfile.TemporaryDirectory() as tmp:
-            fitted, rig_time = identify(
-                rig, Path(tmp), seed=n + 1, added_mass_kg=args.added_mass_kg
-            )
+            fitted, rig_time = identify(rig, Path(tmp), n + 1, args.added_mass_kg, args.extensions)
         rig_times.append(rig_time)
         walls.append(fitted["wall_s"])
         for p in PARAMS:
@@ -191,6 +206,14 @@ def main() -> None:
             beyond[p].append(abs(value - true) / ci if ci > 0 else float("inf"))
         residual_rms.extend(fitted["residual_rms_counts"].values())
         flagged += bool(fitted["diagnosis"]["mismatched"])
+        tried = any(c["extensions"] for c in fitted["candidates"])  # auto: the plain was flagged
+        plain_flagged += (
+            tried if args.extensions == "auto" else bool(fitted["diagnosis"]["mismatched"])
+        )
+        models["+".join(fitted["extensions"]) or "plain"] += 1
+        for p in fitted["values"]:
+            if p not in PARAMS:
+                extra[p].append((rig.get(p, 0.0), fitted["values"][p], fitted["ci95"][p]))
         loop = closed_loop(rig, fitted["values"])
         loops_met += closed_loop_met(loop)
         from_fit = [m.settling_time_s for m in loop]
@@ -237,6 +260,19 @@ def main() -> None:
     print(
         f"fit wall time: median {statistics.median(walls):.1f} s, max {max(walls):.1f} s "
         "(target <= 60 s)"
+    )
+    for p, rows in sorted(extra.items()):
+        true, fitted_v, ci = (np.array(c) for c in zip(*rows, strict=True))
+        inside = int(np.sum(np.abs(fitted_v - true) <= ci))
+        error = float(np.median(np.abs(fitted_v - true)))
+        print(
+            f"{p:12s} fitted on {len(rows)} rigs: median |error| {error:.4g}"
+            f" (truth median {np.median(true):.4g}), truth in 95 %: {inside}/{len(rows)}"
+        )
+    print(
+        "the plain model flagged as not explaining the logs (extensions then tried): "
+        f"{plain_flagged} of {args.rigs}; models chosen: "
+        + ", ".join(f"{m} {n}" for m, n in models.most_common())
     )
     print(f"flagged by the diagnostics as not explained by the model: {flagged} of {args.rigs}")
     print(

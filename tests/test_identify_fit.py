@@ -209,16 +209,23 @@ UNMODELLED = {
 }
 
 
+@pytest.fixture(scope="module")
+def unmodelled_logs(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
+    """The plan's logs of a rig with the physics of UNMODELLED (the chirp again with 2 kg)."""
+    tmp = tmp_path_factory.mktemp("unmodelled")
+    rig = hidden_rig(tmp / "unmodelled.toml", **UNMODELLED)
+    fitted = [str(record(tmp, name, rig)) for name in EXPERIMENTS]
+    fitted.append(str(record(tmp, "chirp", rig, "--added-mass-kg", "2", log="chirp2.mcap")))
+    return fitted
+
+
 @pytest.mark.slow
-def test_a_rig_with_physics_the_model_leaves_out_is_flagged(tmp_path, capsys):
+def test_a_rig_with_physics_the_model_leaves_out_is_flagged(unmodelled_logs, capsys):
     """Stribeck friction, direction-dependent Coulomb levels, an amplifier lag and force ripple:
     the plain model's fit is still usable (exit 0), but the verdict says it does not explain the
     logs, names the experiments it misses and says what to do, on stderr and in the JSON."""
-    rig = hidden_rig(tmp_path / "unmodelled.toml", **UNMODELLED)
-    fitted = [str(record(tmp_path, name, rig)) for name in EXPERIMENTS]
-    fitted.append(str(record(tmp_path, "chirp", rig, "--added-mass-kg", "2", log="chirp2.mcap")))
     capsys.readouterr()
-    code, text, err = fit(capsys, *fitted, "--json")
+    code, text, err = fit(capsys, *unmodelled_logs, "--json", "--extensions", "none")
     assert code == 0, err
     diagnosis = json.loads(text)["diagnosis"]
     assert diagnosis["mismatched"] and "does not explain" in diagnosis["verdict"]

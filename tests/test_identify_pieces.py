@@ -100,9 +100,10 @@ def test_a_piece_from_rest_keeps_all_its_residuals():
 
 
 class _Scales:
-    """What the interval code needs of a problem: the parameters' scales (1: unscaled)."""
+    """What the interval code needs of a problem: the parameters and their scales."""
 
-    start = dict.fromkeys(PARAMS, 1.0)
+    params = PARAMS
+    unit = {p: 1e-3 if p == "ab" else 1.0 for p in PARAMS}
 
 
 def test_the_intervals_are_the_jackknife_over_the_pieces():
@@ -125,7 +126,7 @@ def test_the_intervals_are_the_jackknife_over_the_pieces():
         left_out.append(np.linalg.lstsq(J[keep], y[keep], rcond=None)[0])
     G = len(sizes)
     spread = np.sqrt((G - 1) / G * np.sum((np.array(left_out) - theta) ** 2, axis=0))
-    ci, effective, corr = _intervals(J, parts, _Scales())  # type: ignore[arg-type]
+    ci, effective, corr, _ = _intervals(J, parts, _Scales())  # type: ignore[arg-type]
     influence_squared = (np.array(left_out) - theta) ** 2
     kish = influence_squared.sum(0) ** 2 / (influence_squared**2).sum(0)
     assert np.allclose([effective[p] for p in PARAMS], kish) and np.all(kish < G)
@@ -140,7 +141,7 @@ def test_a_parameter_that_rests_on_one_piece_has_no_interval():
     J = rng.normal(size=(200, len(PARAMS)))
     J[40:, 0] = 0.0  # only the first piece (40 rows) sees parameter 0
     r = rng.normal(size=200)
-    ci, _, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
+    ci, _, _, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
     assert np.isnan(ci["m1"]) and all(np.isfinite(ci[p]) for p in PARAMS[1:])
 
 

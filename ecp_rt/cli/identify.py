@@ -80,6 +80,13 @@ closed-form starts. Intervals: 95 %, cluster jackknife over the pieces. The logs
 determine every parameter: the five experiments of `ecp-rt identify plan` and the chirp once more
 with --added-mass-kg (else the mass and the force scale cannot be told apart).
 
+Extensions (--extensions): lag (amp_lag_s, the amplifier's first-order lag), static (fs_ratio1,
+fs_ratio2: a static friction level above the Coulomb level, with the configured Stribeck
+velocities), asymmetry (fc_asym1, fc_asym2: Coulomb levels that differ by direction). With auto
+they are tried only when the plain model leaves residuals beyond 3x the encoder's noise floor; one
+is kept when it lowers the leave-one-piece-out prediction loss by 5 % or more (held-out logs
+count too), then the next is tried on top.
+
 The output is a TOML overlay of [plant] for --config, with the logs' SHA-256, the residuals and
 the intervals as comments. ab is relative to the encoder zero the logs were taken with: do not
 re-zero between identification and control.
@@ -99,9 +106,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from ecp_rt.cli.args import check_output_file
     from ecp_rt.cli.exit_codes import EXIT_FIT_UNUSABLE
     from ecp_rt.errors import OutputError, UsageError
-    from ecp_rt.ident.fit import PARAMS, UNITS, fit_logs
+    from ecp_rt.ident.fit import fit_logs, unit_label
     from ecp_rt.ident.logs import check_together, load_experiment_log
-    from ecp_rt.ident.report import overlay_toml, plot_fit, sweep_toml
+    from ecp_rt.ident.report import model_description, overlay_toml, plot_fit, sweep_toml
     from ecp_rt.ident.starts import starting_values
     from ecp_rt.progress import Heartbeat
 
@@ -123,6 +130,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         held,
         max_evaluations=args.max_evaluations,
         progress=heartbeat.beat,
+        extensions=args.extensions,
     )
     plots = [str(p) for p in plot_fit(result, logs + held, args.plot)] if args.plot else []
     if result.problems:
@@ -162,13 +170,14 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if out is None:
         print(text, end="")
         return 0
-    for p in PARAMS:
+    for p in result.params:
         v, ci = result.values[p], result.ci95[p]
-        print(f"{p:12s} {v:12.6g} +- {ci:<10.3g} {UNITS[p]}")
+        print(f"{p:12s} {v:12.6g} +- {ci:<10.3g} {unit_label(p)}")
     for held_path, rms in result.held_out_rms_counts.items():
         print(f"held out     {held_path}: {rms:.2f} counts RMS")
+    print(f"model        {model_description(result)}")
     if diagnosis is not None:
-        print(f"model        {diagnosis.verdict}")
+        print(f"explained    {diagnosis.verdict}")
     print(f"wrote {out} ({result.segments} pieces, {result.wall_s:.0f} s)")
     if sweep is not None:
         print(f"wrote {sweep}: `ecp-rt sweep {sweep}` checks the controller over the intervals")
@@ -254,5 +263,29 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="solver iterations at most (default 60)",
     )
+    q.add_argument(
+        "--extensions",
+        type=extensions_arg,
+        default="auto",
+        metavar="auto|none|NAME[,NAME]",
+        help="physics beyond the plain model (see below): auto (default) tries them when the "
+        "plain model does not explain the logs and keeps what predicts the pieces better; none "
+        "fits the plain model; names fit exactly that model",
+    )
     q.add_argument("--json", action="store_true", help="the estimates and intervals as JSON")
     q.set_defaults(func=cmd_fit)
+
+
+def extensions_arg(text: str) -> str | tuple[str, ...]:
+    """``--extensions``: auto, none, or a comma-separated list of EXTENSIONS names."""
+    from ecp_rt.ident.fit import EXTENSIONS
+
+    if text in ("auto", "none"):
+        return text
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in EXTENSIONS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give auto, none, or names from {', '.join(EXTENSIONS)} (comma-separated)"
+        )
+    return names

@@ -16,6 +16,17 @@ piece's start-velocity sensitivities, by central differences at the start of eac
 fit; separable least squares, the start velocities eliminated), so the estimates do not inherit
 the smoother's errors.
 
+Model extensions (:data:`EXTENSIONS`): the plain model leaves out physics a rig may have (the
+amplifier's lag, a static friction level above the Coulomb level, Coulomb levels that differ by
+direction). When the plain model does not explain the logs (:mod:`ecp_rt.ident.diagnostics`) the
+fit tries each extension from the plain estimates and keeps, one at a time, the one that lowers
+the leave-one-piece-out prediction error most, as long as it lowers it by at least
+:data:`SELECTION_GAIN` (with ``--hold-out`` the held-out logs' error counts too); a model that
+explains the logs is never extended. The lag is simulated as its exact period mean of the held
+command (the amplifier's state carried across periods) fed to the plain plant, which keeps the
+plant's exact steps; against the plant's own lag (``plant.amp_lag_s``) this is within a count
+(tests/test_identify_extensions.py measures it).
+
 Uncertainty: the residuals of one piece are correlated in time (its start state's error runs
 through all of them), those of different pieces are not (no sample is a residual of one piece and
 part of another's start). The covariance is therefore the cluster jackknife with the pieces as
@@ -41,6 +52,7 @@ from typing import Any
 
 import numpy as np
 import scipy.optimize as so
+import scipy.signal as sig
 import scipy.stats as st
 
 from ecp_rt.config import RigConfig, unit_of
@@ -73,6 +85,83 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
 }
 
 
+@dataclass(frozen=True)
+class Extension:
+    """Physics the plain model leaves out, as parameters the fit can add (``[plant]`` keys)."""
+
+    name: str
+    params: tuple[str, ...]
+    start: tuple[float, ...]  # SI, where the fit starts them
+    unit: float  # the fit works in value / unit
+    limits: tuple[float, float]  # SI, the fit's bounds for each of them
+    meaning: str
+
+
+EXTENSIONS: dict[str, Extension] = {
+    e.name: e
+    for e in (
+        Extension("lag", ("amp_lag_s",), (0.5e-3,), 1e-3, (0.0, 5e-3), "the amplifier's lag"),
+        Extension(
+            "static",
+            ("fs_ratio1", "fs_ratio2"),
+            (1.2, 1.2),
+            1.0,
+            (1.0, 3.0),
+            "static over Coulomb friction; the Stribeck velocities as configured",
+        ),
+        Extension(
+            "asymmetry",
+            ("fc_asym1", "fc_asym2"),
+            (0.0, 0.0),
+            0.1,
+            (-0.5, 0.5),
+            "Coulomb levels that differ by direction",
+        ),
+    )
+}
+EXTENSION_UNITS = {p: unit_of("plant", p) for e in EXTENSIONS.values() for p in e.params}
+SELECTION_GAIN = 0.05  # an extension is kept if it lowers the prediction error by this fraction
+
+
+def extension_of(p: str) -> Extension:
+    """The extension that adds parameter ``p``."""
+    return next(e for e in EXTENSIONS.values() if p in e.params)
+
+
+def unit_label(p: str) -> str:
+    """The unit of a fitted parameter, plain or extension."""
+    return UNITS.get(p) or EXTENSION_UNITS[p]
+
+
+def value_limits(p: str) -> tuple[float, float]:
+    """The values a fitted parameter can take in a configuration (SI): ab of either sign, the
+    plain model's others above 0, an extension's within its limits."""
+    if p == "ab":
+        return (-math.inf, math.inf)
+    if p in PARAMS:
+        return (1e-9, math.inf)
+    return extension_of(p).limits
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A model the fit tried while choosing extensions, and how well it predicts."""
+
+    extensions: tuple[str, ...]
+    prediction_error: float  # leave-one-piece-out (and held-out) squared error, robust counts^2
+    usable: bool
+    chosen: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        """For ``--json``."""
+        return {
+            "extensions": list(self.extensions),
+            "prediction_error": self.prediction_error,
+            "usable": self.usable,
+            "chosen": self.chosen,
+        }
+
+
 @dataclass
 class FitResult:
     """The estimates and how well they are known (SI)."""
@@ -80,7 +169,7 @@ class FitResult:
     values: dict[str, float]
     ci95: dict[str, float]  # half-widths of the 95 % intervals
     effective_pieces: dict[str, float]  # G*: the pieces each interval effectively rests on
-    correlation: np.ndarray  # (10, 10), in PARAMS order
+    correlation: np.ndarray  # in the order of ``params``
     start: dict[str, float]
     residual_rms_counts: dict[str, float]  # per log path
     held_out_rms_counts: dict[str, float] = field(default_factory=dict)
@@ -92,13 +181,25 @@ class FitResult:
     evaluations: int = 0
     segments: int = 0
     wall_s: float = 0.0
+    extensions: tuple[str, ...] = ()  # the EXTENSIONS in the model, in the order they were chosen
+    prediction_error: float = math.nan  # what the choice of extensions compares (Candidate)
+    candidates: list[Candidate] = field(default_factory=list)  # every model tried
+    # the model term of each interval (added in quadrature; empty when the model explains the
+    # logs): how far the estimate moved between this model and the nearest other one tried
+    model_term: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def params(self) -> tuple[str, ...]:
+        """The fitted parameters: the plain model's, then the extensions'."""
+        return model_params(self.extensions)
 
     def strong_correlations(self, threshold: float = 0.95) -> list[tuple[str, str, float]]:
         """Parameter pairs correlated beyond ``threshold``, and always mass vs force scale."""
         out = []
-        for i, a in enumerate(PARAMS):
-            for j in range(i + 1, len(PARAMS)):
-                b, r = PARAMS[j], float(self.correlation[i, j])
+        params = self.params
+        for i, a in enumerate(params):
+            for j in range(i + 1, len(params)):
+                b, r = params[j], float(self.correlation[i, j])
                 if abs(r) >= threshold or {a, b} == {"m1", "force_scale"}:
                     out.append((a, b, r))
         return out
@@ -109,8 +210,12 @@ class FitResult:
             "values": self.values,
             "ci95": self.ci95,
             "effective_pieces": self.effective_pieces,
-            "units": UNITS,
+            "units": {p: unit_label(p) for p in self.params},
             "start": self.start,
+            "extensions": list(self.extensions),
+            "prediction_error": self.prediction_error,
+            "candidates": [c.as_dict() for c in self.candidates],
+            "model_term": self.model_term,
             "correlations": [{"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()],
             "residual_rms_counts": self.residual_rms_counts,
             "held_out_rms_counts": self.held_out_rms_counts,
@@ -124,6 +229,21 @@ class FitResult:
             "segments": self.segments,
             "wall_s": self.wall_s,
         }
+
+
+def model_params(extensions: tuple[str, ...]) -> tuple[str, ...]:
+    """The parameters of the plain model with ``extensions`` (names in EXTENSIONS)."""
+    return PARAMS + tuple(p for name in extensions for p in EXTENSIONS[name].params)
+
+
+def scale_of(p: str, start: dict[str, float]) -> float:
+    """What the fit divides ``p`` by: its start for a positive plain parameter, a fixed unit for
+    ab (either sign) and for the extensions (which may start at 0)."""
+    if p == "ab":
+        return _AB_UNIT
+    if p in PARAMS:
+        return start[p]
+    return extension_of(p).unit
 
 
 def check_identifiable(logs: list[ExperimentLog]) -> None:
@@ -148,9 +268,12 @@ def check_identifiable(logs: list[ExperimentLog]) -> None:
 
 def plant_config(base: RigConfig, values: dict[str, float], added_mass_kg: float) -> RigConfig:
     """The configuration that simulates a log's rig with ``values``: exact dead zone and Coulomb
-    friction, no noise, the added mass on cart 1."""
+    friction, no noise, the added mass on cart 1. A fitted ``amp_lag_s`` is not the plant's: the
+    fit feeds the lag's period means to a plant without one (:func:`lagged_command`)."""
     plant = dict(values)
     plant["m1"] = values["m1"] + added_mass_kg
+    if "amp_lag_s" in plant:
+        plant["amp_lag_s"] = 0.0
     return base.with_overrides(
         {
             "plant": plant,
@@ -164,12 +287,30 @@ def plant_config(base: RigConfig, values: dict[str, float], added_mass_kg: float
     )
 
 
-def simulate_segment(cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: int) -> np.ndarray:
-    """Positions (m) at samples ``start + 1 .. stop - 1`` of ``seg``, simulated from its state."""
+def lagged_command(command: np.ndarray, lag_s: float, rate_hz: float) -> np.ndarray:
+    """The mean over each period of a first-order lag's output (time constant ``lag_s``, from 0)
+    driven by ``command`` held over each period: ``f(t) = u + (f0 - u) exp(-t/T)`` within a
+    period, so the mean is ``u + (f0 - u) g`` with ``g = (T/dt)(1 - exp(-dt/T))``, and the next
+    period starts from ``u + (f0 - u) exp(-dt/T)``. ``command`` itself when ``lag_s`` is 0."""
+    if lag_s <= 0.0:
+        return command
+    dt = 1.0 / rate_hz
+    e = math.exp(-dt / lag_s)
+    g = (lag_s / dt) * -math.expm1(-dt / lag_s)
+    u = np.asarray(command, dtype=float)
+    start = np.asarray(sig.lfilter([0.0, 1.0 - e], [1.0, -e], u))  # output at each period's start
+    return g * start + (1.0 - g) * u
+
+
+def simulate_segment(
+    cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: int, lag_s: float = 0.0
+) -> np.ndarray:
+    """Positions (m) at samples ``start + 1 .. stop - 1`` of ``seg``, simulated from its state;
+    ``lag_s``: the amplifier's lag the fit models (:func:`lagged_command`)."""
     q1, v1, q2, v2 = seg.x0
     x0 = (q1 - cfg.qdi, v1, 0.0, q2 - cfg.qdo, v2)
     plant = SimulatedPlant(cfg, x0=x0)
-    command = log.command
+    command = lagged_command(log.command[: max(seg.stop - delay, 0)], lag_s, log.rate_hz)
     n = seg.stop - seg.start - 1
     out = np.empty((n, 2))
     step = plant.step
@@ -182,7 +323,7 @@ def simulate_segment(cfg: RigConfig, log: ExperimentLog, seg: Segment, delay: in
 
 
 def start_speed_basis(
-    cfg: RigConfig, log: ExperimentLog, seg: Segment, count_m: float
+    cfg: RigConfig, log: ExperimentLog, seg: Segment, count_m: float, lag_s: float = 0.0
 ) -> np.ndarray | None:
     """Orthonormal columns spanning how the residuals of a piece (in counts, as
     :class:`_Problem` orders them) move with its start velocities, or None for a piece that
@@ -195,8 +336,8 @@ def start_speed_basis(
     for dv1, dv2 in ((h, 0.0), (0.0, h)):
         up = replace(seg, x0=(q1, v1 + dv1, q2, v2 + dv2))
         down = replace(seg, x0=(q1, v1 - dv1, q2, v2 - dv2))
-        sim_up = simulate_segment(cfg, log, up, log.delay_samples)
-        sim_down = simulate_segment(cfg, log, down, log.delay_samples)
+        sim_up = simulate_segment(cfg, log, up, log.delay_samples, lag_s)
+        sim_down = simulate_segment(cfg, log, down, log.delay_samples, lag_s)
         columns.append(((sim_down - sim_up) / (2.0 * h * count_m)).ravel())  # of measured - sim
     u, sv, _ = np.linalg.svd(np.column_stack(columns), full_matrices=False)
     t = np.arange(1, seg.stop - seg.start) / log.rate_hz
@@ -205,7 +346,8 @@ def start_speed_basis(
     return u[:, keep] if keep.any() else None
 
 
-CONTACT_PARAMS = frozenset({"m2", "sigma02", "fc2", "k", "c", "ab"})  # act through the backlash
+# act through the backlash only (cart 2's parameters, the contact's)
+CONTACT_PARAMS = frozenset({"m2", "sigma02", "fc2", "k", "c", "ab", "fs_ratio2", "fc_asym2"})
 CONTACT_MARGIN_M = 1e-3  # a piece whose cart 1 came this close to an edge may touch cart 2
 
 
@@ -229,9 +371,12 @@ class _Problem:
         stride: int = 1,
         progress: Callable[[str], None] | None = None,
         stage: str = "",
+        params: tuple[str, ...] = PARAMS,
     ) -> None:
         self.logs = logs
         self.start = start
+        self.params = params
+        self.unit = {p: scale_of(p, start) for p in params}
         self.evaluations = 0
         self.progress, self.stage = progress, stage
         self.count = 1.0 / logs[0].config.encoder.counts_per_m
@@ -246,20 +391,16 @@ class _Problem:
         problem's own)."""
         values = self.values(x)
         pieces, cfgs = self._pieces_and_configs(values, logs)
+        lag = values.get("amp_lag_s", 0.0)
         for log, seg in pieces:
-            basis = start_speed_basis(cfgs[id(log)], log, seg, self.count)
+            basis = start_speed_basis(cfgs[id(log)], log, seg, self.count, lag)
             self._bases[(id(log), seg.start)] = basis
 
     def values(self, x: np.ndarray) -> dict[str, float]:
-        out = {}
-        for p, xi in zip(PARAMS, x, strict=True):
-            out[p] = float(xi) * (_AB_UNIT if p == "ab" else self.start[p])
-        return out
+        return {p: float(xi) * self.unit[p] for p, xi in zip(self.params, x, strict=True)}
 
     def scaled(self, values: dict[str, float]) -> np.ndarray:
-        return np.array(
-            [values[p] / (_AB_UNIT if p == "ab" else self.start[p]) for p in PARAMS], dtype=float
-        )
+        return np.array([values[p] / self.unit[p] for p in self.params], dtype=float)
 
     def _configs(self, values: dict[str, float], logs: list[ExperimentLog]) -> dict[int, RigConfig]:
         return {id(log): plant_config(log.config, values, log.added_mass_kg) for log in logs}
@@ -275,7 +416,7 @@ class _Problem:
     def _piece(
         self, log: ExperimentLog, seg: Segment, values: dict[str, float], cfg: RigConfig
     ) -> tuple[np.ndarray, bool]:
-        sim = simulate_segment(cfg, log, seg, log.delay_samples)
+        sim = simulate_segment(cfg, log, seg, log.delay_samples, values.get("amp_lag_s", 0.0))
         measured = log.q[seg.start + 1 : seg.stop]
         # the deflection's distance from either contact edge (d = q1 - q2 + ab + c/2, edges +-c/2)
         half = 0.5 * values["c"]
@@ -313,7 +454,7 @@ class _Problem:
         sizes = [r.size for r in base]
         J = np.zeros((sum(sizes), x.size))
         offsets = np.concatenate([[0], np.cumsum(sizes)])
-        for i, name in enumerate(PARAMS):
+        for i, name in enumerate(self.params):
             h = DIFF_STEP * max(1.0, abs(float(x[i])))
             if x[i] + h > hi[i]:
                 h = -h  # at the upper bound: a backward difference
@@ -353,15 +494,27 @@ def _solve(
     )
 
 
-def bounds(logs: list[ExperimentLog]) -> tuple[np.ndarray, np.ndarray]:
+def bounds(
+    logs: list[ExperimentLog], params: tuple[str, ...] = PARAMS
+) -> tuple[np.ndarray, np.ndarray]:
     """Scaled bounds: each positive parameter within 1/20 to 20 times its start; ab (either sign:
     it depends on the pose the encoders were zeroed in) within the travel's span either way, so
-    both contact edges (cart 1 - cart 2 = -ab and -ab - c) lie within reach of the travel."""
+    both contact edges (cart 1 - cart 2 = -ab and -ab - c) lie within reach of the travel; an
+    extension's parameters within its limits."""
     safety = logs[0].config.safety
     span_mm = (safety.travel_max_m - safety.travel_min_m) / _AB_UNIT
-    lo = np.array([-span_mm if p == "ab" else 0.05 for p in PARAMS])
-    hi = np.array([span_mm if p == "ab" else 20.0 for p in PARAMS])
-    return lo, hi
+    lo, hi = [], []
+    for p in params:
+        if p == "ab":
+            low, high = -span_mm, span_mm
+        elif p in PARAMS:
+            low, high = 0.05, 20.0
+        else:
+            ext = extension_of(p)
+            low, high = ext.limits[0] / ext.unit, ext.limits[1] / ext.unit
+        lo.append(low)
+        hi.append(high)
+    return np.array(lo), np.array(hi)
 
 
 def check_start_within_bounds(
@@ -370,12 +523,12 @@ def check_start_within_bounds(
     """The scaled start, or :class:`IdentificationError` naming a start outside the bounds (never
     a clipped value: the closed forms found something the fit cannot represent)."""
     x0 = problem.scaled(start)
-    for p, x, low, high in zip(PARAMS, x0, lo, hi, strict=True):
+    for p, x, low, high in zip(problem.params, x0, lo, hi, strict=True):
         if not low < x < high:
-            scale = _AB_UNIT if p == "ab" else start[p]
+            scale, unit = problem.unit[p], unit_label(p)
             raise IdentificationError(
-                f"the closed-form start of {p} is {start[p]:.6g} {UNITS[p]}, outside the fit's "
-                f"range [{low * scale:.6g}, {high * scale:.6g}] {UNITS[p]}"
+                f"the closed-form start of {p} is {start[p]:.6g} {unit}, outside the fit's "
+                f"range [{low * scale:.6g}, {high * scale:.6g}] {unit}"
                 + (
                     ": the gap traverses place the contact edges beyond the travel; zero the "
                     "encoders again with both carts near the middle of the travel (docs: "
@@ -388,7 +541,12 @@ def check_start_within_bounds(
 
 
 def result_problems(
-    values: dict[str, float], x: np.ndarray, lo: np.ndarray, hi: np.ndarray, converged: bool
+    values: dict[str, float],
+    x: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    converged: bool,
+    params: tuple[str, ...] = PARAMS,
 ) -> list[str]:
     """Why a fit's estimates must not be used: the solver did not converge, an estimate lies on
     a bound of the fit, or outside its physically plausible range (PLAUSIBLE)."""
@@ -398,15 +556,15 @@ def result_problems(
             "the solver stopped at --max-evaluations before converging: rerun with a larger "
             "limit, or check the logs with --plot"
         )
-    for p, xi, low, high in zip(PARAMS, x, lo, hi, strict=True):
+    for p, xi, low, high in zip(params, x, lo, hi, strict=True):
         margin = BOUND_MARGIN * (high - low)
+        unit = unit_label(p)
         if xi <= low + margin or xi >= high - margin:
-            out.append(f"{p} = {values[p]:.6g} {UNITS[p]} lies on a bound of the fit")
+            out.append(f"{p} = {values[p]:.6g} {unit} lies on a bound of the fit")
         elif p in PLAUSIBLE and not PLAUSIBLE[p][0] <= values[p] <= PLAUSIBLE[p][1]:
             a, b = PLAUSIBLE[p]
             out.append(
-                f"{p} = {values[p]:.6g} {UNITS[p]} is outside the plausible range "
-                f"[{a:g}, {b:g}] {UNITS[p]}"
+                f"{p} = {values[p]:.6g} {unit} is outside the plausible range [{a:g}, {b:g}] {unit}"
             )
     return out
 
@@ -417,33 +575,150 @@ def fit_logs(
     held_out: list[ExperimentLog] | None = None,
     max_evaluations: int = 60,
     progress: Callable[[str], None] | None = None,
+    extensions: str | tuple[str, ...] = "auto",
 ) -> FitResult:
-    """Fit the ten plant parameters to ``logs`` from ``start``; predict ``held_out``.
+    """Fit the plant's parameters to ``logs`` from ``start``; predict ``held_out``.
     ``max_evaluations``: iterations of the solver at most; ``progress`` is told what the fit is
-    doing as it goes (it decides how often to show it)."""
+    doing as it goes (it decides how often to show it). ``extensions``: ``"auto"`` tries the
+    EXTENSIONS when the plain model does not explain the logs and keeps those the evidence asks
+    for (module docstring), ``"none"`` fits the plain model only, a tuple of names fits exactly
+    that model."""
     t0 = time.perf_counter()
     check_identifiable(logs)
     for p in PARAMS:
         if p != "ab" and not start[p] > 0.0:
             raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
-    problem = _Problem(logs, start, progress=progress, stage="stage 2 of 2 (all pieces)")
-    lo, hi = bounds(logs)
-    x0 = check_start_within_bounds(problem, start, lo, hi)
-    # first on every COARSE_STRIDE-th piece (a third of the simulation per evaluation), then on
-    # all of them from there: the long way from the closed-form starts is walked cheaply
-    coarse = _Problem(
-        logs, start, COARSE_STRIDE, progress, f"stage 1 of 2 (one piece in {COARSE_STRIDE})"
-    )
-    coarse.fix_projection(x0)
-    x1 = _solve(coarse, x0, lo, hi, max_evaluations).x
+    held = held_out or []
+    if isinstance(extensions, tuple):
+        unknown = [e for e in extensions if e not in EXTENSIONS]
+        if unknown:
+            raise IdentificationError(
+                f"unknown model extension {', '.join(unknown)}: choose from {', '.join(EXTENSIONS)}"
+            )
+        result = _fit_model(logs, start, held, extensions, None, max_evaluations, progress)
+        result.wall_s = time.perf_counter() - t0
+        return result
+    if extensions not in ("auto", "none"):
+        raise IdentificationError(f"extensions must be 'auto', 'none' or names, got {extensions!r}")
+    plain = _fit_model(logs, start, held, (), None, max_evaluations, progress)
+    explained = plain.diagnosis is None or not plain.diagnosis.mismatched
+    if extensions == "none" or explained:
+        plain.wall_s = time.perf_counter() - t0
+        return plain
+    choice = _choose_extensions(logs, start, held, plain, max_evaluations, progress)
+    chosen = choice.extensions
+    result = plain
+    if chosen:
+        result = _fit_model(logs, start, held, chosen, choice.values, max_evaluations, progress)
+        result.evaluations += plain.evaluations
+    result.evaluations += choice.evaluations
+    result.candidates = choice.candidates
+    if result.diagnosis is not None and result.diagnosis.mismatched:
+        add_model_term(result, plain.values if chosen else choice.other)
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+@dataclass(frozen=True)
+class Selection:
+    """What the choice of extensions found (on a third of the pieces)."""
+
+    extensions: tuple[str, ...]  # chosen
+    candidates: list[Candidate]  # every model tried
+    values: dict[str, float]  # the chosen model's estimates
+    other: dict[str, float] | None  # the best extended model's when none was chosen
+    evaluations: int  # simulations spent, in full-data units
+
+
+def _choose_extensions(
+    logs: list[ExperimentLog],
+    start: dict[str, float],
+    held: list[ExperimentLog],
+    plain: FitResult,
+    max_evaluations: int,
+    progress: Callable[[str], None] | None,
+) -> Selection:
+    """Forward selection among EXTENSIONS on every COARSE_STRIDE-th piece (a third of the cost;
+    every model judged on the same pieces), each model warm from the last one kept."""
+    fits: list[FitResult] = []
+    candidates: list[Candidate] = []
+
+    def fit(model: tuple[str, ...], warm: dict[str, float]) -> FitResult | None:
+        try:
+            f = _fit_model(logs, start, held, model, warm, max_evaluations, progress, COARSE_STRIDE)
+        except IdentificationError:  # e.g. a parameter it cannot estimate: not this model
+            candidates.append(Candidate(model, math.nan, False))
+            return None
+        fits.append(f)
+        candidates.append(Candidate(model, f.prediction_error, not f.problems))
+        return f if not f.problems else None
+
+    def spent() -> int:
+        return round(sum(f.evaluations for f in fits) / COARSE_STRIDE)  # in full-data units
+
+    current = fit((), plain.values)
+    if current is None:  # the plain model on a third of the pieces: nothing to compare with
+        return Selection((), candidates, plain.values, None, spent())
+    remaining = list(EXTENSIONS)
+    other = None  # the best extended model when none is kept
+    while remaining:
+        tried = [f for name in remaining if (f := fit((*current.extensions, name), current.values))]
+        best = min(tried, key=lambda f: f.prediction_error, default=None)
+        if (
+            best is None
+            or best.prediction_error > (1.0 - SELECTION_GAIN) * current.prediction_error
+        ):
+            if best is not None and not current.extensions:
+                other = best.values
+            break
+        current = best
+        remaining.remove(best.extensions[-1])
+    chosen = current.extensions
+    marked = [replace(c, chosen=c.extensions == chosen) for c in candidates]
+    return Selection(chosen, marked, current.values, other, spent())
+
+
+def _fit_model(
+    logs: list[ExperimentLog],
+    start: dict[str, float],
+    held_out: list[ExperimentLog],
+    extensions: tuple[str, ...],
+    warm: dict[str, float] | None,
+    max_evaluations: int,
+    progress: Callable[[str], None] | None,
+    stride: int = 1,
+) -> FitResult:
+    """One model's fit: from the closed-form ``start`` in two stages, or (``warm``: an earlier
+    fit's estimates, the extensions' own starts added) at once on every ``stride``-th piece
+    (stride > 1: no diagnosis, which needs every piece)."""
+    params = model_params(extensions)
+    ext_start = {
+        p: v for name in extensions for p, v in zip(EXTENSIONS[name].params, EXTENSIONS[name].start)
+    }
+    start = {**ext_start, **start}
+    label = "plain model" if not extensions else "with " + " + ".join(extensions)
+    which = "all pieces" if stride == 1 else f"one piece in {stride}"
+    problem = _Problem(logs, start, stride, progress, f"{label}: {which}", params)
+    lo, hi = bounds(logs, params)
+    if warm is None:
+        x0 = check_start_within_bounds(problem, start, lo, hi)
+        # first on every COARSE_STRIDE-th piece (a third of the simulation per evaluation), then
+        # on all of them from there: the long way from the closed-form starts is walked cheaply
+        coarse = _Problem(
+            logs, start, COARSE_STRIDE, progress, f"{label}: one piece in {COARSE_STRIDE}", params
+        )
+        coarse.fix_projection(x0)
+        x1 = _solve(coarse, x0, lo, hi, max_evaluations).x
+        problem.evaluations += round(coarse.evaluations / COARSE_STRIDE)  # in full-data units
+    else:
+        x1 = np.clip(problem.scaled({**start, **warm}), lo, hi)
     problem.fix_projection(x1)
     sol = _solve(problem, x1, lo, hi, max_evaluations)
-    problem.evaluations += round(coarse.evaluations / COARSE_STRIDE)  # in full-data units
     values = problem.values(sol.x)
     converged = bool(sol.status > 0)
     parts = problem.residuals_by_segment(sol.x)
-    ci95, effective, corr = _intervals(sol.jac, parts, problem)
-    unknown = [p for p in PARAMS if not math.isfinite(ci95[p])]
+    ci95, effective, corr, influence = _intervals(sol.jac, parts, problem)
+    unknown = [p for p in params if not math.isfinite(ci95[p])]
     if unknown:
         raise IdentificationError(
             f"the uncertainty of {', '.join(unknown)} cannot be estimated: a single piece of the "
@@ -451,12 +726,14 @@ def fit_logs(
             "identify it again and fit all the logs together"
         )
     held_parts = []
-    for log in held_out or []:
+    for log in held_out:
         problem.fix_projection(sol.x, [log])
         held_parts.append((log, problem.residuals_by_segment(sol.x, [log])))
-    diagnosis = diagnose(logs, parts, held_parts)  # the residual RMS of each log, with its floor
-    rms = {d.log: d.rms_counts for d in diagnosis.logs if not d.held_out}
-    held = {d.log: d.rms_counts for d in diagnosis.logs if d.held_out}
+    # the residual RMS of each log, with its floor
+    diagnosis = diagnose(logs, parts, held_parts) if stride == 1 else None
+    rms = {d.log: d.rms_counts for d in diagnosis.logs if not d.held_out} if diagnosis else {}
+    held = {d.log: d.rms_counts for d in diagnosis.logs if d.held_out} if diagnosis else {}
+    held_loss = sum(soft_l1_loss(r) for _, rs in held_parts for r in rs)
     return FitResult(
         values=values,
         ci95=ci95,
@@ -465,15 +742,55 @@ def fit_logs(
         start=dict(start),
         residual_rms_counts=rms,
         held_out_rms_counts=held,
-        delay_samples={str(log.path): log.delay_samples for log in [*logs, *(held_out or [])]},
+        delay_samples={str(log.path): log.delay_samples for log in [*logs, *held_out]},
         cost=float(sol.cost),
         converged=converged,
-        problems=result_problems(values, sol.x, lo, hi, converged),
+        problems=result_problems(values, sol.x, lo, hi, converged, params),
         diagnosis=diagnosis,
         evaluations=problem.evaluations,
         segments=len(parts),
-        wall_s=time.perf_counter() - t0,
+        extensions=extensions,
+        prediction_error=leave_one_piece_out_loss(sol.jac, parts, influence) + held_loss,
     )
+
+
+def add_model_term(result: FitResult, other: dict[str, float] | None) -> None:
+    """Widen the intervals of a model that does not explain the logs by its model term: each
+    plain parameter's change between ``result`` and the ``other`` model's estimates (the plain
+    model when an extension was chosen, else the best extension tried), added in quadrature to
+    the jackknife's half-width. The jackknife sees the noise and how the pieces disagree, not the
+    bias that a missing piece of physics puts into all of them alike; how far the estimates move
+    when the model changes is the measure of that bias the fit has."""
+    if other is None:
+        return
+    for p in PARAMS:
+        term = abs(result.values[p] - other[p])
+        result.model_term[p] = term
+        result.ci95[p] = math.hypot(result.ci95[p], term)
+
+
+def soft_l1_loss(r: np.ndarray) -> float:
+    """The fit's loss of residuals ``r`` (counts): ``sum 2 s^2 (sqrt(1 + (r/s)^2) - 1)``, ``s`` =
+    LOSS_SCALE_COUNTS (the cost ``least_squares`` minimizes, times 2)."""
+    z = (np.asarray(r) / LOSS_SCALE_COUNTS) ** 2
+    return float(2.0 * LOSS_SCALE_COUNTS**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
+
+
+def leave_one_piece_out_loss(
+    jac: np.ndarray, parts: list[np.ndarray], influence: np.ndarray
+) -> float:
+    """The loss of each piece predicted by the estimates without it (the jackknife's one
+    Gauss-Newton step, :func:`_intervals`), summed over the pieces: a cross-validated measure of
+    how well the model predicts, which an extra parameter lowers only if the pieces agree on it.
+    ``jac`` is scaled for the soft-L1 loss; each row is unscaled by ``(1 + z)^(3/4)``."""
+    J = np.asarray(jac)
+    total, row = 0.0, 0
+    for r, delta in zip(parts, influence, strict=True):
+        Jg = J[row : row + r.size]
+        row += r.size
+        z = (r / LOSS_SCALE_COUNTS) ** 2
+        total += soft_l1_loss(r + (Jg @ delta) * (1.0 + z) ** 0.75)
+    return total
 
 
 def robust_residuals(r: np.ndarray) -> np.ndarray:
@@ -487,10 +804,11 @@ def robust_residuals(r: np.ndarray) -> np.ndarray:
 
 def _intervals(
     jac: np.ndarray, parts: list[np.ndarray], problem: _Problem
-) -> tuple[dict[str, float], dict[str, float], np.ndarray]:
-    """95 % half-widths, the effective numbers of pieces and the correlation matrix from the
-    cluster jackknife over the pieces (module docstring). The parameters that a single piece
-    determines (without it the rest do not) get NaN intervals: the caller refuses them."""
+) -> tuple[dict[str, float], dict[str, float], np.ndarray, np.ndarray]:
+    """95 % half-widths, the effective numbers of pieces, the correlation matrix and each piece's
+    influence (how far the scaled estimates move without it) from the cluster jackknife over the
+    pieces (module docstring). The parameters that a single piece determines (without it the
+    rest do not) get NaN intervals: the caller refuses them."""
     J = np.asarray(jac)  # least_squares' Jacobian, scaled for the soft-L1 loss
     A = J.T @ J
     G = len(parts)
@@ -521,9 +839,10 @@ def _intervals(
         effective = squares.sum(axis=0) ** 2 / (squares * squares).sum(axis=0)
     effective = np.clip(np.nan_to_num(effective, nan=1.0), 1.0, G)
     t = st.t.ppf(0.975, np.maximum(effective - 1.0, 1.0))
-    scale = np.array([_AB_UNIT if p == "ab" else problem.start[p] for p in PARAMS])
-    ci = {p: float(ti * s * u) for p, ti, s, u in zip(PARAMS, t, std_x, scale, strict=True)}
+    params = problem.params
+    scale = np.array([problem.unit[p] for p in params])
+    ci = {p: float(ti * s * u) for p, ti, s, u in zip(params, t, std_x, scale, strict=True)}
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std_x, std_x)
-    pieces = {p: float(g) for p, g in zip(PARAMS, effective, strict=True)}
-    return ci, pieces, np.nan_to_num(corr)
+    pieces = {p: float(g) for p, g in zip(params, effective, strict=True)}
+    return ci, pieces, np.nan_to_num(corr), influence

@@ -9,7 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from ecp_rt import __version__
-from ecp_rt.ident.fit import PARAMS, UNITS, FitResult, plant_config, simulate_segment
+from ecp_rt.ident.fit import (
+    FitResult,
+    plant_config,
+    simulate_segment,
+    unit_label,
+    value_limits,
+)
 from ecp_rt.ident.logs import ExperimentLog
 from ecp_rt.studies.plots import output_dir, pyplot, save_figure
 
@@ -36,10 +42,14 @@ def overlay_toml(
             f"# Held out (predicted, not fitted): {log.path}  {log.sha256}  {log.experiment}  "
             f"{rms:.2f} counts RMS"
         )
+    method = "cluster jackknife over the pieces" + (
+        ", with the model term (the model does not explain the logs)" if result.model_term else ""
+    )
     lines.append(
         f"# {result.segments} pieces, {result.evaluations} simulations of them all, "
-        f"{result.wall_s:.0f} s; intervals: cluster jackknife over the pieces."
+        f"{result.wall_s:.0f} s; intervals: {method}."
     )
+    lines.append(f"# Model: {model_description(result)}.")
     if result.diagnosis is not None:
         lines.append(f"# Diagnosis: {result.diagnosis.verdict}.")
     pairs = result.strong_correlations()
@@ -49,10 +59,38 @@ def overlay_toml(
             + ", ".join(f"{a} ~ {b} {r:+.2f}" for a, b, r in pairs)
         )
     lines += ["", "[plant]"]
-    for p in PARAMS:
+    for p in result.params:
         v, ci = result.values[p], result.ci95[p]
-        lines.append(f"{p} = {v:.6g}".ljust(24) + f"# {UNITS[p]}, 95 %: +-{ci:.3g}")
+        lines.append(f"{p} = {v:.6g}".ljust(24) + f"# {unit_label(p)}, 95 %: +-{ci:.3g}")
     return "\n".join(lines) + "\n"
+
+
+def model_description(result: FitResult) -> str:
+    """Which model the fit used and why, in words (the extensions chosen and the others tried)."""
+    term = (
+        "; the intervals include the model term (how far the estimates moved with the model)"
+        if result.model_term
+        else ""
+    )
+    return _which_model(result) + term
+
+
+def _which_model(result: FitResult) -> str:
+    if not result.extensions:
+        tried = [c for c in result.candidates if c.extensions]
+        if not tried:
+            return "the plain model (dead zone, Coulomb and viscous friction)"
+        return (
+            "the plain model; no extension predicted the pieces better by the margin "
+            f"({', '.join('+'.join(c.extensions) for c in tried)} tried)"
+        )
+    if not result.candidates:
+        return "the plain model with " + " and ".join(result.extensions) + " (as asked)"
+    return (
+        "the plain model with "
+        + " and ".join(result.extensions)
+        + ", chosen by its leave-one-piece-out prediction error"
+    )
 
 
 SWEEP_RIGS = 200  # rigs of the sweep over the identified intervals
@@ -78,10 +116,11 @@ def sweep_toml(result: FitResult, overlay: Path, sweep_path: Path) -> str:
         "",
         "[vary]",
     ]
-    for p in PARAMS:
+    for p in result.params:
         v, ci = result.values[p], result.ci95[p]
-        lo = v - ci if p == "ab" else max(v - ci, 1e-9)
-        lines.append(f'"plant.{p}" = {{uniform = [{lo:.10g}, {v + ci:.10g}]}}')
+        low, high = value_limits(p)
+        lo, hi = max(v - ci, low), min(v + ci, high)
+        lines.append(f'"plant.{p}" = {{uniform = [{lo:.10g}, {hi:.10g}]}}')
     return "\n".join(lines) + "\n"
 
 
@@ -93,7 +132,8 @@ def plot_fit(result: FitResult, logs: list[ExperimentLog], out_dir: str | Path) 
     for log in logs:
         cfg = plant_config(log.config, result.values, log.added_mass_kg)
         t = np.arange(len(log.q)) / log.rate_hz
-        sims = [simulate_segment(cfg, log, seg, log.delay_samples) for seg in log.segments]
+        lag = result.values.get("amp_lag_s", 0.0)
+        sims = [simulate_segment(cfg, log, seg, log.delay_samples, lag) for seg in log.segments]
         fig, axes = plt.subplots(2, 1, sharex=True, figsize=(10, 6))
         for cart, ax in enumerate(axes):
             ax.plot(t, log.q[:, cart] * 1e3, color="0.6", lw=1.0, label="measured")
