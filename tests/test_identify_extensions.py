@@ -182,9 +182,12 @@ def test_the_model_line_says_what_was_chosen_and_what_was_tried():
     result = _result(values, dict.fromkeys(values, 0.01))
     result.extensions = ("static",)
     result.candidates = [Candidate((), 10.0, True), Candidate(("static",), 5.0, True, True)]
-    assert "with static, chosen by its leave-one-piece-out" in model_description(result)
+    meaning = EXTENSIONS["static"].meaning
+    assert f"with static ({meaning}), chosen by its leave-one-piece-out" in (
+        model_description(result)
+    )
     result.candidates = []
-    assert model_description(result).endswith("with static (as asked)")
+    assert model_description(result).endswith(f"with static ({meaning}) (as asked)")
     plain = _result({p: 1.0 for p in PARAMS}, dict.fromkeys(PARAMS, 0.01))
     plain.candidates = [Candidate((), 10.0, True, True), Candidate(("lag",), 9.9, True)]
     assert "no extension predicted the pieces better by the margin (lag tried)" in (

@@ -233,3 +233,37 @@ def test_a_rig_with_physics_the_model_leaves_out_is_flagged(unmodelled_logs, cap
     assert len(missed) >= 3 and all(x["ratio"] > 3.0 for x in missed)
     assert all(x["lag1_autocorrelation"] > 0.5 for x in missed)  # structured, not noise
     assert diagnosis["advice"] and "warning: the model does not explain" in err
+
+
+@pytest.mark.slow
+def test_the_fit_extends_its_model_for_the_physics_it_left_out(unmodelled_logs, tmp_path, capsys):
+    """The same logs with the extensions chosen by evidence (the default): the amplifier's lag
+    and a static friction level are chosen and predict the pieces better, the lag's estimate is
+    near the rig's, every truth lies inside its 95 % interval (the model term included while
+    the verdict still says the model misses: the ripple and the Stribeck velocity are not
+    fitted), and the overlay is a working --config with the extensions' keys."""
+    out = tmp_path / "rig.toml"
+    code, text, err = fit(capsys, *unmodelled_logs, "--json", "-o", str(out))
+    assert code == 0, err
+    d = json.loads(text)
+    truth = {**HIDDEN, **UNMODELLED}
+    assert {"lag", "static"} <= set(d["extensions"]), d["candidates"]
+    chosen = [c for c in d["candidates"] if c["chosen"]]
+    assert len(chosen) == 1 and tuple(chosen[0]["extensions"]) == tuple(d["extensions"])
+    plain = next(c for c in d["candidates"] if not c["extensions"])
+    assert chosen[0]["prediction_error"] < 0.95 * plain["prediction_error"]
+    values, ci = d["values"], d["ci95"]
+    for p in HIDDEN:
+        assert abs(values[p] - truth[p]) <= ci[p], (p, values[p], ci[p])
+    assert abs(values["m1"] / truth["m1"] - 1) < 0.03, values["m1"]
+    assert abs(values["amp_lag_s"] / truth["amp_lag_s"] - 1) < 0.5, values["amp_lag_s"]
+    for p in ("fs_ratio1", "fs_ratio2"):
+        assert 1.0 < values[p] < 2.0, (p, values[p])
+    if d["diagnosis"]["mismatched"]:
+        assert set(d["model_term"]) == set(HIDDEN)
+        assert all(ci[p] >= d["model_term"][p] for p in HIDDEN)
+    overlay = load_config(out).plant
+    assert overlay.amp_lag_s == pytest.approx(values["amp_lag_s"], rel=1e-5)
+    assert overlay.fs_ratio1 == pytest.approx(values["fs_ratio1"], rel=1e-5)
+    header = out.read_text()
+    assert "# Model: the plain model with " in header and "chosen by its leave-one-piece" in header

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -103,7 +104,7 @@ class _Scales:
     """What the interval code needs of a problem: the parameters and their scales."""
 
     params = PARAMS
-    unit = {p: 1e-3 if p == "ab" else 1.0 for p in PARAMS}
+    unit: ClassVar[dict[str, float]] = {p: 1e-3 if p == "ab" else 1.0 for p in PARAMS}
 
 
 def test_the_intervals_are_the_jackknife_over_the_pieces():

@@ -148,7 +148,7 @@ class Candidate:
     """A model the fit tried while choosing extensions, and how well it predicts."""
 
     extensions: tuple[str, ...]
-    prediction_error: float  # leave-one-piece-out (and held-out) squared error, robust counts^2
+    prediction_error: float  # the leave-one-piece-out (and held-out) soft-L1 loss, counts^2
     usable: bool
     chosen: bool = False
 

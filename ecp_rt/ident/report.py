@@ -10,6 +10,7 @@ import numpy as np
 
 from ecp_rt import __version__
 from ecp_rt.ident.fit import (
+    EXTENSIONS,
     FitResult,
     plant_config,
     simulate_segment,
@@ -84,13 +85,10 @@ def _which_model(result: FitResult) -> str:
             "the plain model; no extension predicted the pieces better by the margin "
             f"({', '.join('+'.join(c.extensions) for c in tried)} tried)"
         )
+    added = " and ".join(f"{e} ({EXTENSIONS[e].meaning})" for e in result.extensions)
     if not result.candidates:
-        return "the plain model with " + " and ".join(result.extensions) + " (as asked)"
-    return (
-        "the plain model with "
-        + " and ".join(result.extensions)
-        + ", chosen by its leave-one-piece-out prediction error"
-    )
+        return f"the plain model with {added} (as asked)"
+    return f"the plain model with {added}, chosen by its leave-one-piece-out prediction loss"
 
 
 SWEEP_RIGS = 200  # rigs of the sweep over the identified intervals
