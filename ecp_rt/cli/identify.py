@@ -85,7 +85,8 @@ fs_ratio2: a static friction level above the Coulomb level, with the configured 
 velocities), asymmetry (fc_asym1, fc_asym2: Coulomb levels that differ by direction). With auto
 they are tried only when the plain model leaves residuals beyond 3x the encoder's noise floor; one
 is kept when it lowers the leave-one-piece-out prediction loss by 5 % or more (held-out logs
-count too), then the next is tried on top.
+count too), then the next is tried on top. When the model chosen still misses, each interval
+also carries a model term: how far the estimate moved between it and the nearest other model.
 
 The output is a TOML overlay of [plant] for --config, with the logs' SHA-256, the residuals and
 the intervals as comments. ab is relative to the encoder zero the logs were taken with: do not
