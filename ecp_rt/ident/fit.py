@@ -353,7 +353,7 @@ CONTACT_MARGIN_M = 1e-3  # a piece whose cart 1 came this close to an edge may t
 
 class _Problem:
     """The residual function over all pieces of all logs, in scaled parameters ``x`` (a value
-    divided by its start value; ab in millimetres), and its Jacobian by forward differences.
+    divided by :func:`scale_of`), and its Jacobian by forward differences.
 
     The Jacobian skips what cannot change: a piece in which cart 2 never moved and cart 1 stayed
     more than ``CONTACT_MARGIN_M`` inside the gap does not depend on the parameters that act
@@ -374,9 +374,8 @@ class _Problem:
         params: tuple[str, ...] = PARAMS,
     ) -> None:
         self.logs = logs
-        self.start = start
         self.params = params
-        self.unit = {p: scale_of(p, start) for p in params}
+        self.unit = {p: scale_of(p, start) for p in params}  # what x is each value divided by
         self.evaluations = 0
         self.progress, self.stage = progress, stage
         self.count = 1.0 / logs[0].config.encoder.counts_per_m
