@@ -21,7 +21,7 @@ summary says which models were chosen and how the extensions' own estimates comp
 truth. Usage:
 
     python bench/bench_identify.py --rigs 10 [--seed 1] [--added-mass-kg 2] [--effects]
-        [--extensions auto|none] [--json]
+        [--extensions auto|none|NAME[,NAME]] [--json]
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ecp_rt.cli.identify import extensions_arg
 from ecp_rt.config import load_config
 from ecp_rt.control.registry import make_controller
 from ecp_rt.design.hinf import design_from_config
@@ -97,7 +98,7 @@ def identify(
     tmp: Path,
     seed: int,
     added_mass_kg: float = ADDED_MASS_KG,
-    extensions: str = "auto",
+    extensions: str | tuple[str, ...] = "auto",
 ) -> tuple[dict, float]:
     hidden = tmp / "rig.toml"
     body = "\n".join(f"{k} = {v!r}" for k, v in rig.items())
@@ -170,9 +171,10 @@ def main() -> None:
     )
     ap.add_argument(
         "--extensions",
-        choices=("auto", "none"),
+        type=extensions_arg,
         default="auto",
-        help="the fit's model extensions: auto (as identify fit) or none (the plain model)",
+        help="the fit's model extensions, as identify fit's --extensions: auto (default), none "
+        "(the plain model) or names (exactly that model, e.g. lag)",
     )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
