@@ -16,18 +16,22 @@ from ecp_rt.config import load_config
 from ecp_rt.ident.fit import (
     EXTENSIONS,
     PARAMS,
+    START_NUDGE,
     Candidate,
     FitResult,
     _intervals,
     add_model_term,
     bounds,
+    fit_logs,
     lagged_command,
     leave_one_piece_out_loss,
+    missing_requirement,
     model_params,
     plant_config,
     soft_l1_loss,
     value_limits,
 )
+from ecp_rt.ident.logs import IdentificationError
 from ecp_rt.ident.report import model_description
 from ecp_rt.plant.simulated import SimulatedPlant
 
@@ -126,23 +130,51 @@ def test_each_extension_has_bounds_starts_and_keys_of_the_plant():
     log = SimpleNamespace(config=cfg)  # what bounds() reads of a log
     plain_lo, plain_hi = bounds([log])  # type: ignore[list-item]
     for ext in EXTENSIONS.values():
-        params = model_params((ext.name,))
-        assert params[: len(PARAMS)] == PARAMS and params[len(PARAMS) :] == ext.params
+        model = (ext.name,) if ext.requires is None else (ext.requires, ext.name)
+        params = model_params(model)
+        assert params[: len(PARAMS)] == PARAMS and params[-len(ext.params) :] == ext.params
         lo, hi = bounds([log], params)  # type: ignore[list-item]
         assert np.array_equal(lo[: len(PARAMS)], plain_lo)
         assert np.array_equal(hi[: len(PARAMS)], plain_hi)
-        for i, (p, start) in enumerate(zip(ext.params, ext.start, strict=True)):
+        for i, (p, start) in enumerate(zip(ext.params, ext.starts(cfg.plant), strict=True)):
             assert value_limits(p) == ext.limits and hasattr(cfg.plant, p)
-            j = len(PARAMS) + i
+            j = len(params) - len(ext.params) + i
             assert lo[j] * ext.unit == pytest.approx(ext.limits[0])
             assert lo[j] < start / ext.unit < hi[j]
+
+
+def test_each_extension_starts_where_it_leaves_the_model_as_it_was():
+    """So that a model cannot end worse than the one it nests: the starts are the plant's own
+    defaults (which the configuration documents as 'off', bit for bit the plain plant), moved
+    at most START_NUDGE of the range inside a bound the default lies on."""
+    defaults = load_config().plant
+    configured = load_config().with_overrides({"plant": {"stribeck_v1": 0.008}}, "t").plant
+    for ext in EXTENSIONS.values():
+        lo, hi = ext.limits
+        for p, start, other in zip(
+            ext.params, ext.starts(defaults), ext.starts(configured), strict=True
+        ):
+            off = getattr(defaults, p)
+            assert abs(start - off) <= START_NUDGE * (hi - lo) * (1 + 1e-12)
+            assert lo < start < hi
+            assert other == (0.008 if p == "stribeck_v1" else start)  # the logs' configuration
 
 
 def test_the_extensions_argument():
     assert extensions_arg("auto") == "auto" and extensions_arg("none") == "none"
     assert extensions_arg("lag, static") == ("lag", "static")
-    with pytest.raises(Exception, match="names from lag, static, asymmetry"):
+    assert extensions_arg("static,stribeck") == ("static", "stribeck")
+    with pytest.raises(Exception, match="names from lag, static, asymmetry, stribeck"):
         extensions_arg("lag,stiction")
+    with pytest.raises(Exception, match="stribeck needs static too"):
+        extensions_arg("lag,stribeck")
+
+
+def test_a_model_that_lacks_a_required_extension_is_refused():
+    assert missing_requirement(("static", "stribeck")) is None
+    assert "needs static" in (missing_requirement(("stribeck",)) or "")
+    with pytest.raises(IdentificationError, match="stribeck needs static"):
+        fit_logs([], {}, extensions=("stribeck",))
 
 
 def test_the_help_names_every_extension(capsys):

@@ -82,8 +82,10 @@ with --added-mass-kg (else the mass and the force scale cannot be told apart).
 
 Extensions (--extensions): lag (amp_lag_s, the amplifier's first-order lag), static (fs_ratio1,
 fs_ratio2: a static friction level above the Coulomb level, with the configured Stribeck
-velocities), asymmetry (fc_asym1, fc_asym2: Coulomb levels that differ by direction). With auto
-they are tried only when the plain model leaves residuals beyond 3x the encoder's noise floor; one
+velocities), asymmetry (fc_asym1, fc_asym2: Coulomb levels that differ by direction), stribeck
+(stribeck_v1: cart 1's Stribeck velocity; needs static). With auto they are tried only when the
+plain model leaves residuals beyond 3x the encoder's noise floor, each started where it leaves the
+model as it was; one
 is kept when it lowers the leave-one-piece-out prediction loss by 5 % or more (held-out logs
 count too), then the next is tried on top. When the model chosen still misses, each interval
 also carries a model term: how far the estimate moved between it and the nearest other model.
@@ -279,7 +281,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
 
 def extensions_arg(text: str) -> str | tuple[str, ...]:
     """``--extensions``: auto, none, or a comma-separated list of EXTENSIONS names."""
-    from ecp_rt.ident.fit import EXTENSIONS
+    from ecp_rt.ident.fit import EXTENSIONS, missing_requirement
 
     if text in ("auto", "none"):
         return text
@@ -289,4 +291,6 @@ def extensions_arg(text: str) -> str | tuple[str, ...]:
         raise argparse.ArgumentTypeError(
             f"{text!r}: give auto, none, or names from {', '.join(EXTENSIONS)} (comma-separated)"
         )
+    if (why := missing_requirement(names)) is not None:
+        raise argparse.ArgumentTypeError(f"{text!r}: {why}")
     return names

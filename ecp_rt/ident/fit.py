@@ -18,8 +18,10 @@ the smoother's errors.
 
 Model extensions (:data:`EXTENSIONS`): the plain model leaves out physics a rig may have (the
 amplifier's lag, a static friction level above the Coulomb level, Coulomb levels that differ by
-direction). When the plain model does not explain the logs (:mod:`ecp_rt.ident.diagnostics`) the
-fit tries each extension from the plain estimates and keeps, one at a time, the one that lowers
+direction, cart 1's Stribeck velocity once the static level is in). When the plain model does not
+explain the logs (:mod:`ecp_rt.ident.diagnostics`) the fit tries each extension from the plain
+estimates, started where it leaves the model as it was (no lag, a ratio of 1, no asymmetry, the
+configured Stribeck velocity; nudged inside a bound), and keeps, one at a time, the one that lowers
 the leave-one-piece-out prediction error most, as long as it lowers it by at least
 :data:`SELECTION_GAIN` (with ``--hold-out`` the held-out logs' error counts too); a model that
 explains the logs is never extended. The lag is simulated as its exact period mean of the held
@@ -91,23 +93,36 @@ class Extension:
 
     name: str
     params: tuple[str, ...]
-    start: tuple[float, ...]  # SI, where the fit starts them
+    off: tuple[float | None, ...]  # SI: the values that leave the model as it was (None: as the
+    # logs' configuration has it)
     unit: float  # the fit works in value / unit
     limits: tuple[float, float]  # SI, the fit's bounds for each of them
     meaning: str
+    requires: str | None = None  # the extension without which these parameters do nothing
+
+    def starts(self, plant: Any) -> tuple[float, ...]:
+        """Where the fit starts the parameters: where they leave the model as it was (so that
+        the model with them cannot end worse than the one without), moved inside the limits by
+        START_NUDGE of their span when that lies on one (the solver starts strictly inside).
+        ``plant``: the logs' ``[plant]`` section, for the values it configures."""
+        lo, hi = self.limits
+        nudge = START_NUDGE * (hi - lo)
+        values = (getattr(plant, p) if v is None else v for p, v in zip(self.params, self.off))
+        return tuple(min(max(v, lo + nudge), hi - nudge) for v in values)
 
 
+START_NUDGE = 0.01  # an extension that starts on a bound starts this fraction of its range inside
 EXTENSIONS: dict[str, Extension] = {
     e.name: e
     for e in (
-        Extension("lag", ("amp_lag_s",), (0.5e-3,), 1e-3, (0.0, 5e-3), "the amplifier's lag"),
+        Extension("lag", ("amp_lag_s",), (0.0,), 1e-3, (0.0, 5e-3), "the amplifier's lag"),
         Extension(
             "static",
             ("fs_ratio1", "fs_ratio2"),
-            (1.2, 1.2),
+            (1.0, 1.0),
             1.0,
             (1.0, 3.0),
-            "static over Coulomb friction; the Stribeck velocities as configured",
+            "static over Coulomb friction, at the configured Stribeck velocities",
         ),
         Extension(
             "asymmetry",
@@ -117,10 +132,28 @@ EXTENSIONS: dict[str, Extension] = {
             (-0.5, 0.5),
             "Coulomb levels that differ by direction",
         ),
+        Extension(
+            "stribeck",
+            ("stribeck_v1",),
+            (None,),
+            1e-3,
+            (0.5e-3, 30e-3),
+            "cart 1's Stribeck velocity (cart 2's stays as configured)",
+            requires="static",
+        ),
     )
 }
 EXTENSION_UNITS = {p: unit_of("plant", p) for e in EXTENSIONS.values() for p in e.params}
 SELECTION_GAIN = 0.05  # an extension is kept if it lowers the prediction error by this fraction
+
+
+def missing_requirement(extensions: tuple[str, ...]) -> str | None:
+    """Why the model ``extensions`` (names in EXTENSIONS) cannot be fitted, or None."""
+    for name in extensions:
+        needs = EXTENSIONS[name].requires
+        if needs is not None and needs not in extensions:
+            return f"the extension {name} needs {needs} too ({EXTENSIONS[name].meaning})"
+    return None
 
 
 def extension_of(p: str) -> Extension:
@@ -583,22 +616,25 @@ def fit_logs(
     for (module docstring), ``"none"`` fits the plain model only, a tuple of names fits exactly
     that model."""
     t0 = time.perf_counter()
-    check_identifiable(logs)
-    for p in PARAMS:
-        if p != "ab" and not start[p] > 0.0:
-            raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
-    held = held_out or []
     if isinstance(extensions, tuple):
         unknown = [e for e in extensions if e not in EXTENSIONS]
         if unknown:
             raise IdentificationError(
                 f"unknown model extension {', '.join(unknown)}: choose from {', '.join(EXTENSIONS)}"
             )
+        if (why := missing_requirement(extensions)) is not None:
+            raise IdentificationError(why)
+    elif extensions not in ("auto", "none"):
+        raise IdentificationError(f"extensions must be 'auto', 'none' or names, got {extensions!r}")
+    check_identifiable(logs)
+    for p in PARAMS:
+        if p != "ab" and not start[p] > 0.0:
+            raise IdentificationError(f"the start value of {p} must be > 0, got {start[p]!r}")
+    held = held_out or []
+    if isinstance(extensions, tuple):
         result = _fit_model(logs, start, held, extensions, None, max_evaluations, progress)
         result.wall_s = time.perf_counter() - t0
         return result
-    if extensions not in ("auto", "none"):
-        raise IdentificationError(f"extensions must be 'auto', 'none' or names, got {extensions!r}")
     plain = _fit_model(logs, start, held, (), None, max_evaluations, progress)
     explained = plain.diagnosis is None or not plain.diagnosis.mismatched
     if extensions == "none" or explained:
@@ -661,7 +697,9 @@ def _choose_extensions(
     remaining = list(EXTENSIONS)
     other = None  # the best extended model when none is kept
     while remaining:
-        tried = [f for name in remaining if (f := fit((*current.extensions, name), current.values))]
+        models = [(*current.extensions, n) for n in remaining]
+        ready = [m for m in models if missing_requirement(m) is None]
+        tried = [f for model in ready if (f := fit(model, current.values))]
         best = min(tried, key=lambda f: f.prediction_error, default=None)
         if (
             best is None
@@ -691,8 +729,11 @@ def _fit_model(
     fit's estimates, the extensions' own starts added) at once on every ``stride``-th piece
     (stride > 1: no diagnosis, which needs every piece)."""
     params = model_params(extensions)
+    plant = logs[0].config.plant
     ext_start = {
-        p: v for name in extensions for p, v in zip(EXTENSIONS[name].params, EXTENSIONS[name].start)
+        p: v
+        for name in extensions
+        for p, v in zip(EXTENSIONS[name].params, EXTENSIONS[name].starts(plant), strict=True)
     }
     start = {**ext_start, **start}
     label = "plain model" if not extensions else "with " + " + ".join(extensions)
