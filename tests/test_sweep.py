@@ -132,6 +132,33 @@ def test_rig_keys_change_the_rig_only_other_keys_both() -> None:
     assert plant.initial.x0[3] == -0.01 and ctl.initial.x0 == tuple(nominal["initial"]["x0"])
 
 
+def test_design_from_the_rig_tells_the_controllers_what_a_fit_estimates_and_nothing_else() -> None:
+    """A perfect commissioning: the rig's masses, frictions, gap and the fit's extensions reach
+    the controllers; what no fit estimates (the encoder noise, the ripple, the start) does not."""
+    from ecp_rt.config import load_config
+    from ecp_rt.sweep.spec import controller_config, load_sweep
+
+    nominal = load_config().data
+    rig = (
+        ("plant.fc1", 0.9),
+        ("plant.m2", 1.4),
+        ("plant.fs_ratio1", 1.3),
+        ("plant.stribeck_v1", 0.004),
+        ("plant.ripple", 0.01),
+        ("simulation.noise_std_m", 2e-6),
+        ("initial.x0[3]", -0.01),
+    )
+    ctl = controller_config(nominal, rig, "rig")
+    assert (ctl.plant.fc1, ctl.plant.m2, ctl.plant.fs_ratio1) == (0.9, 1.4, 1.3)
+    assert ctl.plant.stribeck_v1 == 0.004
+    assert ctl.plant.ripple == nominal["plant"]["ripple"]
+    assert ctl.simulation.noise_std_m == nominal["simulation"]["noise_std_m"]
+    assert ctl.initial.x0 == tuple(nominal["initial"]["x0"])
+    assert controller_config(nominal, rig).plant.fc1 == nominal["plant"]["fc1"]
+    sweep = load_sweep(None, design_from="rig", vary=[])
+    assert {r.design_from for r in sweep.runs()} == {"rig"}
+
+
 @pytest.mark.parametrize(
     ("text", "needle"),
     [
@@ -142,6 +169,7 @@ def test_rig_keys_change_the_rig_only_other_keys_both() -> None:
         ('[vary]\n"plant.fc1" = {normal = [0.3, 0.1]}\n', "plant.fc1 must be"),
         ('[vary]\n"initial.x0" = {scale = [0.5, 1.5]}\n', "vary an element, e.g. initial.x0[0]"),
         ("[sweep]\nrigs = 0\n", "sweep.rigs"),
+        ("[sweep]\ndesign_from = 'truth'\n", "sweep.design_from must be one of nominal, rig"),
         ("[sweep]\ncontrollers = ['lqr']\n", "unknown controller 'lqr'"),
         ("[sweep]\nrunz = 3\n", "sweep.runz unknown key"),
         ("[sweeps]\nrigs = 3\n", "unknown section [sweeps]"),

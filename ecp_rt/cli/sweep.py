@@ -55,6 +55,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         controllers=args.controller or None,
         scenarios=args.scenario or None,
+        design_from=args.design_from,
         vary=[parse_flag(v, grid=False) for v in args.vary],
         grid=[parse_flag(g, grid=True) for g in args.grid],
     )
@@ -158,6 +159,12 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         choices=sorted(SCENARIOS),
         default=[],
         help="a scenario (repeatable; sweep.scenarios)",
+    )
+    p.add_argument(
+        "--design-from",
+        choices=("nominal", "rig"),
+        help="what the controllers are told: the nominal model (default) or each rig's "
+        "identifiable values, a perfect commissioning (sweep.design_from)",
     )
     p.add_argument(
         "--vary",

@@ -52,7 +52,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     try:
         rig = (*spec.rig, ("simulation.noise_seed", float(spec.noise_seed)))
         plant_cfg = rig_config(spec.nominal, rig)
-        believed = controller_config(spec.nominal, spec.rig)
+        believed = controller_config(spec.nominal, spec.rig, spec.design_from)
         controller = build_controller(spec.controller, believed)
         t, x4, force = simulate(
             plant_cfg, controller, spec.scenario, spec.duration_s, believed.plant.force_scale

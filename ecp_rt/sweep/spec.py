@@ -10,6 +10,7 @@
     scenarios = ["unperturbed", "perturbed"]
     band_m = 5e-4               # the settling band (m)
     config = "my_rig.toml"      # the nominal configuration (default: the built-in one)
+    design_from = "nominal"     # or "rig": each rig's controllers told its identifiable values
 
     [vary]                      # Monte Carlo: each rig draws each key independently
     "plant.fc1" = {scale = [0.5, 1.5]}              # a factor of the nominal value, uniform
@@ -30,8 +31,11 @@ the paper's start, the spring compressed by c/2, is -2). Keys of ``[plant]``, ``
 ``[initial]``, ``[encoder]`` and ``start`` change the simulated rig only: the controllers keep the
 nominal configuration's model, as they would on a real rig whose parameters differ from what was
 identified. Any other key (``design.rho``, ``controller.lambda1``, ``setpoint.qdo``, ...) changes
-the controllers' configuration and the rig's alike. Each rig gets its own encoder-noise seed. A
-run is one (rig, controller, scenario).
+the controllers' configuration and the rig's alike. ``design_from = "rig"`` is a perfect
+commissioning: each rig's controllers are also told the rig's values of the ``[plant]`` keys an
+identification fit estimates (``ecp-rt identify fit``: its plain model's parameters and its
+extensions'), as an overlay from a fit without error would. Each rig gets its own encoder-noise
+seed. A run is one (rig, controller, scenario).
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ import numpy as np
 from ecp_rt.config import SCHEMA, RigConfig, config_from_dict, load_config, unit_of
 from ecp_rt.control.registry import CONTROLLERS
 from ecp_rt.errors import ConfigError, EcpRtError
+from ecp_rt.ident.fit import EXTENSIONS, model_params
 from ecp_rt.plant.scenarios import SCENARIOS
 
 RIG_ONLY_SECTIONS = frozenset({"plant", "simulation", "initial", "encoder", "start"})
@@ -65,7 +70,11 @@ _SWEEP_KEYS = {
     "scenarios": list,
     "band_m": float,
     "config": str,
+    "design_from": str,
 }
+DESIGN_FROM = ("nominal", "rig")  # what the controllers are told (module docstring)
+# the keys an identification fit estimates: what design_from = "rig" tells the controllers
+IDENTIFIED_KEYS = frozenset(f"plant.{p}" for p in model_params(tuple(EXTENSIONS)))
 
 
 class SweepError(EcpRtError):
@@ -189,6 +198,7 @@ class RunSpec:
     nominal: dict[str, dict[str, Any]]  # the nominal configuration's tables
     rig: tuple[tuple[str, float], ...]  # (key, value) the rig differs by, as str(ParamKey)
     noise_seed: int
+    design_from: str = "nominal"  # DESIGN_FROM
 
 
 @dataclass
@@ -202,6 +212,7 @@ class Sweep:
     controllers: tuple[str, ...] = ("hinf",)
     scenarios: tuple[str, ...] = ("unperturbed",)
     band_m: float = 5e-4
+    design_from: str = "nominal"
     vary: list[Draw] = field(default_factory=list)
     grid: list[Draw] = field(default_factory=list)
     source: str = "<flags>"
@@ -245,6 +256,7 @@ class Sweep:
                             nominal=self.nominal.data,
                             rig=rig,
                             noise_seed=_noise_seed(self.seed, rig_id),
+                            design_from=self.design_from,
                         )
                     )
         return out
@@ -265,6 +277,12 @@ class Sweep:
         for name in self.scenarios:
             if name not in SCENARIOS:
                 raise SweepError(f"unknown scenario {name!r}; one of {', '.join(SCENARIOS)}")
+        if self.design_from not in DESIGN_FROM:
+            raise SweepError(
+                f"must be one of {', '.join(DESIGN_FROM)}, got {self.design_from!r}",
+                key="sweep.design_from",
+                source=src,
+            )
         if not self.controllers or not self.scenarios:
             raise SweepError("needs at least one controller and one scenario", source=src)
         seen: set[str] = set()
@@ -379,6 +397,7 @@ def load_sweep(path: str | Path | None, **overrides: Any) -> Sweep:
         controllers=tuple(head.get("controllers", ("hinf",))),
         scenarios=tuple(head.get("scenarios", ("unperturbed",))),
         band_m=float(head.get("band_m", 5e-4)),
+        design_from=str(head.get("design_from", "nominal")),
         vary=vary + list(overrides.get("vary") or []),
         grid=grid + list(overrides.get("grid") or []),
         source=source,
@@ -393,11 +412,18 @@ def rig_config(nominal: dict[str, dict[str, Any]], rig: tuple[tuple[str, float],
 
 
 def controller_config(
-    nominal: dict[str, dict[str, Any]], rig: tuple[tuple[str, float], ...]
+    nominal: dict[str, dict[str, Any]],
+    rig: tuple[tuple[str, float], ...],
+    design_from: str = "nominal",
 ) -> RigConfig:
     """What the controllers are told: the nominal configuration with the rig's values of keys
-    outside the rig-only sections."""
-    return config_from_dict(_with_values(nominal, rig, rig_only=False), "sweep controller")
+    outside the rig-only sections, and (``design_from="rig"``) of the plant keys an
+    identification estimates (:data:`IDENTIFIED_KEYS`)."""
+    told = _with_values(nominal, rig, rig_only=False)
+    if design_from == "rig":
+        identified = tuple((k, v) for k, v in rig if k in IDENTIFIED_KEYS)
+        told = _with_values(told, identified, rig_only=None)
+    return config_from_dict(told, "sweep controller")
 
 
 def _with_values(
