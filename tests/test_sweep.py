@@ -370,3 +370,18 @@ def test_the_packaged_population_sweep_is_valid() -> None:
         "pi-paper",
     }
     assert {"plant.fc1", "plant.c", "start.x4", "start.gap"} <= set(sweep.varied_keys())
+
+
+def test_the_packaged_effects_sweep_draws_what_the_plain_model_leaves_out() -> None:
+    """effects.toml: the population's keys plus every extension's parameters, the ripple and the
+    force scale; its controllers are told what a fit would find (design_from = "rig")."""
+    from importlib import resources
+
+    from ecp_rt.ident.fit import EXTENSIONS
+
+    base = load_sweep(str(resources.files("ecp_rt.data").joinpath("sweeps/population.toml")))
+    sweep = load_sweep(str(resources.files("ecp_rt.data").joinpath("sweeps/effects.toml")))
+    extension_keys = {f"plant.{p}" for e in EXTENSIONS.values() for p in e.params}
+    extension_keys |= {"plant.stribeck_v2", "plant.ripple", "plant.force_scale"}
+    assert set(base.varied_keys()) | extension_keys <= set(sweep.varied_keys())
+    assert sweep.design_from == "rig" and sweep.rigs >= 1000

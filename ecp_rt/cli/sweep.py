@@ -11,7 +11,8 @@ from ecp_rt.cli.args import print_json as _print_json
 
 EPILOG = """\
 sweep file (TOML; flags override its [sweep] keys and add to [vary] and [grid]):
-  [sweep]  rigs, seed, duration_s, controllers, scenarios, band_m, config
+  [sweep]  rigs, seed, duration_s, controllers, scenarios, band_m, config,
+           design_from
   [vary]   "plant.fc1" = {scale = [0.5, 1.5]}      a factor of the nominal value, uniform
            "plant.c" = {log_scale = [0.5, 2]}      a factor, log-uniform
            "simulation.noise_std_m" = {uniform = [0, 2e-6]}   an absolute value, uniform
@@ -19,7 +20,8 @@ sweep file (TOML; flags override its [sweep] keys and add to [vary] and [grid]):
   [grid]   "plant.k" = {scale = [0.7, 1, 1.3]}     every combination, with every Monte Carlo rig
            "plant.ab" = {values = [0.004, 0.005]}
 Keys of [plant], [simulation], [initial] and [encoder] change the simulated rig only; the
-controllers keep the nominal model. Every draw derives from the seed: the same sweep gives the same
+controllers keep the nominal model, unless design_from = "rig" (--design-from rig) tells them the
+rig's values of the [plant] keys an identification fit estimates (a perfect commissioning). Every draw derives from the seed: the same sweep gives the same
 rows on this machine and on a cluster.
 
 metrics per run (of x4 = qo - qdo on the true simulated state; Parquet columns carry units):
