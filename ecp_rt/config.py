@@ -130,6 +130,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lambda3": Key(F),
         "filter_backlash": Key(S, (_one_of("deadzone", "smooth"),)),
         "filter_friction_scale": Key(F, (_nonnegative,)),
+        "filter_friction_law": Key(S, (_one_of("coulomb", "stiction"),)),
         "integral": Key(S, (_one_of("filter", "measured"),)),
         "filter_init": Key(S, (_one_of("zero", "measurement"),)),
         "cart1_setpoint": Key(S, (_one_of("centre", "contact"),)),
@@ -367,6 +368,7 @@ class ControllerSection:
     lambda3: float
     filter_backlash: str
     filter_friction_scale: float
+    filter_friction_law: str
     integral: str
     filter_init: str
     cart1_setpoint: str

@@ -129,6 +129,37 @@ def test_filter_friction_scale_is_the_friction_the_filter_assumes(cfg, design, s
     assert forces(scaled) != forces(full)
 
 
+def test_the_filters_friction_ranges_are_the_configured_levels_by_direction():
+    """filter_friction against docs/simulation.md's law: sliding forwards the friction is
+    -Fc (1 + a), backwards +Fc (1 - a); held at rest r times those; "coulomb" is +-Fc both ways."""
+    from ecp_rt.control.controllers import filter_friction
+
+    fc, a, r, m = 2.0, 0.1, 1.5, 0.5
+    held = filter_friction(fc, a, r, m, "stiction")
+    assert held.sliding == pytest.approx((-fc * 1.1 / m, fc * 0.9 / m))
+    assert held.held == pytest.approx((-r * fc * 1.1 / m, r * fc * 0.9 / m))
+    plain = filter_friction(fc, a, r, m, "coulomb")
+    assert plain.sliding == plain.held == (-fc / m, fc / m)
+
+
+def test_a_stiction_filter_without_stiction_is_the_coulomb_filter(cfg, design):
+    """filter_friction_law = "stiction" on a configuration with fs_ratio 1 and no asymmetry gives
+    the eq 39 filter's forces bit for bit; with a static level it is another filter."""
+    positions = [(cfg.qdi - 0.02 + 1e-5 * i, cfg.qdo - 0.02 + 5e-6 * i) for i in range(400)]
+    plant = {"fs_ratio1": 1.0, "fs_ratio2": 1.0, "fc_asym1": 0.0, "fc_asym2": 0.0}
+
+    def forces(law, **rig):
+        c = cfg.with_overrides(
+            {"plant": {**plant, **rig}, "controller": {"filter_friction_law": law}}
+        )
+        ctrl = HinfController(design, c)
+        return [ctrl.step(*y).tau for y in positions]
+
+    assert forces("stiction") == forces("coulomb")
+    assert forces("stiction", fs_ratio1=1.4, fs_ratio2=1.4) != forces("coulomb")
+    assert forces("coulomb", fs_ratio1=1.4, fc_asym2=0.1) == forces("coulomb")
+
+
 def test_reset_restores_initial_state(cfg, design):
     ctrl = HinfController(design, cfg)
     first = [ctrl.step(cfg.qdi - 0.01, cfg.qdo - 0.01) for _ in range(20)]

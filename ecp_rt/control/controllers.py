@@ -16,6 +16,8 @@ enters where the forces act (rows x2, x5) and is held over the period:
 * Coulomb friction: -Fc sign(xi2)/m1, -Fc sign(xi5)/m2 of eq 39, implicit and set-valued: the
   friction over the period is chosen in [-Fc, Fc] to stop an estimated velocity when it can
   (Filippov), so it neither chatters between samples nor lets a stuck cart look like a creeping one;
+  with ``controller.filter_friction_law = "stiction"`` the range is the configured direction's
+  levels, ``fs_ratio`` times wider while the filter holds the cart at rest;
 * anti-windup: the filter is driven by the force actually applied (saturated), not the computed one;
   while unsaturated this is exactly the paper's filter.
 
@@ -45,6 +47,7 @@ from ecp_rt.control.reference import Later, Path, PathPoint, SoftStart
 from ecp_rt.design.hinf import HinfDesign
 from ecp_rt.design.model import deadzone_force, smooth_eta_scale, smooth_force
 from ecp_rt.errors import DesignError
+from ecp_rt.plant.friction import DryFriction
 
 
 class ControlOutput(NamedTuple):
@@ -86,6 +89,33 @@ class Controller(Protocol):
 
 def _clip(v: float, limit: float) -> float:
     return limit if v > limit else -limit if v < -limit else v
+
+
+def _clip_to(v: float, lo: float, hi: float) -> float:
+    return hi if v > hi else lo if v < lo else v
+
+
+class FilterFriction(NamedTuple):
+    """The friction accelerations (m/s^2) the filter allows one cart: ``(lo, hi)`` while it
+    slides and while it is held at rest (friction below 0 opposes forward motion)."""
+
+    sliding: tuple[float, float]
+    held: tuple[float, float]
+
+
+def filter_friction(
+    fc: float, asym: float, ratio: float, mass: float, law: str
+) -> FilterFriction:
+    """The filter's friction for a cart of mean Coulomb level ``fc`` (N, already scaled by
+    ``controller.filter_friction_scale``) and ``mass``: ``law = "coulomb"`` ignores the asymmetry
+    ``asym`` and the static ratio ``ratio`` (eq 39), ``"stiction"`` keeps both."""
+    if law == "coulomb":
+        asym, ratio = 0.0, 1.0
+    dry = DryFriction.of(fc, asym, ratio, 1.0)  # the Stribeck velocity does not enter
+    return FilterFriction(
+        (-dry.forward / mass, dry.backward / mass),
+        (-dry.static_forward / mass, dry.static_backward / mass),
+    )
 
 
 def zoh_discretize(F: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -221,8 +251,11 @@ class HinfController:
                 smooth_force,
                 smooth_eta_scale(plant.c, cfg.design.smooth_backlash),
             )
-        self._fc1 = plant.fc1 * ctl.filter_friction_scale
-        self._fc2 = plant.fc2 * ctl.filter_friction_scale
+        scale, law = ctl.filter_friction_scale, ctl.filter_friction_law
+        self._friction = (
+            filter_friction(plant.fc1 * scale, plant.fc_asym1, plant.fs_ratio1, plant.m1, law),
+            filter_friction(plant.fc2 * scale, plant.fc_asym2, plant.fs_ratio2, plant.m2, law),
+        )
         self._measured_integral = ctl.integral == "measured"
         self._init_from_measurement = ctl.filter_init == "measurement"
         self._seek_contact = ctl.cart1_setpoint == "contact"
@@ -273,6 +306,7 @@ class HinfController:
         integral emptied; the reference starts again after the soft start."""
         self._xi = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._integral = 0.0
+        self._held = (True, True)  # each cart held at rest by the filter's friction
         self._init_pending = True
         self._side = 0.0  # cart 1's set point: qdi + side * c/2 (0: the centre)
         self._shift = 0.0  # cart 1's set point offset from the centre now (m)
@@ -398,19 +432,23 @@ class HinfController:
             for p1, p2, p3, p4, p5, l1, l4, b2, b5 in self._update
         ]
         if self.nonlinear_terms:
-            # Coulomb friction, implicit and set-valued (Filippov): over the period each cart's
-            # friction acceleration f_j in [-Fc_j/m_j, Fc_j/m_j] is chosen so that its next
-            # velocity (the reference's plus the error's) is zero when the friction can hold it,
-            # else friction is full and opposes the predicted velocity.
-            f2m, f5m = self._fc1 / m1, self._fc2 / m2
+            # Dry friction, implicit and set-valued (Filippov): over the period each cart's
+            # friction acceleration f_j in its range (FilterFriction: the held one if the cart
+            # was held at rest over the last period) is chosen so that its next velocity (the
+            # reference's plus the error's) is zero when the friction can hold it, else friction
+            # is at the sliding end of its range and opposes the predicted velocity.
+            fr1, fr2 = self._friction
+            lo2, hi2 = fr1.held if self._held[0] else fr1.sliding
+            lo5, hi5 = fr2.held if self._held[1] else fr2.sliding
             g2, g5 = self._g2, self._g5
             v_ref = self._path.at(self._n * self._dt).velocity
             f2 = f5 = 0.0
             for _ in range(2):
                 v2 = v_ref + nxt[1] + g2[1] * f2 + g5[1] * f5
-                f2 = _clip(f2 - v2 / g2[1], f2m)
+                f2 = _clip_to(f2 - v2 / g2[1], lo2, hi2)
                 v5 = v_ref + nxt[4] + g2[4] * f2 + g5[4] * f5
-                f5 = _clip(f5 - v5 / g5[4], f5m)
+                f5 = _clip_to(f5 - v5 / g5[4], lo5, hi5)
+            self._held = (lo2 < f2 < hi2, lo5 < f5 < hi5)
             if f2 or f5:
                 nxt = [v + b2 * f2 + b5 * f5 for v, b2, b5 in zip(nxt, g2, g5)]
         self._xi = nxt
