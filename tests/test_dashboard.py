@@ -1,7 +1,8 @@
 """The web dashboard of `ecp-rt serve --http`: its access rules (a token for every command, the
 Origin checked), its JSON API and live stream against a real service on the sim backend, and the
 page itself in a real browser (Playwright driving Debian's chromium): samples plotted, Start,
-Stop, E-stop, Clear, a refusal shown, a CSV download that parses. Screenshots of each view go to
+Stop, E-stop, Clear, a refusal shown, a CSV download that parses, an experiment's figures and its
+bit-exact replay. Screenshots of each view go to
 build/screenshots/."""
 
 from __future__ import annotations
@@ -185,6 +186,21 @@ def test_the_stream_carries_samples_and_states_and_a_download_parses(dashboard) 
     assert data == (logs / row["name"]).read_bytes()
     code, _ = asyncio.run(_get(base, "/api/experiments/..%2Fserve.toml/csv"))
     assert code == 404
+    # its figures and its replay, as `ecp-rt plot` and `ecp-rt replay` make them
+    exp = f"/api/experiments/{row['name']}"
+    for figure in ("position_errors", "estimated_velocities", "control_force"):
+        code, data = asyncio.run(_get(base, f"{exp}/figures/{figure}.png"))
+        assert code == 200 and data.startswith(b"\x89PNG") and len(data) > 5000, figure
+    code, body = asyncio.run(_get(base, f"{exp}/figures/bode.png"))
+    assert code == 404 and b"bad_figure" in body
+    code, body = asyncio.run(_get(base, "/api/experiments/none.mcap/figures/control_force.png"))
+    assert code == 404
+    code, body = asyncio.run(_get(base, f"{exp}/replay"))
+    replayed = json.loads(body)
+    assert code == 200 and replayed["ok"] and replayed["result"]["exact"] is True, replayed
+    assert replayed["result"]["samples"] > 0 and len(replayed["figures"]) == 3
+    code, data = asyncio.run(_get(base, replayed["figures"][2]))
+    assert code == 200 and data.startswith(b"\x89PNG")
 
 
 # ---- the page in a real browser ------------------------------------------------------------------
@@ -281,6 +297,22 @@ def test_the_page_plots_runs_stops_estops_and_clears_in_a_browser(
     page.locator("#experiments tr").first.wait_for()
     _shot(page, "experiments")
     assert page.locator("#experiments tr").count() == 1
+    # the experiment's figures and its replay, drawn by the service
+    page.click("#experiments button.look-figures")
+    images = page.locator("#detail-figures img")
+    _until(
+        lambda: (
+            images.count() == 3
+            and all(
+                images.nth(i).evaluate("img => img.complete && img.naturalWidth > 0")
+                for i in range(3)
+            )
+        )
+    )
+    _shot(page, "experiment-figures")
+    page.click("#experiments button.look-replay")
+    page.locator("#detail-summary").filter(has_text="bit-exact").wait_for(timeout=60_000)
+    _until(lambda: images.count() == 3)
     assert not errors, errors
     # the page without the token may look but not move the rig
     viewer = browser.new_page()

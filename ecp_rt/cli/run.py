@@ -7,7 +7,6 @@ import argparse
 import math
 import signal
 import sys
-from pathlib import Path
 from typing import Any
 
 from ecp_rt.cli.args import EPILOG_UNITS as _EPILOG_UNITS
@@ -160,7 +159,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     res = replay(args.log, args.config, args.controller, keep_signals=args.plot is not None)
     out = res.as_dict()
     if args.plot is not None:
-        out["plots"] = [str(p) for p in _plot_replay(res, args.plot)]
+        from ecp_rt.studies.log_figures import plot_replay
+
+        out["plots"] = [str(p) for p in plot_replay(res, args.plot)]
     if args.json:
         _print_json(out)
         return 0
@@ -196,83 +197,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot_replay(res: Any, out_dir: str) -> list[Path]:
-    from ecp_rt.log.reader import open_log
-    from ecp_rt.log.runlog import logged_config
-    from ecp_rt.studies.plots import RunSignals, plot_runs
-    from ecp_rt.studies.scenarios import SETTLING_BAND_M
-
-    cfg = logged_config(open_log(res.log_path))
-    t = res.t - res.t[0]
-    x1, x4 = res.q[:, 0] - cfg.qdi, res.q[:, 1] - cfg.qdo
-    runs = [
-        RunSignals("logged", t, x1, x4, res.xi_logged[:, 1], res.xi_logged[:, 4], res.tau_logged),
-        RunSignals(
-            f"replayed ({res.controller})",
-            t,
-            x1,
-            x4,
-            res.xi_replayed[:, 1],
-            res.xi_replayed[:, 4],
-            res.tau_replayed,
-        ),
-    ]
-    title = f"replay of {Path(res.log_path).name} ({res.controller})"
-    return plot_runs(
-        runs, out_dir, f"{Path(res.log_path).stem}_replay", title, band_m=SETTLING_BAND_M
-    )
-
-
 # ---- plot --------------------------------------------------------------------------------------
-
-
-def log_signals(label: str, rows: Any, qdi: float, qdo: float) -> Any:
-    """A log's figure signals from rows of ``(t, q1, q2, xi2, xi5, tau, r1, r2)``: the errors from
-    the set points the controller regulated to at each tick (a reference, the soft start), where
-    the log has them (``r``, NaN on idle ticks); else from the configured ``qdi``, ``qdo``."""
-    import numpy as np
-
-    from ecp_rt.studies.plots import RunSignals
-
-    a = rows
-    r1 = np.where(np.isfinite(a[:, 6]), a[:, 6], qdi)
-    r2 = np.where(np.isfinite(a[:, 7]), a[:, 7], qdo)
-    return RunSignals(
-        label, a[:, 0] - a[0, 0], a[:, 1] - r1, a[:, 2] - r2, a[:, 3], a[:, 4], a[:, 5]
-    )
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """``ecp-rt plot``: paper-style figures of a run log."""
-    import numpy as np
+    from ecp_rt.studies.log_figures import plot_log
 
-    from ecp_rt.config import load_config
-    from ecp_rt.errors import LogError
-    from ecp_rt.log.reader import open_log
-    from ecp_rt.log.runlog import logged_config
-    from ecp_rt.studies.plots import plot_runs
-    from ecp_rt.studies.scenarios import SETTLING_BAND_M
-
-    reader = open_log(args.log)
-    rows = [(s.t_board_s, *s.q_m, s.xi[1], s.xi[4], s.tau_n, *s.r_m) for s in reader.samples()]
-    if not rows:
-        raise reader.lacks("first sample", "nothing to plot")
-    try:
-        cfg = logged_config(reader)
-    except LogError as e:
-        print(f"ecp-rt: warning: {e}; using the default set points", file=sys.stderr)
-        cfg = load_config()
-    label = reader.metadata().get("run", {}).get("controller") or Path(args.log).stem
-    sig = log_signals(label, np.array(rows, dtype=float), cfg.qdi, cfg.qdo)
-    title = f"run log {Path(args.log).name} ({label})"
-    files = plot_runs([sig], args.out, Path(args.log).stem, title, band_m=SETTLING_BAND_M)
-    if reader.truncated:
-        print(
-            f"ecp-rt: note: {reader.path} was cut short ({reader.summary.problem}); plotted what "
-            "it holds",
-            file=sys.stderr,
-        )
-    for f in files:
+    figures = plot_log(args.log, args.out)
+    for note in figures.notes:
+        print(f"ecp-rt: note: {note}", file=sys.stderr)
+    for f in figures.files:
         print(f)
     return 0
 

@@ -18,7 +18,10 @@ Routes (viewing needs no token; every command does, :mod:`ecp_rt.service.dashboa
   200 for both: a refusal is an answer; 403 without the token or from another site's page).
 - ``GET /api/experiments``: every log of ``--log-dir``, newest first, with how each ended;
   ``GET /api/experiments/<name>/<format>``: the log itself (``mcap``) or its export (``csv``,
-  ``parquet``, ``mat``, ``ecp``, by :func:`ecp_rt.log.export.export`).
+  ``parquet``, ``mat``, ``ecp``, by :func:`ecp_rt.log.export.export`);
+  ``GET /api/experiments/<name>/figures/<figure>.png``: its paper-style figures (``ecp-rt plot``);
+  ``GET /api/experiments/<name>/replay``: its replay's summary (``ecp-rt replay --json``) and
+  ``.../replay/<figure>.png`` the replay's figures (:mod:`ecp_rt.service.dashboard_analysis`).
 - ``GET /ws``: the live stream: ``{"type": "samples", "data": {field: [values]}}`` (the fields of
   :data:`~ecp_rt.service.telemetry.SAMPLE_FIELDS`, null for NaN), ``{"type": "event", ...}``,
   ``{"type": "state", "status": {...}}`` (also once a second).
@@ -46,8 +49,10 @@ from ecp_rt.jsonable import jsonable
 from ecp_rt.runtime.rt import lower_thread_priority
 from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.dashboard_access import TOKEN_HEADER, AccessToken, same_origin
+from ecp_rt.service.dashboard_analysis import ExperimentAnalyses
 from ecp_rt.service.telemetry import SAMPLE_FIELDS, Controlled, sample_message
 from ecp_rt.service.wire import RequestRefused
+from ecp_rt.studies.log_figures import FIGURES
 
 __all__ = ["COMMANDS", "STREAM_HZ", "Dashboard", "status_bit_names"]
 
@@ -122,6 +127,7 @@ class Dashboard:
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._experiments: dict[str, tuple[tuple[int, int], dict[str, Any]]] = {}
+        self._analyses = ExperimentAnalyses(log_dir)
 
     # ---- the telemetry sink: any thread, only enqueue ------------------------------------------
 
@@ -188,6 +194,7 @@ class Dashboard:
         if self._thread is not None:
             self._thread.join(30)
             self._thread = None
+        self._analyses.close()
 
     def _run(self) -> None:
         lower_thread_priority()  # the loop's process comes first
@@ -235,6 +242,8 @@ class Dashboard:
         app.router.add_post("/api/command/{cmd}", self._command)
         app.router.add_get("/api/experiments", self._experiments_list)
         app.router.add_get("/api/experiments/{name}/{fmt}", self._download)
+        app.router.add_get("/api/experiments/{name}/figures/{figure}", self._figure)
+        app.router.add_get("/api/experiments/{name}/replay/{figure}", self._figure)
         app.router.add_get("/ws", self._stream)
         return app
 
@@ -321,9 +330,11 @@ class Dashboard:
 
     async def _download(self, request: web.Request) -> web.StreamResponse:
         name, fmt = request.match_info["name"], request.match_info["fmt"]
-        path = self._log_dir / name
-        if "/" in name or not name.endswith(".mcap") or not path.is_file():
-            return _refusal(404, "not_found", f"no experiment log {name!r} in {self._log_dir}")
+        path = self._analyses.log_path(name)
+        if path is None:
+            return self._no_log(name)
+        if fmt == "replay":
+            return await self._analysis(path, "replay")
         if fmt not in EXPORT_FORMATS:
             return _refusal(404, "bad_format", f"no format {fmt!r}; one of {EXPORT_FORMATS}")
         stem = name.removesuffix(".mcap")
@@ -336,6 +347,42 @@ class Dashboard:
         except EcpRtError as e:
             return _refusal(422, "export", str(e))
         return web.Response(body=data, headers=disposition, content_type=_CONTENT_TYPES[fmt])
+
+    def _no_log(self, name: str) -> web.Response:
+        return _refusal(404, "not_found", f"no experiment log {name!r} in {self._log_dir}")
+
+    async def _analysis(self, path: Path, kind: str) -> web.Response:
+        """The replay's summary, with its figures' addresses."""
+        try:
+            made = await self._analyzed(path, kind)
+        except EcpRtError as e:
+            return _refusal(422, kind, str(e))
+        base = f"/api/experiments/{path.name}/{kind}"
+        figures = [f"{base}/{name}.png" for name in made.figures]
+        return web.json_response({"ok": True, "result": made.summary, "figures": figures})
+
+    async def _analyzed(self, path: Path, kind: str) -> Any:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(
+            self._analyses.executor, self._analyses.analysis, path, kind
+        )
+
+    async def _figure(self, request: web.Request) -> web.StreamResponse:
+        name, figure = request.match_info["name"], request.match_info["figure"]
+        resource = request.match_info.route.resource
+        kind = "figures" if resource and "/figures/" in resource.canonical else "replay"
+        path = self._analyses.log_path(name)
+        if path is None:
+            return self._no_log(name)
+        if not figure.endswith(".png") or figure.removesuffix(".png") not in FIGURES:
+            return _refusal(404, "bad_figure", f"no figure {figure!r}; one of {FIGURES} (.png)")
+        try:
+            made = await self._analyzed(path, kind)
+        except EcpRtError as e:
+            return _refusal(422, kind, str(e))
+        return web.Response(
+            body=made.figures[figure.removesuffix(".png")], content_type="image/png"
+        )
 
     # ---- the live stream -----------------------------------------------------------------------
 

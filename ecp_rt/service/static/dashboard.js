@@ -209,8 +209,59 @@ async function loadExperiments() {
       td.appendChild(a);
     }
     tr.appendChild(td);
+    const look = document.createElement("td");
+    for (const [label, kind] of [["figures", "figures"], ["replay", "replay"]]) {
+      const b = document.createElement("button");
+      b.type = "button";
+      b.textContent = label;
+      b.className = `look-${kind}`;
+      b.onclick = () => (kind === "figures" ? showFigures(e.name) : showReplay(e.name));
+      look.appendChild(b);
+    }
+    tr.appendChild(look);
     rows.appendChild(tr);
   }
+}
+
+// ---- an experiment's figures and replay (made by the service, as ecp-rt plot and replay) -----
+
+function showDetail(title, summary, urls) {
+  $("experiment-detail").hidden = false;
+  $("detail-title").textContent = title;
+  $("detail-summary").textContent = summary;
+  const box = $("detail-figures");
+  box.replaceChildren();
+  for (const url of urls) {
+    const img = document.createElement("img");
+    img.src = url;
+    img.alt = url.split("/").pop().replace(".png", "").replaceAll("_", " ");
+    box.appendChild(img);
+  }
+}
+
+function showFigures(name) {
+  const base = `/api/experiments/${encodeURIComponent(name)}/figures`;
+  showDetail(`${name}: figures`, "",
+    ["position_errors", "estimated_velocities", "control_force"].map((f) => `${base}/${f}.png`));
+}
+
+async function showReplay(name) {
+  showDetail(`${name}: replay`, "replaying the controller on the log's measurements ...", []);
+  const r = await fetch(`/api/experiments/${encodeURIComponent(name)}/replay`);
+  const body = await r.json();
+  if (!body.ok) {
+    showDetail(`${name}: replay`, `cannot replay: ${body.error.message}`, []);
+    return;
+  }
+  const res = body.result;
+  const lines = [
+    `${res.samples} samples replayed with ${res.controller} (${res.config_source}; design: ${res.design_source})`,
+    res.exact ? "bit-exact: the replayed forces equal the logged ones"
+      : `the replayed forces differ: max ${res.max_abs_force_diff_n.toPrecision(3)} N, rms ${res.rms_force_diff_n.toPrecision(3)} N`,
+    `peak force logged ${res.logged_peak_force_n.toPrecision(4)} N, replayed ${res.replayed_peak_force_n.toPrecision(4)} N`,
+    ...res.notes.map((n) => `note: ${n}`),
+  ];
+  showDetail(`${name}: replay`, lines.join("\n"), body.figures);
 }
 
 // ---- a CSV of time_s, offset_m as a pwl reference (the service reads no files) ----------------

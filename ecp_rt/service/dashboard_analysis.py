@@ -1,0 +1,92 @@
+"""What the dashboard shows of a finished experiment beyond its downloads: its paper-style figures
+and its replay (the controller re-run on the log's measurements, as ``ecp-rt replay``), made by the
+same code as ``ecp-rt plot`` and ``ecp-rt replay --plot`` (:mod:`ecp_rt.studies.log_figures`).
+
+Both read a log and cost seconds for a long one, so they run one at a time on a worker thread of
+their own (matplotlib's pyplot is not thread-safe), as nice as the dashboard's, and their
+results are kept for the last :data:`KEEP` logs (until the log changes on disk).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ecp_rt.studies.log_figures import FIGURES
+
+KEEP = 8  # logs whose analyses are kept
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """A log's figures (PNG bytes by figure name) and, for a replay, its summary."""
+
+    figures: dict[str, bytes]
+    summary: dict[str, Any]
+
+
+class ExperimentAnalyses:
+    """Figures and replays of the logs in ``log_dir``, one at a time, the latest kept."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self._log_dir = log_dir
+        self._kept: OrderedDict[tuple[str, str, int, int], Analysis] = OrderedDict()
+        # started from the dashboard's thread, whose niceness it inherits
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dashboard-analysis")
+
+    def log_path(self, name: str) -> Path | None:
+        """The log ``name`` of the log directory, or None if there is none by that name (a name
+        with a path in it names none)."""
+        path = self._log_dir / name
+        if "/" in name or not name.endswith(".mcap") or not path.is_file():
+            return None
+        return path
+
+    def analysis(self, path: Path, kind: str) -> Analysis:
+        """``kind`` ``"figures"`` or ``"replay"`` of the log at ``path`` (on the worker thread:
+        :attr:`executor`). A log that cannot be read or replayed raises its EcpRtError."""
+        st = path.stat()
+        key = (path.name, kind, st.st_mtime_ns, st.st_size)
+        kept = self._kept.get(key)
+        if kept is None:
+            kept = _figures(path) if kind == "figures" else _replay(path)
+            self._kept[key] = kept
+            while len(self._kept) > KEEP:
+                self._kept.popitem(last=False)
+        self._kept.move_to_end(key)
+        return kept
+
+    def close(self) -> None:
+        """Stop the worker thread (an analysis under way finishes first)."""
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _figures(path: Path) -> Analysis:
+    from ecp_rt.studies.log_figures import plot_log
+
+    with tempfile.TemporaryDirectory(prefix="ecp-rt-figures-") as tmp:
+        made = plot_log(path, tmp)
+        return Analysis(_by_figure(made.files), {"notes": made.notes})
+
+
+def _replay(path: Path) -> Analysis:
+    from ecp_rt.log.replay import replay
+    from ecp_rt.studies.log_figures import plot_replay
+
+    res = replay(path, keep_signals=True)
+    with tempfile.TemporaryDirectory(prefix="ecp-rt-replay-") as tmp:
+        files = plot_replay(res, tmp)
+        return Analysis(_by_figure(files), res.as_dict())
+
+
+def _by_figure(files: list[Path]) -> dict[str, bytes]:
+    """PNG bytes by figure name (plot_runs names its files ``<stem>_<figure>.png``)."""
+    out = {}
+    for f in files:
+        name = next(n for n in FIGURES if f.stem.endswith(f"_{n}"))
+        out[name] = f.read_bytes()
+    return out
