@@ -187,7 +187,7 @@ def main() -> None:
     residual_rms: list[float] = []  # counts, per log
     rig_times, walls = [], []
     ratios: list[float] = []
-    unsettled = flagged = plain_flagged = loops_met = 0
+    unsettled = flagged = plain_flagged = loops_met = wide = 0
     models: collections.Counter[str] = collections.Counter()  # the model each fit chose
     extra: dict[str, list[tuple[float, float, float]]] = collections.defaultdict(list)
     for n in range(args.rigs):
@@ -208,6 +208,7 @@ def main() -> None:
             beyond[p].append(abs(value - true) / ci if ci > 0 else float("inf"))
         residual_rms.extend(fitted["residual_rms_counts"].values())
         flagged += bool(fitted["diagnosis"]["mismatched"])
+        wide += bool(fitted["interval_warnings"])
         tried = any(c["extensions"] for c in fitted["candidates"])  # auto: the plain was flagged
         plain_flagged += (
             tried if args.extensions == "auto" else bool(fitted["diagnosis"]["mismatched"])
@@ -277,6 +278,10 @@ def main() -> None:
         + ", ".join(f"{m} {n}" for m, n in models.most_common())
     )
     print(f"flagged by the diagnostics as not explained by the model: {flagged} of {args.rigs}")
+    print(
+        "intervals wider than the estimates (identify fit's interval warning; the truth is then "
+        f"'inside' them without saying anything): {wide} of {args.rigs}"
+    )
     print(
         "closed loop with the fitted overlay on the true rig, both scenarios within the targets "
         f"(settling 2 s / 3 s, overshoot 5 mm, peak force 5 N): {loops_met} of {args.rigs}"

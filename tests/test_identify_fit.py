@@ -92,6 +92,7 @@ def test_the_fit_finds_a_rig_it_is_not_told(logs, tmp_path, capsys):
         assert abs(values[p] - HIDDEN[p]) < 2e-4, (p, values[p])
     assert all(0.0 < ci[p] < abs(HIDDEN[p]) for p in HIDDEN), ci
     assert d["usable"] and d["problems"] == [] and d["converged"]
+    assert d["interval_warnings"] == []
     # a rig of the model's own family: explained to the noise floor, fitted and held out alike
     diagnosis = d["diagnosis"]
     assert not diagnosis["mismatched"] and diagnosis["advice"] == [], diagnosis["verdict"]

@@ -26,6 +26,7 @@ from ecp_rt.ident.fit import (
     robust_residuals,
     simulate_segment,
     start_speed_basis,
+    wide_interval_warnings,
 )
 from ecp_rt.ident.logs import ExperimentLog, IdentificationError, Segment
 
@@ -144,6 +145,29 @@ def test_a_parameter_that_rests_on_one_piece_has_no_interval():
     r = rng.normal(size=200)
     ci, _, _, _ = _intervals(J, [r[:40], r[40:120], r[120:]], _Scales())  # type: ignore[arg-type]
     assert np.isnan(ci["m1"]) and all(np.isfinite(ci[p]) for p in PARAMS[1:])
+
+
+def test_an_interval_that_one_piece_nearly_alone_carries_is_called_what_it_is():
+    """Nearly alone (a leverage just below 1, so not refused): without that piece the others
+    hardly see parameter 0, the jackknife's step is huge and so is the interval, wider than the
+    estimate. The fit must say so and name the piece, not pass it off as an uncertainty; the
+    parameters the other pieces determine keep their intervals and raise nothing."""
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(200, len(PARAMS)))
+    J[40:, 0] *= 1e-3  # the pieces after the first barely see parameter 0
+    r = 1e-3 * rng.normal(size=200)
+    parts = [r[:40], r[40:120], r[120:]]
+    ci, _, _, influence = _intervals(J, parts, _Scales())  # type: ignore[arg-type]
+    values = dict.fromkeys(PARAMS, 1.0)
+    assert ci["m1"] > 1.0 and all(ci[p] < 1.0 for p in PARAMS[1:] if p != "ab")
+    pieces = ["chirp in 5-chirp.mcap, 0.0-0.2 s", "gap in 3-gap.mcap, 0.0-0.4 s", "bump ..."]
+    (warning,) = wide_interval_warnings(values, ci, influence, PARAMS, pieces)
+    assert "intervals of m1 are wider than the estimates" in warning
+    assert "(chirp in 5-chirp.mcap, 0.0-0.2 s)" in warning and "identify run chirp" in warning
+    narrow = {p: 0.5 for p in PARAMS}
+    assert wide_interval_warnings(values, narrow, influence, PARAMS, pieces) == []
+    # a+b may be either sign and 0: never judged by its value
+    assert wide_interval_warnings(values, {**narrow, "ab": 9.0}, influence, PARAMS, pieces) == []
 
 
 def test_the_scores_are_the_robust_losss_gradient():

@@ -151,6 +151,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(f"ecp-rt: identify fit: warning: {diagnosis.verdict}", file=sys.stderr)
         for advice in diagnosis.advice:
             print(f"ecp-rt: identify fit:   {advice}", file=sys.stderr)
+    for warning in result.interval_warnings:
+        print(f"ecp-rt: identify fit: warning: {warning}", file=sys.stderr)
     text = overlay_toml(result, logs, held)
     writes = [(out, text)] if out is not None else []
     if sweep is not None and out is not None:

@@ -21,8 +21,9 @@ sweep file (TOML; flags override its [sweep] keys and add to [vary] and [grid]):
            "plant.ab" = {values = [0.004, 0.005]}
 Keys of [plant], [simulation], [initial] and [encoder] change the simulated rig only; the
 controllers keep the nominal model, unless design_from = "rig" (--design-from rig) tells them the
-rig's values of the [plant] keys an identification fit estimates (a perfect commissioning). Every draw derives from the seed: the same sweep gives the same
-rows on this machine and on a cluster.
+rig's values of the [plant] keys an identification fit estimates (a perfect commissioning).
+Every draw derives from the seed: the same sweep gives the same rows on this machine and on a
+cluster.
 
 metrics per run (of x4 = qo - qdo on the true simulated state; Parquet columns carry units):
   settling_time       last entry into |x4| <= band_m, judged over the whole run (null: never)

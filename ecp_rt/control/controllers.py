@@ -103,9 +103,7 @@ class FilterFriction(NamedTuple):
     held: tuple[float, float]
 
 
-def filter_friction(
-    fc: float, asym: float, ratio: float, mass: float, law: str
-) -> FilterFriction:
+def filter_friction(fc: float, asym: float, ratio: float, mass: float, law: str) -> FilterFriction:
     """The filter's friction for a cart of mean Coulomb level ``fc`` (N, already scaled by
     ``controller.filter_friction_scale``) and ``mass``: ``law = "coulomb"`` ignores the asymmetry
     ``asym`` and the static ratio ``ratio`` (eq 39), ``"stiction"`` keeps both."""

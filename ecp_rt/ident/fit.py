@@ -220,6 +220,8 @@ class FitResult:
     # the model term of each interval (added in quadrature; empty when the model explains the
     # logs): how far the estimate moved between this model and the nearest other one tried
     model_term: dict[str, float] = field(default_factory=dict)
+    # why some intervals say nothing of the uncertainty (wide_interval_warnings)
+    interval_warnings: list[str] = field(default_factory=list)
 
     @property
     def params(self) -> tuple[str, ...]:
@@ -249,6 +251,7 @@ class FitResult:
             "prediction_error": self.prediction_error,
             "candidates": [c.as_dict() for c in self.candidates],
             "model_term": self.model_term,
+            "interval_warnings": self.interval_warnings,
             "correlations": [{"a": a, "b": b, "r": r} for a, b, r in self.strong_correlations()],
             "residual_rms_counts": self.residual_rms_counts,
             "held_out_rms_counts": self.held_out_rms_counts,
@@ -765,6 +768,12 @@ def _fit_model(
             "logs determines it (without it the rest do not); run the experiments that "
             "identify it again and fit all the logs together"
         )
+    labels = [
+        f"{log.experiment} in {log.path.name}, {seg.start / log.rate_hz:.1f}-"
+        f"{seg.stop / log.rate_hz:.1f} s"
+        for log in logs
+        for seg in log.segments
+    ]
     held_parts = []
     for log in held_out:
         problem.fix_projection(sol.x, [log])
@@ -791,7 +800,34 @@ def _fit_model(
         segments=len(parts),
         extensions=extensions,
         prediction_error=leave_one_piece_out_loss(sol.jac, parts, influence) + held_loss,
+        interval_warnings=wide_interval_warnings(values, ci95, influence, params, labels),
     )
+
+
+def wide_interval_warnings(
+    values: dict[str, float],
+    ci95: dict[str, float],
+    influence: np.ndarray,
+    params: tuple[str, ...],
+    pieces: list[str],
+) -> list[str]:
+    """Why the intervals of some plain parameters say nothing of the uncertainty: a 95 %
+    half-width wider than the (positive) estimate itself. That is the jackknife resting on one
+    piece whose removal the others cannot absorb (``influence``: each piece's, in the order of
+    ``params``; ``pieces``: what each piece is), not a measure of how well the value is known."""
+    wide = [p for p in PARAMS if p != "ab" and ci95[p] > abs(values[p])]
+    if not wide:
+        return []
+    column = params.index(wide[0])
+    heaviest = pieces[int(np.argmax(np.abs(influence[:, column])))]
+    experiment = heaviest.split(" ", 1)[0]
+    shown = ", ".join(f"{p} = {values[p]:.4g} +- {ci95[p]:.3g} {unit_label(p)}" for p in wide)
+    return [
+        f"the 95 % intervals of {', '.join(wide)} are wider than the estimates ({shown}): "
+        f"they rest on one piece ({heaviest}), which the other pieces cannot stand in for, and "
+        "say nothing of how well the values are known; repeat `ecp-rt identify run "
+        f"{experiment}` (with the same added mass) and fit all the logs together"
+    ]
 
 
 def add_model_term(result: FitResult, other: dict[str, float] | None) -> None:

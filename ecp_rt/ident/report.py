@@ -53,6 +53,7 @@ def overlay_toml(
     lines.append(f"# Model: {model_description(result)}.")
     if result.diagnosis is not None:
         lines.append(f"# Diagnosis: {result.diagnosis.verdict}.")
+    lines += [f"# Warning: {w}." for w in result.interval_warnings]
     pairs = result.strong_correlations()
     if pairs:
         lines.append(

@@ -77,19 +77,25 @@ def plot_replay(res: ReplayResult, out_dir: str | Path) -> list[Path]:
     from ecp_rt.log.runlog import logged_config
     from ecp_rt.studies.scenarios import SETTLING_BAND_M
 
+    t_board, q, tau_logged, tau_replayed = res.t, res.q, res.tau_logged, res.tau_replayed
+    xi_logged, xi_replayed = res.xi_logged, res.xi_replayed
+    if t_board is None or q is None or tau_logged is None or tau_replayed is None:
+        raise ValueError("plot_replay needs a replay with keep_signals=True")
+    if xi_logged is None or xi_replayed is None:
+        raise ValueError("plot_replay needs a replay with keep_signals=True")
     cfg = logged_config(open_log(res.log_path))
-    t = res.t - res.t[0]
-    x1, x4 = res.q[:, 0] - cfg.qdi, res.q[:, 1] - cfg.qdo
+    t = t_board - t_board[0]
+    x1, x4 = q[:, 0] - cfg.qdi, q[:, 1] - cfg.qdo
     runs = [
-        RunSignals("logged", t, x1, x4, res.xi_logged[:, 1], res.xi_logged[:, 4], res.tau_logged),
+        RunSignals("logged", t, x1, x4, xi_logged[:, 1], xi_logged[:, 4], tau_logged),
         RunSignals(
             f"replayed ({res.controller})",
             t,
             x1,
             x4,
-            res.xi_replayed[:, 1],
-            res.xi_replayed[:, 4],
-            res.tau_replayed,
+            xi_replayed[:, 1],
+            xi_replayed[:, 4],
+            tau_replayed,
         ),
     ]
     title = f"replay of {Path(res.log_path).name} ({res.controller})"
