@@ -536,7 +536,7 @@ def test_a_logs_figures_show_the_errors_from_the_reference_it_followed(tmp_path)
     (the sample's set point), not from the configured set point; idle ticks fall back to it."""
     import numpy as np
 
-    from ecp_rt.studies.log_figures import log_signals
+    from ecp_rt.cli.log_figures import log_signals
 
     log = tmp_path / "ref.mcap"
     args = ["run", "--fast", "--duration", "4", "--log", str(log), "--json"]

@@ -159,6 +159,13 @@ def test_design_from_the_rig_tells_the_controllers_what_a_fit_estimates_and_noth
     assert {r.design_from for r in sweep.runs()} == {"rig"}
 
 
+def test_design_from_the_rig_tells_exactly_what_the_fit_estimates() -> None:
+    from ecp_rt.ident.fit import EXTENSIONS, model_params
+    from ecp_rt.sweep.spec import IDENTIFIED_KEYS
+
+    assert {f"plant.{p}" for p in model_params(tuple(EXTENSIONS))} == IDENTIFIED_KEYS
+
+
 @pytest.mark.parametrize(
     ("text", "needle"),
     [

@@ -159,7 +159,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     res = replay(args.log, args.config, args.controller, keep_signals=args.plot is not None)
     out = res.as_dict()
     if args.plot is not None:
-        from ecp_rt.studies.log_figures import plot_replay
+        from ecp_rt.cli.log_figures import plot_replay
 
         out["plots"] = [str(p) for p in plot_replay(res, args.plot)]
     if args.json:
@@ -202,7 +202,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """``ecp-rt plot``: paper-style figures of a run log."""
-    from ecp_rt.studies.log_figures import plot_log
+    from ecp_rt.cli.log_figures import plot_log
 
     figures = plot_log(args.log, args.out)
     for note in figures.notes:

@@ -47,7 +47,6 @@ from ecp_rt.control.reference import Later, Path, PathPoint, SoftStart
 from ecp_rt.design.hinf import HinfDesign
 from ecp_rt.design.model import deadzone_force, smooth_eta_scale, smooth_force
 from ecp_rt.errors import DesignError
-from ecp_rt.plant.friction import DryFriction
 
 
 class ControlOutput(NamedTuple):
@@ -109,10 +108,9 @@ def filter_friction(fc: float, asym: float, ratio: float, mass: float, law: str)
     ``asym`` and the static ratio ``ratio`` (eq 39), ``"stiction"`` keeps both."""
     if law == "coulomb":
         asym, ratio = 0.0, 1.0
-    dry = DryFriction.of(fc, asym, ratio, 1.0)  # the Stribeck velocity does not enter
+    forward, backward = fc * (1.0 + asym), fc * (1.0 - asym)  # the plant's law (plant.friction)
     return FilterFriction(
-        (-dry.forward / mass, dry.backward / mass),
-        (-dry.static_forward / mass, dry.static_backward / mass),
+        (-forward / mass, backward / mass), (-ratio * forward / mass, ratio * backward / mass)
     )
 
 

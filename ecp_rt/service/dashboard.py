@@ -21,7 +21,8 @@ Routes (viewing needs no token; every command does, :mod:`ecp_rt.service.dashboa
   ``parquet``, ``mat``, ``ecp``, by :func:`ecp_rt.log.export.export`);
   ``GET /api/experiments/<name>/figures/<figure>.png``: its paper-style figures (``ecp-rt plot``);
   ``GET /api/experiments/<name>/replay``: its replay's summary (``ecp-rt replay --json``) and
-  ``.../replay/<figure>.png`` the replay's figures (:mod:`ecp_rt.service.dashboard_analysis`).
+  ``.../replay/<figure>.png`` the replay's figures (:mod:`ecp_rt.service.dashboard_analysis`:
+  ``ecp-rt plot`` and ``ecp-rt replay`` in child processes).
 - ``GET /ws``: the live stream: ``{"type": "samples", "data": {field: [values]}}`` (the fields of
   :data:`~ecp_rt.service.telemetry.SAMPLE_FIELDS`, null for NaN), ``{"type": "event", ...}``,
   ``{"type": "state", "status": {...}}`` (also once a second).
@@ -49,10 +50,9 @@ from ecp_rt.jsonable import jsonable
 from ecp_rt.runtime.rt import lower_thread_priority
 from ecp_rt.runtime.sample import Sample
 from ecp_rt.service.dashboard_access import TOKEN_HEADER, AccessToken, same_origin
-from ecp_rt.service.dashboard_analysis import ExperimentAnalyses
+from ecp_rt.service.dashboard_analysis import FIGURES, ExperimentAnalyses
 from ecp_rt.service.telemetry import SAMPLE_FIELDS, Controlled, sample_message
 from ecp_rt.service.wire import RequestRefused
-from ecp_rt.studies.log_figures import FIGURES
 
 __all__ = ["COMMANDS", "STREAM_HZ", "Dashboard", "status_bit_names"]
 

@@ -1,14 +1,18 @@
 """What the dashboard shows of a finished experiment beyond its downloads: its paper-style figures
-and its replay (the controller re-run on the log's measurements, as ``ecp-rt replay``), made by the
-same code as ``ecp-rt plot`` and ``ecp-rt replay --plot`` (:mod:`ecp_rt.studies.log_figures`).
+and its replay (the controller re-run on the log's measurements), made by ``ecp-rt plot`` and
+``ecp-rt replay --plot --json`` themselves, run as child processes (``python -m ecp_rt.cli``): the
+service holds no plotting code and no matplotlib, and a figure that fails cannot take it down.
 
-Both read a log and cost seconds for a long one, so they run one at a time on a worker thread of
-their own (matplotlib's pyplot is not thread-safe), as nice as the dashboard's, and their
-results are kept for the last :data:`KEEP` logs (until the log changes on disk).
+Both read a log and cost seconds for a long one, so they run one at a time from a worker thread
+of their own (the child inherits its niceness, the dashboard's), and their results are kept for
+the last :data:`KEEP` logs (until the log changes on disk).
 """
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import tempfile
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
@@ -16,8 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ecp_rt.studies.log_figures import FIGURES
+from ecp_rt.errors import EcpRtError
 
+# the figures ``ecp-rt plot`` writes, ``<log stem>_<figure>.png`` (ecp_rt.studies.plots.plot_runs)
+FIGURES = ("position_errors", "estimated_velocities", "control_force")
+ANALYSIS_TIMEOUT_S = 600.0  # a replay of an hour's log takes about a minute
 KEEP = 8  # logs whose analyses are kept
 
 
@@ -65,22 +72,40 @@ class ExperimentAnalyses:
         self.executor.shutdown(wait=True, cancel_futures=True)
 
 
-def _figures(path: Path) -> Analysis:
-    from ecp_rt.studies.log_figures import plot_log
+class AnalysisError(EcpRtError):
+    """``ecp-rt plot`` or ``replay`` could not analyse a log (its message is theirs)."""
 
+
+def _cli(*args: str) -> str:
+    """``ecp-rt ARGS`` in a child process: its standard output, or an AnalysisError with the
+    last line it wrote to standard error."""
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "ecp_rt.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=ANALYSIS_TIMEOUT_S,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        raise AnalysisError(f"ecp-rt {args[0]} took over {ANALYSIS_TIMEOUT_S:g} s") from None
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines() or [f"exit {done.returncode}"]
+        raise AnalysisError(lines[-1].removeprefix("ecp-rt: "))
+    return done.stdout
+
+
+def _figures(path: Path) -> Analysis:
     with tempfile.TemporaryDirectory(prefix="ecp-rt-figures-") as tmp:
-        made = plot_log(path, tmp)
-        return Analysis(_by_figure(made.files), {"notes": made.notes})
+        files = [Path(line) for line in _cli("plot", str(path), "-o", tmp).splitlines()]
+        return Analysis(_by_figure(files), {})
 
 
 def _replay(path: Path) -> Analysis:
-    from ecp_rt.log.replay import replay
-    from ecp_rt.studies.log_figures import plot_replay
-
-    res = replay(path, keep_signals=True)
     with tempfile.TemporaryDirectory(prefix="ecp-rt-replay-") as tmp:
-        files = plot_replay(res, tmp)
-        return Analysis(_by_figure(files), res.as_dict())
+        summary = json.loads(_cli("replay", str(path), "--plot", tmp, "--json"))
+        files = [Path(f) for f in summary.pop("plots")]
+        return Analysis(_by_figure(files), summary)
 
 
 def _by_figure(files: list[Path]) -> dict[str, bytes]:

@@ -53,7 +53,6 @@ import numpy as np
 from ecp_rt.config import SCHEMA, RigConfig, config_from_dict, load_config, unit_of
 from ecp_rt.control.registry import CONTROLLERS
 from ecp_rt.errors import ConfigError, EcpRtError
-from ecp_rt.ident.fit import EXTENSIONS, model_params
 from ecp_rt.plant.scenarios import SCENARIOS
 
 RIG_ONLY_SECTIONS = frozenset({"plant", "simulation", "initial", "encoder", "start"})
@@ -73,8 +72,16 @@ _SWEEP_KEYS = {
     "design_from": str,
 }
 DESIGN_FROM = ("nominal", "rig")  # what the controllers are told (module docstring)
-# the keys an identification fit estimates: what design_from = "rig" tells the controllers
-IDENTIFIED_KEYS = frozenset(f"plant.{p}" for p in model_params(tuple(EXTENSIONS)))
+# the keys an identification fit estimates (ecp_rt.ident.fit: the plain model's parameters and
+# every extension's; tests/test_sweep.py holds the two lists equal): what design_from = "rig"
+# tells the controllers
+IDENTIFIED_KEYS = frozenset(
+    f"plant.{p}"
+    for p in (
+        *("m1", "m2", "sigma01", "sigma02", "fc1", "fc2", "k", "c", "ab", "force_scale"),
+        *("amp_lag_s", "fs_ratio1", "fs_ratio2", "fc_asym1", "fc_asym2", "stribeck_v1"),
+    )
+)
 
 
 class SweepError(EcpRtError):

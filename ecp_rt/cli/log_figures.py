@@ -1,5 +1,6 @@
-"""The paper-style figures of a run log and of its replay: what ``ecp-rt plot``, ``ecp-rt replay
---plot`` and the dashboard's experiments draw (:func:`ecp_rt.studies.plots.plot_runs`)."""
+"""The paper-style figures of a run log and of its replay: what ``ecp-rt plot`` and ``ecp-rt
+replay --plot`` draw (:func:`ecp_rt.studies.plots.plot_runs`), and through them the dashboard's
+experiments."""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ from ecp_rt.studies.plots import RunSignals, plot_runs
 
 if TYPE_CHECKING:
     from ecp_rt.log.replay import ReplayResult
-
-FIGURES = ("position_errors", "estimated_velocities", "control_force")  # plot_runs' figures
 
 
 @dataclass
