@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ecp_rt.errors import EcpRtError
+from ecp_rt.errors import LogError
 
 # the figures ``ecp-rt plot`` writes, ``<log stem>_<figure>.png`` (ecp_rt.studies.plots.plot_runs)
 FIGURES = ("position_errors", "estimated_velocities", "control_force")
@@ -72,13 +72,9 @@ class ExperimentAnalyses:
         self.executor.shutdown(wait=True, cancel_futures=True)
 
 
-class AnalysisError(EcpRtError):
-    """``ecp-rt plot`` or ``replay`` could not analyse a log (its message is theirs)."""
-
-
 def _cli(*args: str) -> str:
-    """``ecp-rt ARGS`` in a child process: its standard output, or an AnalysisError with the
-    last line it wrote to standard error."""
+    """``ecp-rt ARGS`` in a child process: its standard output, or a LogError (the log could not
+    be analysed) with the last line it wrote to standard error."""
     try:
         done = subprocess.run(
             [sys.executable, "-m", "ecp_rt.cli", *args],
@@ -88,10 +84,10 @@ def _cli(*args: str) -> str:
             check=False,
         )
     except subprocess.TimeoutExpired:
-        raise AnalysisError(f"ecp-rt {args[0]} took over {ANALYSIS_TIMEOUT_S:g} s") from None
+        raise LogError(f"ecp-rt {args[0]} took over {ANALYSIS_TIMEOUT_S:g} s") from None
     if done.returncode != 0:
         lines = done.stderr.strip().splitlines() or [f"exit {done.returncode}"]
-        raise AnalysisError(lines[-1].removeprefix("ecp-rt: "))
+        raise LogError(lines[-1].removeprefix("ecp-rt: "))
     return done.stdout
 
 
