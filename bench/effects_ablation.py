@@ -19,6 +19,7 @@ from importlib import resources
 
 from ecp_rt.sweep.runner import run_one
 from ecp_rt.sweep.spec import RunSpec, load_sweep
+from ecp_rt.sweep.table import succeeded
 
 GROUPS = {
     "none out": (),
@@ -29,7 +30,6 @@ GROUPS = {
     "force scale out": ("plant.force_scale",),
 }
 GROUPS["all effects out"] = tuple(p for group in GROUPS.values() for p in group)
-SUCCESS_WITHIN_S, MOVING_M = 5.0, 2e-4  # as the sweep's summary judges a run
 
 
 def without(spec: RunSpec, prefixes: tuple[str, ...], friction_scale: float) -> RunSpec:
@@ -39,12 +39,6 @@ def without(spec: RunSpec, prefixes: tuple[str, ...], friction_scale: float) -> 
     return dataclasses.replace(
         spec, rig=(*rig, ("controller.filter_friction_scale", friction_scale))
     )
-
-
-def succeeded(row: dict) -> bool:
-    """Whether a sweep row is a success (docs/sweeps.md)."""
-    settled = row["settling_time_s"]
-    return settled is not None and settled <= SUCCESS_WITHIN_S and row["residual_p2p_m"] < MOVING_M
 
 
 def main() -> None:

@@ -76,11 +76,16 @@ def plot_replay(res: ReplayResult, out_dir: str | Path) -> list[Path]:
     from ecp_rt.log.runlog import logged_config
     from ecp_rt.studies.scenarios import SETTLING_BAND_M
 
-    t_board, q, tau_logged, tau_replayed = res.t, res.q, res.tau_logged, res.tau_replayed
-    xi_logged, xi_replayed = res.xi_logged, res.xi_replayed
-    if t_board is None or q is None or tau_logged is None or tau_replayed is None:
-        raise ValueError("plot_replay needs a replay with keep_signals=True")
-    if xi_logged is None or xi_replayed is None:
+    t_board, q, xi_logged, xi_replayed = res.t, res.q, res.xi_logged, res.xi_replayed
+    tau_logged, tau_replayed = res.tau_logged, res.tau_replayed
+    if (
+        t_board is None
+        or q is None
+        or xi_logged is None
+        or xi_replayed is None
+        or tau_logged is None
+        or tau_replayed is None
+    ):
         raise ValueError("plot_replay needs a replay with keep_signals=True")
     cfg = logged_config(open_log(res.log_path))
     t = t_board - t_board[0]

@@ -89,14 +89,22 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
     return out
 
 
+def succeeded(row: dict[str, Any]) -> bool:
+    """Whether a run's row is a success: it settled within SUCCESS_WITHIN_S and moves less than
+    MOVING_P2P_M at the end."""
+    settled = row["settling_time_s"]
+    return (
+        row["error"] is None
+        and settled is not None
+        and settled <= SUCCESS_WITHIN_S
+        and row["residual_p2p_m"] <= MOVING_P2P_M
+    )
+
+
 def _group(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in rows if r["error"] is None]
     settled = [r for r in ok if r["settling_time_s"] is not None]
-    success = [
-        r
-        for r in settled
-        if r["settling_time_s"] <= SUCCESS_WITHIN_S and r["residual_p2p_m"] <= MOVING_P2P_M
-    ]
+    success = [r for r in settled if succeeded(r)]
     metrics: dict[str, Any] = {}
     for m in METRIC_NAMES:
         if m == "stalled":
